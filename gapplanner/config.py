@@ -1,0 +1,105 @@
+"""Planner configuration: every number the planner uses, with its unit."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from gapplanner.errors import PlannerConfigError
+
+
+@dataclass(frozen=True, slots=True)
+class CostWeights:
+    """Weights of the per-gap QP cost (paper, "Trajectory Planning")."""
+
+    lon_jerk: float = 1.0
+    """Longitudinal jerk squared, summed over intervals [1/(m^2 s^-6)]."""
+    lat_jerk: float = 1.0
+    """Lateral jerk squared, summed over intervals."""
+    speed: float = 0.05
+    """(speed - desired speed)^2, summed over knots."""
+    lane_center: float = 0.5
+    """(d - target lane centre)^2, summed over knots."""
+    gap_fit: float = 0.02
+    """(end position - gap target point)^2."""
+
+
+@dataclass(frozen=True, slots=True)
+class PlannerConfig:
+    """Configuration of :class:`gapplanner.Planner`. All fields have defaults."""
+
+    horizon: float = 6.0
+    """Planning horizon [s]."""
+    dt: float = 0.2
+    """Planning time step [s]; the horizon must be a whole number of steps."""
+    lane_change_durations: tuple[float, ...] = (3.0, 4.0, 5.0)
+    """Lateral manoeuvre durations tried for every lane-change gap [s]."""
+    desired_speed: float = 30.0
+    """Ego desired speed [m/s]."""
+    max_speed: float = 36.0
+    """Maximum allowed speed [m/s]."""
+    max_accel: float = 2.0
+    """Maximum longitudinal acceleration [m/s^2]."""
+    max_decel: float = 5.0
+    """Maximum longitudinal deceleration (positive number) [m/s^2]."""
+    max_lat_accel: float = 1.5
+    """Maximum absolute lateral acceleration [m/s^2]."""
+    min_distance: float = 2.0
+    """Standstill part d0 of the safe distance d0 + time_headway * speed [m]."""
+    time_headway: float = 0.6
+    """Time-headway part of the safe distance [s]."""
+    min_ttc: float = 3.0
+    """Safety check: minimum time-to-collision against relevant vehicles [s]."""
+    min_thw: float = 0.5
+    """Safety check: minimum time headway against relevant vehicles [s]."""
+    sensor_range: float = 80.0
+    """Objects and gaps are considered within this distance ahead and behind [m]."""
+    lane_occupancy_margin: float = 0.1
+    """The ego occupies a lane when its body overlaps it by more than this [m]."""
+    feasibility_tolerance: float = 0.01
+    """Tolerance of the solver-independent constraint check [m, m/s, m/s^2]."""
+    solver: str = "daqp"
+    """QP solver: "daqp" (default, measured fastest and exact), "osqp", or any qpsolvers name."""
+    weights: CostWeights = CostWeights()
+    """Cost weights."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float | int) and not isinstance(value, bool):
+                if not math.isfinite(value):
+                    raise PlannerConfigError(f.name, f"must be finite, got {value!r}")
+        positive = (
+            "horizon", "dt", "desired_speed", "max_speed", "max_accel", "max_decel",
+            "max_lat_accel", "sensor_range",
+        )
+        for name in positive:
+            if getattr(self, name) <= 0.0:
+                raise PlannerConfigError(name, f"must be > 0, got {getattr(self, name)!r}")
+        for name in ("min_distance", "time_headway", "min_ttc", "min_thw",
+                     "lane_occupancy_margin", "feasibility_tolerance"):
+            if getattr(self, name) < 0.0:
+                raise PlannerConfigError(name, f"must be >= 0, got {getattr(self, name)!r}")
+        steps = self.horizon / self.dt
+        if abs(steps - round(steps)) > 1e-9 or round(steps) < 2:
+            raise PlannerConfigError(
+                "dt", f"horizon {self.horizon} s must be a whole number (>= 2) of steps of {self.dt} s"
+            )
+        if not self.lane_change_durations:
+            raise PlannerConfigError("lane_change_durations", "must not be empty")
+        for T in self.lane_change_durations:
+            if not (self.dt <= T <= self.horizon):
+                raise PlannerConfigError(
+                    "lane_change_durations", f"{T} s is outside [dt, horizon] = [{self.dt}, {self.horizon}]"
+                )
+        if self.desired_speed > self.max_speed:
+            raise PlannerConfigError("desired_speed", "must not exceed max_speed")
+        for f in fields(self.weights):
+            w = getattr(self.weights, f.name)
+            if not (math.isfinite(w) and w >= 0.0):
+                raise PlannerConfigError(f"weights.{f.name}", f"must be finite and >= 0, got {w!r}")
+
+    @property
+    def n_steps(self) -> int:
+        """Number of planning intervals N."""
+        return round(self.horizon / self.dt)
