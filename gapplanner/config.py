@@ -66,31 +66,45 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, float | int) and not isinstance(value, bool):
-                if not math.isfinite(value):
-                    raise PlannerConfigError(f.name, f"must be finite, got {value!r}")
+            is_number = isinstance(value, float | int) and not isinstance(value, bool)
+            if is_number and not math.isfinite(value):
+                raise PlannerConfigError(f.name, f"must be finite, got {value!r}")
         positive = (
-            "horizon", "dt", "desired_speed", "max_speed", "max_accel", "max_decel",
-            "max_lat_accel", "sensor_range",
+            "horizon",
+            "dt",
+            "desired_speed",
+            "max_speed",
+            "max_accel",
+            "max_decel",
+            "max_lat_accel",
+            "sensor_range",
         )
         for name in positive:
             if getattr(self, name) <= 0.0:
                 raise PlannerConfigError(name, f"must be > 0, got {getattr(self, name)!r}")
-        for name in ("min_distance", "time_headway", "min_ttc", "min_thw",
-                     "lane_occupancy_margin", "feasibility_tolerance"):
+        for name in (
+            "min_distance",
+            "time_headway",
+            "min_ttc",
+            "min_thw",
+            "lane_occupancy_margin",
+            "feasibility_tolerance",
+        ):
             if getattr(self, name) < 0.0:
                 raise PlannerConfigError(name, f"must be >= 0, got {getattr(self, name)!r}")
         steps = self.horizon / self.dt
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 2:
             raise PlannerConfigError(
-                "dt", f"horizon {self.horizon} s must be a whole number (>= 2) of steps of {self.dt} s"
+                "dt",
+                f"horizon {self.horizon} s must be a whole number (>= 2) of steps of {self.dt} s",
             )
         if not self.lane_change_durations:
             raise PlannerConfigError("lane_change_durations", "must not be empty")
         for T in self.lane_change_durations:
             if not (self.dt <= T <= self.horizon):
                 raise PlannerConfigError(
-                    "lane_change_durations", f"{T} s is outside [dt, horizon] = [{self.dt}, {self.horizon}]"
+                    "lane_change_durations",
+                    f"{T} s is outside [dt, horizon] = [{self.dt}, {self.horizon}]",
                 )
         if self.desired_speed > self.max_speed:
             raise PlannerConfigError("desired_speed", "must not exceed max_speed")

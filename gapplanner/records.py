@@ -91,8 +91,13 @@ class GapFeatures:
     def as_array(self) -> FloatArray:
         """The features as a (5,) array in the order above."""
         return np.array(
-            [self.rel_distance, self.rel_velocity, float(self.rel_lane), self.length,
-             float(self.association)],
+            [
+                self.rel_distance,
+                self.rel_velocity,
+                float(self.rel_lane),
+                self.length,
+                float(self.association),
+            ],
             dtype=np.float64,
         )
 

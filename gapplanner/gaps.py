@@ -1,0 +1,96 @@
+"""Gap enumeration (paper, "AQL-MAP Framework" and "Action space").
+
+A gap is the free space between two consecutive vehicles of one lane. Within the sensor
+range, on the ego lane and the lanes directly left and right, we list: every gap between
+consecutive vehicles, the open gap ahead of the first and behind the last vehicle, and the
+whole visible stretch of an empty lane. Each gap keeps a stable identity
+``GapId(lane, leader id, follower id)`` so an option can follow it across cycles.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gapplanner.config import PlannerConfig
+from gapplanner.records import Gap, GapFeatures, GapId, ObjectState
+from gapplanner.road import Road
+from gapplanner.validation import Scene
+
+
+def candidate_lanes(ego_lane: int, road: Road) -> tuple[int, ...]:
+    """The ego lane and its existing direct neighbours, right to left."""
+    return tuple(lane for lane in (ego_lane - 1, ego_lane, ego_lane + 1) if 0 <= lane < road.n_lanes)
+
+
+def _features(
+    scene: Scene,
+    gap_id: GapId,
+    rear_s: float,
+    front_s: float,
+    speed: float,
+    config: PlannerConfig,
+    previous_gap: GapId | None,
+) -> GapFeatures:
+    ego = scene.ego
+    sr = config.sensor_range
+    return GapFeatures(
+        rel_distance=(0.5 * (rear_s + front_s) - ego.s) / sr,
+        rel_velocity=(speed - ego.speed) / config.desired_speed,
+        rel_lane=gap_id.lane - scene.ego_lane,
+        length=(front_s - rear_s) / sr,
+        association=0 if gap_id == previous_gap else 1,
+    )
+
+
+def enumerate_gaps(
+    scene: Scene, road: Road, config: PlannerConfig, previous_gap: GapId | None = None
+) -> tuple[Gap, ...]:
+    """Every gap within sensor range on the ego lane and its neighbours.
+
+    Ordered by (lane, rear_s). Open ends are bounded by ego s -/+ sensor range; gaps with no
+    free length (vehicles touching or beyond the sensor edge) are left out. A gap moves with
+    its leader's speed, or with the desired speed when it has no leader.
+    """
+    ego = scene.ego
+    sr = config.sensor_range
+    lo, hi = ego.s - sr, ego.s + sr
+    visible = np.abs(scene.s - ego.s) <= sr
+    gaps: list[Gap] = []
+    for lane in candidate_lanes(scene.ego_lane, road):
+        idx = np.flatnonzero(visible & scene.in_lane[:, lane])
+        idx = idx[np.argsort(scene.s[idx], kind="stable")]
+        members: list[ObjectState | None] = [None, *(scene.objects[i] for i in idx), None]
+        rears = [lo, *(scene.s[i] + 0.5 * scene.length[i] for i in idx)]  # follower front bumpers
+        fronts = [*(scene.s[i] - 0.5 * scene.length[i] for i in idx), hi]  # leader rear bumpers
+        for k in range(len(idx) + 1):
+            follower, leader = members[k], members[k + 1]
+            rear_s, front_s = float(rears[k]), float(fronts[k])
+            if front_s - rear_s <= 0.0:
+                continue
+            gap_id = GapId(
+                lane=lane,
+                leader=None if leader is None else leader.id,
+                follower=None if follower is None else follower.id,
+            )
+            speed = config.desired_speed if leader is None else leader.speed
+            gaps.append(
+                Gap(
+                    id=gap_id,
+                    lane=lane,
+                    rear_s=rear_s,
+                    front_s=front_s,
+                    speed=speed,
+                    leader=leader,
+                    follower=follower,
+                    features=_features(scene, gap_id, rear_s, front_s, speed, config, previous_gap),
+                )
+            )
+    return tuple(gaps)
+
+
+def current_gap_id(scene: Scene, gaps: tuple[Gap, ...]) -> GapId | None:
+    """Identity of the gap on the ego lane that contains the ego's centre, if any."""
+    for gap in gaps:
+        if gap.lane == scene.ego_lane and gap.rear_s <= scene.ego.s <= gap.front_s:
+            return gap.id
+    return None
