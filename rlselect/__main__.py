@@ -1,0 +1,5 @@
+"""``python -m rlselect``."""
+
+from rlselect.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,754 @@
+"""Parallel, resumable, crash-tolerant collection of transition datasets (paper "Training data").
+
+One episode is one unit of work, identified by its index in the run and the seed derived
+from ``(run seed, index)``; the seed fixes the scene (number of surrounding vehicles, drawn
+uniformly from ``[min_vehicles, max_vehicles]``, and their placement) and the behaviour
+policy's random choices. Worker processes (``spawn`` context, one simulator each) run
+episodes and write each finished one as its own atomic chunk; the parent alone writes the
+manifest, after each committed chunk. So
+
+* a crash (SIGKILL, segfault in SUMO, exception) loses at most the running episodes; the
+  parent starts a new worker and redoes the lost episode from its seed (an episode that
+  fails ``max_attempts`` times is recorded as failed and skipped);
+* a new run on the same directory resumes: committed episodes are skipped, missing indices
+  are done first.
+
+Behaviour policies: the options agent's data uses :class:`RandomOptionPolicy` (uniform over
+the proposed gaps at every decision); the high-level agent's data uses
+:class:`PersistentRandomPolicy`, which keeps the previous action with probability
+``persistence`` (if it is still possible) and otherwise draws uniformly among the possible
+actions, so that complete 3 s lane changes appear in the data.
+
+This is the only rlselect module that imports ``sim`` (inside :func:`make_sumo_env`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import importlib
+import json
+import multiprocessing
+import multiprocessing.connection
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any, Protocol, SupportsFloat
+
+import numpy as np
+from tqdm import tqdm
+
+from rlselect.dataset import (
+    CHUNK_DIR,
+    ChunkRecord,
+    DatasetError,
+    EpisodeBuffer,
+    FailedEpisode,
+    Manifest,
+    ManifestError,
+    ManifestWriter,
+    commit_chunk,
+    package_versions,
+    read_manifest,
+    read_metadata,
+    write_chunk,
+    write_manifest,
+    write_metadata,
+)
+
+COLLECT_MODES: tuple[str, ...] = ("options", "highlevel")
+MODE_ALIASES: Mapping[str, str] = {"high_level": "highlevel", "high-level": "highlevel"}
+DEFAULT_ENV_FACTORY = "rlselect.collect:make_sumo_env"
+PROGRESS_PERIOD_S = 0.25
+"""Workers report their running episode's transition count at most this often [s]."""
+
+
+class CollectError(RuntimeError):
+    """The collection cannot run (bad config, directory in use, incompatible resume)."""
+
+
+class EnvLike(Protocol):
+    """What collection needs of an environment (a gymnasium env satisfies it)."""
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]: ...
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]: ...
+
+    def close(self) -> None: ...
+
+
+EnvFactory = Callable[[str, Mapping[str, Any]], EnvLike]
+"""``factory(mode, env_overrides) -> env``; ``mode`` is "options" or "highlevel"."""
+
+
+@dataclass(frozen=True, slots=True)
+class CollectConfig:
+    """A collection run."""
+
+    out: str
+    """Dataset directory."""
+    transitions: int
+    """Stop once at least this many transitions are committed."""
+    workers: int = 2
+    """Worker processes (one simulator each)."""
+    mode: str = "options"
+    """"options" (random option policy) or "highlevel" (persistent pseudo-random policy)."""
+    seed: int = 0
+    """Run seed; episode ``i`` uses the seed derived from ``(seed, i)``."""
+    min_vehicles: int = 0
+    max_vehicles: int = 70
+    """Surrounding vehicles per episode, uniform in ``[min_vehicles, max_vehicles]``."""
+    persistence: float = 0.8
+    """High-level policy: probability of keeping the previous action when it is possible."""
+    max_episode_transitions: int | None = None
+    """Cut an episode after this many decisions (its last transition is marked truncated)."""
+    max_attempts: int = 3
+    """Tries per episode (crashes and exceptions) before it is recorded as failed."""
+    env_factory: str = DEFAULT_ENV_FACTORY
+    """``"module:function"`` building the environment (see :data:`EnvFactory`)."""
+    env_overrides: Mapping[str, Any] = field(default_factory=dict)
+    """Environment config values by (dotted) field name, e.g. ``{"episode_duration": 30}``."""
+
+    def __post_init__(self) -> None:
+        mode = MODE_ALIASES.get(self.mode, self.mode)
+        object.__setattr__(self, "mode", mode)
+        checks = {
+            "transitions": self.transitions > 0,
+            "workers": self.workers > 0,
+            "mode": mode in COLLECT_MODES,
+            "min_vehicles": 0 <= self.min_vehicles <= self.max_vehicles,
+            "persistence": 0.0 <= self.persistence <= 1.0,
+            "max_episode_transitions": self.max_episode_transitions is None
+            or self.max_episode_transitions > 0,
+            "max_attempts": self.max_attempts > 0,
+            "env_factory": ":" in self.env_factory,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise CollectError(f"CollectConfig.{name}: invalid value {getattr(self, name)!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form."""
+        data = asdict(self)
+        data["env_overrides"] = dict(self.env_overrides)
+        return data
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that determine the data (a resume must not change them)."""
+        data = self.to_dict()
+        for key in ("out", "transitions", "workers", "max_attempts"):
+            data.pop(key)
+        return data
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeTask:
+    """One unit of work."""
+
+    index: int
+    """Episode index within the run."""
+    seed: int
+    """Scene and policy seed, derived from (run seed, index)."""
+    n_vehicles: int
+    """Surrounding vehicles of the scene."""
+
+
+@dataclass(frozen=True, slots=True)
+class CollectResult:
+    """Outcome of :func:`collect`."""
+
+    transitions: int
+    """Committed transitions in the dataset (all runs)."""
+    episodes: int
+    """Committed episodes in the dataset."""
+    new_transitions: int
+    """Transitions committed by this call."""
+    failed: int
+    """Episodes given up."""
+    worker_restarts: int
+    """Workers replaced after a crash in this call."""
+    wall_s: float
+    """Wall time of this call [s]."""
+
+    @property
+    def transitions_per_s(self) -> float:
+        """Throughput of this call [transitions/s]."""
+        return self.new_transitions / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def episode_task(config: CollectConfig, index: int) -> EpisodeTask:
+    """The task of episode ``index``: its seed from ``(config.seed, index)``, then its scene."""
+    seed = int(np.random.SeedSequence([config.seed, index]).generate_state(1, np.uint32)[0])
+    rng = np.random.default_rng(seed)
+    n_vehicles = int(rng.integers(config.min_vehicles, config.max_vehicles + 1))
+    return EpisodeTask(index=index, seed=seed, n_vehicles=n_vehicles)
+
+
+# ----------------------------------------------------------------------------- policies
+
+
+NDArrayInt = np.ndarray[Any, np.dtype[np.intp]]
+
+
+def _valid_actions(obs: Mapping[str, Any]) -> NDArrayInt:
+    return np.flatnonzero(np.asarray(obs["action_mask"]) != 0)
+
+
+class RandomOptionPolicy:
+    """Uniform over the proposed actions (0 if nothing is proposed)."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+
+    def reset(self) -> None:
+        """Start of an episode (no state)."""
+
+    def __call__(self, obs: Mapping[str, Any]) -> int:
+        valid = _valid_actions(obs)
+        return int(self.rng.choice(valid)) if valid.size else 0
+
+
+class PersistentRandomPolicy:
+    """Keeps the previous action with probability ``persistence`` if it is still possible,
+    otherwise uniform over the possible actions (0 if none)."""
+
+    def __init__(self, rng: np.random.Generator, persistence: float) -> None:
+        self.rng = rng
+        self.persistence = persistence
+        self.previous: int | None = None
+
+    def reset(self) -> None:
+        """Forget the previous action."""
+        self.previous = None
+
+    def __call__(self, obs: Mapping[str, Any]) -> int:
+        valid = _valid_actions(obs)
+        keep = self.rng.random() < self.persistence
+        if self.previous is not None and keep and self.previous in valid:
+            return self.previous
+        self.previous = int(self.rng.choice(valid)) if valid.size else 0
+        return self.previous
+
+
+def make_policy(config: CollectConfig, seed: int) -> RandomOptionPolicy | PersistentRandomPolicy:
+    """The behaviour policy of ``config.mode`` with its own stream from the episode seed."""
+    rng = np.random.default_rng([seed, 1])
+    if config.mode == "highlevel":
+        return PersistentRandomPolicy(rng, config.persistence)
+    return RandomOptionPolicy(rng)
+
+
+# ----------------------------------------------------------------------------- environments
+
+
+def load_factory(spec: str) -> EnvFactory:
+    """Import ``"module:function"``."""
+    module_name, _, attr = spec.partition(":")
+    try:
+        factory: EnvFactory = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        raise CollectError(f"env factory {spec!r} cannot be imported: {exc}") from exc
+    return factory
+
+
+def apply_overrides(config: Any, overrides: Mapping[str, Any]) -> Any:
+    """Frozen dataclass ``config`` with dotted-name overrides applied (``"traffic.speed_std"``)."""
+    nested: dict[str, dict[str, Any]] = {}
+    direct: dict[str, Any] = {}
+    for key, value in overrides.items():
+        head, _, rest = key.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            direct[key] = value
+    names = {f.name for f in fields(config)}
+    for key in (*direct, *nested):
+        if key not in names:
+            raise CollectError(f"env override {key!r}: {type(config).__name__} has no such field")
+    for head, sub in nested.items():
+        direct[head] = apply_overrides(getattr(config, head), sub)
+    for key, value in direct.items():
+        current = getattr(config, key)
+        if isinstance(current, tuple) and isinstance(value, list):
+            direct[key] = tuple(value)
+    return replace(config, **direct)
+
+
+def _jsonable(value: Any) -> Any:
+    if is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _jsonable(getattr(value, f.name)) for f in fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, bool | int | float | str) or value is None:
+        return value
+    return repr(value)
+
+
+def make_sumo_env(mode: str, overrides: Mapping[str, Any]) -> EnvLike:
+    """The SUMO highway through gymnasium: ``gymnasium.make("sim/Highway-v0", config=...)``."""
+    import gymnasium
+
+    import sim  # noqa: F401  (registers sim/Highway-v0)
+    from sim.config import HighwayConfig
+
+    config = HighwayConfig(mode="high_level" if mode == "highlevel" else "options")
+    config = apply_overrides(config, overrides)
+    env: EnvLike = gymnasium.make("sim/Highway-v0", config=config)
+    return env
+
+
+def describe_env(env: Any) -> Any:
+    """JSON description of an env's config (``env.unwrapped.config``), if it has one."""
+    config = getattr(getattr(env, "unwrapped", env), "config", None)
+    return None if config is None else _jsonable(config)
+
+
+def reset_options(task: EpisodeTask) -> dict[str, Any]:
+    """``env.reset`` options of an episode: the number of surrounding vehicles."""
+    return {"n_vehicles": task.n_vehicles}
+
+
+# ----------------------------------------------------------------------------- one episode
+
+
+def _copy_obs(obs: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: np.array(v, copy=True) for k, v in obs.items()}
+
+
+def run_episode(
+    env: EnvLike,
+    task: EpisodeTask,
+    config: CollectConfig,
+    root: Path,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[ChunkRecord, dict[str, Any]]:
+    """Drive one episode with the behaviour policy and write it as an atomic chunk.
+
+    ``progress(n)`` is called with the running transition count. Returns the chunk record
+    and its schema.
+    """
+    from rlselect.dataset import chunk_schema
+
+    policy = make_policy(config, task.seed)
+    policy.reset()
+    obs, _ = env.reset(seed=task.seed, options=reset_options(task))
+    obs = _copy_obs(obs)
+    buffer = EpisodeBuffer()
+    while True:
+        action = policy(obs)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        next_obs = _copy_obs(next_obs)
+        capped = (
+            config.max_episode_transitions is not None and len(buffer) + 1 >= config.max_episode_transitions
+        )
+        duration = float(info.get("duration", 1.0))
+        buffer.add(obs, action, float(reward), next_obs, duration, bool(terminated),
+                   bool(truncated) or capped)  # fmt: skip
+        if progress is not None:
+            progress(len(buffer))
+        if terminated or truncated or capped:
+            break
+        obs = next_obs
+    arrays = buffer.arrays(template=obs)
+    record = write_chunk(root, task.index, task.seed, arrays)
+    return record, chunk_schema(arrays)
+
+
+# ----------------------------------------------------------------------------- workers
+
+
+def _record_to_dict(record: ChunkRecord) -> dict[str, Any]:
+    return asdict(record)
+
+
+def worker_main(conn: Connection, config_json: str, root: str) -> None:
+    """Worker process: receive tasks, run episodes, report results, until ``None`` arrives.
+
+    Messages to the parent: ``("ready", -1)`` once set up, ``("progress", index, n)``,
+    ``("done", index, record, schema, env_description)``, ``("error", index, traceback)``.
+    After an exception the environment is closed and rebuilt for the next task.
+    """
+    config = config_from_json(config_json)
+    factory = load_factory(config.env_factory)
+    env: EnvLike | None = None
+    try:
+        conn.send(("ready", -1))
+        while True:
+            message = conn.recv()
+            if message is None:
+                break
+            task = EpisodeTask(**message)
+            last = [0.0]
+
+            def progress(n: int, task: EpisodeTask = task, last: list[float] = last) -> None:
+                now = time.monotonic()
+                if now - last[0] >= PROGRESS_PERIOD_S:
+                    last[0] = now
+                    conn.send(("progress", task.index, n))
+
+            try:
+                if env is None:
+                    env = factory(config.mode, config.env_overrides)
+                record, schema = run_episode(env, task, config, Path(root), progress)
+                conn.send(("done", task.index, _record_to_dict(record), schema, describe_env(env)))
+            except Exception:
+                conn.send(("error", task.index, traceback.format_exc(limit=20)))
+                if env is not None:
+                    with contextlib.suppress(Exception):
+                        env.close()
+                env = None
+    except (EOFError, KeyboardInterrupt, BrokenPipeError):
+        pass
+    finally:
+        if env is not None:
+            with contextlib.suppress(Exception):
+                env.close()
+
+
+def config_from_json(text: str) -> CollectConfig:
+    """Inverse of ``json.dumps(config.to_dict())``."""
+    data = json.loads(text)
+    return CollectConfig(**data)
+
+
+@dataclass(slots=True)
+class _Worker:
+    process: multiprocessing.process.BaseProcess
+    conn: Connection
+    task: EpisodeTask | None = None
+    ready: bool = False
+    """The worker has started up (imported its env factory) and takes tasks."""
+    running: int = 0
+    """Transitions of the running episode reported so far."""
+
+
+def _start_worker(ctx: Any, config: CollectConfig) -> _Worker:
+    parent, child = ctx.Pipe(duplex=True)
+    process = ctx.Process(
+        target=worker_main, args=(child, json.dumps(config.to_dict()), config.out), daemon=True
+    )
+    process.start()
+    child.close()
+    return _Worker(process=process, conn=parent)
+
+
+@contextlib.contextmanager
+def _directory_lock(root: Path) -> Iterator[None]:
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / ".lock", "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as exc:
+            raise CollectError(f"{root} is being written by another collection") from exc
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
+    """Load (resume) or create the manifest and metadata; refuse an incompatible resume."""
+    metadata = read_metadata(root)
+    try:
+        manifest = read_manifest(root)
+    except ManifestError:
+        if (root / "manifest.json").exists():
+            raise
+        manifest = Manifest()
+    if metadata:
+        old = metadata.get("collect", {})
+        new = config.identity()
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        if diff:
+            raise CollectError(
+                f"{root} was collected with other settings ({', '.join(diff)}): "
+                f"{ {k: old.get(k) for k in diff} } vs { {k: new.get(k) for k in diff} }"
+            )
+    else:
+        write_metadata(
+            root,
+            {
+                "mode": config.mode,
+                "collect": config.identity(),
+                "seeds": {
+                    "run_seed": config.seed,
+                    "episode_seed": "SeedSequence([run_seed, index]).generate_state(1, uint32)[0]",
+                    "n_vehicles": "default_rng(episode_seed).integers(min_vehicles, max_vehicles+1)",
+                    "policy": "default_rng([episode_seed, 1])",
+                },
+                "versions": package_versions(),
+                "env": None,
+                "created_unix": time.time(),
+            },
+        )
+    for stale in (root / CHUNK_DIR).glob(".*.tmp"):  # temp files of killed workers
+        with contextlib.suppress(FileNotFoundError):
+            stale.unlink()
+    write_manifest(root, manifest)
+    return manifest
+
+
+def collect(config: CollectConfig, progress: bool = True) -> CollectResult:
+    """Collect until ``config.transitions`` transitions are committed (resuming if possible)."""
+    root = Path(config.out)
+    with _directory_lock(root):
+        return _collect_locked(config, root, progress)
+
+
+def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> CollectResult:
+    t0 = time.perf_counter()
+    manifest = _open_dataset(config, root)
+    writer = ManifestWriter(root)
+    start_total = manifest.total
+    skip = set(manifest.episodes)  # failed episodes of earlier runs are tried again
+    attempts: dict[int, int] = {}
+    failures_in_a_row = 0
+    max_failures_in_a_row = max(10, 3 * config.workers * config.max_attempts)
+    retry: deque[EpisodeTask] = deque()
+    next_index = 0
+    restarts = 0
+    env_described = read_metadata(root).get("env") is not None
+
+    def next_task() -> EpisodeTask:
+        nonlocal next_index
+        if retry:
+            return retry.popleft()
+        while next_index in skip:
+            next_index += 1
+        task = episode_task(config, next_index)
+        next_index += 1
+        return task
+
+    ctx = multiprocessing.get_context("spawn")
+    workers: list[_Worker] = []
+    bar = tqdm(
+        total=config.transitions,
+        initial=min(start_total, config.transitions),
+        disable=not progress,
+        unit="tr",
+        desc=f"collect {config.mode}",
+    )
+
+    def give_up_or_retry(task: EpisodeTask, reason: str) -> None:
+        nonlocal manifest, failures_in_a_row
+        failures_in_a_row += 1
+        if failures_in_a_row > max_failures_in_a_row:
+            raise CollectError(
+                f"{failures_in_a_row} episodes failed in a row, giving up; last: {reason[-2000:]}"
+            )
+        attempts[task.index] = attempts.get(task.index, 0) + 1
+        if attempts[task.index] >= config.max_attempts:
+            failed = FailedEpisode(task.index, task.seed, attempts[task.index], reason[-2000:])
+            manifest = replace(manifest, failed=(*manifest.failed, failed))
+            writer.write(manifest)
+            skip.add(task.index)
+            tqdm.write(f"episode {task.index} (seed {task.seed}) failed {failed.attempts}x, skipped")
+        else:
+            retry.appendleft(task)
+
+    def handle(worker: _Worker, message: tuple[Any, ...]) -> None:
+        nonlocal manifest, env_described, failures_in_a_row
+        kind, index = message[0], message[1]
+        if kind == "ready":
+            worker.ready = True
+            return
+        if worker.task is None or worker.task.index != index:
+            return
+        if kind == "progress":
+            worker.running = int(message[2])
+        elif kind == "done":
+            record = ChunkRecord(**message[2])
+            manifest = commit_chunk(manifest, record, message[3])
+            writer.write(manifest)
+            if not env_described and message[4] is not None:
+                meta = read_metadata(root)
+                meta["env"] = message[4]
+                write_metadata(root, meta)
+                env_described = True
+            worker.task, worker.running = None, 0
+            failures_in_a_row = 0
+        elif kind == "error":
+            task = worker.task
+            worker.task, worker.running = None, 0
+            tqdm.write(f"episode {task.index} (seed {task.seed}) raised:\n{message[2]}")
+            give_up_or_retry(task, str(message[2]))
+
+    def drain(worker: _Worker) -> bool:
+        """Handle every pending message; False if the pipe is closed."""
+        try:
+            while worker.conn.poll():
+                handle(worker, worker.conn.recv())
+        except (EOFError, OSError):
+            return False
+        return True
+
+    try:
+        workers = [_start_worker(ctx, config) for _ in range(config.workers)]
+        while manifest.total < config.transitions:
+            for worker in workers:
+                if worker.ready and worker.task is None and worker.process.is_alive():
+                    worker.task = next_task()
+                    with contextlib.suppress(BrokenPipeError, OSError):  # found dead below
+                        worker.conn.send(asdict(worker.task))
+            waitables: list[Any] = [w.conn for w in workers]
+            waitables += [w.process.sentinel for w in workers]
+            multiprocessing.connection.wait(waitables, timeout=0.5)
+            for i, worker in enumerate(workers):
+                alive = drain(worker) and worker.process.is_alive()
+                if alive:
+                    continue
+                worker.process.join(timeout=1.0)
+                if worker.process.is_alive():  # pipe broken but still running: end it
+                    worker.process.kill()
+                    worker.process.join(timeout=5.0)
+                drain(worker)
+                code = worker.process.exitcode
+                if not worker.ready:
+                    failures_in_a_row += 1
+                    if failures_in_a_row > max_failures_in_a_row:
+                        raise CollectError(
+                            f"workers keep dying at start-up (exit code {code}); is the env "
+                            f"factory {config.env_factory!r} importable in a fresh process?"
+                        )
+                if worker.task is not None:
+                    task = worker.task
+                    tqdm.write(
+                        f"worker {worker.process.pid} died (exit code {code}) in episode "
+                        f"{task.index} (seed {task.seed}); redoing it"
+                    )
+                    give_up_or_retry(task, f"worker died with exit code {code}")
+                worker.conn.close()
+                workers[i] = _start_worker(ctx, config)
+                restarts += 1
+            running = sum(w.running for w in workers if w.task is not None)
+            bar.n = min(manifest.total + running, config.transitions)
+            elapsed = time.perf_counter() - t0
+            bar.set_postfix(
+                tr_s=f"{(manifest.total - start_total) / max(elapsed, 1e-9):.1f}",
+                eps=len(manifest.chunks),
+                restarts=restarts,
+                refresh=False,
+            )
+            bar.refresh()
+    finally:
+        bar.close()
+        _stop_workers(workers)
+    return CollectResult(
+        transitions=manifest.total,
+        episodes=len(manifest.chunks),
+        new_transitions=manifest.total - start_total,
+        failed=len(manifest.failed),
+        worker_restarts=restarts,
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+def _stop_workers(workers: Sequence[_Worker]) -> None:
+    """Ask idle workers to exit, terminate busy ones (their episodes are not needed)."""
+    for worker in workers:
+        if worker.process.is_alive():
+            if worker.task is None:
+                with contextlib.suppress(BrokenPipeError, OSError):
+                    worker.conn.send(None)
+            else:
+                worker.process.terminate()
+    for worker in workers:
+        worker.process.join(timeout=10.0)
+        if worker.process.is_alive():
+            worker.process.kill()
+            worker.process.join(timeout=5.0)
+        worker.conn.close()
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _parse_override(text: str) -> tuple[str, Any]:
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--env expects KEY=VALUE, got {text!r}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key, value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``python -m rlselect collect``."""
+    parser.add_argument("--out", required=True, help="dataset directory (created / resumed)")
+    parser.add_argument("--transitions", type=int, required=True, help="target transition count")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--mode", default="options", choices=[*COLLECT_MODES, *MODE_ALIASES])
+    parser.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
+    parser.add_argument("--min-vehicles", type=int, default=0)
+    parser.add_argument("--max-vehicles", type=int, default=70)
+    parser.add_argument("--persistence", type=float, default=0.8, help="high-level: P(keep previous action)")
+    parser.add_argument("--max-episode-transitions", type=int, default=None)
+    parser.add_argument("--max-attempts", type=int, default=3)
+    parser.add_argument("--env-factory", default=DEFAULT_ENV_FACTORY, help="module:function")
+    parser.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        type=_parse_override,
+        metavar="KEY=VALUE",
+        help="environment config override, JSON value, dotted keys (repeatable)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``collect`` from parsed arguments; prints a JSON summary."""
+    config = CollectConfig(
+        out=str(args.out),
+        transitions=args.transitions,
+        workers=args.workers,
+        mode=args.mode,
+        seed=args.seed,
+        min_vehicles=args.min_vehicles,
+        max_vehicles=args.max_vehicles,
+        persistence=args.persistence,
+        max_episode_transitions=args.max_episode_transitions,
+        max_attempts=args.max_attempts,
+        env_factory=args.env_factory,
+        env_overrides=dict(args.env),
+    )
+    try:
+        result = collect(config, progress=not args.no_progress)
+    except (CollectError, DatasetError) as exc:
+        print(f"collect: error: {exc}")
+        return 2
+    summary = asdict(result)
+    summary["transitions_per_s"] = result.transitions_per_s
+    print(json.dumps(summary))
+    return 0
+
+
+__all__ = [
+    "CollectConfig",
+    "CollectError",
+    "CollectResult",
+    "EnvFactory",
+    "EnvLike",
+    "EpisodeTask",
+    "PersistentRandomPolicy",
+    "RandomOptionPolicy",
+    "add_arguments",
+    "collect",
+    "episode_task",
+    "make_policy",
+    "make_sumo_env",
+    "run",
+    "run_episode",
+    "worker_main",
+]

@@ -1,0 +1,647 @@
+"""Transition datasets: chunked ``.npz`` files, a JSON manifest with checksums, a verifying reader.
+
+Layout of a dataset directory::
+
+    DIR/manifest.json      chunk list: file, episode index and seed, transition count, bytes, sha256
+    DIR/metadata.json      config, seeds and package versions that produced the data
+    DIR/chunks/ep_<index>.npz   one finished episode per chunk
+
+A chunk holds, for its ``T`` transitions (row ``i`` = decision ``i`` of the episode):
+
+=====================  ==================  =======  ============================================
+key                    shape               dtype    content
+=====================  ==================  =======  ============================================
+``obs/ego``            (T, 3)              float32  ego static features
+``obs/vehicles``       (T, V, 3)           float32  surrounding vehicles, zero padded
+``obs/vehicles_mask``  (T, V)              int8     1 for a real vehicle
+``obs/gaps``           (T, G, 5)           float32  gap features, zero padded
+``obs/action_mask``    (T, A)              int8     1 for a proposed action (A = G, or 3)
+``next_obs/<key>``     as above                     the observation the option ended in
+``action``             (T,)                int64    index of the chosen gap / high-level action
+``reward``             (T,)                float32  reward of the option (discounted inside it)
+``duration``           (T,)                float32  option length k [decision intervals]
+``terminal``           (T,)                bool     the episode ended (collision / goal), no bootstrap
+``truncated``          (T,)                bool     cut by a time limit (bootstrapped)
+=====================  ==================  =======  ============================================
+
+This module needs no torch (collection workers import it); :func:`to_tensors` imports torch
+when called. Every file is written atomically (temporary file in the same directory, ``fsync``,
+``os.replace``, directory ``fsync``), so a crash leaves either the old or the new file,
+never a torn one. Files are read with ``np.load(..., allow_pickle=False)``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import tempfile
+import zipfile
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from rlselect.batch import ObsTensors, TransitionTensors
+
+OBS_KEYS: tuple[str, ...] = ("ego", "vehicles", "vehicles_mask", "gaps", "action_mask")
+"""Keys of an observation dictionary (docs/architecture.md)."""
+
+OBS_DTYPES: Mapping[str, type[np.generic]] = {
+    "ego": np.float32,
+    "vehicles": np.float32,
+    "vehicles_mask": np.int8,
+    "gaps": np.float32,
+    "action_mask": np.int8,
+}
+SCALAR_DTYPES: Mapping[str, type[np.generic]] = {
+    "action": np.int64,
+    "reward": np.float32,
+    "duration": np.float32,
+    "terminal": np.bool_,
+    "truncated": np.bool_,
+}
+CHUNK_KEYS: tuple[str, ...] = (
+    *(f"obs/{k}" for k in OBS_KEYS),
+    *(f"next_obs/{k}" for k in OBS_KEYS),
+    *SCALAR_DTYPES,
+)
+MANIFEST_NAME = "manifest.json"
+METADATA_NAME = "metadata.json"
+CHUNK_DIR = "chunks"
+FORMAT_NAME = "aql-map-transitions"
+FORMAT_VERSION = 1
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+class DatasetError(RuntimeError):
+    """Base class of every dataset problem."""
+
+
+class ManifestError(DatasetError):
+    """The manifest is missing, unreadable or inconsistent."""
+
+
+class ChunkError(DatasetError):
+    """A chunk is missing, truncated or corrupt; ``chunk`` names its file."""
+
+    def __init__(self, chunk: str, reason: str) -> None:
+        super().__init__(f"chunk {chunk!r}: {reason}")
+        self.chunk = chunk
+        self.reason = reason
+
+
+class MissingChunkError(ChunkError):
+    """A chunk listed in the manifest does not exist."""
+
+
+class TruncatedChunkError(ChunkError):
+    """A chunk is shorter (or longer) than the manifest says."""
+
+
+class CorruptChunkError(ChunkError):
+    """A chunk's checksum or content does not match the manifest."""
+
+
+# ----------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True, slots=True)
+class ChunkRecord:
+    """One committed chunk (one episode) as listed in the manifest."""
+
+    file: str
+    """Path relative to the dataset directory."""
+    episode: int
+    """Episode index within the collection run."""
+    seed: int
+    """Seed the episode was generated from."""
+    count: int
+    """Number of transitions."""
+    bytes: int
+    """File size [bytes]."""
+    sha256: str
+    """Hex digest of the file."""
+
+
+@dataclass(frozen=True, slots=True)
+class FailedEpisode:
+    """An episode given up after repeated failures."""
+
+    episode: int
+    seed: int
+    attempts: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class Manifest:
+    """The dataset's table of contents."""
+
+    chunks: tuple[ChunkRecord, ...] = ()
+    failed: tuple[FailedEpisode, ...] = ()
+    schema: Mapping[str, tuple[list[int], str]] | None = None
+    """Per key: (per-transition shape, dtype name); fixed by the first chunk."""
+
+    @property
+    def total(self) -> int:
+        """Number of committed transitions."""
+        return sum(c.count for c in self.chunks)
+
+    @property
+    def episodes(self) -> frozenset[int]:
+        """Indices of the committed episodes."""
+        return frozenset(c.episode for c in self.chunks)
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-serialisable form."""
+        return {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "total": self.total,
+            "schema": None if self.schema is None else dict(self.schema),
+            "chunks": [
+                {
+                    "file": c.file,
+                    "episode": c.episode,
+                    "seed": c.seed,
+                    "count": c.count,
+                    "bytes": c.bytes,
+                    "sha256": c.sha256,
+                }
+                for c in self.chunks
+            ],
+            "failed": [
+                {"episode": f.episode, "seed": f.seed, "attempts": f.attempts, "reason": f.reason}
+                for f in self.failed
+            ],
+        }
+
+    @staticmethod
+    def from_json(data: Mapping[str, Any]) -> Manifest:
+        """Parse; raises :class:`ManifestError` on a wrong format."""
+        if data.get("format") != FORMAT_NAME or data.get("version") != FORMAT_VERSION:
+            raise ManifestError(
+                f"not an {FORMAT_NAME} v{FORMAT_VERSION} manifest: "
+                f"format={data.get('format')!r} version={data.get('version')!r}"
+            )
+        try:
+            chunks = tuple(
+                ChunkRecord(
+                    file=str(c["file"]),
+                    episode=int(c["episode"]),
+                    seed=int(c["seed"]),
+                    count=int(c["count"]),
+                    bytes=int(c["bytes"]),
+                    sha256=str(c["sha256"]),
+                )
+                for c in data["chunks"]
+            )
+            failed = tuple(
+                FailedEpisode(int(f["episode"]), int(f["seed"]), int(f["attempts"]), str(f["reason"]))
+                for f in data.get("failed", [])
+            )
+            raw_schema = data.get("schema")
+            schema = (
+                None
+                if raw_schema is None
+                else {str(k): (list(map(int, v[0])), str(v[1])) for k, v in raw_schema.items()}
+            )
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise ManifestError(f"malformed manifest: {exc!r}") from exc
+        return Manifest(chunks=chunks, failed=failed, schema=schema)
+
+
+# ----------------------------------------------------------------------------- atomic io
+
+
+def _fsync_dir(directory: Path) -> None:
+    with contextlib.suppress(OSError):  # not supported on every filesystem
+        fd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_write(path: Path) -> Iterator[Any]:
+    """Open a temporary binary file next to ``path``; on success fsync it and rename onto ``path``.
+
+    On an exception the temporary file is removed and ``path`` is left untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp_name)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_json(path: Path, data: Any) -> None:
+    """Write ``data`` as indented JSON atomically."""
+    with atomic_write(path) as handle:
+        handle.write(json.dumps(data, indent=1, sort_keys=False).encode("utf-8"))
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+# ----------------------------------------------------------------------------- episodes -> chunks
+
+
+class EpisodeBuffer:
+    """Accumulates the transitions of one episode and turns them into chunk arrays."""
+
+    def __init__(self) -> None:
+        self._obs: list[Mapping[str, Any]] = []
+        self._next_obs: list[Mapping[str, Any]] = []
+        self._scalars: dict[str, list[Any]] = {k: [] for k in SCALAR_DTYPES}
+
+    def __len__(self) -> int:
+        return len(self._obs)
+
+    def add(
+        self,
+        obs: Mapping[str, Any],
+        action: int,
+        reward: float,
+        next_obs: Mapping[str, Any],
+        duration: float,
+        terminal: bool,
+        truncated: bool = False,
+    ) -> None:
+        """Append one transition; ``duration`` is the option length k [decision intervals]."""
+        self._obs.append(obs)
+        self._next_obs.append(next_obs)
+        for key, value in (
+            ("action", int(action)),
+            ("reward", float(reward)),
+            ("duration", float(duration)),
+            ("terminal", bool(terminal)),
+            ("truncated", bool(truncated)),
+        ):
+            self._scalars[key].append(value)
+
+    def arrays(self, template: Mapping[str, Any] | None = None) -> dict[str, NDArray[Any]]:
+        """The chunk arrays (module docstring). ``template`` gives the shapes when empty."""
+        out: dict[str, NDArray[Any]] = {}
+        for prefix, rows in (("obs", self._obs), ("next_obs", self._next_obs)):
+            for key in OBS_KEYS:
+                dtype = OBS_DTYPES[key]
+                if rows:
+                    out[f"{prefix}/{key}"] = np.stack([np.asarray(r[key], dtype=dtype) for r in rows])
+                else:
+                    shape = () if template is None else np.shape(template[key])
+                    out[f"{prefix}/{key}"] = np.zeros((0, *shape), dtype=dtype)
+        for key, dtype in SCALAR_DTYPES.items():
+            out[key] = np.array(self._scalars[key], dtype=dtype)
+        return out
+
+
+def chunk_name(episode: int) -> str:
+    """Relative file name of the chunk of episode ``episode``."""
+    return f"{CHUNK_DIR}/ep_{episode:07d}.npz"
+
+
+def write_chunk(root: Path, episode: int, seed: int, arrays: Mapping[str, NDArray[Any]]) -> ChunkRecord:
+    """Write one episode's arrays atomically as a compressed ``.npz``; returns its record.
+
+    Safe to call from a worker process: it touches only its own chunk file.
+    """
+    missing = set(CHUNK_KEYS) - set(arrays)
+    if missing:
+        raise DatasetError(f"episode {episode}: chunk arrays lack {sorted(missing)}")
+    counts = {len(arrays[k]) for k in CHUNK_KEYS}
+    if len(counts) != 1:
+        raise DatasetError(f"episode {episode}: arrays disagree on the transition count {counts}")
+    rel = chunk_name(episode)
+    path = Path(root) / rel
+    with atomic_write(path) as handle:
+        np.savez_compressed(handle, allow_pickle=False, **{k: arrays[k] for k in CHUNK_KEYS})
+    return ChunkRecord(
+        file=rel,
+        episode=int(episode),
+        seed=int(seed),
+        count=counts.pop(),
+        bytes=path.stat().st_size,
+        sha256=sha256_file(path),
+    )
+
+
+def chunk_schema(arrays: Mapping[str, NDArray[Any]]) -> dict[str, tuple[list[int], str]]:
+    """Per key: (per-transition shape, dtype name)."""
+    return {k: (list(arrays[k].shape[1:]), arrays[k].dtype.name) for k in CHUNK_KEYS}
+
+
+# ----------------------------------------------------------------------------- manifest io
+
+
+def read_manifest(root: Path) -> Manifest:
+    """Read ``root/manifest.json``; raises :class:`ManifestError` if absent or malformed."""
+    path = Path(root) / MANIFEST_NAME
+    try:
+        data = json.loads(path.read_text("utf-8"))
+    except FileNotFoundError as exc:
+        raise ManifestError(f"no manifest at {path}") from exc
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ManifestError(f"unreadable manifest {path}: {exc}") from exc
+    return Manifest.from_json(data)
+
+
+def _record_json(record: ChunkRecord) -> str:
+    return json.dumps(
+        {
+            "file": record.file,
+            "episode": record.episode,
+            "seed": record.seed,
+            "count": record.count,
+            "bytes": record.bytes,
+            "sha256": record.sha256,
+        }
+    )
+
+
+class ManifestWriter:
+    """Writes manifests atomically; each chunk record is serialised once and cached, so a
+    commit costs a string join and one file write (one chunk per line in the file)."""
+
+    def __init__(self, root: Path) -> None:
+        self.path = Path(root) / MANIFEST_NAME
+        self._cache: dict[ChunkRecord, str] = {}
+
+    def write(self, manifest: Manifest) -> None:
+        """Replace the manifest file atomically by ``manifest``."""
+        data = manifest.to_json()
+        data.pop("chunks")
+        lines = []
+        for record in manifest.chunks:
+            text = self._cache.get(record)
+            if text is None:
+                text = self._cache[record] = _record_json(record)
+            lines.append(text)
+        head = json.dumps(data)
+        body = head[:-1] + ', "chunks": [\n' + ",\n".join(lines) + "\n]}\n"
+        with atomic_write(self.path) as handle:
+            handle.write(body.encode("utf-8"))
+
+
+def write_manifest(root: Path, manifest: Manifest) -> None:
+    """Write the manifest atomically (see :class:`ManifestWriter` for repeated commits)."""
+    ManifestWriter(root).write(manifest)
+
+
+def commit_chunk(manifest: Manifest, record: ChunkRecord, schema: Mapping[str, Any]) -> Manifest:
+    """Manifest with ``record`` added (replacing an older record of the same episode).
+
+    Raises :class:`DatasetError` if the chunk's schema differs from the dataset's.
+    """
+    schema = {k: (list(v[0]), str(v[1])) for k, v in schema.items()}
+    if manifest.schema is not None and dict(manifest.schema) != schema:
+        raise DatasetError(
+            f"chunk {record.file!r} has schema {schema}, the dataset has {dict(manifest.schema)}"
+        )
+    kept = [c for c in manifest.chunks if c.episode != record.episode]
+    chunks = tuple(sorted([*kept, record], key=lambda c: c.episode))
+    failed = tuple(f for f in manifest.failed if f.episode != record.episode)
+    return Manifest(chunks=chunks, failed=failed, schema=schema)
+
+
+def write_metadata(root: Path, metadata: Mapping[str, Any]) -> None:
+    """Write ``metadata.json`` atomically (config, seeds, versions)."""
+    atomic_write_json(Path(root) / METADATA_NAME, dict(metadata))
+
+
+def read_metadata(root: Path) -> dict[str, Any]:
+    """Read ``metadata.json`` (empty dict if absent)."""
+    path = Path(root) / METADATA_NAME
+    if not path.exists():
+        return {}
+    data: dict[str, Any] = json.loads(path.read_text("utf-8"))
+    return data
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that shape the data (absent ones as ``"not installed"``)."""
+    import platform
+    from importlib import metadata as importlib_metadata
+
+    versions = {"python": platform.python_version()}
+    for name in ("aql-map", "numpy", "torch", "gymnasium", "eclipse-sumo", "libsumo", "osqp"):
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def read_chunk(root: Path, record: ChunkRecord, verify: bool = True) -> dict[str, NDArray[Any]]:
+    """Load one chunk's arrays, checking size, sha256 (if ``verify``), keys and counts.
+
+    Raises :class:`MissingChunkError`, :class:`TruncatedChunkError` or
+    :class:`CorruptChunkError` naming the chunk.
+    """
+    path = Path(root) / record.file
+    if not path.is_file():
+        raise MissingChunkError(record.file, "file does not exist")
+    size = path.stat().st_size
+    if size != record.bytes:
+        raise TruncatedChunkError(record.file, f"{size} bytes on disk, manifest says {record.bytes}")
+    if verify:
+        digest = sha256_file(path)
+        if digest != record.sha256:
+            raise CorruptChunkError(record.file, f"sha256 {digest} != manifest {record.sha256}")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        raise CorruptChunkError(record.file, f"unreadable npz: {exc!r}") from exc
+    missing = set(CHUNK_KEYS) - set(arrays)
+    if missing:
+        raise CorruptChunkError(record.file, f"missing arrays {sorted(missing)}")
+    bad = {k: len(arrays[k]) for k in CHUNK_KEYS if len(arrays[k]) != record.count}
+    if bad:
+        raise CorruptChunkError(record.file, f"counts {bad} != manifest count {record.count}")
+    return arrays
+
+
+def verify_dataset(root: Path) -> Manifest:
+    """Check every chunk of the dataset (size, sha256, readability); returns the manifest.
+
+    Raises the first :class:`ChunkError` found, naming the chunk.
+    """
+    manifest = read_manifest(root)
+    for record in manifest.chunks:
+        read_chunk(root, record, verify=True)
+    return manifest
+
+
+class ObsArrays(NamedTuple):
+    """A batch of observations as numpy arrays (shapes: module docstring, leading N)."""
+
+    ego: NDArray[np.float32]
+    vehicles: NDArray[np.float32]
+    vehicles_mask: NDArray[np.int8]
+    gaps: NDArray[np.float32]
+    action_mask: NDArray[np.int8]
+
+
+class TransitionArrays(NamedTuple):
+    """A whole dataset in memory as numpy arrays with leading dimension N."""
+
+    obs: ObsArrays
+    action: NDArray[np.int64]
+    reward: NDArray[np.float32]
+    next_obs: ObsArrays
+    duration: NDArray[np.float32]
+    terminal: NDArray[np.bool_]
+
+    @property
+    def size(self) -> int:
+        """Number of transitions."""
+        return int(self.action.shape[0])
+
+
+def _used_extent(masks: list[NDArray[Any]]) -> int:
+    """1 + the last padded index that is set in any of the (N, K) masks (0 if none)."""
+    extent = 0
+    for mask in masks:
+        if mask.size:
+            cols = np.flatnonzero(mask.any(axis=0))
+            if cols.size:
+                extent = max(extent, int(cols[-1]) + 1)
+    return extent
+
+
+def load_transitions(
+    root: Path, verify: bool = True, trim: bool = True, mode: str | None = None
+) -> TransitionArrays:
+    """Load every committed chunk into preallocated arrays (no intermediate concatenation).
+
+    With ``trim`` the vehicle and gap padding is cut to the largest index any transition
+    uses; the networks are invariant to padding, so this changes no q-value, only memory and
+    speed. ``mode`` ("options" | "highlevel", default: ``metadata.json``'s) decides whether the
+    action mask follows the gaps (options) or keeps its (3,) shape (high-level).
+    """
+    root = Path(root)
+    if mode is None:
+        mode = str(read_metadata(root).get("mode", "options"))
+    if mode not in ("options", "highlevel"):
+        raise ManifestError(f"unknown dataset mode {mode!r}")
+    manifest = read_manifest(root)
+    if manifest.schema is None or not manifest.chunks:
+        raise ManifestError(f"dataset {root} has no committed transitions")
+    schema = manifest.schema
+    n = manifest.total
+    full_v = schema["obs/vehicles"][0][0]
+    full_g = schema["obs/gaps"][0][0]
+    out: dict[str, NDArray[Any]] = {
+        k: np.zeros((n, *schema[k][0]), dtype=np.dtype(schema[k][1])) for k in CHUNK_KEYS
+    }
+    row = 0
+    for record in manifest.chunks:
+        arrays = read_chunk(root, record, verify=verify)
+        for k in CHUNK_KEYS:
+            if list(arrays[k].shape[1:]) != schema[k][0]:
+                raise CorruptChunkError(
+                    record.file, f"{k} has shape {arrays[k].shape[1:]}, schema {schema[k][0]}"
+                )
+            out[k][row : row + record.count] = arrays[k]
+        row += record.count
+    highlevel = mode == "highlevel"
+    v_keep, g_keep = full_v, full_g
+    if trim:
+        v_keep = max(1, _used_extent([out["obs/vehicles_mask"], out["next_obs/vehicles_mask"]]))
+        g_keep = max(1, _used_extent([out["obs/action_mask"], out["next_obs/action_mask"]]))
+        if not highlevel:
+            g_keep = max(g_keep, int(out["action"].max(initial=0)) + 1)
+
+    def obs(prefix: str) -> ObsArrays:
+        a_keep = schema["obs/action_mask"][0][0] if highlevel else g_keep
+        return ObsArrays(
+            ego=out[f"{prefix}/ego"],
+            vehicles=np.ascontiguousarray(out[f"{prefix}/vehicles"][:, :v_keep]),
+            vehicles_mask=np.ascontiguousarray(out[f"{prefix}/vehicles_mask"][:, :v_keep]),
+            gaps=np.ascontiguousarray(out[f"{prefix}/gaps"][:, :g_keep]),
+            action_mask=np.ascontiguousarray(out[f"{prefix}/action_mask"][:, :a_keep]),
+        )
+
+    return TransitionArrays(
+        obs=obs("obs"),
+        action=out["action"],
+        reward=out["reward"],
+        next_obs=obs("next_obs"),
+        duration=out["duration"],
+        terminal=out["terminal"],
+    )
+
+
+def obs_to_tensors(obs: ObsArrays) -> ObsTensors:
+    """Numpy observation batch -> tensors (float32 features, bool masks)."""
+    import torch
+
+    from rlselect.batch import ObsTensors
+
+    return ObsTensors(
+        ego=torch.from_numpy(np.asarray(obs.ego, dtype=np.float32)),
+        vehicles=torch.from_numpy(np.asarray(obs.vehicles, dtype=np.float32)),
+        vehicles_mask=torch.from_numpy(np.asarray(obs.vehicles_mask) != 0),
+        gaps=torch.from_numpy(np.asarray(obs.gaps, dtype=np.float32)),
+        action_mask=torch.from_numpy(np.asarray(obs.action_mask) != 0),
+    )
+
+
+def to_tensors(data: TransitionArrays) -> TransitionTensors:
+    """Numpy dataset -> tensors (shares memory where the dtype already fits)."""
+    import torch
+
+    from rlselect.batch import TransitionTensors
+
+    return TransitionTensors(
+        obs=obs_to_tensors(data.obs),
+        action=torch.from_numpy(np.asarray(data.action, dtype=np.int64)),
+        reward=torch.from_numpy(np.asarray(data.reward, dtype=np.float32)),
+        next_obs=obs_to_tensors(data.next_obs),
+        duration=torch.from_numpy(np.asarray(data.duration, dtype=np.float32)),
+        terminal=torch.from_numpy(np.asarray(data.terminal, dtype=np.bool_)),
+    )
+
+
+def load_tensors(
+    root: Path, verify: bool = True, trim: bool = True, mode: str | None = None
+) -> TransitionTensors:
+    """:func:`load_transitions` followed by :func:`to_tensors`."""
+    return to_tensors(load_transitions(root, verify=verify, trim=trim, mode=mode))
+
+
+def __getattr__(name: str) -> Any:
+    """Lazy re-export of the tensor batches (keeps this module importable without torch)."""
+    if name in ("ObsTensors", "TransitionTensors"):
+        from rlselect import batch
+
+        return getattr(batch, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,526 @@
+"""Fixed-batch AQL-MAP training (paper Algorithm 1) with double-Q targets and options discounting.
+
+For a mini-batch of transitions ``(s, a, r, s', k, terminal)``::
+
+    a*  = argmax_{g in proposals(s')} Q(s', g; theta)          (online network chooses)
+    y   = r + gamma**k * (1 - done) * Q'(s', a*; theta')         (target network evaluates)
+    L   = mean_i (Q(s_i, a_i; theta) - y_i)**2                   (MSE, as the paper; Huber optional)
+    theta' <- tau * theta + (1 - tau) * theta'                   (soft update every step)
+
+``done`` is ``terminal`` or "s' proposes no action at all" (then there is no max to bootstrap
+from; such a transition is treated as the end of the episode). The whole dataset lives in
+memory as tensors; mini-batch indices come from a seeded ``torch.Generator``, so a run is
+reproducible and a resumed run continues bit-exactly (optimizer, target network and every
+RNG state are checkpointed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import math
+import random
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from rlselect.batch import TransitionTensors
+from rlselect.dataset import atomic_write, atomic_write_json
+from rlselect.network import NetworkConfig, QNetwork, build_network
+
+LOSSES: tuple[str, ...] = ("mse", "huber")
+CHECKPOINT_FORMAT = "aql-map-checkpoint-v1"
+LOG_COLUMNS: tuple[str, ...] = (
+    "step",
+    "loss",
+    "q_mean",
+    "q_max",
+    "target_mean",
+    "grad_norm",
+    "wall_s",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class TrainConfig:
+    """Training hyper-parameters; defaults are the paper's Table I."""
+
+    steps: int = 75_000
+    """Total gradient steps."""
+    batch_size: int = 64
+    gamma: float = 0.99
+    """Discount per decision interval; an option of k intervals is discounted by gamma**k."""
+    lr: float = 1e-4
+    """Adam learning rate."""
+    tau: float = 1e-4
+    """Soft target update rate, applied after every gradient step."""
+    loss: str = "mse"
+    """"mse" (paper) or "huber"."""
+    huber_delta: float = 1.0
+    grad_clip: float | None = None
+    """Clip the gradient's global L2 norm to this value (None: no clipping, as the paper)."""
+    seed: int = 0
+    log_every: int = 100
+    """Steps between log rows (CSV, TensorBoard)."""
+    checkpoint_every: int = 5_000
+    """Steps between checkpoints (one is always written at the end)."""
+    num_threads: int | None = 1
+    """torch intra-op threads (None: leave torch's default). 1 is fastest for these tiny layers."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+
+    def __post_init__(self) -> None:
+        checks = {
+            "steps": self.steps >= 0,
+            "batch_size": self.batch_size > 0,
+            "gamma": 0.0 <= self.gamma <= 1.0,
+            "lr": self.lr > 0,
+            "tau": 0.0 <= self.tau <= 1.0,
+            "loss": self.loss in LOSSES,
+            "huber_delta": self.huber_delta > 0,
+            "grad_clip": self.grad_clip is None or self.grad_clip > 0,
+            "log_every": self.log_every > 0,
+            "checkpoint_every": self.checkpoint_every > 0,
+            "num_threads": self.num_threads is None or self.num_threads > 0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"TrainConfig.{name}: invalid value {getattr(self, name)!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON / checkpoint friendly form."""
+        data = asdict(self)
+        data["network"] = self.network.to_dict()
+        return data
+
+    @staticmethod
+    def from_dict(data: Mapping[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict`."""
+        values = dict(data)
+        values["network"] = NetworkConfig.from_dict(values.get("network", {}))
+        return TrainConfig(**values)
+
+
+class StepStats(NamedTuple):
+    """Scalars of one gradient step (0-dim tensors, detached)."""
+
+    loss: torch.Tensor
+    q_mean: torch.Tensor
+    """Mean of Q(s, a) over the batch."""
+    q_max: torch.Tensor
+    """Max of Q(s, a) over the batch."""
+    target_mean: torch.Tensor
+    grad_norm: torch.Tensor
+    """Global L2 norm of the gradient before clipping."""
+
+
+@dataclass(frozen=True, slots=True)
+class TrainResult:
+    """Outcome of :meth:`Trainer.train`."""
+
+    step: int
+    """Gradient steps done in total (including resumed ones)."""
+    wall_s: float
+    """Wall time of this call [s]."""
+    steps_per_s: float
+    """Gradient steps per second of this call."""
+    final_loss: float
+    checkpoint: Path | None
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint does not fit the run it should resume."""
+
+
+def double_q_targets(
+    online: QNetwork,
+    target: QNetwork,
+    batch: TransitionTensors,
+    gamma: float,
+) -> torch.Tensor:
+    """Double-Q targets y (B,): the online net picks a* in s', the target net evaluates it.
+
+    ``y = r + gamma**k * Q'(s', a*)`` unless ``terminal`` or s' proposes no action (then y = r).
+    """
+    with torch.no_grad():
+        q_next_online = online(batch.next_obs)  # (B, A), masked -inf
+        a_star = q_next_online.argmax(dim=-1, keepdim=True)  # (B, 1)
+        q_next_target = target.q_of(batch.next_obs, a_star.squeeze(1))  # (B,)
+        has_next = batch.next_obs.action_mask.any(dim=-1)
+        bootstrap = has_next & ~batch.terminal
+        discount = torch.pow(torch.full_like(batch.duration, gamma), batch.duration)
+        future = torch.where(bootstrap, discount * q_next_target, torch.zeros_like(batch.reward))
+        return batch.reward + future
+
+
+def _rng_state(sampler: torch.Generator) -> dict[str, Any]:
+    """Every RNG state as tensors / lists / ints (loadable with ``weights_only=True``)."""
+    np_state: tuple[Any, ...] = tuple(np.random.get_state())  # noqa: NPY002 (global state)
+    py_state = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "sampler": sampler.get_state(),
+        "numpy": {
+            "name": str(np_state[0]),
+            "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+        "python": {
+            "version": int(py_state[0]),
+            "state": [int(v) for v in py_state[1]],
+            "gauss": py_state[2],
+        },
+    }
+
+
+def _set_rng_state(state: Mapping[str, Any], sampler: torch.Generator) -> None:
+    torch.set_rng_state(state["torch"])
+    sampler.set_state(state["sampler"])
+    np_s = state["numpy"]
+    np.random.set_state(  # noqa: NPY002
+        (
+            np_s["name"],
+            np_s["keys"].numpy().astype(np.uint32),
+            np_s["pos"],
+            np_s["has_gauss"],
+            np_s["cached_gaussian"],
+        )
+    )
+    py = state["python"]
+    random.setstate((py["version"], tuple(py["state"]), py["gauss"]))
+
+
+def data_fingerprint(data: TransitionTensors) -> str:
+    """A cheap sha256 over the dataset's scalar arrays (detects resuming on other data)."""
+    digest = hashlib.sha256()
+    for tensor in (data.action, data.reward, data.duration, data.terminal):
+        digest.update(tensor.contiguous().numpy().tobytes())
+    digest.update(str([tuple(t.shape) for t in (*data.obs, *data.next_obs)]).encode())
+    return digest.hexdigest()
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """Load a checkpoint with ``torch.load(..., weights_only=True)``; checks its format."""
+    ckpt: dict[str, Any] = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not an {CHECKPOINT_FORMAT} checkpoint")
+    return ckpt
+
+
+class Trainer:
+    """Fixed-batch double-DQN trainer over an in-memory dataset.
+
+    ``out_dir`` (optional) receives ``config.json``, ``train_log.csv``, ``tb/`` (TensorBoard)
+    and ``checkpoints/{last,step_XXXXXXX}.pt``.
+    """
+
+    def __init__(self, config: TrainConfig, data: TransitionTensors, out_dir: Path | None = None) -> None:
+        if data.size == 0:
+            raise ValueError("Trainer: the dataset is empty")
+        self.config = config
+        self.data = data
+        self.out_dir = None if out_dir is None else Path(out_dir)
+        self.step = 0
+        if config.num_threads is not None:
+            torch.set_num_threads(config.num_threads)
+        random.seed(config.seed)
+        np.random.seed(config.seed % 2**32)  # noqa: NPY002 (seed the global state too)
+        torch.manual_seed(config.seed)
+        self.sampler = torch.Generator().manual_seed(config.seed)
+        self.online: QNetwork = build_network(config.network)
+        self.target: QNetwork = build_network(config.network)
+        self.target.load_state_dict(self.online.state_dict())
+        self.target.requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, fused=True)
+        self._online_params = list(self.online.parameters())
+        self._online_tensors: list[torch.Tensor] = list(self._online_params)
+        self._target_tensors: list[torch.Tensor] = list(self.target.parameters())
+        self._fingerprint = data_fingerprint(data)
+        a_dim = data.obs.action_mask.shape[1]
+        if config.network.mode == "highlevel" and a_dim != config.network.n_highlevel_actions:
+            raise ValueError(f"Trainer: high-level data has an action mask of width {a_dim}")
+
+    # ------------------------------------------------------------------ one step
+
+    def sample(self) -> TransitionTensors:
+        """A mini-batch of ``batch_size`` transitions drawn uniformly with replacement."""
+        idx = torch.randint(
+            0, self.data.size, (self.config.batch_size,), generator=self.sampler, dtype=torch.int64
+        )
+        return self.data.index(idx)
+
+    def train_step(self, batch: TransitionTensors) -> StepStats:
+        """One gradient step on ``batch`` plus the soft target update."""
+        cfg = self.config
+        y = double_q_targets(self.online, self.target, batch, cfg.gamma)
+        q = self.online.q_of(batch.obs, batch.action)  # (B,)
+        if cfg.loss == "mse":
+            loss = torch.nn.functional.mse_loss(q, y)
+        else:
+            loss = torch.nn.functional.huber_loss(q, y, delta=cfg.huber_delta)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grads = [p.grad for p in self._online_params if p.grad is not None]
+        if cfg.grad_clip is not None:
+            grad_norm = torch.nn.utils.clip_grad_norm_(self._online_params, cfg.grad_clip)
+        else:
+            grad_norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+        self.optimizer.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self._target_tensors, self._online_tensors, cfg.tau)
+        self.step += 1
+        qd = q.detach()
+        return StepStats(loss.detach(), qd.mean(), qd.max(), y.mean(), grad_norm.detach())
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state(self) -> dict[str, Any]:
+        """Everything needed to continue bit-exactly (tensors, lists, ints, strings only)."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "step": self.step,
+            "config": self.config.to_dict(),
+            "model": self.online.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "rng": _rng_state(self.sampler),
+            "data": {"size": self.data.size, "fingerprint": self._fingerprint},
+        }
+
+    def save_checkpoint(self, path: Path) -> Path:
+        """Write :meth:`state` atomically to ``path``."""
+        path = Path(path)
+        with atomic_write(path) as handle:
+            torch.save(self.state(), handle)
+        return path
+
+    def load_state(self, ckpt: Mapping[str, Any]) -> None:
+        """Restore a checkpoint's weights, optimizer, step and RNG states.
+
+        The network config and dataset must match; other hyper-parameters come from
+        ``self.config`` (so a run can be extended to more steps).
+        """
+        saved = TrainConfig.from_dict(ckpt["config"])
+        if saved.network != self.config.network:
+            raise CheckpointError(f"checkpoint network {saved.network} differs from {self.config.network}")
+        data = ckpt["data"]
+        if data["size"] != self.data.size or data["fingerprint"] != self._fingerprint:
+            raise CheckpointError(
+                f"checkpoint was trained on other data ({data['size']} transitions, "
+                f"fingerprint {data['fingerprint'][:12]}), this dataset has {self.data.size} "
+                f"({self._fingerprint[:12]})"
+            )
+        self.online.load_state_dict(ckpt["model"])
+        self.target.load_state_dict(ckpt["target"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        _set_rng_state(ckpt["rng"], self.sampler)
+        self.step = int(ckpt["step"])
+
+    # ------------------------------------------------------------------ loop
+
+    @property
+    def checkpoint_dir(self) -> Path | None:
+        """``out_dir/checkpoints`` (None without ``out_dir``)."""
+        return None if self.out_dir is None else self.out_dir / "checkpoints"
+
+    def resume(self, path: Path | None = None) -> bool:
+        """Load ``path`` or, if None, ``out_dir/checkpoints/last.pt`` when it exists.
+
+        Returns True if a checkpoint was loaded.
+        """
+        if path is None:
+            if self.checkpoint_dir is None or not (self.checkpoint_dir / "last.pt").exists():
+                return False
+            path = self.checkpoint_dir / "last.pt"
+        self.load_state(load_checkpoint(path))
+        return True
+
+    def _prepare_logs(self) -> None:
+        assert self.out_dir is not None
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(self.out_dir / "config.json", self.config.to_dict())
+        log = self.out_dir / "train_log.csv"
+        rows: list[list[str]] = []
+        if log.exists():  # keep only rows the resumed checkpoint has already covered
+            with open(log, newline="") as handle:
+                reader = csv.reader(handle)
+                next(reader, None)
+                rows = [r for r in reader if r and int(r[0]) <= self.step]
+        with atomic_write(log) as handle:
+            text = ",".join(LOG_COLUMNS) + "\n" + "".join(",".join(r) + "\n" for r in rows)
+            handle.write(text.encode())
+
+    def train(self, steps: int | None = None, progress: bool = True) -> TrainResult:
+        """Run until ``steps`` (default ``config.steps``) total gradient steps are done."""
+        cfg = self.config
+        total = cfg.steps if steps is None else steps
+        writer = None
+        log_handle = None
+        if self.out_dir is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._prepare_logs()
+            writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.step + 1)
+            log_handle = open(self.out_dir / "train_log.csv", "a", newline="")  # noqa: SIM115
+        start_step, t0 = self.step, time.perf_counter()
+        self.online.train()
+        loss_sum = torch.zeros(())
+        n_in_window = 0
+        last_loss = math.nan
+        bar = tqdm(total=total, initial=self.step, disable=not progress, unit="step", smoothing=0.1)
+        try:
+            while self.step < total:
+                stats = self.train_step(self.sample())
+                loss_sum += stats.loss
+                n_in_window += 1
+                bar.update(1)
+                if self.step % cfg.log_every == 0 or self.step == total:
+                    last_loss = float(loss_sum) / n_in_window
+                    row = {
+                        "step": self.step,
+                        "loss": last_loss,
+                        "q_mean": float(stats.q_mean),
+                        "q_max": float(stats.q_max),
+                        "target_mean": float(stats.target_mean),
+                        "grad_norm": float(stats.grad_norm),
+                        "wall_s": time.perf_counter() - t0,
+                    }
+                    loss_sum.zero_()
+                    n_in_window = 0
+                    bar.set_postfix(loss=f"{last_loss:.4g}", q=f"{row['q_mean']:.3g}")
+                    if log_handle is not None and writer is not None:
+                        log_handle.write(",".join(f"{row[c]:.6g}" for c in LOG_COLUMNS) + "\n")
+                        log_handle.flush()
+                        for key in LOG_COLUMNS[1:-1]:
+                            writer.add_scalar(f"train/{key}", row[key], self.step)
+                if self.checkpoint_dir is not None and (
+                    self.step % cfg.checkpoint_every == 0 or self.step == total
+                ):
+                    self.save_checkpoint(self.checkpoint_dir / f"step_{self.step:07d}.pt")
+                    self.save_checkpoint(self.checkpoint_dir / "last.pt")
+        finally:
+            bar.close()
+            if writer is not None:
+                writer.close()
+            if log_handle is not None:
+                log_handle.close()
+        wall = time.perf_counter() - t0
+        done = self.step - start_step
+        ckpt = None if self.checkpoint_dir is None else self.checkpoint_dir / "last.pt"
+        if ckpt is not None and self.out_dir is not None:
+            atomic_write_json(
+                self.out_dir / "result.json",
+                {"step": self.step, "wall_s": wall, "steps_per_s": done / wall if wall else 0.0},
+            )
+        return TrainResult(
+            step=self.step,
+            wall_s=wall,
+            steps_per_s=done / wall if wall > 0 else 0.0,
+            final_loss=last_loss,
+            checkpoint=ckpt if ckpt is not None and ckpt.exists() else None,
+        )
+
+
+def with_mode(config: TrainConfig, mode: str) -> TrainConfig:
+    """``config`` with its network switched to ``mode``."""
+    return replace(config, network=replace(config.network, mode=mode))
+
+
+def config_json(config: TrainConfig) -> str:
+    """Pretty JSON of a config."""
+    return json.dumps(config.to_dict(), indent=1)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``python -m rlselect train``."""
+    d = TrainConfig()
+    parser.add_argument("--data", required=True, help="dataset directory (from `collect`)")
+    parser.add_argument("--out", required=True, help="run directory (logs, checkpoints)")
+    parser.add_argument("--mode", choices=["options", "highlevel"], default=None,
+                        help="network variant (default: the dataset's mode)")  # fmt: skip
+    parser.add_argument("--steps", type=int, default=d.steps)
+    parser.add_argument("--batch-size", type=int, default=d.batch_size)
+    parser.add_argument("--gamma", type=float, default=d.gamma)
+    parser.add_argument("--lr", type=float, default=d.lr)
+    parser.add_argument("--tau", type=float, default=d.tau)
+    parser.add_argument("--loss", choices=LOSSES, default=d.loss)
+    parser.add_argument("--huber-delta", type=float, default=d.huber_delta)
+    parser.add_argument("--grad-clip", type=float, default=None)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--log-every", type=int, default=d.log_every)
+    parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    parser.add_argument("--threads", type=int, default=d.num_threads, help="torch threads")
+    parser.add_argument("--fc", type=int, nargs="+", default=list(d.network.head_hidden),
+                        help="Q-head hidden sizes (Table I: 100 100)")  # fmt: skip
+    parser.add_argument("--phi", type=int, nargs=2, default=[d.network.phi_hidden, d.network.phi_out],
+                        metavar=("HIDDEN", "OUT"))  # fmt: skip
+    parser.add_argument("--rho", type=int, nargs=2, default=[d.network.rho_hidden, d.network.rho_out],
+                        metavar=("HIDDEN", "OUT"))  # fmt: skip
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from OUT/checkpoints/last.pt if it exists")  # fmt: skip
+    parser.add_argument("--no-verify", action="store_true", help="skip the chunk checksums")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``train`` from parsed arguments; prints a JSON summary."""
+    from rlselect.dataset import DatasetError, load_tensors, read_metadata
+
+    mode = args.mode or str(read_metadata(Path(args.data)).get("mode", "options"))
+    network = NetworkConfig(
+        mode=mode,
+        phi_hidden=args.phi[0],
+        phi_out=args.phi[1],
+        rho_hidden=args.rho[0],
+        rho_out=args.rho[1],
+        head_hidden=tuple(args.fc),
+    )
+    config = TrainConfig(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        gamma=args.gamma,
+        lr=args.lr,
+        tau=args.tau,
+        loss=args.loss,
+        huber_delta=args.huber_delta,
+        grad_clip=args.grad_clip,
+        seed=args.seed,
+        log_every=args.log_every,
+        checkpoint_every=args.checkpoint_every,
+        num_threads=args.threads,
+        network=network,
+    )
+    try:
+        data = load_tensors(Path(args.data), verify=not args.no_verify, mode=mode)
+    except DatasetError as exc:
+        print(f"train: error: {exc}")
+        return 2
+    trainer = Trainer(config, data, out_dir=Path(args.out))
+    last = trainer.checkpoint_dir / "last.pt" if trainer.checkpoint_dir else None
+    if last is not None and last.exists() and not args.resume:
+        print(f"train: error: {last} exists; pass --resume to continue or use another --out")
+        return 2
+    try:
+        resumed = trainer.resume() if args.resume else False
+    except CheckpointError as exc:
+        print(f"train: error: {exc}")
+        return 2
+    result = trainer.train(progress=not args.no_progress)
+    summary = asdict(result)
+    summary["checkpoint"] = None if result.checkpoint is None else str(result.checkpoint)
+    summary["resumed"] = resumed
+    summary["transitions"] = data.size
+    print(json.dumps(summary))
+    return 0
