@@ -1,0 +1,238 @@
+"""Planning-cycle latency of :class:`gapplanner.Planner` against a naive CasADi Opti baseline.
+
+Prints ONE JSON object. For random 3-lane scenes with 10, 40 and 80 vehicles (placed over a
+1 km stretch around the ego, non-overlapping, seeded) it measures the whole ``plan()`` cycle
+(validation, gap enumeration, lateral manoeuvres, every candidate, checks, records), the gaps
+and QPs per cycle, how many candidates the unconstrained shortcut decided, and, in the same
+run, the same QPs solved naively: one CasADi ``Opti`` problem built and solved (IPOPT) per QP,
+lateral and longitudinal, on a few of the same scenes. The OSQP back-end is timed as well.
+
+Run on one core::
+
+    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \\
+        taskset -c 0 .venv/bin/python benchmarks/bench_planner.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+from gapplanner import EgoState, ObjectState, Planner, PlannerConfig, StraightRoad
+from gapplanner.planner import LateralProfile, LongitudinalProblems
+
+
+def random_scene(
+    n_vehicles: int, seed: int, road: StraightRoad, stretch: float = 1000.0
+) -> tuple[EgoState, list[ObjectState]]:
+    """Ego at s = 0 in a random lane; ``n_vehicles`` non-overlapping vehicles over ``stretch`` m."""
+    rng = np.random.default_rng(seed)
+    ego_lane = int(rng.integers(road.n_lanes))
+    ego = EgoState(
+        s=0.0,
+        d=road.lane_center(ego_lane) + float(rng.uniform(-0.3, 0.3)),
+        speed=float(rng.uniform(18.0, 30.0)),
+        accel=float(rng.uniform(-0.5, 0.5)),
+    )
+    placed: dict[int, list[float]] = {lane: [] for lane in range(road.n_lanes)}
+    placed[ego_lane].append(0.0)
+    objects: list[ObjectState] = []
+    attempts = 0
+    while len(objects) < n_vehicles and attempts < 100 * n_vehicles:
+        attempts += 1
+        lane = int(rng.integers(road.n_lanes))
+        s = float(rng.uniform(-0.5 * stretch, 0.5 * stretch))
+        if any(abs(s - other) < 8.0 for other in placed[lane]):  # 5 m cars, >= 3 m apart
+            continue
+        placed[lane].append(s)
+        objects.append(
+            ObjectState(
+                id=f"v{len(objects)}",
+                s=s,
+                d=road.lane_center(lane),
+                speed=float(rng.uniform(15.0, 33.0)),
+            )
+        )
+    return ego, objects
+
+
+def _timed_cycles(
+    planner: Planner, scenes: list[tuple[EgoState, list[ObjectState]]], repeats: int
+) -> tuple[list[float], list[int], list[int], list[float], list[int]]:
+    lat_ms, gaps, qps, shortcut, candidates = [], [], [], [], []
+    for ego, objects in scenes:
+        result = planner.plan(ego, objects)  # warm-up, and the per-cycle counts
+        gaps.append(len(result.gaps))
+        qps.append(result.n_qp_solves)
+        candidates.append(result.n_candidates)
+        shortcut.append(result.stats["n_shortcut"] / max(result.n_candidates, 1))
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            planner.plan(ego, objects)
+            lat_ms.append(1e3 * (time.perf_counter() - t0))
+    return lat_ms, gaps, qps, shortcut, candidates
+
+
+def _naive_lon(cfg: PlannerConfig, pr: LongitudinalProblems, c: int) -> None:
+    """Build and solve candidate ``c`` as a fresh CasADi Opti problem (IPOPT)."""
+    import casadi as ca
+
+    n, dt, w, h = cfg.n_steps, cfg.dt, cfg.weights, cfg.time_headway
+    opti = ca.Opti()
+    u = opti.variable(n)
+    x = opti.variable(3, n + 1)
+    opti.subject_to(x[:, 0] == pr.x0)
+    for k in range(n):
+        s, v, a = x[0, k], x[1, k], x[2, k]
+        opti.subject_to(x[0, k + 1] == s + dt * v + dt**2 / 2 * a + dt**3 / 6 * u[k])
+        opti.subject_to(x[1, k + 1] == v + dt * a + dt**2 / 2 * u[k])
+        opti.subject_to(x[2, k + 1] == a + dt * u[k])
+    opti.subject_to(opti.bounded(-cfg.max_decel, x[2, 1:], cfg.max_accel))
+    opti.subject_to(opti.bounded(0.0, x[1, 1:], cfg.max_speed))
+    for k in range(n):
+        if np.isfinite(pr.lead_upper[c, k]):
+            opti.subject_to(x[0, k + 1] + h * x[1, k + 1] <= pr.lead_upper[c, k])
+        if np.isfinite(pr.follow_lower[c, k]):
+            opti.subject_to(x[0, k + 1] >= pr.follow_lower[c, k])
+    opti.minimize(
+        w.lon_jerk * ca.sumsqr(u)
+        + w.speed * ca.sumsqr(x[1, 1:] - pr.v_des)
+        + w.gap_fit * (x[0, n] - pr.s_target[c]) ** 2
+    )
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
+    with contextlib.suppress(RuntimeError):  # infeasible: the naive way finds out the hard way
+        opti.solve()
+
+
+def _naive_lat(cfg: PlannerConfig, ego: EgoState, prof: LateralProfile, target: float) -> None:
+    import casadi as ca
+
+    n, dt, w = cfg.n_steps, cfg.dt, cfg.weights
+    opti = ca.Opti()
+    u = opti.variable(n)
+    x = opti.variable(3, n + 1)
+    opti.subject_to(x[:, 0] == np.array([ego.d, ego.lat_speed, ego.lat_accel]))
+    for k in range(n):
+        d, dv, da = x[0, k], x[1, k], x[2, k]
+        opti.subject_to(x[0, k + 1] == d + dt * dv + dt**2 / 2 * da + dt**3 / 6 * u[k])
+        opti.subject_to(x[1, k + 1] == dv + dt * da + dt**2 / 2 * u[k])
+        opti.subject_to(x[2, k + 1] == da + dt * u[k])
+    opti.subject_to(opti.bounded(-cfg.max_lat_accel, x[2, 1:], cfg.max_lat_accel))
+    if prof.duration is not None:
+        k_end = round(prof.duration / dt)
+        opti.subject_to(x[:, k_end] == np.array([target, 0.0, 0.0]))
+        if k_end < n:
+            opti.subject_to(u[k_end:] == 0)
+    opti.minimize(w.lat_jerk * ca.sumsqr(u) + w.lane_center * ca.sumsqr(x[0, 1:] - target))
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
+    with contextlib.suppress(RuntimeError):
+        opti.solve()
+
+
+def naive_cycle_ms(planner: Planner, ego: EgoState, objects: list[ObjectState]) -> tuple[float, int]:
+    """Time to solve every QP of one cycle naively (one Opti per QP); (ms, number of QPs)."""
+    cfg, road = planner.config, planner.road
+    problems, profiles, _ = planner.longitudinal_problems(ego, objects)
+    t0 = time.perf_counter()
+    for prof in profiles:
+        _naive_lat(cfg, ego, prof, road.lane_center(prof.target_lane))
+    for c in range(problems.s_target.shape[0]):
+        _naive_lon(cfg, problems, c)
+    return 1e3 * (time.perf_counter() - t0), len(profiles) + int(problems.s_target.shape[0])
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    arr = np.asarray(values)
+    return {
+        "median_ms": round(float(np.median(arr)), 4),
+        "p90_ms": round(float(np.percentile(arr, 90)), 4),
+        "mean_ms": round(float(arr.mean()), 4),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=40, help="random scenes per size")
+    parser.add_argument("--repeats", type=int, default=25, help="timed cycles per scene")
+    parser.add_argument("--naive-scenes", type=int, default=2, help="scenes per size, naive")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[10, 40, 80])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", action="store_true", help="cProfile the 80-vehicle cycle")
+    args = parser.parse_args()
+
+    road = StraightRoad(n_lanes=3, lane_width=3.2)
+    cfg = PlannerConfig()
+    daqp_planner = Planner(cfg, road)
+    osqp_planner = Planner(PlannerConfig(solver="osqp"), road)
+    out: dict[str, object] = {
+        "command": "python benchmarks/bench_planner.py "
+        + " ".join(
+            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k not in ("profile", "sizes")
+        ),
+        "python": platform.python_version(),
+        "machine": platform.processor() or platform.machine(),
+        "threads": {
+            k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+        },
+        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "horizon_s": cfg.horizon,
+        "dt_s": cfg.dt,
+        "lane_change_durations_s": list(cfg.lane_change_durations),
+        "sizes": {},
+    }
+    sizes: dict[str, object] = {}
+    for size in args.sizes:
+        scenes = [random_scene(size, args.seed + 1000 * size + i, road) for i in range(args.scenes)]
+        lat_ms, gaps, qps, shortcut, cands = _timed_cycles(daqp_planner, scenes, args.repeats)
+        osqp_ms, _, osqp_qps, _, _ = _timed_cycles(osqp_planner, scenes, max(1, args.repeats // 5))
+        # Naive: the same problems, one Opti per QP, on the first few scenes.
+        naive_ms, naive_qps, fast_ms = [], [], []
+        for ego, objects in scenes[: args.naive_scenes]:
+            ms, n_qp = naive_cycle_ms(daqp_planner, ego, objects)
+            naive_ms.append(ms)
+            naive_qps.append(n_qp)
+            t0 = time.perf_counter()
+            for _ in range(args.repeats):
+                daqp_planner.plan(ego, objects)
+            fast_ms.append(1e3 * (time.perf_counter() - t0) / args.repeats)
+        sizes[str(size)] = {
+            "daqp": _stats(lat_ms),
+            "osqp": _stats(osqp_ms),
+            "gaps_per_cycle": round(float(np.mean(gaps)), 2),
+            "candidates_per_cycle": round(float(np.mean(cands)), 2),
+            "qp_solves_per_cycle": round(float(np.mean(qps)), 2),
+            "osqp_qp_solves_per_cycle": round(float(np.mean(osqp_qps)), 2),
+            "shortcut_fraction": round(float(np.mean(shortcut)), 3),
+            "naive": {
+                "scenes": len(naive_ms),
+                "qps_per_cycle": round(float(np.mean(naive_qps)), 2),
+                "ms_per_cycle": round(float(np.mean(naive_ms)), 2),
+                "ms_per_qp": round(float(np.sum(naive_ms) / max(np.sum(naive_qps), 1)), 3),
+                "planner_ms_same_scenes": round(float(np.mean(fast_ms)), 4),
+                "speedup": round(float(np.mean(naive_ms) / np.mean(fast_ms)), 1),
+            },
+        }
+    out["sizes"] = sizes
+    print(json.dumps(out, indent=1))
+    if args.profile:
+        import cProfile
+        import pstats
+
+        scenes = [random_scene(80, args.seed + 80_000 + i, road) for i in range(10)]
+        prof = cProfile.Profile()
+        prof.enable()
+        for _ in range(50):
+            for ego, objects in scenes:
+                daqp_planner.plan(ego, objects)
+        prof.disable()
+        pstats.Stats(prof).sort_stats("tottime").print_stats(25)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""Closed-form stay-in-lane braking trajectory, used when no gap is reachable.
+
+Longitudinally the acceleration ramps with constant jerk from its current value to
+``-max_decel`` and stays there until standstill, where speed and acceleration become 0.
+Laterally the same law brings the lateral speed to zero within ``max_lat_accel``, so the ego
+stops drifting and stays in its lane. No solver is involved.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gapplanner.config import PlannerConfig
+from gapplanner.records import EgoState, FloatArray, Trajectory
+
+DEFAULT_RAMP_JERK = 10.0
+"""Jerk of the acceleration ramp toward full braking [m/s^3]."""
+
+
+def _brake_1d(
+    x0: float, v0: float, a0: float, a_brake: float, jerk: float, t: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Position, speed, acceleration at ``t`` of a speed ``v0 >= 0`` braked to standstill.
+
+    Acceleration: from ``a0`` linearly (rate ``jerk``) to ``-a_brake``, held until the speed
+    reaches 0 (or 0 from the start when ``v0 == 0``), then 0 for ever.
+    """
+    a0 = float(np.clip(a0, -a_brake, np.inf))
+    t1 = (a0 + a_brake) / jerk  # end of the ramp [s]
+    # Speed and position at the end of the ramp (ramp: a(t) = a0 - jerk t).
+    v1 = v0 + a0 * t1 - 0.5 * jerk * t1**2
+    if v0 <= 0.0:
+        t_stop = 0.0
+    elif v1 > 0.0:
+        t_stop = t1 + v1 / a_brake
+    else:
+        # The speed hits 0 during the ramp: v0 + a0 t - jerk t^2 / 2 = 0, smallest t > 0.
+        t_stop = (a0 + np.sqrt(a0**2 + 2.0 * jerk * v0)) / jerk
+    tc = np.minimum(t, t_stop)
+    tr = np.minimum(tc, t1)
+    th = tc - tr
+    a_ramp = a0 - jerk * tr
+    v_ramp = v0 + a0 * tr - 0.5 * jerk * tr**2
+    x_ramp = x0 + v0 * tr + 0.5 * a0 * tr**2 - jerk * tr**3 / 6.0
+    v = v_ramp - a_brake * th
+    x = x_ramp + v_ramp * th - 0.5 * a_brake * th**2
+    a = np.where(th > 0.0, -a_brake, a_ramp)
+    stopped = t >= t_stop
+    v = np.where(stopped, 0.0, np.maximum(v, 0.0))
+    a = np.where(stopped, 0.0, a)
+    return x, v, a
+
+
+def braking_trajectory(ego: EgoState, config: PlannerConfig, jerk: float = DEFAULT_RAMP_JERK) -> Trajectory:
+    """The flagged fallback: stay in lane and brake to standstill within the limits.
+
+    Args:
+        ego: current ego state.
+        config: gives the grid, ``max_decel`` and ``max_lat_accel``.
+        jerk: rate of the acceleration ramps [m/s^3].
+
+    Returns:
+        A :class:`Trajectory` with ``is_fallback=True``; jerks are the finite differences of the
+        knot accelerations.
+    """
+    n = config.n_steps
+    t = np.arange(n + 1, dtype=np.float64) * config.dt
+    s, v, a = _brake_1d(ego.s, ego.speed, ego.accel, config.max_decel, jerk, t)
+    # Lateral: brake |lateral speed| to 0 in its own direction (nothing to do when at rest).
+    sign = 1.0 if ego.lat_speed >= 0.0 else -1.0
+    if ego.lat_speed == 0.0 and ego.lat_accel == 0.0:
+        zeros = np.zeros(n + 1)
+        dd, dv, da = zeros, zeros, zeros
+    else:
+        dd, dv, da = _brake_1d(0.0, abs(ego.lat_speed), sign * ego.lat_accel, config.max_lat_accel, jerk, t)
+    return Trajectory(
+        t=t,
+        s=s,
+        d=ego.d + sign * dd,
+        speed=v,
+        accel=a,
+        jerk=np.diff(a) / config.dt,
+        lat_speed=sign * dv,
+        lat_accel=sign * da,
+        lat_jerk=np.diff(sign * da) / config.dt,
+        is_fallback=True,
+    )

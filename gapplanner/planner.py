@@ -1,0 +1,812 @@
+"""The :class:`Planner` facade: every gap, its best safe trajectory, or a flagged fallback.
+
+One planning cycle (paper, sections "AQL-MAP Framework" and "Trajectory Planning"):
+
+1. validate the input (:mod:`gapplanner.validation`) and enumerate the gaps
+   (:mod:`gapplanner.gaps`);
+2. plan the lateral manoeuvres once: keep lane, and a lane change of every configured
+   duration to each neighbour lane; from each profile follows, knot by knot, which lanes
+   the ego's body occupies;
+3. build one longitudinal candidate per (gap, manoeuvre): keep lane for the ego's own gap,
+   every lane-change duration for a neighbour-lane gap (other ego-lane gaps are "blocked"),
+   with the safe-distance bounds of its relevant vehicles (the paper's footnote);
+4. decide every candidate exactly and as cheaply as possible: infeasibility pre-checks, the
+   unconstrained minimiser (optimal whenever it satisfies every constraint), the QP solver for
+   the rest, branch-and-bound over the candidates of a gap (a candidate whose unconstrained
+   cost already exceeds the gap's best is skipped), an independent check of every bound and
+   safe distance, and the ttc/thw checks;
+5. a gap is reachable iff one of its candidates passes; its cheapest passing candidate is
+   its best trajectory.
+
+All constant data (CasADi-exported matrices, bound vectors, the solver set-up) is made in
+``Planner.__init__``; a cycle only does numpy arithmetic and the solver calls it needs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gapplanner.config import PlannerConfig
+from gapplanner.errors import PlannerInputError
+from gapplanner.fallback import braking_trajectory
+from gapplanner.gaps import current_gap_id, enumerate_gaps
+from gapplanner.prediction import planning_grid, predict_constant_velocity
+from gapplanner.qp import (
+    LateralQP,
+    LongitudinalQP,
+    build_lateral_qp,
+    build_longitudinal_qp,
+    lane_change_end_knot,
+)
+from gapplanner.records import (
+    CostTerms,
+    EgoState,
+    FloatArray,
+    Gap,
+    GapId,
+    GapPlan,
+    ObjectState,
+    PlanResult,
+    Trajectory,
+)
+from gapplanner.road import Road, StraightRoad
+from gapplanner.safety import ttc_thw
+from gapplanner.solvers import QPSolver, SolverFactory, solver_factory
+from gapplanner.validation import Scene, validate_inputs
+
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+_ROW_MARGIN = 1e-6
+"""The ttc rows are tightened by this [m] so rounding never tips a solution below min_ttc."""
+
+SHORTCUT_TOLERANCE = 1e-9
+"""An unconstrained minimiser counts as the constrained optimum if no row is violated by more."""
+
+# Verdict codes of a candidate; a gap reports the largest code among its candidates.
+_OK, _LATERAL, _INFEASIBLE, _SOLVER, _CONSTRAINT, _THW, _TTC = range(7)
+_REASONS = ("", "lateral", "infeasible", "solver", "constraint", "thw", "ttc")
+_INFEASIBLE_STATUS = frozenset({"infeasible", "primal infeasible"})
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class LateralProfile:
+    """One lateral manoeuvre of a cycle (keep lane or a lane change of one duration)."""
+
+    target_lane: int
+    duration: float | None
+    """Lane-change duration [s]; ``None`` for keep lane."""
+    ok: bool
+    """The profile exists and satisfies the lateral limits."""
+    d: FloatArray
+    """Lateral offset, (N+1,) [m]."""
+    lat_speed: FloatArray
+    """(N+1,) [m/s]."""
+    lat_accel: FloatArray
+    """(N+1,) [m/s^2]."""
+    lat_jerk: FloatArray
+    """(N,) [m/s^3]."""
+    cost_jerk: float
+    """Weighted lateral jerk term."""
+    cost_lane: float
+    """Weighted lane-centre term."""
+    occupies: BoolArray
+    """(n_lanes, N+1): the ego body overlaps lane j at knot k by more than the margin."""
+    n_solves: int
+    """QPs this profile handed to the solver (0 when the closed form was optimal)."""
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class LongitudinalProblems:
+    """The longitudinal candidates of one cycle as arrays (``C`` candidates, knots 1..N).
+
+    Exposed for benchmarks and cross-checks (:meth:`Planner.longitudinal_problems`).
+    """
+
+    x0: FloatArray
+    """Ego (s, v, a), (3,)."""
+    v_des: float
+    s_target: FloatArray
+    """(C,) [m]."""
+    lead_upper: FloatArray
+    """Upper bound of s_k + h v_k, (C, N) [m] (+inf where no leader is relevant)."""
+    follow_lower: FloatArray
+    """Lower bound of s_k, (C, N) [m] (-inf where no follower is relevant)."""
+    ttc_upper: FloatArray
+    """Upper bound of s_k + T v_k from the relevant leaders' ttc, (C, N) [m]."""
+    ttc_lower: FloatArray
+    """Lower bound of s_k + T v_k from the relevant followers' ttc, (C, N) [m]."""
+    gap_index: IntArray
+    """(C,) index into the cycle's gaps."""
+    profile_index: IntArray
+    """(C,) index into the cycle's lateral profiles."""
+
+
+class Planner:
+    """Gap planner: ``plan()`` every gap, ``plan_gap()`` one chosen gap.
+
+    Args:
+        config: all planner parameters.
+        road: road geometry (lane numbering and widths).
+        solver_factory: builds a :class:`~gapplanner.solvers.QPSolver` from the constant
+            ``(H, A)``; default: the back-end named by ``config.solver``.
+    """
+
+    def __init__(
+        self,
+        config: PlannerConfig | None = None,
+        road: Road | None = None,
+        *,
+        solver_factory: SolverFactory | None = None,
+    ) -> None:
+        self.config = config if config is not None else PlannerConfig()
+        self.road = road if road is not None else StraightRoad()
+        if not isinstance(self.config, PlannerConfig):
+            raise PlannerInputError("config", "must be a PlannerConfig")
+        if not isinstance(self.road, Road):
+            raise PlannerInputError("road", "must implement the Road protocol")
+        cfg = self.config
+        factory = solver_factory if solver_factory is not None else _default_factory(cfg.solver)
+        self._lon: LongitudinalQP = build_longitudinal_qp(cfg)
+        self._lat: LateralQP = build_lateral_qp(cfg)
+        self._lon_solver: QPSolver = factory(self._lon.H, self._lon.A)
+        self._lat_solvers: dict[int | None, QPSolver] = {
+            k: factory(red.H, red.A) for k, red in self._lat.reduced.items() if red.H.size
+        }
+        n = cfg.n_steps
+        self._n = n
+        self._t = planning_grid(cfg.horizon, cfg.dt)
+        self._t1 = self._t[1:]
+        m = self._lon.maps
+        # Rows of the knots 1..N, transposed for (C, N) = (C, N_u) @ (N_u, N) products.
+        self._Mp_T = np.ascontiguousarray(m.Mp[1:].T)
+        self._Mv_T = np.ascontiguousarray(m.Mv[1:].T)
+        self._Ma_T = np.ascontiguousarray(m.Ma[1:].T)
+        self._lon_lower = np.concatenate([np.full(n, -cfg.max_decel), np.zeros(n), np.full(3 * n, -np.inf)])
+        self._lon_upper = np.concatenate(
+            [np.full(n, cfg.max_accel), np.full(n, cfg.max_speed), np.full(3 * n, np.inf)]
+        )
+        # Lane changes: unique end knots (several durations may round to the same knot).
+        ends: dict[int, float] = {}
+        for T in cfg.lane_change_durations:
+            k = lane_change_end_knot(T, cfg.dt)
+            ends.setdefault(k, T)
+        self._changes: tuple[tuple[int, float], ...] = tuple(sorted(ends.items()))
+        # Reachable-set relaxation for the exact pre-check: a(t) between the knot bounds.
+        self._half_t2 = 0.5 * self._t1**2
+        lm = self._lat.maps
+        self._lat_Mp_T = np.ascontiguousarray(lm.Mp.T)
+        self._lat_Mv_T = np.ascontiguousarray(lm.Mv.T)
+        self._lat_Ma_T = np.ascontiguousarray(lm.Ma.T)
+        # Closed-form lane-change minimisers stacked (K, N, 4); end knots without a closed form
+        # (fewer than 3 intervals) get zeros and are marked invalid per cycle.
+        self._lat_X = (
+            np.stack([self._lat.x_change.get(k, np.zeros((n, 4))) for k, _ in self._changes])
+            if self._changes
+            else np.zeros((0, n, 4))
+        )
+        # Row r of _lat_after_end: knots at/after the end of manoeuvre r (row 0: keep lane).
+        after = np.zeros((1 + len(self._changes), n + 1), dtype=np.bool_)
+        for r, (k, _) in enumerate(self._changes, start=1):
+            after[r, k:] = True
+        self._lat_after_end = after
+        self._end_row: dict[int | None, int] = {None: 0}
+        for r, (k, _) in enumerate(self._changes, start=1):
+            self._end_row[k] = r
+        centres = np.array([self.road.lane_center(j) for j in range(self.road.n_lanes)])
+        self._lane_left = centres - 0.5 * self.road.lane_width
+        self._lane_right = centres + 0.5 * self.road.lane_width
+
+    # ------------------------------------------------------------------ public API
+
+    def plan(
+        self,
+        ego: EgoState,
+        objects: Sequence[ObjectState],
+        previous_gap: GapId | None = None,
+    ) -> PlanResult:
+        """Plan every gap around the ego.
+
+        Args:
+            ego: ego state in the road frame.
+            objects: surrounding vehicles (ground truth or confirmed tracks).
+            previous_gap: the gap chosen at the previous decision (sets the association flag).
+
+        Returns:
+            A :class:`PlanResult` with every gap (reachable or not), ordered by (lane, rear_s).
+
+        Raises:
+            PlannerInputError: bad input, naming the field.
+        """
+        if previous_gap is not None and not isinstance(previous_gap, GapId):
+            raise PlannerInputError("previous_gap", "must be a GapId or None")
+        return self._guarded(ego, objects, previous_gap, None)
+
+    def plan_gap(self, ego: EgoState, objects: Sequence[ObjectState], gap_id: GapId) -> GapPlan | None:
+        """Replan only the gap ``gap_id`` (to follow a chosen option cheaply).
+
+        Returns:
+            Its :class:`GapPlan`, or ``None`` when that gap no longer exists.
+        """
+        if not isinstance(gap_id, GapId):
+            raise PlannerInputError("gap_id", "must be a GapId")
+        result = self._guarded(ego, objects, gap_id, gap_id)
+        return result.plan_for(gap_id)
+
+    def longitudinal_problems(
+        self, ego: EgoState, objects: Sequence[ObjectState]
+    ) -> tuple[LongitudinalProblems, tuple[LateralProfile, ...], tuple[Gap, ...]]:
+        """The candidate problems one ``plan()`` cycle would decide (for benchmarks/checks)."""
+        scene = validate_inputs(ego, objects, self.road, self.config.lane_occupancy_margin)
+        gaps = enumerate_gaps(scene, self.road, self.config, None)
+        cycle = self._build(scene, gaps)
+        return cycle.problems, cycle.profiles, gaps
+
+    # ------------------------------------------------------------------ the cycle
+
+    def _guarded(
+        self,
+        ego: EgoState,
+        objects: Sequence[ObjectState],
+        previous_gap: GapId | None,
+        only: GapId | None,
+    ) -> PlanResult:
+        try:
+            return self._plan(ego, objects, previous_gap, only)
+        except PlannerInputError:
+            raise
+        except Exception as exc:  # no numpy / solver traceback escapes as anything else
+            raise PlannerInputError(
+                "input", f"planning failed on this input ({type(exc).__name__}: {exc})"
+            ) from exc
+
+    def _plan(
+        self,
+        ego: EgoState,
+        objects: Sequence[ObjectState],
+        previous_gap: GapId | None,
+        only: GapId | None,
+    ) -> PlanResult:
+        cfg = self.config
+        scene = validate_inputs(ego, objects, self.road, cfg.lane_occupancy_margin)
+        gaps = enumerate_gaps(scene, self.road, cfg, previous_gap)
+        if only is not None:
+            gaps = tuple(g for g in gaps if g.id == only)
+        fallback = braking_trajectory(scene.ego, cfg)
+        if not gaps:
+            return PlanResult(ego_lane=scene.ego_lane, gaps=(), fallback=fallback)
+        cycle = self._build(scene, gaps)
+        plans, n_solves, stats = self._decide(cycle)
+        return PlanResult(
+            ego_lane=scene.ego_lane,
+            gaps=plans,
+            fallback=fallback,
+            n_qp_solves=n_solves,
+            n_candidates=int(cycle.problems.s_target.shape[0]),
+            stats=stats,
+        )
+
+    # ---- step 2: lateral profiles
+
+    def _lateral_profiles(self, ego: EgoState, ego_lane: int, lanes: Sequence[int]) -> list[LateralProfile]:
+        """Keep lane (index 0), then every lane change to each lane of ``lanes``.
+
+        The closed-form minimisers of all profiles come from one batched product; only a
+        profile that violates the lateral acceleration limit is handed to the solver.
+        """
+        cfg, lat, road = self.config, self._lat, self.road
+        m = lat.maps
+        x0 = np.array([ego.d, ego.lat_speed, ego.lat_accel])
+        targets = [road.lane_center(ego_lane)]
+        ends: list[int | None] = [None]
+        lanes_of = [ego_lane]
+        durations: list[float | None] = [None]
+        for lane in lanes:
+            for k, T in self._changes:
+                targets.append(road.lane_center(lane))
+                ends.append(k)
+                lanes_of.append(lane)
+                durations.append(T)
+        P = np.empty((len(targets), 4))
+        P[:, :3] = x0
+        P[:, 3] = targets
+        n_change = len(self._changes)
+        U = np.empty((len(targets), self._n))
+        U[0] = lat.x_keep @ P[0]
+        if len(lanes):
+            U[1:] = np.einsum("kij,lkj->lki", self._lat_X, P[1:].reshape(len(lanes), n_change, 4)).reshape(
+                -1, self._n
+            )
+        free_a = m.Fa @ x0
+        A_all = free_a[None, :] + U @ self._lat_Ma_T
+        n_solves = np.zeros(len(targets), dtype=np.int64)
+        valid = np.array([k is None or k in lat.x_change for k in ends], dtype=np.bool_)
+        amax = cfg.max_lat_accel
+        for i in np.flatnonzero(
+            valid & (np.abs(A_all[:, 1:]).max(axis=1) > amax + SHORTCUT_TOLERANCE)
+        ).tolist():
+            # Reduced QP in the null space of the manoeuvre's equalities (no linear term).
+            red = lat.reduced[ends[i]]
+            a_p = A_all[i, 1 : red.n_rows + 1]
+            solver = self._lat_solvers.get(ends[i])
+            n_solves[i] = 1
+            sol = (
+                solver.solve(np.zeros(red.H.shape[0]), -amax - a_p, amax - a_p)
+                if (solver is not None)
+                else None
+            )
+            if sol is not None and sol.solved and sol.x is not None:
+                U[i] = U[i] + red.Z @ sol.x
+            else:
+                valid[i] = False
+        D = (m.Fp @ x0)[None, :] + U @ self._lat_Mp_T
+        DV = (m.Fv @ x0)[None, :] + U @ self._lat_Mv_T
+        DA = free_a[None, :] + U @ self._lat_Ma_T
+        tol = cfg.feasibility_tolerance
+        tgt = P[:, 3:4]
+        ok = valid & (np.abs(DA[:, 1:]).max(axis=1) <= cfg.max_lat_accel + tol)
+        rows = np.array([self._end_row[k] for k in ends], dtype=np.int64)
+        end_err = np.where(self._lat_after_end[rows], np.abs(D - tgt), 0.0)
+        ok &= end_err.max(axis=1) <= tol
+        w = cfg.weights
+        c_jerk = w.lat_jerk * np.einsum("ij,ij->i", U, U)
+        c_lane = w.lane_center * np.sum((D[:, 1:] - tgt) ** 2, axis=1)
+        occ = self._occupancy(D, ego.width)  # (P, n_lanes, N+1)
+        occ[~ok] = False
+        out = []
+        for i in range(len(targets)):
+            out.append(
+                LateralProfile(
+                    target_lane=lanes_of[i],
+                    duration=durations[i],
+                    ok=bool(ok[i]),
+                    d=D[i],
+                    lat_speed=DV[i],
+                    lat_accel=DA[i],
+                    lat_jerk=U[i],
+                    cost_jerk=float(c_jerk[i]),
+                    cost_lane=float(c_lane[i]),
+                    occupies=occ[i],
+                    n_solves=int(n_solves[i]),
+                )
+            )
+        return out
+
+    def _occupancy(self, d: FloatArray, width: float) -> BoolArray:
+        """(P, n_lanes, K) for offsets ``d`` (P, K): the body [d - w/2, d + w/2] overlaps
+        lane j by more than the occupancy margin."""
+        lo, hi = d - 0.5 * width, d + 0.5 * width
+        overlap = np.minimum(hi[:, None, :], self._lane_right[None, :, None]) - np.maximum(
+            lo[:, None, :], self._lane_left[None, :, None]
+        )
+        return np.asarray(overlap > self.config.lane_occupancy_margin)
+
+    # ---- step 3: candidates
+
+    def _build(self, scene: Scene, gaps: tuple[Gap, ...]) -> _Cycle:
+        cfg, lon = self.config, self._lon
+        ego = scene.ego
+        current = current_gap_id(scene, gaps)
+        ego_lane = scene.ego_lane
+        lanes = sorted({g.lane for g in gaps if g.lane != ego_lane})
+        profiles = self._lateral_profiles(ego, ego_lane, lanes)
+        lane_profiles: dict[int, list[int]] = {}
+        for i, prof in enumerate(profiles[1:], start=1):
+            lane_profiles.setdefault(prof.target_lane, []).append(i)
+
+        n_obj = scene.n
+        index = {oid: i for i, oid in enumerate(scene.ids)}
+        sentinel = n_obj
+        # Current-lane leader: the leader of the ego's own gap.
+        cur_leader = sentinel
+        for g in gaps:
+            if g.id == current and g.leader is not None:
+                cur_leader = index[g.leader.id]
+        n_gaps = len(gaps)
+        g_lead = np.full(n_gaps, sentinel, dtype=np.int64)
+        g_fol = np.full(n_gaps, sentinel, dtype=np.int64)
+        blocked = np.zeros(n_gaps, dtype=np.bool_)
+        cand_gap: list[int] = []
+        cand_prof: list[int] = []
+        for gi, g in enumerate(gaps):
+            if g.leader is not None:
+                g_lead[gi] = index[g.leader.id]
+            if g.follower is not None:
+                g_fol[gi] = index[g.follower.id]
+            if g.lane == ego_lane:
+                if g.id == current:
+                    cand_gap.append(gi)
+                    cand_prof.append(0)
+                else:
+                    blocked[gi] = True
+            else:
+                for pi in lane_profiles.get(g.lane, ()):
+                    cand_gap.append(gi)
+                    cand_prof.append(pi)
+        c_gap = np.array(cand_gap, dtype=np.int64)
+        c_prof = np.array(cand_prof, dtype=np.int64)
+
+        # Constant-velocity predictions on knots 1..N and the safe-distance bounds they imply.
+        h, d0, L = cfg.time_headway, cfg.min_distance, ego.length
+        pred = predict_constant_velocity(scene.s, scene.speed, self._t1)  # (n, N)
+        half_len = 0.5 * (scene.length + L)[:, None]
+        inf_row = np.full((1, self._n), np.inf)
+        T_ttc = cfg.min_ttc
+        lead_hi = np.vstack([pred - half_len - d0, inf_row])
+        fol_lo = np.vstack([pred + half_len + d0 + h * scene.speed[:, None], -inf_row])
+        # ttc >= T as linear rows on s_k + T v_k (shrunk by a micrometre against rounding).
+        ttc_hi = np.vstack([pred - half_len + T_ttc * scene.speed[:, None] - _ROW_MARGIN, inf_row])
+        ttc_lo = np.vstack([pred + half_len + T_ttc * scene.speed[:, None] + _ROW_MARGIN, -inf_row])
+        x0 = np.array([ego.s, ego.speed, ego.accel])
+        p_base = np.array([ego.s, ego.speed, ego.accel, cfg.desired_speed, 0.0])
+        # Gap target point at T: the free-driving end position clipped into the gap's safe
+        # interval [follower bound, leader bound - h * v_leader] at the last knot.
+        v_lead = np.append(scene.speed, 0.0)[g_lead]
+        lo_T = fol_lo[g_fol, -1]
+        hi_T = lead_hi[g_lead, -1] - h * v_lead
+        free_T = float(lon.free_end @ p_base)
+        clipped = np.clip(free_T, lo_T, hi_T)
+        g_target = clipped.copy()
+        squeezed = lo_T > hi_T  # both finite: the gap is too short at T, aim at its middle
+        g_target[squeezed] = 0.5 * (lo_T[squeezed] + hi_T[squeezed])
+
+        occ = np.stack([p.occupies[:, 1:] for p in profiles])  # (P, n_lanes, N)
+        keep = c_prof == 0
+        tgt_lane = np.array([gaps[gi].lane for gi in cand_gap], dtype=np.int64)
+        mask_tgt = (
+            np.where(keep[:, None], True, occ[c_prof, tgt_lane])
+            if len(c_gap)
+            else (np.zeros((0, self._n), dtype=np.bool_))
+        )
+        mask_cur = (
+            np.where(keep[:, None], False, occ[c_prof, ego_lane])
+            if len(c_gap)
+            else (np.zeros((0, self._n), dtype=np.bool_))
+        )
+        cur_idx = np.full(len(c_gap), cur_leader, dtype=np.int64)
+        lead_idx = g_lead[c_gap]
+        fol_idx = g_fol[c_gap]
+        upper = np.minimum(
+            np.where(mask_cur, lead_hi[cur_idx], np.inf),
+            np.where(mask_tgt, lead_hi[lead_idx], np.inf),
+        )
+        lower = np.where(mask_tgt, fol_lo[fol_idx], -np.inf)
+        t_upper = np.minimum(
+            np.where(mask_cur, ttc_hi[cur_idx], np.inf),
+            np.where(mask_tgt, ttc_hi[lead_idx], np.inf),
+        )
+        t_lower = np.where(mask_tgt, ttc_lo[fol_idx], -np.inf)
+        problems = LongitudinalProblems(
+            x0=x0,
+            v_des=cfg.desired_speed,
+            s_target=g_target[c_gap],
+            lead_upper=upper,
+            follow_lower=lower,
+            ttc_upper=t_upper,
+            ttc_lower=t_lower,
+            gap_index=c_gap,
+            profile_index=c_prof,
+        )
+        return _Cycle(
+            scene=scene,
+            gaps=gaps,
+            profiles=tuple(profiles),
+            problems=problems,
+            blocked=blocked,
+            pred=np.vstack([pred, np.zeros((1, self._n))]),
+            speed=np.append(scene.speed, 0.0),
+            length=np.append(scene.length, 0.0),
+            cur_idx=cur_idx,
+            lead_idx=lead_idx,
+            fol_idx=fol_idx,
+            mask_cur=mask_cur & (cur_idx != sentinel)[:, None],
+            mask_lead=mask_tgt & (lead_idx != sentinel)[:, None],
+            mask_fol=mask_tgt & (fol_idx != sentinel)[:, None],
+        )
+
+    # ---- step 4: decide
+
+    def _states(self, U: FloatArray, x0: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(C, N) positions, speeds, accelerations at knots 1..N for jerks ``U`` (C, N)."""
+        m = self._lon.maps
+        s = (m.Fp[1:] @ x0)[None, :] + U @ self._Mp_T
+        v = (m.Fv[1:] @ x0)[None, :] + U @ self._Mv_T
+        a = (m.Fa[1:] @ x0)[None, :] + U @ self._Ma_T
+        return s, v, a
+
+    def _violation(
+        self,
+        s: FloatArray,
+        v: FloatArray,
+        a: FloatArray,
+        pr: LongitudinalProblems,
+        rows: IntArray | slice,
+    ) -> FloatArray:
+        """Largest violation of any row of candidates ``rows``, (C,) [m, m/s, m/s^2].
+
+        Recomputed from the states, independent of what a solver reports.
+        """
+        cfg = self.config
+        viol = np.maximum(a - cfg.max_accel, -cfg.max_decel - a)
+        viol = np.maximum(viol, np.maximum(v - cfg.max_speed, -v))
+        viol = np.maximum(viol, s + cfg.time_headway * v - pr.lead_upper[rows])
+        viol = np.maximum(viol, pr.follow_lower[rows] - s)
+        st = s + cfg.min_ttc * v
+        viol = np.maximum(viol, np.maximum(st - pr.ttc_upper[rows], pr.ttc_lower[rows] - st))
+        return np.asarray(viol.max(axis=1))
+
+    def _safety(
+        self, cyc: _Cycle, rows: IntArray, s: FloatArray, v: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Minimum ttc and thw (C,) of candidates ``rows`` against their relevant vehicles."""
+        L = cyc.scene.ego.length
+        ttc_min = np.full(rows.shape[0], np.inf)
+        thw_min = np.full(rows.shape[0], np.inf)
+        for idx, mask in (
+            (cyc.cur_idx, cyc.mask_cur),
+            (cyc.lead_idx, cyc.mask_lead),
+            (cyc.fol_idx, cyc.mask_fol),
+        ):
+            m = mask[rows]
+            if not m.any():
+                continue
+            ref = idx[rows]
+            ttc, thw = ttc_thw(s, v, L, cyc.pred[ref], cyc.speed[ref][:, None], cyc.length[ref][:, None])
+            ttc_min = np.minimum(ttc_min, np.where(m, ttc, np.inf).min(axis=1))
+            thw_min = np.minimum(thw_min, np.where(m, thw, np.inf).min(axis=1))
+        return ttc_min, thw_min
+
+    def _decide(self, cyc: _Cycle) -> tuple[tuple[GapPlan, ...], int, dict[str, float]]:
+        cfg, lon = self.config, self._lon
+        pr = cyc.problems
+        C = pr.s_target.shape[0]
+        n_gaps = len(cyc.gaps)
+        x0 = pr.x0
+        lower, upper = pr.follow_lower, pr.lead_upper
+        verdict = np.full(C, _OK, dtype=np.int64)
+        prof_ok = np.array([p.ok for p in cyc.profiles], dtype=np.bool_)
+        lat_cost = np.array([p.cost_jerk + p.cost_lane for p in cyc.profiles])
+        verdict[~prof_ok[pr.profile_index]] = _LATERAL
+
+        # Exact infeasibility pre-checks (relaxations, never reject a feasible candidate):
+        # s_k <= s_k + h v_k (v_k >= 0) and a(t) between min(a0,-dmax) and max(a0,amax).
+        a_hi = max(x0[2], cfg.max_accel)
+        a_lo = min(x0[2], -cfg.max_decel)
+        s_max = x0[0] + x0[1] * self._t1 + a_hi * self._half_t2
+        s_min = x0[0] + x0[1] * self._t1 + a_lo * self._half_t2
+        impossible = (
+            (lower > upper).any(axis=1)
+            | (pr.ttc_lower > pr.ttc_upper).any(axis=1)
+            | (lower > s_max[None, :]).any(axis=1)
+            | (upper < s_min[None, :]).any(axis=1)
+        )
+        verdict[(verdict == _OK) & impossible] = _INFEASIBLE
+        live = verdict == _OK
+
+        # Unconstrained minimisers of all candidates at once: u* = x_unc @ p (rank-1 in s_target).
+        p_base = np.array([x0[0], x0[1], x0[2], pr.v_des, 0.0])
+        u_base = lon.x_unc @ p_base
+        U = u_base[None, :] + pr.s_target[:, None] * lon.x_unc[:, 4][None, :]
+        s, v, a = self._states(U, x0)
+        viol = self._violation(s, v, a, pr, slice(None))
+        shortcut = live & (viol <= SHORTCUT_TOLERANCE)
+        lon_lb = self._lon_cost(U, v, s, pr.s_target).sum(axis=0)
+        bound = lat_cost[pr.profile_index] + lon_lb  # exact lower bound of each candidate's cost
+
+        has_traj = np.zeros(C, dtype=np.bool_)
+        total = np.full(C, np.inf)
+        ttc_all = np.full(C, np.inf)
+        thw_all = np.full(C, np.inf)
+        best = np.full(n_gaps, -1, dtype=np.int64)
+        best_cost = np.full(n_gaps, np.inf)
+        tol = cfg.feasibility_tolerance
+
+        def evaluate(rows: IntArray) -> None:
+            if rows.shape[0] == 0:
+                return
+            ss, vv, aa = s[rows], v[rows], a[rows]
+            vio = self._violation(ss, vv, aa, pr, rows)
+            ttc_r, thw_r = self._safety(cyc, rows, ss, vv)
+            ttc_all[rows] = ttc_r
+            thw_all[rows] = thw_r
+            cost = lat_cost[pr.profile_index[rows]] + self._lon_cost(U[rows], vv, ss, pr.s_target[rows]).sum(
+                axis=0
+            )
+            total[rows] = cost
+            code = np.where(
+                vio > tol,
+                _CONSTRAINT,
+                np.where(ttc_r < cfg.min_ttc, _TTC, np.where(thw_r < cfg.min_thw, _THW, _OK)),
+            )
+            verdict[rows] = code
+            has_traj[rows] = True
+            for r, c_ok, cst in zip(rows.tolist(), (code == _OK).tolist(), cost.tolist(), strict=True):
+                gi = pr.gap_index[r]
+                if c_ok and cst < best_cost[gi]:
+                    best_cost[gi] = cst
+                    best[gi] = r
+
+        evaluate(np.flatnonzero(shortcut))
+
+        # Remaining live candidates go to the solver, cheapest lower bound first per gap;
+        # a candidate whose lower bound is not below its gap's best so far is skipped.
+        pending: dict[int, list[int]] = {}
+        for r in np.flatnonzero(live & ~shortcut)[
+            np.argsort(bound[live & ~shortcut], kind="stable")
+        ].tolist():
+            pending.setdefault(int(pr.gap_index[r]), []).append(r)
+        n_solves = sum(p.n_solves for p in cyc.profiles)
+        n_lon_solves = 0
+        n_pruned = 0
+        off = lon.B @ x0
+        base_lo = self._lon_lower - off
+        base_up = self._lon_upper - off
+        q_base = lon.G @ p_base
+        q_tgt = lon.G[:, 4]
+        n = self._n
+        while pending:
+            picks: list[int] = []
+            for gi in list(pending):
+                queue = pending[gi]
+                while queue and bound[queue[0]] >= best_cost[gi]:
+                    queue.pop(0)
+                    n_pruned += 1
+                if not queue:
+                    del pending[gi]
+                    continue
+                picks.append(queue.pop(0))
+            if not picks:
+                break
+            solved: list[int] = []
+            for r in picks:
+                lo_r = base_lo.copy()
+                up_r = base_up.copy()
+                up_r[2 * n : 3 * n] = upper[r] - off[2 * n : 3 * n]
+                lo_r[3 * n : 4 * n] = lower[r] - off[3 * n : 4 * n]
+                up_r[4 * n :] = pr.ttc_upper[r] - off[4 * n :]
+                lo_r[4 * n :] = pr.ttc_lower[r] - off[4 * n :]
+                sol = self._lon_solver.solve(q_base + pr.s_target[r] * q_tgt, lo_r, up_r)
+                n_lon_solves += 1
+                if sol.solved and sol.x is not None:
+                    U[r] = sol.x
+                    solved.append(r)
+                else:
+                    verdict[r] = _INFEASIBLE if sol.status in _INFEASIBLE_STATUS else _SOLVER
+            if solved:
+                rows = np.array(solved, dtype=np.int64)
+                s[rows], v[rows], a[rows] = self._states(U[rows], x0)
+                evaluate(rows)
+
+        plans = self._records(cyc, best, verdict, total, ttc_all, thw_all, U, s, v, a)
+        stats = {
+            "n_gaps": float(n_gaps),
+            "n_candidates": float(C),
+            "n_prechecked_infeasible": float(np.count_nonzero(impossible & (verdict != _LATERAL))),
+            "n_shortcut": float(np.count_nonzero(shortcut)),
+            "n_lon_solves": float(n_lon_solves),
+            "n_lat_solves": float(n_solves),
+            "n_pruned": float(n_pruned),
+        }
+        return plans, n_solves + n_lon_solves, stats
+
+    def _lon_cost(self, U: FloatArray, v: FloatArray, s: FloatArray, s_target: FloatArray) -> FloatArray:
+        """Weighted (jerk, speed, gap fit) terms, (3, C)."""
+        w = self.config.weights
+        return np.stack(
+            [
+                w.lon_jerk * np.einsum("ij,ij->i", U, U),
+                w.speed * np.sum((v - self.config.desired_speed) ** 2, axis=1),
+                w.gap_fit * (s[:, -1] - s_target) ** 2,
+            ]
+        )
+
+    # ---- step 5: records
+
+    def _records(
+        self,
+        cyc: _Cycle,
+        best: IntArray,
+        verdict: IntArray,
+        total: FloatArray,
+        ttc_all: FloatArray,
+        thw_all: FloatArray,
+        U: FloatArray,
+        s: FloatArray,
+        v: FloatArray,
+        a: FloatArray,
+    ) -> tuple[GapPlan, ...]:
+        pr = cyc.problems
+        x0 = pr.x0
+        gap_reason = np.zeros(len(cyc.gaps), dtype=np.int64)
+        np.maximum.at(gap_reason, pr.gap_index, verdict)
+        rows = best[best >= 0]
+        terms = self._lon_cost(U[rows], v[rows], s[rows], pr.s_target[rows]) if rows.size else None
+        position = {int(r): i for i, r in enumerate(rows.tolist())}
+        plans: list[GapPlan] = []
+        t = self._t
+        for gi, gap in enumerate(cyc.gaps):
+            r = int(best[gi])
+            if r < 0:
+                if cyc.blocked[gi]:
+                    reason = "blocked"
+                elif not (pr.gap_index == gi).any():
+                    reason = "lateral"
+                else:
+                    reason = _REASONS[int(gap_reason[gi])] or "infeasible"
+                plans.append(
+                    GapPlan(
+                        gap=gap,
+                        reachable=False,
+                        trajectory=None,
+                        cost=None,
+                        min_ttc=np.inf,
+                        min_thw=np.inf,
+                        lane_change_duration=None,
+                        reason=reason,
+                    )
+                )
+                continue
+            prof = cyc.profiles[int(pr.profile_index[r])]
+            j = position[r]
+            assert terms is not None
+            traj = Trajectory(
+                t=t,
+                s=np.concatenate([[x0[0]], s[r]]),
+                d=prof.d,
+                speed=np.concatenate([[x0[1]], v[r]]),
+                accel=np.concatenate([[x0[2]], a[r]]),
+                jerk=U[r].copy(),
+                lat_speed=prof.lat_speed,
+                lat_accel=prof.lat_accel,
+                lat_jerk=prof.lat_jerk,
+            )
+            cost = CostTerms(
+                lon_jerk=float(terms[0, j]),
+                lat_jerk=prof.cost_jerk,
+                speed=float(terms[1, j]),
+                lane_center=prof.cost_lane,
+                gap_fit=float(terms[2, j]),
+            )
+            plans.append(
+                GapPlan(
+                    gap=gap,
+                    reachable=True,
+                    trajectory=traj,
+                    cost=cost,
+                    min_ttc=float(ttc_all[r]),
+                    min_thw=float(thw_all[r]),
+                    lane_change_duration=prof.duration,
+                )
+            )
+        return tuple(plans)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Cycle:
+    """Everything one cycle derives from its input (internal)."""
+
+    scene: Scene
+    gaps: tuple[Gap, ...]
+    profiles: tuple[LateralProfile, ...]
+    problems: LongitudinalProblems
+    blocked: BoolArray
+    pred: FloatArray
+    """Predicted centres on knots 1..N, (n+1, N); the last row is the 'no vehicle' sentinel."""
+    speed: FloatArray
+    """(n+1,)."""
+    length: FloatArray
+    """(n+1,)."""
+    cur_idx: IntArray
+    lead_idx: IntArray
+    fol_idx: IntArray
+    mask_cur: BoolArray
+    mask_lead: BoolArray
+    mask_fol: BoolArray
+
+
+def _default_factory(name: str) -> SolverFactory:
+    return solver_factory(name)
