@@ -1,0 +1,514 @@
+"""The gymnasium environment: SUMO highway + gap planner + options (semi-MDP).
+
+``gymnasium.make("sim/Highway-v0", config=HighwayConfig(...))``. See ``docs/environment.md``
+and ``docs/architecture.md`` for the observation contract.
+
+One SUMO step (``step_length``, 0.2 s) = perceive, replan, actuate. Decisions fall on the
+1-s grid (``decision_interval``):
+
+* **options** (``mode="options"``): the action indexes the proposal list (reachable gaps in
+  ``PlanResult`` order, ``action_mask``). The chosen gap is followed, replanned every step
+  toward the same :class:`GapId` (``Planner.plan_gap``). Every second it is checked: the
+  option ends when the gap is *reached* (ego centre in the gap's lane within
+  ``reach_lateral_tolerance`` of its centre line and the ego's body between the follower's
+  front and the leader's rear), when it is *no longer available* (its identity vanished or it
+  became unreachable), or after ``max_option_duration``. Between checks a step whose replan
+  fails keeps following the last valid trajectory (time-shifted). ``step`` runs the whole
+  option and returns ``sum_i gamma^i r_i`` over its k 1-s intervals with ``info["duration"]
+  = k``, so the learner discounts the next state with gamma^k.
+* **high_level** (``mode="high_level"``): ``Discrete(3)``: 0 keep, 1 left, 2 right, one
+  interval per step, lane changes of exactly 3 s. Keep follows the ego's current gap (its
+  lane's gap containing the ego's centre; the planner's fallback when that is unreachable,
+  so keep is always possible); left/right follow the cheapest reachable gap of that lane and
+  are masked when there is none.
+* **sumo** (``mode="sumo"``): the ego is driven by SUMO (IDM baseline); ``Discrete(1)``, one
+  interval per step.
+
+When no gap at all is reachable at a decision, the environment drives the planner's fallback
+(stay in lane, brake) in further 1-s intervals, counted in the same step's return and
+duration, until a proposal exists again or the episode ends.
+
+Reward of a 1-s interval (paper, "Reward function", speed error normalised by v_des):
+``1 - |v - v_des| / v_des + p_ac`` if ``v < v_des`` else ``1 + p_ac``, v = mean ego speed over
+the interval's steps, ``p_ac = change_penalty`` (-0.01) in the first interval of a choice
+that differs from the previous one (gap identity for options, action for high-level; none
+for the first choice of an episode).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from gapplanner import (
+    EgoState,
+    GapId,
+    GapPlan,
+    ObjectState,
+    Planner,
+    PlannerInputError,
+    PlanResult,
+    Trajectory,
+)
+from sim.config import HighwayConfig
+from sim.errors import HighwayConfigError, InvalidActionError
+from sim.metrics import MetricsRecorder
+from sim.scenarios import Scenario
+from sim.sensor import Sensor, separate
+from sim.world import HighwayWorld
+
+Obs = dict[str, NDArray[Any]]
+KEEP, LEFT, RIGHT = 0, 1, 2
+
+
+@dataclass(slots=True)
+class _Option:
+    """Bookkeeping of the running choice (mutable, private)."""
+
+    gap: GapId | None
+    trajectory: Trajectory
+    age: float = 0.0
+    lost: bool = False
+
+
+def interval_reward(speed: float, desired_speed: float, penalty: float) -> float:
+    """The paper's reward of one interval with mean ego ``speed`` [m/s]."""
+    if speed < desired_speed:
+        return 1.0 - abs(speed - desired_speed) / desired_speed + penalty
+    return 1.0 + penalty
+
+
+class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
+    """SUMO highway with the gap planner in the loop (see the module docs).
+
+    Args:
+        config: a :class:`HighwayConfig` or a mapping of its fields.
+        scenario: a fixed scenario for every reset (``reset(options={"scenario": ...})``
+            overrides it); ``None`` draws random traffic with ``traffic.n_vehicles_min`` ..
+            ``n_vehicles_max`` vehicles from the reset seed.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - gymnasium convention
+
+    def __init__(
+        self, config: HighwayConfig | Mapping[str, Any] | None = None, scenario: Scenario | None = None
+    ) -> None:
+        if config is None:
+            config = HighwayConfig()
+        elif isinstance(config, Mapping):
+            config = HighwayConfig.from_dict(config)
+        elif not isinstance(config, HighwayConfig):
+            raise HighwayConfigError(
+                "config", f"must be a HighwayConfig or a mapping, got {type(config).__name__}"
+            )
+        self.config: HighwayConfig = config
+        self.fixed_scenario = scenario
+        c = config
+        self.world = HighwayWorld(c)
+        self.road = self.world.road
+        self.planner = Planner(c.planner_config(), self.road)
+        self.sensor = Sensor(c.sensor, c.step_length)
+        self.metrics = MetricsRecorder(self.road)
+        n_actions = {"options": c.max_gaps, "high_level": 3, "sumo": 1}[c.mode]
+        self.action_space = spaces.Discrete(n_actions)
+        f32 = np.float32
+        self.observation_space = spaces.Dict(
+            {
+                "ego": spaces.Box(-np.inf, np.inf, (3,), f32),
+                "vehicles": spaces.Box(-np.inf, np.inf, (c.max_vehicles, 3), f32),
+                "vehicles_mask": spaces.Box(0, 1, (c.max_vehicles,), np.int8),
+                "gaps": spaces.Box(-np.inf, np.inf, (c.max_gaps, 5), f32),
+                "action_mask": spaces.Box(0, 1, (n_actions,), np.int8),
+            }
+        )
+        self._steps_per_interval = c.steps_per_decision
+        self._objects: tuple[ObjectState, ...] = ()
+        self._result: PlanResult | None = None
+        self._proposals: tuple[GapPlan, ...] = ()
+        self._targets: tuple[GapPlan | None, ...] = ()
+        self._mask = np.zeros(n_actions, dtype=np.int8)
+        self._previous_gap: GapId | None = None
+        self._previous_action: int | None = None
+        self._episode_limit = c.episode_duration
+        self._goal_s: float | None = None
+        self._done = True
+        self._closed = False
+        self._trace: dict[str, list[float]] = {"t": [], "s": [], "d": [], "speed": []}
+        self.scenario: Scenario | None = None
+
+    # ------------------------------------------------------------------ gymnasium API
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Obs, dict[str, Any]]:
+        """Start an episode; ``options={"scenario": Scenario}`` picks the scenario.
+
+        The same seed (and scenario) gives the same episode.
+        """
+        super().reset(seed=seed)
+        c = self.config
+        scenario = (options or {}).get("scenario", self.fixed_scenario)
+        if scenario is None:
+            sc_seed = seed if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
+            n = int(
+                np.random.default_rng(sc_seed).integers(
+                    c.traffic.n_vehicles_min, c.traffic.n_vehicles_max + 1
+                )
+            )
+            scenario = Scenario(name=f"random_n{n}_s{sc_seed}", seed=sc_seed, n_vehicles=n)
+        elif not isinstance(scenario, Scenario):
+            raise HighwayConfigError("options.scenario", f"must be a Scenario, got {type(scenario).__name__}")
+        self.scenario = scenario
+        self.world.reset(scenario, ego_mode="sumo" if c.mode == "sumo" else "planner")
+        self._closed = False
+        self._episode_limit = scenario.episode_duration or c.episode_duration
+        self._goal_s = (
+            self.world.ego.s + scenario.goal_distance if scenario.goal_distance is not None else None
+        )
+        self._objects = self.sensor.reset(scenario.seed, self.world.ego, self.world.objects, 0.0)
+        self.metrics.reset(scenario.name, scenario.seed, c.mode, self.world.ego)
+        self._previous_gap, self._previous_action = None, None
+        self._done = False
+        reward, k, end = 0.0, 0, ""
+        self._trace = {"t": [], "s": [], "d": [], "speed": []}
+        self._decide_prepare()
+        if c.mode != "sumo" and not self._mask.any():
+            # Nothing reachable at the start: drive the fallback until something is.
+            reward, k, end = self._run_fallback(0.0, 0)
+        obs = self._observation()
+        info = self._info(duration=k, reward=reward, option_end=end or "start")
+        return obs, info
+
+    def step(self, action: np.int64 | int) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Run one option (options mode) or one interval (high-level, SUMO modes)."""
+        if self._done:
+            raise RuntimeError("step() called on a finished episode: call reset() first")
+        c = self.config
+        a = int(action)
+        if not 0 <= a < self._mask.shape[0] or not self._mask[a]:
+            if c.invalid_action == "raise":
+                raise InvalidActionError(a, int(self._mask.sum()))
+            self.metrics.invalid_actions += 1
+            a = self._substitute_action()
+        self.metrics.decisions += 1
+        self._trace = {"t": [], "s": [], "d": [], "speed": []}
+        if c.mode == "sumo":
+            reward, k, end, chosen, traj = self._run_sumo_interval()
+        elif c.mode == "high_level":
+            reward, k, end, chosen, traj = self._run_high_level(a)
+        else:
+            reward, k, end, chosen, traj = self._run_option(a)
+        if self.metrics.end_reason != "collision":
+            self._decide_prepare()
+            if not self._done and not self._mask.any():
+                reward, k, end2 = self._run_fallback(reward, k)
+                end = end2 or end
+        else:
+            self._proposals, self._mask = (), np.zeros_like(self._mask)
+        obs = self._observation()
+        terminated = self.metrics.end_reason == "collision"
+        truncated = self._done and not terminated
+        info = self._info(duration=k, reward=reward, option_end=end, chosen=chosen, trajectory=traj)
+        return obs, reward, terminated, truncated, info
+
+    def close(self) -> None:
+        """Close SUMO (the environment may be reset again afterwards)."""
+        self.world.close()
+        self._closed = True
+        self._done = True
+
+    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order varies
+        with contextlib.suppress(Exception):
+            self.world.cleanup()
+
+    # ------------------------------------------------------------------ decisions
+
+    def _perceive(self) -> None:
+        self._objects = self.sensor.perceive(self.world.ego, self.world.objects, self.world.time)
+
+    def _plan(self, previous_gap: GapId | None) -> PlanResult:
+        try:
+            return self.planner.plan(self.world.ego, self._objects, previous_gap)
+        except PlannerInputError:
+            self._objects = separate(self.world.ego, self._objects)
+            return self.planner.plan(self.world.ego, self._objects, previous_gap)
+
+    def _plan_gap(self, gap: GapId) -> GapPlan | None:
+        try:
+            return self.planner.plan_gap(self.world.ego, self._objects, gap)
+        except PlannerInputError:
+            self._objects = separate(self.world.ego, self._objects)
+            return self.planner.plan_gap(self.world.ego, self._objects, gap)
+
+    def _decide_prepare(self) -> None:
+        """Full planning cycle at a decision point: proposals, targets and the mask."""
+        c = self.config
+        if c.mode == "sumo":
+            self._result = None
+            self._proposals = ()
+            self._mask = np.ones(1, dtype=np.int8)
+            return
+        result = self._plan(self._previous_gap)
+        self._result = result
+        self._proposals = result.reachable[: c.max_gaps]
+        if c.mode == "options":
+            mask = np.zeros(c.max_gaps, dtype=np.int8)
+            mask[: len(self._proposals)] = 1
+        else:
+            lane = result.ego_lane
+            current = self._current_gap(result)
+            left = self._best_in_lane(result, lane + 1)
+            right = self._best_in_lane(result, lane - 1)
+            self._targets = (current, left, right)
+            mask = np.array([1, left is not None, right is not None], dtype=np.int8)
+        self._mask = mask
+
+    def _current_gap(self, result: PlanResult) -> GapPlan | None:
+        ego = self.world.ego
+        lane = result.ego_lane
+        best: GapPlan | None = None
+        for g in result.gaps:
+            if g.gap.lane == lane and g.gap.rear_s <= ego.s <= g.gap.front_s:
+                return g
+            if g.gap.lane == lane and (
+                best is None or abs(g.gap.center - ego.s) < abs(best.gap.center - ego.s)
+            ):
+                best = g
+        return best
+
+    @staticmethod
+    def _best_in_lane(result: PlanResult, lane: int) -> GapPlan | None:
+        best: GapPlan | None = None
+        for g in result.reachable:
+            if (
+                g.gap.lane == lane
+                and g.cost is not None
+                and (best is None or best.cost is None or g.cost.total < best.cost.total)
+            ):
+                best = g
+        return best
+
+    def _substitute_action(self) -> int:
+        if self.config.mode != "options":
+            return KEEP
+        cur = self._current_gap(self._result) if self._result is not None else None
+        for i, g in enumerate(self._proposals):
+            if cur is not None and g.gap.id == cur.gap.id:
+                return i
+        return 0
+
+    # ------------------------------------------------------------------ running
+
+    def _drive_step(self, opt: _Option | None) -> bool:
+        """One SUMO step on ``opt``'s trajectory (``None``: SUMO drives); True when done."""
+        w = self.world
+        fallback = False
+        if opt is not None:
+            w.drive(opt.trajectory, opt.age)
+            fallback = opt.trajectory.is_fallback
+        outcome = w.step()
+        if opt is not None:
+            opt.age += self.config.step_length
+        tr = self._trace
+        tr["t"].append(w.time)
+        tr["s"].append(w.ego.s)
+        tr["d"].append(w.ego.d)
+        tr["speed"].append(w.ego.speed)
+        self.metrics.step(w.time, w.ego, w.objects, fallback)
+        if outcome.collision:
+            self.metrics.collisions += 1
+            return self._finish("collision")
+        if self._goal_s is not None and w.ego.s >= self._goal_s:
+            self.metrics.goal_reached = True
+            return self._finish("goal")
+        if w.ego.s >= self.config.road_length - self.config.road_end_margin:
+            return self._finish("road_end")
+        if w.time >= self._episode_limit - 1e-9:
+            return self._finish("time_limit")
+        self._perceive()
+        return False
+
+    def _finish(self, reason: str) -> bool:
+        self.metrics.end_reason = reason
+        self._done = True
+        return True
+
+    def _replan(self, opt: _Option) -> GapPlan | None:
+        """Replan ``opt``'s gap; adopt the trajectory when reachable."""
+        assert opt.gap is not None
+        plan = self._plan_gap(opt.gap)
+        if plan is not None and plan.reachable and plan.trajectory is not None:
+            opt.trajectory, opt.age, opt.lost = plan.trajectory, 0.0, False
+        else:
+            opt.lost = True
+        return plan
+
+    def _interval(self, opt: _Option | None, first_fresh: bool) -> tuple[float, bool]:
+        """Run one decision interval; returns (mean speed, done). ``first_fresh``: the
+        option's trajectory was just planned for the current state."""
+        speeds: list[float] = []
+        for k in range(self._steps_per_interval):
+            if opt is not None and not (k == 0 and first_fresh):
+                if opt.gap is not None:
+                    self._replan(opt)
+                else:
+                    opt.trajectory, opt.age = self._plan(self._previous_gap).fallback, 0.0
+            done = self._drive_step(opt)
+            speeds.append(self.world.ego.speed)
+            if done:
+                return float(np.mean(speeds)), True
+        return float(np.mean(speeds)), False
+
+    def _reached(self, plan: GapPlan) -> bool:
+        ego = self.world.ego
+        g = plan.gap
+        if self.road.lane_of(ego.d) != g.lane:
+            return False
+        if abs(ego.d - self.road.lane_center(g.lane)) > self.config.reach_lateral_tolerance:
+            return False
+        half = 0.5 * ego.length
+        return g.rear_s <= ego.s - half and ego.s + half <= g.front_s
+
+    def _run_option(self, action: int) -> tuple[float, int, str, GapId | None, Trajectory | None]:
+        c = self.config
+        chosen = self._proposals[action]
+        gap = chosen.gap.id
+        assert chosen.trajectory is not None
+        opt = _Option(gap=gap, trajectory=chosen.trajectory)
+        penalty = c.change_penalty if self._previous_gap is not None and gap != self._previous_gap else 0.0
+        self._previous_gap = gap
+        total, k, end = 0.0, 0, ""
+        fresh = True
+        while True:
+            v, done = self._interval(opt, fresh)
+            r = interval_reward(v, c.desired_speed, penalty if k == 0 else 0.0)
+            self.metrics.total_reward += r
+            total += c.gamma**k * r
+            k += 1
+            if done:
+                end = "episode_end"
+                break
+            plan = self._plan_gap(gap)
+            if plan is None:
+                end = "unavailable"
+                break
+            if self._reached(plan):
+                end = "reached"
+                break
+            if not plan.reachable or plan.trajectory is None:
+                end = "unavailable"
+                break
+            if k * c.decision_interval >= c.max_option_duration - 1e-9:
+                end = "timeout"
+                break
+            opt.trajectory, opt.age, opt.lost = plan.trajectory, 0.0, False
+            fresh = True
+        return total, k, end, gap, chosen.trajectory
+
+    def _run_high_level(self, action: int) -> tuple[float, int, str, GapId | None, Trajectory | None]:
+        c = self.config
+        assert self._result is not None
+        target = self._targets[action]
+        if target is not None and target.reachable and target.trajectory is not None:
+            opt = _Option(gap=target.gap.id, trajectory=target.trajectory)
+        else:  # keep with an unreachable own gap: the fallback, replanned toward the gap
+            opt = _Option(gap=None if target is None else target.gap.id, trajectory=self._result.fallback)
+        penalty = (
+            c.change_penalty if self._previous_action is not None and action != self._previous_action else 0.0
+        )
+        self._previous_action = action
+        self._previous_gap = opt.gap
+        v, done = self._interval(opt, True)
+        r = interval_reward(v, c.desired_speed, penalty)
+        self.metrics.total_reward += r
+        return r, 1, "episode_end" if done else "interval", opt.gap, opt.trajectory
+
+    def _run_sumo_interval(self) -> tuple[float, int, str, GapId | None, Trajectory | None]:
+        c = self.config
+        v, done = self._interval(None, True)
+        r = interval_reward(v, c.desired_speed, 0.0)
+        self.metrics.total_reward += r
+        return r, 1, "episode_end" if done else "interval", None, None
+
+    def _run_fallback(self, total: float, k: int) -> tuple[float, int, str]:
+        """Drive the fallback in 1-s intervals until a proposal exists (or the episode ends)."""
+        c = self.config
+        assert self._result is not None
+        end = ""
+        while not self._mask.any():
+            opt = _Option(gap=None, trajectory=self._result.fallback)
+            v, done = self._interval(opt, True)
+            r = interval_reward(v, c.desired_speed, 0.0)
+            self.metrics.total_reward += r
+            total += c.gamma**k * r
+            k += 1
+            end = "fallback"
+            if done:
+                end = "episode_end"
+                break
+            self._decide_prepare()
+        return total, k, end
+
+    # ------------------------------------------------------------------ observation
+
+    def _observation(self) -> Obs:
+        c = self.config
+        ego: EgoState = self.world.ego
+        lane = self.road.lane_of(ego.d)
+        ego_feat = np.array(
+            [ego.speed / c.desired_speed, float(0 <= lane < c.n_lanes - 1), float(lane > 0)],
+            dtype=np.float32,
+        )
+        veh = np.zeros((c.max_vehicles, 3), dtype=np.float32)
+        vmask = np.zeros(c.max_vehicles, dtype=np.int8)
+        objs = sorted(self._objects, key=lambda o: abs(o.s - ego.s))[: c.max_vehicles]
+        sr = c.sensor.range
+        for i, o in enumerate(objs):
+            o_lane = self.road.lane_of(o.d if o.d is not None else 0.0)
+            veh[i] = ((o.s - ego.s) / sr, (o.speed - ego.speed) / c.desired_speed, float(o_lane - lane))
+            vmask[i] = 1
+        gaps = np.zeros((c.max_gaps, 5), dtype=np.float32)
+        for i, g in enumerate(self._proposals[: c.max_gaps]):
+            gaps[i] = g.gap.features.as_array()
+        return {
+            "ego": ego_feat,
+            "vehicles": veh,
+            "vehicles_mask": vmask,
+            "gaps": gaps,
+            "action_mask": self._mask.copy(),
+        }
+
+    def _info(
+        self,
+        duration: int,
+        reward: float,
+        option_end: str,
+        chosen: GapId | None = None,
+        trajectory: Trajectory | None = None,
+    ) -> dict[str, Any]:
+        w = self.world
+        info: dict[str, Any] = {
+            "action_mask": self._mask.copy(),
+            "proposals": self._proposals,
+            "trajectory": trajectory,
+            "speed": w.ego.speed,
+            "collision": self.metrics.end_reason == "collision",
+            "duration": duration,
+            "chosen_gap": chosen,
+            "option_end": option_end,
+            "time": w.time,
+            "ego_lane": self.road.lane_of(w.ego.d),
+            "scenario": self.scenario.name if self.scenario is not None else "",
+        }
+        if duration > 0:
+            info["trace"] = {key: np.array(v) for key, v in self._trace.items()}
+        if self._done:
+            info["metrics"] = self.metrics.summary().as_dict()
+        return info

@@ -1,0 +1,47 @@
+"""Typed errors of the simulation package."""
+
+from __future__ import annotations
+
+
+class HighwayConfigError(ValueError):
+    """A configuration value of the environment is invalid.
+
+    ``field`` names the offending attribute, e.g. ``"step_length"`` or ``"sensor.dropout_prob"``.
+    """
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+class ScenarioError(ValueError):
+    """A scenario cannot be built (e.g. more vehicles than fit into the placement window)."""
+
+    def __init__(self, scenario: str, seed: int, message: str) -> None:
+        super().__init__(f"scenario {scenario!r} (seed {seed}): {message}")
+        self.scenario = scenario
+        self.seed = seed
+        self.message = message
+
+
+class SumoError(RuntimeError):
+    """SUMO failed to start, load or step; names the scenario and seed that were running."""
+
+    def __init__(self, scenario: str, seed: int, message: str) -> None:
+        super().__init__(f"SUMO failed in scenario {scenario!r} (seed {seed}): {message}")
+        self.scenario = scenario
+        self.seed = seed
+        self.message = message
+
+
+class InvalidActionError(ValueError):
+    """The action passed to ``step`` is not allowed by the current action mask."""
+
+    def __init__(self, action: int, n_valid: int) -> None:
+        super().__init__(
+            f"action {action} is masked out (the mask allows {n_valid} action(s)); "
+            "pick an index whose action_mask entry is 1"
+        )
+        self.action = action
+        self.n_valid = n_valid

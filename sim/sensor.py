@@ -1,0 +1,161 @@
+"""The ego's object sensor: ground truth within range, optional noise, dropouts and tracking.
+
+Without noise the sensor returns the ground truth of every vehicle whose centre lies within
+``range`` ahead or behind. With noise (Gaussian on s, d and speed) or dropouts (each object
+missed independently per frame) the detections go through gapplanner's
+:class:`~gapplanner.tracking.KalmanTracker` and the planner sees its confirmed tracks. The
+tracker needs a few frames to confirm a track; at a reset it is primed with two synthetic
+earlier frames (the first frame extrapolated backwards at constant velocity, with fresh noise)
+so the first observation already holds confirmed tracks.
+
+Tracks may overlap each other or the ego by a noise-sized amount; :func:`separate` pushes
+them apart (the planner rejects overlapping inputs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from gapplanner.records import EgoState, ObjectState
+from gapplanner.tracking import Detection, KalmanTracker, TrackerConfig
+from sim.config import SensorConfig
+
+
+class Sensor:
+    """Range-limited, optionally noisy object sensor (one per world)."""
+
+    def __init__(self, config: SensorConfig, step_length: float) -> None:
+        self.config = config
+        self._dt = step_length
+        self._rng = np.random.default_rng(0)
+        self._tracker: KalmanTracker | None = None
+        if config.noisy:
+            eps = 0.05
+            self._tracker = KalmanTracker(
+                TrackerConfig(
+                    position_std=max(config.position_std, eps),
+                    lateral_std=max(config.lateral_std, eps),
+                    speed_std=max(config.speed_std, eps),
+                )
+            )
+
+    @property
+    def tracker(self) -> KalmanTracker | None:
+        """The Kalman tracker (``None`` for the noiseless sensor)."""
+        return self._tracker
+
+    def visible(self, ego: EgoState, truth: Sequence[ObjectState]) -> list[ObjectState]:
+        """Ground-truth objects whose centre is within range ahead or behind."""
+        r = self.config.range
+        return [o for o in truth if abs(o.s - ego.s) <= r]
+
+    def reset(
+        self, seed: int, ego: EgoState, truth: Sequence[ObjectState], t: float
+    ) -> tuple[ObjectState, ...]:
+        """Start a new episode (noise stream from ``seed``) and perceive the first frame."""
+        self._rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5E45]))
+        if self._tracker is None:
+            return tuple(self.visible(ego, truth))
+        self._tracker.reset()
+        seen = self.visible(ego, truth)
+        for back in (2, 1):
+            dt = back * self._dt
+            earlier = [
+                ObjectState(
+                    id=o.id, s=o.s - o.speed * dt, speed=o.speed, length=o.length, width=o.width, d=o.d
+                )
+                for o in seen
+            ]
+            self._tracker.update(self._detections(earlier), t - dt)
+        return self._track(ego, seen, t)
+
+    def perceive(self, ego: EgoState, truth: Sequence[ObjectState], t: float) -> tuple[ObjectState, ...]:
+        """Objects the planner works on at time ``t`` [s]: ground truth or confirmed tracks."""
+        seen = self.visible(ego, truth)
+        if self._tracker is None:
+            return tuple(seen)
+        return self._track(ego, seen, t)
+
+    def _track(self, ego: EgoState, seen: Sequence[ObjectState], t: float) -> tuple[ObjectState, ...]:
+        assert self._tracker is not None
+        tracks = self._tracker.update(self._detections(seen), t)
+        r = self.config.range
+        return separate(ego, [o for o in tracks if abs(o.s - ego.s) <= r])
+
+    def _detections(self, seen: Sequence[ObjectState]) -> list[Detection]:
+        c = self.config
+        n = len(seen)
+        if n == 0:
+            return []
+        noise = self._rng.standard_normal((n, 3)) * np.array([c.position_std, c.lateral_std, c.speed_std])
+        keep = self._rng.random(n) >= c.dropout_prob
+        out = []
+        for k, o in enumerate(seen):
+            if not keep[k]:
+                continue
+            d = o.d if o.d is not None else 0.0
+            out.append(
+                Detection(
+                    s=o.s + float(noise[k, 0]),
+                    d=d + float(noise[k, 1]),
+                    speed=max(o.speed + float(noise[k, 2]), 0.0),
+                    sensor_id=o.id,
+                    length=o.length,
+                    width=o.width,
+                )
+            )
+        return out
+
+
+def separate(
+    ego: EgoState, objects: Sequence[ObjectState], clearance: float = 0.05
+) -> tuple[ObjectState, ...]:
+    """``objects`` with overlapping bodies pushed apart longitudinally.
+
+    A body overlapping the ego, or a body nearer the ego, is moved away from the ego until
+    the two are ``clearance`` [m] apart. Positions of non-overlapping objects are unchanged.
+    """
+    n = len(objects)
+    if n == 0:
+        return ()
+    s = np.array([o.s for o in objects])
+    d = np.array([o.d if o.d is not None else 0.0 for o in objects])
+    length = np.array([o.length for o in objects])
+    width = np.array([o.width for o in objects])
+    all_s, all_d = np.append(s, ego.s), np.append(d, ego.d)
+    all_l, all_w = np.append(length, ego.length), np.append(width, ego.width)
+    ds = np.abs(all_s[:, None] - all_s[None, :]) < 0.5 * (all_l[:, None] + all_l[None, :])
+    dd = np.abs(all_d[:, None] - all_d[None, :]) < 0.5 * (all_w[:, None] + all_w[None, :])
+    if not np.triu(ds & dd, k=1).any():
+        return tuple(objects)
+    # Resolve outward from the ego: bodies sorted by distance, each pushed clear of the
+    # already-fixed ones (the ego first).
+    order = np.argsort(np.abs(s - ego.s), kind="stable")
+    fixed_s, fixed_d, fixed_l, fixed_w = [ego.s], [ego.d], [ego.length], [ego.width]
+    new_s = s.copy()
+    for i in order:
+        si = new_s[i]
+        ahead = si >= ego.s
+        for _ in range(len(fixed_s) + 1):
+            moved = False
+            for fs, fd, fl, fw in zip(fixed_s, fixed_d, fixed_l, fixed_w, strict=True):
+                if abs(si - fs) < 0.5 * (length[i] + fl) and abs(d[i] - fd) < 0.5 * (width[i] + fw):
+                    si = fs + (1.0 if ahead else -1.0) * (0.5 * (length[i] + fl) + clearance)
+                    moved = True
+            if not moved:
+                break
+        new_s[i] = si
+        fixed_s.append(si)
+        fixed_d.append(d[i])
+        fixed_l.append(length[i])
+        fixed_w.append(width[i])
+    return tuple(
+        o
+        if new_s[k] == o.s
+        else ObjectState(
+            id=o.id, s=float(new_s[k]), speed=o.speed, length=o.length, width=o.width, d=o.d, lane=o.lane
+        )
+        for k, o in enumerate(objects)
+    )

@@ -1,0 +1,338 @@
+"""One SUMO highway world: traffic, the ego's actuation, ground truth and collisions.
+
+The ego is either
+
+* **planner-driven** (``ego_mode="planner"``): speed mode 32 and lane-change mode 0 switch
+  off everything SUMO would do for it; every step it is placed with
+  ``vehicle.moveToXY(..., keepRoute=2)`` at the planned state one step ahead (exact
+  longitudinal and lateral position, heading from the planned velocities) and its speed is
+  set with ``vehicle.setSpeed``. SUMO applies the move after the other vehicles' own moves, so
+  they see and react to the ego as to any vehicle on the sublanes it occupies; or
+* **SUMO-driven** (``ego_mode="sumo"``, the IDM baseline): the vType ``ego_idm`` (IDM car
+  following, SL2015 lane changing with lcKeepRight 0, lcCooperative 0, eager and assertive
+  speed-gain changes; overtaking on the right allowed by --lanechange.overtake-right).
+
+Ground truth comes from one context subscription around the ego (positions, speeds, sizes
+and headings of every vehicle within ``sensor.range`` + margin) per step: no per-vehicle calls.
+Collisions are detected by SUMO (``--collision.action warn``: nothing is teleported or
+removed, ``--time-to-teleport -1``) and, as a second check, by the overlap of the ego's and
+each vehicle's footprint; either ends the episode.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import libsumo
+import numpy as np
+from libsumo import constants as tc
+
+from gapplanner.records import EgoState, ObjectState, Trajectory
+from gapplanner.road import StraightRoad
+from sim.config import EGO_IDM_TYPE_ID, EGO_TYPE_ID, STEADY_TYPE, HighwayConfig
+from sim.network import EDGE_ID, ROUTE_ID, ensure_network, ensure_vtypes
+from sim.scenarios import Scenario, materialize
+from sim.sumo_runtime import SumoRuntime
+from sim.traffic import EGO_ID, EgoPlacement, VehiclePlacement, insert_vehicles
+
+EgoMode = Literal["planner", "sumo"]
+
+_VARS = (tc.VAR_POSITION, tc.VAR_SPEED, tc.VAR_LENGTH, tc.VAR_WIDTH, tc.VAR_ANGLE)
+_EGO_VARS = (tc.VAR_ACCELERATION, tc.VAR_SPEED_LAT)
+EGO_LENGTH = 5.0
+"""Ego length [m]."""
+EGO_WIDTH = 1.8
+"""Ego width [m]."""
+
+
+@dataclass(frozen=True, slots=True)
+class StepOutcome:
+    """What one SUMO step produced."""
+
+    time: float
+    """Simulation time after the step [s]."""
+    collision: bool
+    """The ego collided in this step."""
+    collision_with: str | None
+    """Id of the other vehicle of the collision."""
+    other_collisions: int
+    """Collisions between surrounding vehicles in this step (they do not end the episode)."""
+
+
+class HighwayWorld:
+    """A SUMO highway with one ego; owns this process's libsumo simulation.
+
+    ``reset(scenario)`` (re)loads SUMO and places the traffic; ``drive(trajectory)`` or
+    ``place_ego(...)`` commands the planner-driven ego; ``step()`` advances SUMO by one step;
+    ``ego`` and ``objects`` give the current ground truth in the road frame.
+    """
+
+    def __init__(self, config: HighwayConfig) -> None:
+        self.config = config
+        self.network = ensure_network(config)
+        self.vtypes_file = ensure_vtypes(config)
+        self.road = StraightRoad(n_lanes=config.n_lanes, lane_width=config.lane_width)
+        self.runtime = SumoRuntime()
+        self.scenario: Scenario | None = None
+        self.ego_mode: EgoMode = "planner"
+        self.initial_ego: EgoPlacement | None = None
+        self.initial_vehicles: tuple[VehiclePlacement, ...] = ()
+        self.time = 0.0
+        self._ego = EgoState(s=0.0, d=0.0, speed=0.0)
+        self._objects: tuple[ObjectState, ...] = ()
+        self._ctx_range = config.sensor.range + 20.0
+        self._dt = config.step_length
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def sumo_args(self, seed: int) -> list[str]:
+        """SUMO options of an episode with ``seed``."""
+        c = self.config
+        return [
+            "-n",
+            str(self.network.net_file),
+            "-a",
+            str(self.vtypes_file),
+            "--step-length",
+            f"{c.step_length}",
+            "--lateral-resolution",
+            f"{c.lateral_resolution}",
+            "--collision.action",
+            "warn",
+            "--collision.mingap-factor",
+            "0",
+            "--time-to-teleport",
+            "-1",
+            "--seed",
+            str(seed + c.sumo_seed_offset),
+            "--lanechange.overtake-right",
+            "true" if c.overtake_right else "false",
+            "--default.speeddev",
+            "0",
+            "--no-step-log",
+            "true",
+            "--no-warnings",
+            "true",
+            "--duration-log.disable",
+            "true",
+            "--begin",
+            "0",
+        ]
+
+    def reset(self, scenario: Scenario, ego_mode: EgoMode = "planner") -> None:
+        """Start ``scenario``: (re)load SUMO, insert traffic and ego, read the first state.
+
+        Raises:
+            ScenarioError: the scenario cannot be placed.
+            SumoError: SUMO failed (names the scenario and seed).
+        """
+        ego, vehicles = materialize(scenario, self.config)
+        self.scenario, self.ego_mode = scenario, ego_mode
+        self.initial_ego, self.initial_vehicles = ego, vehicles
+        rt = self.runtime
+        rt.start(self.sumo_args(scenario.seed), scenario.name, scenario.seed)
+        insert_vehicles(rt, self.network, vehicles)
+        front = ego.s + 0.5 * EGO_LENGTH
+        vtype = EGO_TYPE_ID if ego_mode == "planner" else EGO_IDM_TYPE_ID
+        rt.call(
+            libsumo.vehicle.add,
+            EGO_ID,
+            ROUTE_ID,
+            vtype,
+            "now",
+            str(ego.lane),
+            f"{front:.3f}",
+            f"{ego.speed:.3f}",
+        )
+        rt.call(libsumo.vehicle.moveTo, EGO_ID, self.network.lane_id(ego.lane), front)
+        if ego_mode == "planner":
+            rt.call(libsumo.vehicle.setSpeedMode, EGO_ID, 32)
+            rt.call(libsumo.vehicle.setLaneChangeMode, EGO_ID, 0)
+            rt.call(libsumo.vehicle.setSpeed, EGO_ID, ego.speed)
+        rt.call(
+            libsumo.vehicle.subscribeContext,
+            EGO_ID,
+            tc.CMD_GET_VEHICLE_VARIABLE,
+            self._ctx_range,
+            list(_VARS),
+        )
+        rt.call(libsumo.vehicle.subscribe, EGO_ID, list(_EGO_VARS))
+        self.time = 0.0
+        d = self.road.lane_center(ego.lane)
+        self._ego = EgoState(s=ego.s, d=d, speed=ego.speed, length=EGO_LENGTH, width=EGO_WIDTH)
+        self._initial_read()
+
+    def close(self) -> None:
+        """End the simulation (idempotent; the world can be reset again afterwards)."""
+        self.runtime.close()
+
+    def cleanup(self) -> None:
+        """Close and remove temporary files."""
+        self.runtime.cleanup()
+
+    # -- state -------------------------------------------------------------------------------
+
+    @property
+    def ego(self) -> EgoState:
+        """The ego in the road frame (planner mode: measured position, commanded derivatives)."""
+        return self._ego
+
+    @property
+    def objects(self) -> tuple[ObjectState, ...]:
+        """Ground truth of every surrounding vehicle within sensor range + 20 m (Euclidean)."""
+        return self._objects
+
+    @property
+    def ego_lane(self) -> int:
+        """Lane of the ego's centre (-1 if off the road)."""
+        return self.road.lane_of(self._ego.d)
+
+    def _initial_read(self) -> None:
+        """State right after a reset, from the placements themselves.
+
+        (libsumo keeps context-subscription results across ``libsumo.load`` until the first
+        step, so the subscription cannot be trusted before it.)
+        """
+        assert self.initial_ego is not None
+        ego = self.initial_ego
+        widths = {t.id: t.width for t in (*self.config.traffic.types, STEADY_TYPE)}
+        self._objects = tuple(
+            ObjectState(
+                id=p.id,
+                s=p.s,
+                speed=p.speed,
+                length=p.length,
+                width=widths.get(p.type_id, 1.8),
+                d=self.road.lane_center(p.lane),
+            )
+            for p in self.initial_vehicles
+            if abs(p.s - ego.s) <= self._ctx_range
+        )
+
+    def _read(self) -> None:
+        rt = self.runtime
+        res = rt.call(libsumo.vehicle.getContextSubscriptionResults, EGO_ID)
+        if EGO_ID not in res:
+            raise rt.fail("the ego vehicle left the simulation")
+        y0 = self.network.y_right_edge
+        objects: list[ObjectState] = []
+        ego_vals = None
+        for vid, vals in res.items():
+            (x, y), speed, length, width, angle = (
+                vals[tc.VAR_POSITION],
+                vals[tc.VAR_SPEED],
+                vals[tc.VAR_LENGTH],
+                vals[tc.VAR_WIDTH],
+                vals[tc.VAR_ANGLE],
+            )
+            # position = front bumper centre; heading from the navigational angle (90 = +x).
+            theta = math.radians(90.0 - angle)
+            half = 0.5 * length
+            s, d = x - half * math.cos(theta), y - half * math.sin(theta) - y0
+            if vid == EGO_ID:
+                ego_vals = (s, d, speed)
+                continue
+            objects.append(ObjectState(id=vid, s=s, speed=max(speed, 0.0), length=length, width=width, d=d))
+        assert ego_vals is not None
+        self._objects = tuple(objects)
+        s, d, speed = ego_vals
+        e = self._ego
+        if self.ego_mode == "planner":
+            self._ego = EgoState(
+                s=s,
+                d=d,
+                speed=speed,
+                accel=e.accel,
+                lat_speed=e.lat_speed,
+                lat_accel=e.lat_accel,
+                length=EGO_LENGTH,
+                width=EGO_WIDTH,
+            )
+        else:
+            sub = rt.call(libsumo.vehicle.getSubscriptionResults, EGO_ID)
+            accel = float(sub.get(tc.VAR_ACCELERATION, 0.0))
+            lat_speed = float(sub.get(tc.VAR_SPEED_LAT, 0.0))
+            self._ego = EgoState(
+                s=s, d=d, speed=speed, accel=accel, lat_speed=lat_speed, length=EGO_LENGTH, width=EGO_WIDTH
+            )
+
+    # -- actuation ---------------------------------------------------------------------------
+
+    def place_ego(
+        self,
+        s: float,
+        d: float,
+        speed: float,
+        accel: float = 0.0,
+        lat_speed: float = 0.0,
+        lat_accel: float = 0.0,
+    ) -> None:
+        """Command the planner-driven ego to be at centre ``(s, d)`` [m] with ``speed`` [m/s]
+        after the next step; the derivatives are kept as its state for the next plan."""
+        if self.ego_mode != "planner":
+            raise self.runtime.fail("place_ego needs the planner-driven ego")
+        speed = max(speed, 0.0)
+        theta = math.atan2(lat_speed, speed) if speed > 0.1 else 0.0
+        half = 0.5 * EGO_LENGTH
+        x = s + half * math.cos(theta)
+        y = self.network.y_of(d) + half * math.sin(theta)
+        angle = 90.0 - math.degrees(theta)
+        lane = min(max(self.road.lane_of(d), 0), self.config.n_lanes - 1)
+        rt = self.runtime
+        rt.call(libsumo.vehicle.moveToXY, EGO_ID, EDGE_ID, lane, x, y, angle, 2)
+        rt.call(libsumo.vehicle.setSpeed, EGO_ID, speed)
+        self._ego = EgoState(
+            s=s,
+            d=d,
+            speed=speed,
+            accel=accel,
+            lat_speed=lat_speed,
+            lat_accel=lat_accel,
+            length=EGO_LENGTH,
+            width=EGO_WIDTH,
+        )
+
+    def drive(self, trajectory: Trajectory, elapsed: float = 0.0) -> None:
+        """Command the ego to the state of ``trajectory`` at ``elapsed + step_length`` [s]
+        (``elapsed`` > 0 when following a plan made ``elapsed`` seconds ago)."""
+        t = elapsed + self._dt
+        tr = trajectory
+        s, d, speed, accel = tr.state_at(t)
+        lat_speed = float(np.interp(t, tr.t, tr.lat_speed))
+        lat_accel = float(np.interp(t, tr.t, tr.lat_accel))
+        self.place_ego(s, d, speed, accel, lat_speed, lat_accel)
+
+    def step(self) -> StepOutcome:
+        """Advance SUMO by one step and read the new state."""
+        rt = self.runtime
+        rt.call(libsumo.simulationStep)
+        self.time = rt.call(libsumo.simulation.getTime)
+        collision_with: str | None = None
+        others = 0
+        for col in rt.call(libsumo.simulation.getCollisions):
+            if col.collider == EGO_ID:
+                collision_with = col.victim
+            elif col.victim == EGO_ID:
+                collision_with = col.collider
+            else:
+                others += 1
+        self._read()
+        if collision_with is None:
+            collision_with = self._overlap()
+        return StepOutcome(
+            time=self.time,
+            collision=collision_with is not None,
+            collision_with=collision_with,
+            other_collisions=others,
+        )
+
+    def _overlap(self) -> str | None:
+        """Id of a vehicle whose footprint overlaps the ego's (None if none)."""
+        e = self._ego
+        for o in self._objects:
+            assert o.d is not None
+            if abs(o.s - e.s) < 0.5 * (o.length + e.length) and abs(o.d - e.d) < 0.5 * (o.width + e.width):
+                return o.id
+        return None
