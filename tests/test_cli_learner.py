@@ -1,0 +1,61 @@
+"""CLI smoke runs: `python -m rlselect collect` (test-double env) then `train`, with resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rlselect.cli import COMMANDS, Command, build_parser, main
+
+TESTS = Path(__file__).resolve().parent
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+    return subprocess.run([sys.executable, "-m", "rlselect", *args], capture_output=True, text=True,
+                          env=env, timeout=120, check=False)  # fmt: skip
+
+
+def test_collect_and_train_from_the_command_line(tmp_path: Path) -> None:
+    data, run = tmp_path / "data", tmp_path / "run"
+    proc = _cli("collect", "--out", str(data), "--transitions", "40", "--workers", "2",
+                "--mode", "highlevel", "--env-factory", "fake_highway_env:make_env",
+                "--env", "step_sleep_s=0.001")  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["transitions"] >= 40
+    assert "tr_s" in proc.stderr  # the progress bar reports transitions per second
+
+    proc = _cli("train", "--data", str(data), "--out", str(run), "--steps", "40",
+                "--log-every", "10", "--checkpoint-every", "20")  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["step"] == 40 and not out["resumed"] and out["checkpoint"]
+    config = json.loads((run / "config.json").read_text())
+    assert config["network"]["mode"] == "highlevel"  # taken from the dataset's metadata
+
+    proc = _cli("train", "--data", str(data), "--out", str(run), "--steps", "60")
+    assert proc.returncode == 2 and "--resume" in proc.stdout
+    proc = _cli("train", "--data", str(data), "--out", str(run), "--steps", "60", "--resume",
+                "--log-every", "10", "--checkpoint-every", "20")  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["step"] == 60 and out["resumed"]
+
+
+def test_registry_plugs_in_new_commands(capsys: pytest.CaptureFixture[str]) -> None:
+    assert [c.name for c in COMMANDS][:2] == ["collect", "train"]
+    extra = (*COMMANDS, Command("hello", "cli_plugin_double", "a plugged-in command"))
+    sys.modules.pop("cli_plugin_double", None)
+    plugin = TESTS / "cli_plugin_double.py"
+    assert plugin.exists()
+    assert main(["hello", "--name", "x"], commands=extra) == 7
+    assert "hello x" in capsys.readouterr().out
+    parser = build_parser(COMMANDS)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["nope"])

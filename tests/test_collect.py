@@ -1,0 +1,190 @@
+"""Parallel collection with a test double env: resume, SIGKILLed workers, failures, policies.
+
+``fake_highway_env`` (tests/) stands in for ``sim/Highway-v0``; the real-SUMO smoke run is
+marked ``sumo``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from rlselect.collect import (
+    CollectConfig,
+    CollectError,
+    PersistentRandomPolicy,
+    RandomOptionPolicy,
+    apply_overrides,
+    collect,
+    episode_task,
+    run_episode,
+)
+from rlselect.dataset import load_transitions, read_chunk, read_manifest, read_metadata, verify_dataset
+
+FAKE = "fake_highway_env:make_env"
+
+
+def _config(out: Path, n: int, **kw: Any) -> CollectConfig:
+    return CollectConfig(out=str(out), transitions=n, workers=2, env_factory=FAKE, **kw)
+
+
+def _single_episode(config: CollectConfig, index: int, tmp: Path) -> dict[str, np.ndarray]:
+    """The chunk arrays of episode ``index`` run alone in this process."""
+    from fake_highway_env import make_env
+
+    record, _ = run_episode(make_env(config.mode, config.env_overrides), episode_task(config, index),
+                            config, tmp)  # fmt: skip
+    return read_chunk(tmp, record)
+
+
+def test_collects_verifiable_chunks_with_metadata(tmp_path: Path) -> None:
+    config = _config(tmp_path / "ds", 40)
+    result = collect(config, progress=False)
+    assert result.transitions >= 40 and result.worker_restarts == 0 and result.failed == 0
+    manifest = verify_dataset(tmp_path / "ds")
+    assert manifest.total == result.transitions
+    assert len(set(manifest.episodes)) == len(manifest.chunks)
+    meta = read_metadata(tmp_path / "ds")
+    assert meta["mode"] == "options" and meta["collect"]["seed"] == 0
+    assert meta["env"]["fake"] is True and "numpy" in meta["versions"]
+    data = load_transitions(tmp_path / "ds")
+    assert data.size == manifest.total
+    assert data.obs.action_mask[np.arange(data.size), data.action].all()  # only proposed gaps
+    assert set(np.unique(data.duration)) <= {1.0, 2.0, 3.0}
+    # each episode is reproducible from its seed alone
+    first = manifest.chunks[0]
+    alone = _single_episode(config, first.episode, tmp_path / "alone")
+    for key, value in read_chunk(tmp_path / "ds", first).items():
+        np.testing.assert_array_equal(value, alone[key])
+
+
+def test_resume_skips_committed_episodes(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    collect(_config(root, 20), progress=False)
+    before = {c.episode: c for c in read_manifest(root).chunks}
+    mtimes = {c.file: (root / c.file).stat().st_mtime_ns for c in before.values()}
+    result = collect(_config(root, 60), progress=False)
+    after = read_manifest(root)
+    assert result.transitions >= 60 and result.new_transitions == result.transitions - sum(
+        c.count for c in before.values()
+    )
+    for episode, record in before.items():
+        assert next(c for c in after.chunks if c.episode == episode) == record
+        assert (root / record.file).stat().st_mtime_ns == mtimes[record.file]
+    with pytest.raises(CollectError, match="seed"):
+        collect(_config(root, 80, seed=1), progress=False)
+
+
+def test_sigkilled_worker_loses_nothing_and_episode_is_redone(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    flag = tmp_path / "killed"
+    base = _config(root, 50)
+    victim = episode_task(base, 3)
+    overrides = {"kill_episode_seed": victim.seed, "kill_flag": str(flag), "step_sleep_s": 0.01}
+    config = _config(root, 50, env_overrides=overrides)
+    result = collect(config, progress=False)
+    assert flag.exists()  # the worker really died (SIGKILL at step 2 of episode 3)
+    assert result.worker_restarts == 1 and result.failed == 0
+    manifest = verify_dataset(root)
+    assert 3 in manifest.episodes
+    # the redone episode is exactly what its seed produces
+    record = next(c for c in manifest.chunks if c.episode == 3)
+    alone = _single_episode(config, 3, tmp_path / "alone")
+    for key, value in read_chunk(root, record).items():
+        np.testing.assert_array_equal(value, alone[key])
+    assert not list((root / "chunks").glob(".*.tmp"))
+
+
+def test_failing_episode_is_retried_then_recorded(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    base = _config(root, 30)
+    bad = episode_task(base, 1)
+    result = collect(_config(root, 30, env_overrides={"raise_episode_seed": bad.seed}, max_attempts=2),
+                     progress=False)  # fmt: skip
+    manifest = read_manifest(root)
+    assert result.failed == 1 and 1 not in manifest.episodes
+    assert manifest.failed[0].episode == 1 and "fake simulator failure" in manifest.failed[0].reason
+    assert result.transitions >= 30
+
+
+def test_unimportable_factory_is_a_clear_error(tmp_path: Path) -> None:
+    config = CollectConfig(out=str(tmp_path / "ds"), transitions=5, workers=1, env_factory="nope_mod:make")
+    with pytest.raises(CollectError, match="start-up"):
+        collect(config, progress=False)
+
+
+def test_episode_tasks_are_deterministic_and_cover_the_vehicle_range() -> None:
+    config = CollectConfig(out="x", transitions=1, seed=7)
+    tasks = [episode_task(config, i) for i in range(400)]
+    assert tasks[5] == episode_task(config, 5)
+    assert len({t.seed for t in tasks}) == 400
+    counts = [t.n_vehicles for t in tasks]
+    assert min(counts) == 0 and max(counts) == 70
+    other = CollectConfig(out="x", transitions=1, seed=8)
+    assert episode_task(other, 5).seed != tasks[5].seed
+
+
+def test_policies_only_choose_proposed_actions() -> None:
+    rng = np.random.default_rng(0)
+    policy = RandomOptionPolicy(rng)
+    mask = np.array([0, 1, 0, 1, 1, 0], np.int8)
+    picks = {policy({"action_mask": mask}) for _ in range(200)}
+    assert picks == {1, 3, 4}
+    sticky = PersistentRandomPolicy(np.random.default_rng(1), persistence=0.9)
+    full = np.array([1, 1, 1], np.int8)
+    seq = [sticky({"action_mask": full}) for _ in range(400)]
+    changes = sum(a != b for a, b in itertools.pairwise(seq))
+    assert changes < 0.15 * len(seq)  # keeps its action most of the time
+    assert sticky({"action_mask": np.array([1, 0, 0], np.int8)}) == 0  # impossible -> redrawn
+    uniform = PersistentRandomPolicy(np.random.default_rng(1), persistence=0.0)
+    seq = [uniform({"action_mask": full}) for _ in range(300)]
+    assert sum(a != b for a, b in itertools.pairwise(seq)) > 0.5 * len(seq)
+
+
+def test_config_validation_and_overrides() -> None:
+    with pytest.raises(CollectError, match="mode"):
+        CollectConfig(out="x", transitions=1, mode="fly")
+    assert CollectConfig(out="x", transitions=1, mode="high_level").mode == "highlevel"
+    from dataclasses import dataclass, field
+
+    @dataclass(frozen=True)
+    class Inner:
+        a: float = 1.0
+
+    @dataclass(frozen=True)
+    class Outer:
+        x: int = 1
+        inner: Inner = field(default_factory=Inner)
+
+    out = apply_overrides(Outer(), {"x": 3, "inner.a": 2.5})
+    assert out == Outer(3, Inner(2.5))
+    with pytest.raises(CollectError, match="no such field"):
+        apply_overrides(Outer(), {"y": 1})
+
+
+@pytest.mark.sumo
+def test_real_sumo_collect_then_train(tmp_path: Path) -> None:
+    pytest.importorskip("libsumo")
+    sim = pytest.importorskip("sim")
+    if not hasattr(sim, "HighwayEnv") and "sim/Highway-v0" not in __import__("gymnasium").registry:
+        pytest.skip("sim has no registered Highway-v0 yet")
+    from rlselect.dataset import load_tensors
+    from rlselect.trainer import TrainConfig, Trainer
+
+    root = tmp_path / "ds"
+    config = CollectConfig(out=str(root), transitions=30, workers=2, max_vehicles=20,
+                           max_episode_transitions=10, env_overrides={"episode_duration": 20.0})  # fmt: skip
+    result = collect(config, progress=False)
+    assert result.transitions >= 30
+    manifest = verify_dataset(root)
+    assert manifest.schema is not None and manifest.schema["obs/ego"][0] == [3]
+    data = load_tensors(root)
+    assert (data.duration >= 1).all()
+    trainer = Trainer(
+        TrainConfig(steps=20, log_every=10, checkpoint_every=20), data, out_dir=tmp_path / "run"
+    )
+    assert trainer.train(progress=False).checkpoint is not None

@@ -1,0 +1,209 @@
+"""Chunked npz datasets: round trip, manifest, atomic writes, corruption detection, trimming."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from rlselect.dataset import (
+    CHUNK_KEYS,
+    ChunkError,
+    CorruptChunkError,
+    DatasetError,
+    EpisodeBuffer,
+    Manifest,
+    ManifestError,
+    MissingChunkError,
+    TruncatedChunkError,
+    atomic_write,
+    chunk_schema,
+    commit_chunk,
+    load_tensors,
+    load_transitions,
+    read_chunk,
+    read_manifest,
+    verify_dataset,
+    write_chunk,
+    write_manifest,
+    write_metadata,
+)
+
+V, G = 6, 5
+
+
+def _obs(rng: np.random.Generator, n_veh: int, n_gaps: int) -> dict[str, np.ndarray]:
+    vehicles = np.zeros((V, 3), np.float32)
+    vehicles[:n_veh] = rng.uniform(-1, 1, (n_veh, 3))
+    gaps = np.zeros((G, 5), np.float32)
+    gaps[:n_gaps] = rng.uniform(-1, 1, (n_gaps, 5))
+    return {
+        "ego": rng.uniform(0, 1, 3).astype(np.float32),
+        "vehicles": vehicles,
+        "vehicles_mask": (np.arange(V) < n_veh).astype(np.int8),
+        "gaps": gaps,
+        "action_mask": (np.arange(G) < n_gaps).astype(np.int8),
+    }
+
+
+def _episode(seed: int, length: int, max_veh: int = 4, max_gaps: int = 3) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    buf = EpisodeBuffer()
+    obs = _obs(rng, int(rng.integers(0, max_veh + 1)), int(rng.integers(1, max_gaps + 1)))
+    for t in range(length):
+        nxt = _obs(rng, int(rng.integers(0, max_veh + 1)), int(rng.integers(1, max_gaps + 1)))
+        action = int(rng.choice(np.flatnonzero(obs["action_mask"])))
+        buf.add(obs, action, float(rng.uniform()), nxt, int(rng.integers(1, 4)), t == length - 1)
+        obs = nxt
+    return buf.arrays(template=obs)
+
+
+def _dataset(root: Path, lengths: tuple[int, ...] = (5, 3, 7)) -> Manifest:
+    manifest = Manifest()
+    for i, n in enumerate(lengths):
+        arrays = _episode(100 + i, n)
+        record = write_chunk(root, i, 100 + i, arrays)
+        manifest = commit_chunk(manifest, record, chunk_schema(arrays))
+        write_manifest(root, manifest)
+    write_metadata(root, {"mode": "options"})
+    return manifest
+
+
+def test_round_trip_keeps_every_array(tmp_path: Path) -> None:
+    manifest = _dataset(tmp_path)
+    assert manifest.total == 15
+    assert read_manifest(tmp_path) == manifest
+    data = load_transitions(tmp_path, trim=False)
+    assert data.size == 15
+    first = _episode(100, 5)
+    np.testing.assert_array_equal(data.obs.vehicles[:5], first["obs/vehicles"])
+    np.testing.assert_array_equal(data.next_obs.gaps[:5], first["next_obs/gaps"])
+    np.testing.assert_array_equal(data.action[:5], first["action"])
+    np.testing.assert_array_equal(data.duration[:5], first["duration"])
+    assert data.terminal.sum() == 3  # one per episode
+    assert not list(tmp_path.rglob("*.tmp"))  # no temporary files left behind
+
+
+def test_trim_cuts_padding_only(tmp_path: Path) -> None:
+    _dataset(tmp_path)
+    full = load_transitions(tmp_path, trim=False)
+    trimmed = load_transitions(tmp_path, trim=True)
+    assert trimmed.obs.vehicles.shape[1] <= 4 < V
+    assert trimmed.obs.gaps.shape[1] <= 3 < G
+    assert trimmed.obs.action_mask.shape == trimmed.obs.gaps.shape[:2]
+    k = trimmed.obs.vehicles.shape[1]
+    np.testing.assert_array_equal(full.obs.vehicles[:, :k], trimmed.obs.vehicles)
+    assert not full.obs.vehicles_mask[:, k:].any()
+    tensors = load_tensors(tmp_path)
+    assert tensors.obs.vehicles_mask.dtype == torch.bool
+    assert tensors.action.dtype == torch.int64
+    assert tensors.size == 15
+
+
+def test_corrupted_chunk_is_detected_and_named(tmp_path: Path) -> None:
+    manifest = _dataset(tmp_path)
+    victim = tmp_path / manifest.chunks[1].file
+    raw = bytearray(victim.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF  # same size, one flipped byte
+    victim.write_bytes(bytes(raw))
+    with pytest.raises(CorruptChunkError) as err:
+        verify_dataset(tmp_path)
+    assert err.value.chunk == manifest.chunks[1].file
+    assert manifest.chunks[1].file in str(err.value)
+    with pytest.raises(ChunkError, match="ep_0000001"):
+        load_transitions(tmp_path)
+
+
+def test_truncated_and_missing_chunks_are_named(tmp_path: Path) -> None:
+    manifest = _dataset(tmp_path)
+    victim = tmp_path / manifest.chunks[2].file
+    victim.write_bytes(victim.read_bytes()[:100])
+    with pytest.raises(TruncatedChunkError) as err:
+        verify_dataset(tmp_path)
+    assert err.value.chunk == manifest.chunks[2].file
+    victim.unlink()
+    with pytest.raises(MissingChunkError, match="ep_0000002"):
+        load_transitions(tmp_path)
+
+
+def test_chunk_with_wrong_content_but_matching_checksum_is_refused(tmp_path: Path) -> None:
+    manifest = _dataset(tmp_path)
+    record = manifest.chunks[0]
+    # a well-formed npz with the right checksum in the manifest but a missing array
+    arrays = _episode(100, 5)
+    arrays.pop("reward")
+    path = tmp_path / record.file
+    with atomic_write(path) as handle:
+        np.savez(handle, **arrays)
+    from rlselect.dataset import sha256_file
+
+    bad = record.__class__(
+        record.file, record.episode, record.seed, record.count, path.stat().st_size, sha256_file(path)
+    )
+    with pytest.raises(CorruptChunkError, match="missing arrays"):
+        read_chunk(tmp_path, bad)
+
+
+def test_pickled_object_arrays_are_refused(tmp_path: Path) -> None:
+    manifest = _dataset(tmp_path, (2,))
+    record = manifest.chunks[0]
+    arrays = _episode(100, 2)
+    arrays["reward"] = np.array([{"evil": 1}, None], dtype=object)
+    path = tmp_path / record.file
+    with atomic_write(path) as handle:
+        np.savez(handle, **arrays)
+    from rlselect.dataset import sha256_file
+
+    bad = record.__class__(record.file, 0, 0, 2, path.stat().st_size, sha256_file(path))
+    with pytest.raises(CorruptChunkError, match="unreadable"):
+        read_chunk(tmp_path, bad)
+
+
+def test_manifest_errors(tmp_path: Path) -> None:
+    with pytest.raises(ManifestError, match="no manifest"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text("{not json")
+    with pytest.raises(ManifestError, match="unreadable"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps({"format": "other", "version": 1}))
+    with pytest.raises(ManifestError, match="not an"):
+        read_manifest(tmp_path)
+
+
+def test_schema_mismatch_and_inconsistent_arrays_are_refused(tmp_path: Path) -> None:
+    manifest = _dataset(tmp_path, (2,))
+    arrays = _episode(5, 2)
+    arrays = {k: v for k, v in arrays.items()}
+    arrays["obs/vehicles"] = np.zeros((2, V + 1, 3), np.float32)
+    with pytest.raises(DatasetError, match="schema"):
+        commit_chunk(manifest, write_chunk(tmp_path, 9, 9, arrays), chunk_schema(arrays))
+    arrays = _episode(5, 2)
+    arrays["action"] = arrays["action"][:1]
+    with pytest.raises(DatasetError, match="count"):
+        write_chunk(tmp_path, 10, 10, arrays)
+
+
+def test_atomic_write_leaves_old_file_on_failure(tmp_path: Path) -> None:
+    target = tmp_path / "f.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(RuntimeError), atomic_write(target) as handle:
+        handle.write(b"new, half written")
+        raise RuntimeError("crash while writing")
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.bin"]
+
+
+def test_recommit_replaces_episode_and_empty_episode(tmp_path: Path) -> None:
+    manifest = _dataset(tmp_path, (2, 2))
+    arrays = _episode(7, 4)
+    manifest = commit_chunk(manifest, write_chunk(tmp_path, 1, 7, arrays), chunk_schema(arrays))
+    assert [c.count for c in manifest.chunks] == [2, 4]
+    empty = EpisodeBuffer().arrays(template=_obs(np.random.default_rng(0), 1, 1))
+    assert set(empty) == set(CHUNK_KEYS) and empty["obs/vehicles"].shape == (0, V, 3)
+    manifest = commit_chunk(manifest, write_chunk(tmp_path, 2, 8, empty), chunk_schema(empty))
+    write_manifest(tmp_path, manifest)
+    assert load_transitions(tmp_path).size == 6

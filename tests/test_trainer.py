@@ -1,0 +1,227 @@
+"""Fixed-batch trainer: known-optimum semi-MDP, double-Q targets, gamma^k, bit-exact resume."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+
+from rlselect.agent import GapAgent, HighLevelAgent, NoProposalError, OptionsAgent
+from rlselect.batch import ObsTensors, TransitionTensors
+from rlselect.network import NetworkConfig
+from rlselect.synthetic import random_transitions
+from rlselect.trainer import (
+    CheckpointError,
+    TrainConfig,
+    Trainer,
+    double_q_targets,
+    load_checkpoint,
+    with_mode,
+)
+
+# ----------------------------------------------------------------------------- the semi-MDP
+# s0 proposes two gaps (in random order):
+#   FAST: r = 1.0 now, option lasts 1 interval, leads to s_fast whose only gap pays 0 -> end
+#   SLOW: r = 0.3 over an option of k intervals, leads to s_slow whose only gap pays 2 -> end
+# Q*(s0, FAST) = 1.0 and Q*(s0, SLOW) = 0.3 + gamma^k * 2. A one-step greedy choice (largest
+# immediate reward) takes FAST; with gamma = 0.9 and k = 3 the optimum is SLOW (1.758), with
+# k = 12 it is FAST again (0.865), which only a learner that discounts with gamma^k gets right.
+
+V, G = 3, 4
+FAST, SLOW, ONLY = (1.0, 0, 0, 0, 0), (0, 1.0, 0, 0, 0), (0, 0, 1.0, 0, 0)
+EGO = {"s0": (1.0, 0, 0), "fast": (0, 1.0, 0), "slow": (0, 0, 1.0), "end": (0, 0, 0)}
+
+
+def _state(name: str, gaps: list[tuple[float, ...]], gen: torch.Generator) -> tuple[torch.Tensor, ...]:
+    n_veh = int(torch.randint(0, V + 1, (1,), generator=gen))
+    vehicles = torch.zeros(V, 3)
+    vehicles[:n_veh] = torch.rand(n_veh, 3, generator=gen) * 0.2  # irrelevant traffic
+    g = torch.zeros(G, 5)
+    for i, feats in enumerate(gaps):
+        g[i] = torch.tensor(feats)
+    mask = torch.arange(G) < len(gaps)
+    return torch.tensor(EGO[name]), vehicles, torch.arange(V) < n_veh, g, mask
+
+
+def semi_mdp(k_slow: float, n: int = 600, seed: int = 0) -> TransitionTensors:
+    gen = torch.Generator().manual_seed(seed)
+    rows: list[tuple[tuple[torch.Tensor, ...], int, float, tuple[torch.Tensor, ...], float, bool]] = []
+    for i in range(n):
+        kind = i % 4
+        if kind in (0, 1):  # s0, FAST (kind 0) or SLOW (kind 1), gap order random
+            order = [FAST, SLOW] if torch.rand(1, generator=gen) < 0.5 else [SLOW, FAST]
+            s = _state("s0", order, gen)
+            chosen = FAST if kind == 0 else SLOW
+            action = order.index(chosen)
+            nxt = _state("fast" if kind == 0 else "slow", [ONLY], gen)
+            r, k = (1.0, 1.0) if kind == 0 else (0.3, k_slow)
+            rows.append((s, action, r, nxt, k, False))
+        else:  # the single follow-up decision, then the episode ends
+            name, r = ("fast", 0.0) if kind == 2 else ("slow", 2.0)
+            rows.append((_state(name, [ONLY], gen), 0, r, _state("end", [], gen), 1.0, True))
+
+    def stack(col: int) -> ObsTensors:
+        return ObsTensors(*(torch.stack([row[col][j] for row in rows]) for j in range(5)))  # type: ignore[index]
+
+    return TransitionTensors(
+        obs=stack(0),
+        action=torch.tensor([row[1] for row in rows]),
+        reward=torch.tensor([row[2] for row in rows]),
+        next_obs=stack(3),
+        duration=torch.tensor([row[4] for row in rows]),
+        terminal=torch.tensor([row[5] for row in rows]),
+    )
+
+
+def _s0_obs(order: list[tuple[float, ...]]) -> dict[str, object]:
+    gen = torch.Generator().manual_seed(5)
+    ego, vehicles, vmask, gaps, amask = _state("s0", order, gen)
+    return {"ego": ego.numpy(), "vehicles": vehicles.numpy(), "vehicles_mask": vmask.numpy(),
+            "gaps": gaps.numpy(), "action_mask": amask.numpy()}  # fmt: skip
+
+
+FAST_CFG = TrainConfig(steps=2500, gamma=0.9, lr=2e-3, tau=0.02, log_every=500, seed=1)
+
+
+@pytest.mark.parametrize(("k_slow", "best"), [(3.0, SLOW), (12.0, FAST)])
+def test_learns_the_optimal_gap_of_a_semi_mdp(k_slow: float, best: tuple[float, ...], tmp_path: Path) -> None:
+    data = semi_mdp(k_slow)
+    trainer = Trainer(FAST_CFG, data, out_dir=tmp_path)
+    result = trainer.train(progress=False)
+    agent = OptionsAgent.from_checkpoint(result.checkpoint)  # type: ignore[arg-type]
+    q_slow_true = 0.3 + 0.9**k_slow * 2.0
+    for order in ([FAST, SLOW], [SLOW, FAST]):
+        obs = _s0_obs(order)
+        assert order[agent.act(obs)] == best
+        q = agent.q_values(obs)
+        assert q[order.index(FAST)] == pytest.approx(1.0, abs=0.15)
+        assert q[order.index(SLOW)] == pytest.approx(q_slow_true, abs=0.15)
+        assert (q[2:] == float("-inf")).all()
+    # a one-step greedy choice (largest mean immediate reward in the data) takes FAST, which
+    # misses the optimum when the slow option pays off later (k = 3)
+    assert one_step_greedy(data) == FAST
+    assert (one_step_greedy(data) == best) == (k_slow == 12.0)
+
+
+def one_step_greedy(data: TransitionTensors) -> tuple[float, ...]:
+    """The s0 gap with the largest mean immediate reward in ``data``."""
+    s0 = data.obs.ego[:, 0] == 1.0
+    chosen = data.obs.gaps[torch.arange(data.size), data.action][s0]
+    reward = data.reward[s0]
+    means = {gap: float(reward[chosen[:, i] == 1.0].mean()) for i, gap in enumerate((FAST, SLOW))}
+    return max(means, key=lambda gap: means[gap])
+
+
+def _batch(n: int = 5) -> TransitionTensors:
+    return random_transitions(n, max_vehicles=3, max_gaps=4, seed=2)
+
+
+def test_double_q_target_online_chooses_target_evaluates() -> None:
+    torch.manual_seed(0)
+    batch = _batch(64)._replace(terminal=torch.zeros(64, dtype=torch.bool))
+    trainer = Trainer(TrainConfig(), batch)
+    online, target = trainer.online, trainer.target
+    with torch.no_grad():  # make the two networks differ
+        for p in target.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    y = double_q_targets(online, target, batch, gamma=0.9)
+    a_star = online(batch.next_obs).argmax(1)
+    q_t = target(batch.next_obs).gather(1, a_star[:, None]).squeeze(1)
+    expected = batch.reward + 0.9**batch.duration * q_t
+    torch.testing.assert_close(y, expected)
+    # not the plain max of the target network
+    assert not torch.allclose(y, batch.reward + 0.9**batch.duration * target(batch.next_obs).max(1).values)
+
+
+def test_terminal_and_no_next_action_do_not_bootstrap() -> None:
+    batch = _batch(4)
+    no_next = batch.next_obs._replace(action_mask=batch.next_obs.action_mask.clone())
+    no_next.action_mask[1] = False  # s' of row 1 proposes nothing
+    batch = batch._replace(next_obs=no_next, terminal=torch.tensor([True, False, False, False]))
+    trainer = Trainer(TrainConfig(), batch)
+    y = double_q_targets(trainer.online, trainer.target, batch, gamma=0.99)
+    assert torch.isfinite(y).all()
+    torch.testing.assert_close(y[:2], batch.reward[:2])
+    assert not torch.allclose(y[2:], batch.reward[2:])
+
+
+def _run(tmp: Path | None, steps: int, total: int | None = None) -> Trainer:
+    data = random_transitions(300, max_vehicles=5, max_gaps=4, seed=3)
+    cfg = TrainConfig(steps=steps, lr=1e-3, tau=0.05, log_every=7, checkpoint_every=25, seed=11)
+    trainer = Trainer(cfg, data, out_dir=tmp)
+    trainer.train(steps=total, progress=False)
+    return trainer
+
+
+def test_resume_is_bit_exact(tmp_path: Path) -> None:
+    n = 60
+    straight = _run(None, 2 * n)
+    _run(tmp_path, n)  # stops (and checkpoints) at step n
+    torch.manual_seed(12345)  # disturb the global RNGs: the checkpoint must restore them
+    data = random_transitions(300, max_vehicles=5, max_gaps=4, seed=3)
+    cfg = TrainConfig(steps=2 * n, lr=1e-3, tau=0.05, log_every=7, checkpoint_every=25, seed=99)
+    resumed = Trainer(cfg, data, out_dir=tmp_path)
+    assert resumed.resume()
+    assert resumed.step == n
+    resumed.train(progress=False)
+    for a, b in zip(straight.online.state_dict().values(), resumed.online.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(straight.target.state_dict().values(), resumed.target.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    s_opt, r_opt = straight.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
+    for key in s_opt:
+        assert torch.equal(s_opt[key]["exp_avg_sq"], r_opt[key]["exp_avg_sq"])
+    # the log has one row per logged step, no duplicates from the resume
+    with open(tmp_path / "train_log.csv") as handle:
+        steps = [int(row["step"]) for row in csv.DictReader(handle)]
+    assert steps == sorted(set(steps)) and steps[-1] == 2 * n
+    assert list((tmp_path / "tb").iterdir())
+
+
+def test_checkpoint_loads_with_weights_only_and_refuses_other_data(tmp_path: Path) -> None:
+    trainer = _run(tmp_path, 30)
+    ckpt = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
+    assert ckpt["step"] == 30
+    torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=True)
+    assert set(ckpt["rng"]) == {"torch", "sampler", "numpy", "python"}
+    other = Trainer(trainer.config, random_transitions(300, max_vehicles=5, max_gaps=4, seed=4))
+    with pytest.raises(CheckpointError, match="other data"):
+        other.load_state(ckpt)
+    wrong_net = Trainer(TrainConfig(network=NetworkConfig(head_hidden=(50, 50))), trainer.data)
+    with pytest.raises(CheckpointError, match="network"):
+        wrong_net.load_state(ckpt)
+
+
+def test_huber_loss_grad_clip_and_config_validation() -> None:
+    data = _batch(64)
+    cfg = TrainConfig(steps=20, loss="huber", grad_clip=0.5, log_every=5)
+    result = Trainer(cfg, data).train(progress=False)
+    assert result.step == 20 and result.final_loss == result.final_loss  # not NaN
+    with pytest.raises(ValueError, match="loss"):
+        TrainConfig(loss="l1")
+    with pytest.raises(ValueError, match="tau"):
+        TrainConfig(tau=2.0)
+    assert TrainConfig.from_dict(TrainConfig().to_dict()) == TrainConfig()
+
+
+def test_agents_pick_masked_in_actions(tmp_path: Path) -> None:
+    for mode, agent_cls in (("options", OptionsAgent), ("highlevel", HighLevelAgent)):
+        data = random_transitions(64, max_vehicles=4, max_gaps=5, mode=mode, seed=1)
+        cfg = with_mode(TrainConfig(steps=5, log_every=5, checkpoint_every=5), mode)
+        ckpt = Trainer(cfg, data, out_dir=tmp_path / mode).train(progress=False).checkpoint
+        assert ckpt is not None
+        agent = GapAgent.from_checkpoint(ckpt)
+        assert agent.network_mode == mode
+        agent_cls.from_checkpoint(ckpt)
+        other = HighLevelAgent if agent_cls is OptionsAgent else OptionsAgent
+        with pytest.raises(ValueError, match="needs"):
+            other.from_checkpoint(ckpt)
+        for i in range(20):
+            obs = {k: v[i].numpy() for k, v in data.obs._asdict().items()}
+            a = agent.act(obs)
+            assert obs["action_mask"][a]
+        obs["action_mask"] = obs["action_mask"] * 0
+        with pytest.raises(NoProposalError):
+            agent.act(obs)
