@@ -55,7 +55,7 @@ from gapplanner.records import (
 )
 from gapplanner.road import Road, StraightRoad
 from gapplanner.safety import ttc_thw
-from gapplanner.solvers import QPSolver, SolverFactory, solver_factory
+from gapplanner.solvers import QPSolution, QPSolver, SolverFactory, solver_factory
 from gapplanner.validation import Scene, validate_inputs
 
 IntArray = NDArray[np.int64]
@@ -335,8 +335,8 @@ class Planner:
             solver = self._lat_solvers.get(ends[i])
             n_solves[i] = 1
             sol = (
-                solver.solve(np.zeros(red.H.shape[0]), -amax - a_p, amax - a_p)
-                if (solver is not None)
+                _safe_solve(solver, np.zeros(red.H.shape[0]), -amax - a_p, amax - a_p)
+                if solver is not None
                 else None
             )
             if sol is not None and sol.solved and sol.x is not None:
@@ -669,7 +669,7 @@ class Planner:
                 lo_r[3 * n : 4 * n] = lower[r] - off[3 * n : 4 * n]
                 up_r[4 * n :] = pr.ttc_upper[r] - off[4 * n :]
                 lo_r[4 * n :] = pr.ttc_lower[r] - off[4 * n :]
-                sol = self._lon_solver.solve(q_base + pr.s_target[r] * q_tgt, lo_r, up_r)
+                sol = _safe_solve(self._lon_solver, q_base + pr.s_target[r] * q_tgt, lo_r, up_r)
                 n_lon_solves += 1
                 if sol.solved and sol.x is not None:
                     U[r] = sol.x
@@ -806,6 +806,14 @@ class _Cycle:
     mask_cur: BoolArray
     mask_lead: BoolArray
     mask_fol: BoolArray
+
+
+def _safe_solve(solver: QPSolver, q: FloatArray, l: FloatArray, u: FloatArray) -> QPSolution:
+    """A solve whose crash counts as a failed solve (a user-supplied solver may raise)."""
+    try:
+        return solver.solve(q, l, u)
+    except Exception as exc:
+        return QPSolution(None, f"error: {type(exc).__name__}", False)
 
 
 def _default_factory(name: str) -> SolverFactory:

@@ -102,7 +102,7 @@ class DaqpSolver:
         status = _DAQP_STATUS.get(int(flag), f"exitflag {int(flag)}")
         if flag != 1:
             return QPSolution(None, status, False)
-        x: FloatArray = self._R_inv @ np.asarray(z, dtype=np.float64)
+        x: FloatArray = np.asarray(self._R_inv @ np.asarray(z), dtype=np.float64)
         if not np.isfinite(x).all():
             return QPSolution(None, "non-finite", False)
         return QPSolution(x, status, True)

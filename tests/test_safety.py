@@ -1,0 +1,63 @@
+"""ttc / thw as the paper defines them, and the closed-form braking fallback."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gapplanner import EgoState, PlannerConfig, braking_trajectory, ttc_thw
+
+
+def test_ttc_and_thw_when_the_host_follows_a_slower_vehicle() -> None:
+    # Bumper gap: 30 - 0 - (5 + 5) / 2 = 25 m; follower (host) 20 m/s, leader 15 m/s.
+    ttc, thw = ttc_thw(np.array(0.0), np.array(20.0), 5.0, np.array(30.0), np.array(15.0), 5.0)
+    assert float(ttc) == pytest.approx(25.0 / 5.0)
+    assert float(thw) == pytest.approx(25.0 / 20.0)
+
+
+def test_ttc_and_thw_when_the_host_leads_a_faster_vehicle() -> None:
+    # The reference is behind: it is the follower, the host the leader.
+    ttc, thw = ttc_thw(np.array(0.0), np.array(20.0), 5.0, np.array(-30.0), np.array(26.0), 4.0)
+    gap = 30.0 - 4.5
+    assert float(ttc) == pytest.approx(gap / 6.0)
+    assert float(thw) == pytest.approx(gap / 26.0)
+
+
+def test_ttc_is_infinite_when_the_follower_is_not_faster_and_thw_when_it_stands() -> None:
+    ttc, thw = ttc_thw(np.array(0.0), np.array(0.0), 5.0, np.array(30.0), np.array(3.0), 5.0)
+    assert math.isinf(float(ttc)) and math.isinf(float(thw))
+
+
+def test_overlapping_bodies_have_zero_ttc_and_thw() -> None:
+    ttc, thw = ttc_thw(np.array(0.0), np.array(20.0), 5.0, np.array(3.0), np.array(10.0), 5.0)
+    assert float(ttc) == 0.0 and float(thw) == 0.0
+
+
+@pytest.mark.parametrize("speed,accel", [(30.0, 1.5), (12.0, -3.0), (0.5, 0.0), (0.0, 0.0), (25.0, -7.0)])
+def test_fallback_is_flagged_and_brakes_within_the_limits(speed: float, accel: float) -> None:
+    cfg = PlannerConfig()
+    ego = EgoState(s=10.0, d=4.8, speed=speed, accel=accel, lat_speed=0.4)
+    traj = braking_trajectory(ego, cfg)
+    assert traj.is_fallback
+    assert traj.t.shape == (cfg.n_steps + 1,) and traj.jerk.shape == (cfg.n_steps,)
+    assert np.all(traj.speed >= 0.0)
+    braking = int(np.argmax(traj.accel <= 0.0))  # the ramp may start from a positive accel
+    assert np.all(np.diff(traj.speed[braking:]) <= 1e-9)
+    assert np.all(traj.accel[1:] >= -cfg.max_decel - 1e-9)
+    assert np.all(traj.accel[1:] <= max(accel, 0.0) + 1e-9)
+    assert np.all(np.diff(traj.s) >= -1e-9)
+    assert np.all(np.abs(traj.lat_accel) <= cfg.max_lat_accel + 1e-9)
+    assert abs(traj.lat_speed[-1]) < 1e-9 and abs(traj.d[-1] - 4.8) < 1.0
+    # Consistency: positions are the integral of the speeds (trapezoid is exact enough here).
+    ds = np.diff(traj.s)
+    assert np.all(np.abs(ds - 0.5 * (traj.speed[1:] + traj.speed[:-1]) * cfg.dt) < 0.05)
+
+
+def test_fallback_from_high_speed_reaches_standstill_if_the_horizon_allows() -> None:
+    cfg = PlannerConfig()
+    traj = braking_trajectory(EgoState(s=0.0, d=4.8, speed=20.0), cfg)
+    assert traj.speed[-1] == 0.0 and traj.accel[-1] == 0.0
+    # Stopping distance close to v^2 / (2 a) plus the ramp.
+    assert 20.0**2 / (2 * cfg.max_decel) < traj.s[-1] < 20.0**2 / (2 * cfg.max_decel) + 20.0 * 0.5
