@@ -14,8 +14,9 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import sys
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TypeVar
 
@@ -112,14 +113,16 @@ class SumoRuntime:
                 "another libsumo simulation is already running in this process "
                 "(libsumo runs one per process: close the other environment first)",
             )
+        captured = self._log_dir / "stderr.log"
         try:
-            if self._running:
-                libsumo.load(full)
-            else:
-                libsumo.start([str(sumo_binary("sumo")), *full])
+            with _stderr_to(captured):
+                if self._running:
+                    libsumo.load(full)
+                else:
+                    libsumo.start([str(sumo_binary("sumo")), *full])
         except libsumo.TraCIException as exc:
             self._running = bool(libsumo.simulation.isLoaded())
-            raise SumoError(scenario, seed, self._explain(exc)) from exc
+            raise SumoError(scenario, seed, self._explain(exc, captured)) from exc
         self._running = True
 
     def call(self, fn: Callable[..., T], *args: object) -> T:
@@ -145,12 +148,33 @@ class SumoRuntime:
         self.close()
         shutil.rmtree(self._log_dir, ignore_errors=True)
 
-    def _explain(self, exc: Exception) -> str:
+    def _explain(self, exc: Exception, captured: Path | None = None) -> str:
         text = str(exc)
-        try:
-            log = self._error_log.read_text().strip()
-        except OSError:
-            log = ""
-        if log:
-            text = f"{text}: {log.splitlines()[-1] if len(log) > 2000 else log}"
+        lines: list[str] = []
+        for path in (self._error_log, captured):
+            if path is None:
+                continue
+            try:
+                lines += [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+            except OSError:
+                pass
+        if lines:
+            text = f"{text}: " + " | ".join(dict.fromkeys(lines[-5:]))
         return text
+
+
+@contextlib.contextmanager
+def _stderr_to(path: Path) -> Iterator[None]:
+    """Redirect the process's stderr (file descriptor 2, where SUMO's C++ code writes) to
+    ``path`` for the duration of the block."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(path, "wb") as fh:
+            os.dup2(fh.fileno(), 2)
+            try:
+                yield
+            finally:
+                os.dup2(saved, 2)
+    finally:
+        os.close(saved)

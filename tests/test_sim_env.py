@@ -1,0 +1,243 @@
+"""The gymnasium environment: spaces, determinism, options semantics, modes, robustness."""
+
+from __future__ import annotations
+
+import gc
+import warnings
+from collections.abc import Iterator
+from typing import Any
+
+import gymnasium
+import libsumo
+import numpy as np
+import psutil
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sim
+from gapplanner import GapId
+from sim.config import HighwayConfig, SensorConfig
+from sim.env import HighwayEnv, interval_reward
+from sim.errors import InvalidActionError
+from sim.scenarios import Scenario, critical_boxed_in, critical_brake_to_merge, random
+from sim.traffic import EgoPlacement
+
+pytestmark = pytest.mark.sumo
+
+
+@pytest.fixture
+def make_env() -> Iterator[Any]:
+    if libsumo.simulation.isLoaded():  # a test elsewhere left its simulation open
+        libsumo.close()
+    made: list[HighwayEnv] = []
+
+    def make(**kwargs: Any) -> HighwayEnv:
+        for e in made:
+            e.close()
+        env = HighwayEnv(HighwayConfig(**kwargs))
+        made.append(env)
+        return env
+
+    yield make
+    for e in made:
+        e.close()
+
+
+def _run(env: HighwayEnv, seed: int, scenario: Scenario | None = None) -> tuple[list[float], dict[str, Any]]:
+    """One episode with a seeded random policy over the mask; returns the ego trace and metrics."""
+    obs, info = env.reset(seed=seed, options={"scenario": scenario} if scenario else None)
+    rng = np.random.default_rng(seed)
+    trace: list[float] = []
+    done = False
+    while not done:
+        a = int(rng.choice(np.flatnonzero(obs["action_mask"])))
+        obs, _, term, trunc, info = env.step(a)
+        trace += [*info["trace"]["s"], *info["trace"]["d"], *info["trace"]["speed"]]
+        done = term or trunc
+    return trace, info["metrics"]
+
+
+class _ComparableInfo(gymnasium.Wrapper[Any, Any, Any, Any]):
+    """Replaces the planner records in ``info`` (trajectories compare by identity) by their
+    gap ids and arrays, so check_env's determinism check can compare infos."""
+
+    @staticmethod
+    def _strip(info: dict[str, Any]) -> dict[str, Any]:
+        out = dict(info)
+        out["proposals"] = [p.gap.id for p in info["proposals"]]
+        t = info.get("trajectory")
+        out["trajectory"] = None if t is None else np.stack([t.t, t.s, t.d, t.speed])
+        return out
+
+    def reset(self, **kwargs: Any) -> Any:
+        obs, info = self.env.reset(**kwargs)
+        return obs, self._strip(info)
+
+    def step(self, action: Any) -> Any:
+        obs, r, term, trunc, info = self.env.step(action)
+        return obs, r, term, trunc, self._strip(info)
+
+
+def test_registered_and_passes_gymnasium_check_env(make_env: Any) -> None:
+    assert sim.ENV_ID in gymnasium.registry
+    env = make_env(episode_duration=8.0, invalid_action="keep")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*different from the unwrapped.*")
+        with pytest.warns(UserWarning, match="infinity"):  # unbounded feature boxes, by design
+            check_env(_ComparableInfo(env), skip_render_check=True)
+    obs, info = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    assert obs["gaps"].shape == (16, 5) and obs["vehicles"].shape == (40, 3)
+    np.testing.assert_array_equal(obs["action_mask"], info["action_mask"])
+    n = int(obs["action_mask"].sum())
+    assert n == len(info["proposals"]) >= 1
+    np.testing.assert_allclose(obs["gaps"][:n], [p.gap.features.as_array() for p in info["proposals"]],
+                               rtol=1e-6, atol=1e-6)
+    assert not obs["gaps"][n:].any()
+    vis = obs["vehicles"][obs["vehicles_mask"] == 1]
+    assert np.all(np.abs(vis[:, 0]) <= 1.0) and np.all(np.diff(np.abs(vis[:, 0])) >= 0)  # nearest first
+
+
+def test_gymnasium_make_with_mapping_config() -> None:
+    env = gymnasium.make(sim.ENV_ID, config={"mode": "high_level", "episode_duration": 5.0})
+    try:
+        assert env.action_space == gymnasium.spaces.Discrete(3)
+        obs, _ = env.reset(seed=1)
+        assert obs["action_mask"].shape == (3,) and obs["action_mask"][0] == 1
+    finally:
+        env.close()
+
+
+def test_same_seed_gives_the_same_trajectory(make_env: Any) -> None:
+    env = make_env(episode_duration=15.0)
+    first, m1 = _run(env, seed=21, scenario=random(40, 21))
+    second, m2 = _run(env, seed=21, scenario=random(40, 21))
+    assert first == second and m1 == m2
+    third, _ = _run(env, seed=22, scenario=random(40, 22))
+    assert third != first
+
+
+@pytest.mark.parametrize("n", [0, 10, 80])
+def test_episodes_run_to_the_end(make_env: Any, n: int) -> None:
+    env = make_env(episode_duration=12.0)
+    _, m = _run(env, seed=n + 1, scenario=random(n, n + 1))
+    assert m["end_reason"] in ("time_limit", "collision")
+    assert m["duration"] == pytest.approx(12.0) or m["collisions"] == 1
+    assert m["distance"] > 0 and m["decisions"] >= 1
+
+
+def test_options_duration_discounting_and_reasking(make_env: Any) -> None:
+    env = make_env(episode_duration=30.0)
+    sc = Scenario(name="empty", seed=1, ego=EgoPlacement(lane=1, s=300.0, speed=25.0), vehicles=())
+    obs, info = env.reset(options={"scenario": sc})
+    ids = [p.gap.id for p in info["proposals"]]
+    assert ids == [GapId(0, None, None), GapId(1, None, None), GapId(2, None, None)]
+    gamma, vdes = env.config.gamma, env.config.desired_speed
+
+    def check(info: dict[str, Any], reward: float, penalty: float) -> None:
+        v = info["trace"]["speed"].reshape(info["duration"], 5).mean(axis=1)
+        expected = sum(gamma**i * interval_reward(float(vi), vdes, penalty if i == 0 else 0.0)
+                       for i, vi in enumerate(v))
+        assert reward == pytest.approx(expected, rel=1e-12)
+
+    # Change to the left: the option runs several seconds without asking, until reached.
+    obs, r, term, trunc, info = env.step(ids.index(GapId(2, None, None)))
+    assert info["option_end"] == "reached" and 3 <= info["duration"] <= 6
+    assert info["ego_lane"] == 2 and info["chosen_gap"] == GapId(2, None, None)
+    check(info, float(r), 0.0)  # first choice of the episode: no p_ac
+    # The gap the ego now sits in is reached at the first check: a 1-s option, same gap, no p_ac.
+    ids = [p.gap.id for p in info["proposals"]]
+    assert obs["gaps"][ids.index(GapId(2, None, None)), 4] == 0.0  # association flag
+    obs, r, *_, info = env.step(ids.index(GapId(2, None, None)))
+    assert info["duration"] == 1 and info["option_end"] == "reached"
+    check(info, float(r), 0.0)
+    # A different gap: p_ac in its first interval.
+    ids = [p.gap.id for p in info["proposals"]]
+    obs, r, *_, info = env.step(ids.index(GapId(1, None, None)))
+    assert info["duration"] >= 3
+    check(info, float(r), env.config.change_penalty)
+
+
+def test_masked_action_raises_by_default(make_env: Any) -> None:
+    env = make_env(episode_duration=5.0)
+    obs, _ = env.reset(seed=2, options={"scenario": random(0, 2)})
+    bad = int(np.flatnonzero(obs["action_mask"] == 0)[0])
+    with pytest.raises(InvalidActionError):
+        env.step(bad)
+
+
+def _state(env: HighwayEnv) -> dict[str, tuple[int, float, float]]:
+    road = env.road
+    return {o.id: (road.lane_of(o.d or 0.0), round(o.s - env.world.ego.s, 6), o.speed) for o in env.world.objects}
+
+
+def test_critical_scenarios_start_in_their_documented_states(make_env: Any) -> None:
+    env = make_env()
+    obs, info = env.reset(options={"scenario": critical_boxed_in()})
+    assert env.world.ego_lane == 2 and env.world.ego.speed == 20.0 and env.world.ego.s == 300.0
+    assert _state(env) == {
+        "A": (2, 22.0, 20.0), "B": (2, -25.0, 20.0), "C": (1, 11.5, 20.0), "D": (1, -35.0, 20.0),
+        "E": (1, 60.0, 20.0), "F": (0, -40.0, 20.0), "G": (0, -90.0, 20.0),
+    }
+    assert {p.gap.id for p in info["proposals"]} == {GapId(2, "A", "B"), GapId(1, "C", "D")}
+    obs, info = env.reset(options={"scenario": critical_brake_to_merge()})
+    assert env.world.ego_lane == 0 and env.world.ego.speed == 22.0
+    assert _state(env) == {"P": (0, 25.0, 22.0), "Q": (1, 10.0, 22.0), "S": (1, 40.0, 22.0)}
+    assert {p.gap.id for p in info["proposals"]} == {GapId(0, "P", None), GapId(1, "Q", None)}
+    # The high-level agent (3 s lane changes) can only keep its lane in both.
+    env = make_env(mode="high_level")
+    for sc in (critical_boxed_in(), critical_brake_to_merge()):
+        obs, info = env.reset(options={"scenario": sc})
+        assert obs["action_mask"].tolist() == [1, 0, 0]
+
+
+def test_high_level_left_changes_lane_in_three_seconds(make_env: Any) -> None:
+    env = make_env(mode="high_level", episode_duration=20.0)
+    sc = Scenario(name="empty", seed=1, ego=EgoPlacement(lane=0, s=300.0, speed=25.0), vehicles=())
+    obs, _ = env.reset(options={"scenario": sc})
+    assert obs["action_mask"].tolist() == [1, 1, 0]
+    lanes = []
+    for a in (1, 1, 0, 0, 0):  # a third 'left' would target lane 2: the ego crossed at ~1.5 s
+        obs, r, _, _, info = env.step(a)
+        assert info["duration"] == 1
+        lanes.append(info["ego_lane"])
+    assert lanes[0] == 0 and lanes[-1] == 1 and abs(env.world.ego.d - env.road.lane_center(1)) < 0.3
+    assert info["trace"]["speed"].shape == (5,)
+
+
+def test_sumo_controlled_ego_is_measured_by_the_same_metrics(make_env: Any) -> None:
+    env = make_env(mode="sumo", episode_duration=20.0)
+    _, m = _run(env, seed=5, scenario=random(30, 5))
+    assert m["mode"] == "sumo" and m["duration"] == pytest.approx(20.0)
+    assert m["average_speed"] > 5.0 and m["planner_fallbacks"] == 0
+    assert set(m) >= {"average_speed", "distance", "duration", "lane_changes", "collisions", "min_ttc",
+                      "min_thw", "planner_fallbacks"}
+
+
+def test_noisy_sensor_runs_on_the_kalman_tracker(make_env: Any) -> None:
+    env = make_env(episode_duration=6.0,
+                   sensor=SensorConfig(position_std=0.5, lateral_std=0.1, speed_std=0.3, dropout_prob=0.1))
+    obs, info = env.reset(options={"scenario": random(40, 9)})
+    assert env.sensor.tracker is not None and obs["vehicles_mask"].sum() > 0
+    truth = {o.id: o.s for o in env.world.objects}
+    seen = env._objects
+    assert seen and all(o.id in truth for o in seen)
+    assert np.mean([abs(o.s - truth[o.id]) for o in seen]) < 1.0
+    _, m = _run(env, seed=9, scenario=random(40, 9))
+    assert m["duration"] > 0
+
+
+def test_reset_and_close_many_times_without_leaking(make_env: Any) -> None:
+    env = make_env(episode_duration=2.0)
+    proc = psutil.Process()
+    for i in range(60):
+        env.reset(seed=i, options={"scenario": random(20, i)})
+        env.step(0)
+        if i % 3 == 0:
+            env.close()
+        if i == 19:
+            gc.collect()
+            base = proc.memory_info().rss
+    gc.collect()
+    growth = proc.memory_info().rss - base
+    assert growth < 20e6, f"memory grew by {growth / 1e6:.1f} MB over 40 resets"
