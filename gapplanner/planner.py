@@ -542,23 +542,25 @@ class Planner:
     def _safety(
         self, cyc: _Cycle, rows: IntArray, s: FloatArray, v: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        """Minimum ttc and thw (C,) of candidates ``rows`` against their relevant vehicles."""
-        L = cyc.scene.ego.length
-        ttc_min = np.full(rows.shape[0], np.inf)
-        thw_min = np.full(rows.shape[0], np.inf)
-        for idx, mask in (
-            (cyc.cur_idx, cyc.mask_cur),
-            (cyc.lead_idx, cyc.mask_lead),
-            (cyc.fol_idx, cyc.mask_fol),
-        ):
-            m = mask[rows]
-            if not m.any():
-                continue
-            ref = idx[rows]
-            ttc, thw = ttc_thw(s, v, L, cyc.pred[ref], cyc.speed[ref][:, None], cyc.length[ref][:, None])
-            ttc_min = np.minimum(ttc_min, np.where(m, ttc, np.inf).min(axis=1))
-            thw_min = np.minimum(thw_min, np.where(m, thw, np.inf).min(axis=1))
-        return ttc_min, thw_min
+        """Minimum ttc and thw (C,) of candidates ``rows`` against their relevant vehicles.
+
+        The three relevant roles (current-lane leader, target leader, target follower) are
+        stacked on a leading axis and evaluated in one vectorised call, each at its knots.
+        """
+        ref = np.stack([cyc.cur_idx[rows], cyc.lead_idx[rows], cyc.fol_idx[rows]])  # (3, C)
+        mask = np.stack([cyc.mask_cur[rows], cyc.mask_lead[rows], cyc.mask_fol[rows]])
+        ttc, thw = ttc_thw(
+            s[None],
+            v[None],
+            cyc.scene.ego.length,
+            cyc.pred[ref],
+            cyc.speed[ref][..., None],
+            cyc.length[ref][..., None],
+        )
+        return (
+            np.where(mask, ttc, np.inf).min(axis=(0, 2)),
+            np.where(mask, thw, np.inf).min(axis=(0, 2)),
+        )
 
     def _decide(self, cyc: _Cycle) -> tuple[tuple[GapPlan, ...], int, dict[str, float]]:
         cfg, lon = self.config, self._lon
@@ -630,8 +632,6 @@ class Planner:
                     best_cost[gi] = cst
                     best[gi] = r
 
-        evaluate(np.flatnonzero(shortcut))
-
         # Remaining live candidates go to the solver, cheapest lower bound first per gap;
         # a candidate whose lower bound is not below its gap's best so far is skipped.
         pending: dict[int, list[int]] = {}
@@ -648,10 +648,23 @@ class Planner:
         q_base = lon.G @ p_base
         q_tgt = lon.G[:, 4]
         n = self._n
-        while pending:
+        # Round 0 is evaluated together with the shortcut candidates; its picks are bounded by
+        # the shortcut costs only provisionally (they may still fail ttc/thw), so nothing is
+        # discarded before the real best costs are known.
+        first_round = True
+        provisional = np.full(n_gaps, np.inf)
+        sc_rows = np.flatnonzero(shortcut)
+        np.minimum.at(provisional, pr.gap_index[sc_rows], bound[sc_rows])
+        while pending or first_round:
             picks: list[int] = []
             for gi in list(pending):
                 queue = pending[gi]
+                if first_round:
+                    if bound[queue[0]] < provisional[gi]:
+                        picks.append(queue.pop(0))
+                    if not queue:
+                        del pending[gi]
+                    continue
                 while queue and bound[queue[0]] >= best_cost[gi]:
                     queue.pop(0)
                     n_pruned += 1
@@ -659,7 +672,7 @@ class Planner:
                     del pending[gi]
                     continue
                 picks.append(queue.pop(0))
-            if not picks:
+            if not picks and not first_round:
                 break
             solved: list[int] = []
             for r in picks:
@@ -676,10 +689,13 @@ class Planner:
                     solved.append(r)
                 else:
                     verdict[r] = _INFEASIBLE if sol.status in _INFEASIBLE_STATUS else _SOLVER
-            if solved:
-                rows = np.array(solved, dtype=np.int64)
+            rows = np.array(solved, dtype=np.int64)
+            if rows.size:
                 s[rows], v[rows], a[rows] = self._states(U[rows], x0)
-                evaluate(rows)
+            if first_round:
+                rows = np.concatenate([sc_rows, rows])
+                first_round = False
+            evaluate(rows)
 
         plans = self._records(cyc, best, verdict, total, ttc_all, thw_all, U, s, v, a)
         stats = {
