@@ -185,7 +185,8 @@ class CollectResult:
 
 def episode_task(config: CollectConfig, index: int) -> EpisodeTask:
     """The task of episode ``index``: its seed from ``(config.seed, index)``, then its scene."""
-    seed = int(np.random.SeedSequence([config.seed, index]).generate_state(1, np.uint32)[0])
+    state = np.random.SeedSequence([config.seed, index]).generate_state(1, np.uint32)
+    seed = int(state[0]) & 0x7FFFFFFF  # < 2**31: a valid SUMO seed
     rng = np.random.default_rng(seed)
     n_vehicles = int(rng.integers(config.min_vehicles, config.max_vehicles + 1))
     return EpisodeTask(index=index, seed=seed, n_vehicles=n_vehicles)
@@ -293,6 +294,39 @@ def _jsonable(value: Any) -> Any:
     return repr(value)
 
 
+class ScenarioResetEnv:
+    """Adapts ``sim/Highway-v0`` to collection's reset contract.
+
+    ``reset(seed=s, options={"n_vehicles": n})`` becomes
+    ``reset(seed=s, options={"scenario": sim.scenarios.random(n, s)})``.
+    """
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self.unwrapped = getattr(env, "unwrapped", env)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """Start the random scene of ``seed`` with ``options["n_vehicles"]`` vehicles."""
+        from sim import scenarios
+
+        options = dict(options or {})
+        if "n_vehicles" in options and seed is not None:
+            options = {"scenario": scenarios.random(int(options.pop("n_vehicles")), int(seed))}
+        result: tuple[Any, dict[str, Any]] = self.env.reset(seed=seed, options=options)
+        return result
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """One decision of the wrapped env."""
+        result: tuple[Any, SupportsFloat, bool, bool, dict[str, Any]] = self.env.step(action)
+        return result
+
+    def close(self) -> None:
+        """Close the wrapped env (ends its SUMO)."""
+        self.env.close()
+
+
 def make_sumo_env(mode: str, overrides: Mapping[str, Any]) -> EnvLike:
     """The SUMO highway through gymnasium: ``gymnasium.make("sim/Highway-v0", config=...)``."""
     import gymnasium
@@ -302,8 +336,7 @@ def make_sumo_env(mode: str, overrides: Mapping[str, Any]) -> EnvLike:
 
     config = HighwayConfig(mode="high_level" if mode == "highlevel" else "options")
     config = apply_overrides(config, overrides)
-    env: EnvLike = gymnasium.make("sim/Highway-v0", config=config)
-    return env
+    return ScenarioResetEnv(gymnasium.make("sim/Highway-v0", config=config))
 
 
 def describe_env(env: Any) -> Any:
@@ -481,7 +514,7 @@ def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
                 "collect": config.identity(),
                 "seeds": {
                     "run_seed": config.seed,
-                    "episode_seed": "SeedSequence([run_seed, index]).generate_state(1, uint32)[0]",
+                    "episode_seed": "SeedSequence([run_seed, index]).generate_state(1)[0] & 0x7FFFFFFF",
                     "n_vehicles": "default_rng(episode_seed).integers(min_vehicles, max_vehicles+1)",
                     "policy": "default_rng([episode_seed, 1])",
                 },

@@ -169,19 +169,20 @@ def test_config_validation_and_overrides() -> None:
 @pytest.mark.sumo
 def test_real_sumo_collect_then_train(tmp_path: Path) -> None:
     pytest.importorskip("libsumo")
-    sim = pytest.importorskip("sim")
-    if not hasattr(sim, "HighwayEnv") and "sim/Highway-v0" not in __import__("gymnasium").registry:
-        pytest.skip("sim has no registered Highway-v0 yet")
+    gymnasium = pytest.importorskip("gymnasium")
+    pytest.importorskip("sim")
+    assert "sim/Highway-v0" in gymnasium.registry
     from rlselect.dataset import load_tensors
     from rlselect.trainer import TrainConfig, Trainer
 
     root = tmp_path / "ds"
-    config = CollectConfig(out=str(root), transitions=30, workers=2, max_vehicles=20,
-                           max_episode_transitions=10, env_overrides={"episode_duration": 20.0})  # fmt: skip
+    config = CollectConfig(out=str(root), transitions=40, workers=2, max_vehicles=30,
+                           max_episode_transitions=12, env_overrides={"episode_duration": 20.0})  # fmt: skip
     result = collect(config, progress=False)
-    assert result.transitions >= 30
+    assert result.transitions >= 40 and result.worker_restarts == 0
     manifest = verify_dataset(root)
     assert manifest.schema is not None and manifest.schema["obs/ego"][0] == [3]
+    assert read_metadata(root)["env"]["episode_duration"] == 20.0
     data = load_tensors(root)
     assert (data.duration >= 1).all()
     trainer = Trainer(
