@@ -154,10 +154,8 @@ class SumoRuntime:
         for path in (self._error_log, captured):
             if path is None:
                 continue
-            try:
+            with contextlib.suppress(OSError):
                 lines += [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
-            except OSError:
-                pass
         if lines:
             text = f"{text}: " + " | ".join(dict.fromkeys(lines[-5:]))
         return text

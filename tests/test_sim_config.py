@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from gapplanner import PlannerConfig
@@ -70,7 +72,7 @@ def test_random_placement_is_seeded_and_keeps_clearance() -> None:
     assert len(a) == 80
     for lane in range(c.n_lanes):
         row = sorted((p.s, p.length) for p in a if p.lane == lane)
-        for (s1, l1), (s2, l2) in zip(row, row[1:], strict=False):
+        for (s1, l1), (s2, l2) in itertools.pairwise(row):
             assert s2 - s1 >= 0.5 * (l1 + l2) + c.traffic.min_clearance - 1e-9
     speeds = [p.desired_speed for p in a]
     assert min(speeds) >= c.traffic.speed_min and max(speeds) <= c.traffic.speed_max

@@ -91,8 +91,9 @@ def test_registered_and_passes_gymnasium_check_env(make_env: Any) -> None:
     np.testing.assert_array_equal(obs["action_mask"], info["action_mask"])
     n = int(obs["action_mask"].sum())
     assert n == len(info["proposals"]) >= 1
-    np.testing.assert_allclose(obs["gaps"][:n], [p.gap.features.as_array() for p in info["proposals"]],
-                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        obs["gaps"][:n], [p.gap.features.as_array() for p in info["proposals"]], rtol=1e-6, atol=1e-6
+    )
     assert not obs["gaps"][n:].any()
     vis = obs["vehicles"][obs["vehicles_mask"] == 1]
     assert np.all(np.abs(vis[:, 0]) <= 1.0) and np.all(np.diff(np.abs(vis[:, 0])) >= 0)  # nearest first
@@ -136,12 +137,13 @@ def test_options_duration_discounting_and_reasking(make_env: Any) -> None:
 
     def check(info: dict[str, Any], reward: float, penalty: float) -> None:
         v = info["trace"]["speed"].reshape(info["duration"], 5).mean(axis=1)
-        expected = sum(gamma**i * interval_reward(float(vi), vdes, penalty if i == 0 else 0.0)
-                       for i, vi in enumerate(v))
+        expected = sum(
+            gamma**i * interval_reward(float(vi), vdes, penalty if i == 0 else 0.0) for i, vi in enumerate(v)
+        )
         assert reward == pytest.approx(expected, rel=1e-12)
 
     # Change to the left: the option runs several seconds without asking, until reached.
-    obs, r, term, trunc, info = env.step(ids.index(GapId(2, None, None)))
+    obs, r, _term, _trunc, info = env.step(ids.index(GapId(2, None, None)))
     assert info["option_end"] == "reached" and 3 <= info["duration"] <= 6
     assert info["ego_lane"] == 2 and info["chosen_gap"] == GapId(2, None, None)
     check(info, float(r), 0.0)  # first choice of the episode: no p_ac
@@ -168,7 +170,9 @@ def test_masked_action_raises_by_default(make_env: Any) -> None:
 
 def _state(env: HighwayEnv) -> dict[str, tuple[int, float, float]]:
     road = env.road
-    return {o.id: (road.lane_of(o.d or 0.0), round(o.s - env.world.ego.s, 6), o.speed) for o in env.world.objects}
+    return {
+        o.id: (road.lane_of(o.d or 0.0), round(o.s - env.world.ego.s, 6), o.speed) for o in env.world.objects
+    }
 
 
 def test_critical_scenarios_start_in_their_documented_states(make_env: Any) -> None:
@@ -176,8 +180,13 @@ def test_critical_scenarios_start_in_their_documented_states(make_env: Any) -> N
     obs, info = env.reset(options={"scenario": critical_boxed_in()})
     assert env.world.ego_lane == 2 and env.world.ego.speed == 20.0 and env.world.ego.s == 300.0
     assert _state(env) == {
-        "A": (2, 22.0, 20.0), "B": (2, -25.0, 20.0), "C": (1, 11.5, 20.0), "D": (1, -35.0, 20.0),
-        "E": (1, 60.0, 20.0), "F": (0, -40.0, 20.0), "G": (0, -90.0, 20.0),
+        "A": (2, 22.0, 20.0),
+        "B": (2, -25.0, 20.0),
+        "C": (1, 11.5, 20.0),
+        "D": (1, -35.0, 20.0),
+        "E": (1, 60.0, 20.0),
+        "F": (0, -40.0, 20.0),
+        "G": (0, -90.0, 20.0),
     }
     assert {p.gap.id for p in info["proposals"]} == {GapId(2, "A", "B"), GapId(1, "C", "D")}
     obs, info = env.reset(options={"scenario": critical_brake_to_merge()})
@@ -198,7 +207,7 @@ def test_high_level_left_changes_lane_in_three_seconds(make_env: Any) -> None:
     assert obs["action_mask"].tolist() == [1, 1, 0]
     lanes = []
     for a in (1, 1, 0, 0, 0):  # a third 'left' would target lane 2: the ego crossed at ~1.5 s
-        obs, r, _, _, info = env.step(a)
+        obs, _r, _, _, info = env.step(a)
         assert info["duration"] == 1
         lanes.append(info["ego_lane"])
     assert lanes[0] == 0 and lanes[-1] == 1 and abs(env.world.ego.d - env.road.lane_center(1)) < 0.3
@@ -210,14 +219,24 @@ def test_sumo_controlled_ego_is_measured_by_the_same_metrics(make_env: Any) -> N
     _, m = _run(env, seed=5, scenario=random(30, 5))
     assert m["mode"] == "sumo" and m["duration"] == pytest.approx(20.0)
     assert m["average_speed"] > 5.0 and m["planner_fallbacks"] == 0
-    assert set(m) >= {"average_speed", "distance", "duration", "lane_changes", "collisions", "min_ttc",
-                      "min_thw", "planner_fallbacks"}
+    assert set(m) >= {
+        "average_speed",
+        "distance",
+        "duration",
+        "lane_changes",
+        "collisions",
+        "min_ttc",
+        "min_thw",
+        "planner_fallbacks",
+    }
 
 
 def test_noisy_sensor_runs_on_the_kalman_tracker(make_env: Any) -> None:
-    env = make_env(episode_duration=6.0,
-                   sensor=SensorConfig(position_std=0.5, lateral_std=0.1, speed_std=0.3, dropout_prob=0.1))
-    obs, info = env.reset(options={"scenario": random(40, 9)})
+    env = make_env(
+        episode_duration=6.0,
+        sensor=SensorConfig(position_std=0.5, lateral_std=0.1, speed_std=0.3, dropout_prob=0.1),
+    )
+    obs, _info = env.reset(options={"scenario": random(40, 9)})
     assert env.sensor.tracker is not None and obs["vehicles_mask"].sum() > 0
     truth = {o.id: o.s for o in env.world.objects}
     seen = env._objects

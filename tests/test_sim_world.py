@@ -46,8 +46,12 @@ def test_requested_number_of_vehicles_is_on_the_road_at_start(world: HighwayWorl
 
 def test_follower_brakes_when_the_ego_slows_in_front_of_it(world: HighwayWorld) -> None:
     v = 25.0
-    sc = Scenario(name="follower", seed=1, ego=EgoPlacement(lane=1, s=300.0, speed=v),
-                  vehicles=(_steady("F", 1, 270.0, v),))
+    sc = Scenario(
+        name="follower",
+        seed=1,
+        ego=EgoPlacement(lane=1, s=300.0, speed=v),
+        vehicles=(_steady("F", 1, 270.0, v),),
+    )
     world.reset(sc)
     speeds = []
     for _ in range(15):  # 3 s braking at 4 m/s^2
@@ -63,8 +67,12 @@ def test_follower_brakes_when_the_ego_slows_in_front_of_it(world: HighwayWorld) 
 
 def _merge(world: HighwayWorld, change: bool) -> list[float]:
     v = 25.0
-    sc = Scenario(name="merge", seed=2, ego=EgoPlacement(lane=0, s=300.0, speed=v),
-                  vehicles=(_steady("T", 1, 282.0, v),))
+    sc = Scenario(
+        name="merge",
+        seed=2,
+        ego=EgoPlacement(lane=0, s=300.0, speed=v),
+        vehicles=(_steady("T", 1, 282.0, v),),
+    )
     world.reset(sc)
     d0, d1 = world.road.lane_center(0), world.road.lane_center(1)
     speeds = []
@@ -87,8 +95,12 @@ def test_vehicle_on_the_target_lane_reacts_when_the_ego_merges_ahead_of_it(world
 
 def test_collision_is_detected_and_nothing_is_teleported(world: HighwayWorld) -> None:
     v = 20.0
-    sc = Scenario(name="crash", seed=3, ego=EgoPlacement(lane=1, s=300.0, speed=v),
-                  vehicles=(_steady("L", 1, 315.0, 10.0),))
+    sc = Scenario(
+        name="crash",
+        seed=3,
+        ego=EgoPlacement(lane=1, s=300.0, speed=v),
+        vehicles=(_steady("L", 1, 315.0, 10.0),),
+    )
     world.reset(sc)
     hit = None
     for _ in range(20):
