@@ -430,56 +430,50 @@ class Planner:
         c_gap = np.array(cand_gap, dtype=np.int64)
         c_prof = np.array(cand_prof, dtype=np.int64)
 
-        # Constant-velocity predictions on knots 1..N and the safe-distance bounds they imply.
-        h, d0, L = cfg.time_headway, cfg.min_distance, ego.length
-        pred = predict_constant_velocity(scene.s, scene.speed, self._t1)  # (n, N)
-        half_len = 0.5 * (scene.length + L)[:, None]
-        inf_row = np.full((1, self._n), np.inf)
-        T_ttc = cfg.min_ttc
-        lead_hi = np.vstack([pred - half_len - d0, inf_row])
-        fol_lo = np.vstack([pred + half_len + d0 + h * scene.speed[:, None], -inf_row])
-        # ttc >= T as linear rows on s_k + T v_k (shrunk by a micrometre against rounding).
-        ttc_hi = np.vstack([pred - half_len + T_ttc * scene.speed[:, None] - _ROW_MARGIN, inf_row])
-        ttc_lo = np.vstack([pred + half_len + T_ttc * scene.speed[:, None] + _ROW_MARGIN, -inf_row])
+        # Constant-velocity predictions on knots 1..N and the bounds they imply, per object
+        # (row n_obj is the "no vehicle" sentinel): [leader s+hv, follower s, leader ttc,
+        # follower ttc], each (n+1, N). ttc >= T is linear: rows on s_k + T v_k (tightened by a
+        # micrometre against rounding).
+        h, d0, L, T_ttc = cfg.time_headway, cfg.min_distance, ego.length, cfg.min_ttc
+        pred = np.zeros((n_obj + 1, self._n))
+        pred[:n_obj] = predict_constant_velocity(scene.s, scene.speed, self._t1)
+        speed = np.append(scene.speed, 0.0)
+        half_len = (0.5 * (np.append(scene.length, 0.0) + L))[:, None]
+        bounds = np.empty((4, n_obj + 1, self._n))
+        bounds[0] = pred - half_len - d0
+        bounds[1] = pred + half_len + d0 + h * speed[:, None]
+        bounds[2] = pred - half_len + (T_ttc * speed - _ROW_MARGIN)[:, None]
+        bounds[3] = pred + half_len + (T_ttc * speed + _ROW_MARGIN)[:, None]
+        bounds[0::2, n_obj] = np.inf
+        bounds[1::2, n_obj] = -np.inf
         x0 = np.array([ego.s, ego.speed, ego.accel])
         p_base = np.array([ego.s, ego.speed, ego.accel, cfg.desired_speed, 0.0])
         # Gap target point at T: the free-driving end position clipped into the gap's safe
         # interval [follower bound, leader bound - h * v_leader] at the last knot.
-        v_lead = np.append(scene.speed, 0.0)[g_lead]
-        lo_T = fol_lo[g_fol, -1]
-        hi_T = lead_hi[g_lead, -1] - h * v_lead
+        lo_T = bounds[1, g_fol, -1]
+        hi_T = bounds[0, g_lead, -1] - h * speed[g_lead]
         free_T = float(lon.free_end @ p_base)
-        clipped = np.clip(free_T, lo_T, hi_T)
-        g_target = clipped.copy()
+        g_target = np.clip(free_T, lo_T, hi_T)
         squeezed = lo_T > hi_T  # both finite: the gap is too short at T, aim at its middle
         g_target[squeezed] = 0.5 * (lo_T[squeezed] + hi_T[squeezed])
 
+        n_c = len(cand_gap)
         occ = np.stack([p.occupies[:, 1:] for p in profiles])  # (P, n_lanes, N)
-        keep = c_prof == 0
+        keep = (c_prof == 0)[:, None]
         tgt_lane = np.array([gaps[gi].lane for gi in cand_gap], dtype=np.int64)
-        mask_tgt = (
-            np.where(keep[:, None], True, occ[c_prof, tgt_lane])
-            if len(c_gap)
-            else (np.zeros((0, self._n), dtype=np.bool_))
-        )
-        mask_cur = (
-            np.where(keep[:, None], False, occ[c_prof, ego_lane])
-            if len(c_gap)
-            else (np.zeros((0, self._n), dtype=np.bool_))
-        )
-        cur_idx = np.full(len(c_gap), cur_leader, dtype=np.int64)
+        mask_tgt = keep | occ[c_prof, tgt_lane] if n_c else np.zeros((0, self._n), np.bool_)
+        mask_cur = ~keep & occ[c_prof, ego_lane] if n_c else np.zeros((0, self._n), np.bool_)
+        cur_idx = np.full(n_c, cur_leader, dtype=np.int64)
         lead_idx = g_lead[c_gap]
         fol_idx = g_fol[c_gap]
-        upper = np.minimum(
-            np.where(mask_cur, lead_hi[cur_idx], np.inf),
-            np.where(mask_tgt, lead_hi[lead_idx], np.inf),
-        )
-        lower = np.where(mask_tgt, fol_lo[fol_idx], -np.inf)
-        t_upper = np.minimum(
-            np.where(mask_cur, ttc_hi[cur_idx], np.inf),
-            np.where(mask_tgt, ttc_hi[lead_idx], np.inf),
-        )
-        t_lower = np.where(mask_tgt, ttc_lo[fol_idx], -np.inf)
+        inf = np.inf
+        lead_b = bounds[0::2, lead_idx]  # (2, C, N): safe distance, ttc
+        cur_b = bounds[0::2, cur_idx]
+        fol_b = bounds[1::2, fol_idx]
+        upper2 = np.minimum(np.where(mask_cur, cur_b, inf), np.where(mask_tgt, lead_b, inf))
+        lower2 = np.where(mask_tgt, fol_b, -inf)
+        upper, t_upper = upper2[0], upper2[1]
+        lower, t_lower = lower2[0], lower2[1]
         problems = LongitudinalProblems(
             x0=x0,
             v_des=cfg.desired_speed,
@@ -497,8 +491,8 @@ class Planner:
             profiles=tuple(profiles),
             problems=problems,
             blocked=blocked,
-            pred=np.vstack([pred, np.zeros((1, self._n))]),
-            speed=np.append(scene.speed, 0.0),
+            pred=pred,
+            speed=speed,
             length=np.append(scene.length, 0.0),
             cur_idx=cur_idx,
             lead_idx=lead_idx,
@@ -599,7 +593,6 @@ class Planner:
         lon_lb = self._lon_cost(U, v, s, pr.s_target).sum(axis=0)
         bound = lat_cost[pr.profile_index] + lon_lb  # exact lower bound of each candidate's cost
 
-        has_traj = np.zeros(C, dtype=np.bool_)
         total = np.full(C, np.inf)
         ttc_all = np.full(C, np.inf)
         thw_all = np.full(C, np.inf)
@@ -625,7 +618,6 @@ class Planner:
                 np.where(ttc_r < cfg.min_ttc, _TTC, np.where(thw_r < cfg.min_thw, _THW, _OK)),
             )
             verdict[rows] = code
-            has_traj[rows] = True
             for r, c_ok, cst in zip(rows.tolist(), (code == _OK).tolist(), cost.tolist(), strict=True):
                 gi = pr.gap_index[r]
                 if c_ok and cst < best_cost[gi]:
