@@ -1,0 +1,147 @@
+"""Benchmark of the SUMO highway environment; prints ONE JSON object.
+
+* ``planner_in_loop``: options mode with a random policy (the paper's data collection) on
+  seeded scenes of 10, 40 and 80 vehicles: simulated seconds per wall second, decisions
+  (transitions) per second, SUMO steps per second;
+* ``plain_sumo``: the same scenes stepped by SUMO alone (SUMO-driven ego, no planner, no
+  observation): simulated seconds per wall second; ``ratio`` = planner-in-loop / plain;
+* ``collection``: random-policy collection on the training distribution (0..70 vehicles)
+  with 1 and with 2 worker processes run side by side, and the projected wall time for
+  5e5 transitions with 2 workers.
+
+Run: ``.venv/bin/python benchmarks/bench_env.py`` (about 1.5 minutes on 2 cores).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import platform
+import time
+from typing import Any
+
+import numpy as np
+
+SIM_SECONDS = 40.0
+"""Simulated time per measured episode [s]."""
+SCENES = (0, 1)
+"""Scene seeds per vehicle count."""
+
+
+def _planner_in_loop(n: int) -> dict[str, float]:
+    from sim.config import HighwayConfig
+    from sim.env import HighwayEnv
+    from sim.scenarios import random
+
+    env = HighwayEnv(HighwayConfig(episode_duration=SIM_SECONDS))
+    sim_time = wall = 0.0
+    decisions = steps = 0
+    for seed in SCENES:
+        rng = np.random.default_rng(seed)
+        obs, _ = env.reset(options={"scenario": random(n, 1000 + seed)})
+        t0 = time.perf_counter()
+        done = False
+        while not done:
+            a = int(rng.choice(np.flatnonzero(obs["action_mask"])))
+            obs, _, term, trunc, info = env.step(a)
+            decisions += 1
+            done = term or trunc
+        wall += time.perf_counter() - t0
+        sim_time += info["time"]
+        steps += round(info["time"] / env.config.step_length)
+    env.close()
+    return {
+        "sim_s_per_wall_s": sim_time / wall,
+        "decisions_per_s": decisions / wall,
+        "steps_per_s": steps / wall,
+        "mean_option_s": sim_time / decisions,
+    }
+
+
+def _plain_sumo(n: int) -> dict[str, float]:
+    from sim.config import HighwayConfig
+    from sim.scenarios import random
+    from sim.world import HighwayWorld
+
+    world = HighwayWorld(HighwayConfig(mode="sumo", episode_duration=SIM_SECONDS))
+    sim_time = wall = 0.0
+    n_steps = round(SIM_SECONDS / world.config.step_length)
+    for seed in SCENES:
+        world.reset(random(n, 1000 + seed), ego_mode="sumo")
+        t0 = time.perf_counter()
+        for _ in range(n_steps):
+            world.step()
+        wall += time.perf_counter() - t0
+        sim_time += world.time
+    world.cleanup()
+    return {"sim_s_per_wall_s": sim_time / wall}
+
+
+def _collect(args: tuple[int, float]) -> tuple[int, float, float]:
+    """Worker: random-policy collection for ``seconds`` of wall time; (transitions, wall, sim s)."""
+    worker, seconds = args
+    from sim.config import HighwayConfig
+    from sim.env import HighwayEnv
+
+    env = HighwayEnv(HighwayConfig(episode_duration=60.0))
+    rng = np.random.default_rng(worker)
+    transitions, sim_time = 0, 0.0
+    t0 = time.perf_counter()
+    episode = 0
+    while time.perf_counter() - t0 < seconds:
+        obs, _ = env.reset(seed=10_000 * worker + episode)
+        episode += 1
+        done = False
+        while not done and time.perf_counter() - t0 < seconds:
+            a = int(rng.choice(np.flatnonzero(obs["action_mask"])))
+            obs, _, term, trunc, info = env.step(a)
+            transitions += 1
+            sim_time += info["duration"]
+            done = term or trunc
+    wall = time.perf_counter() - t0
+    env.close()
+    return transitions, wall, sim_time
+
+
+def _collection(seconds: float) -> dict[str, Any]:
+    ctx = mp.get_context("spawn")
+    out: dict[str, Any] = {}
+    for workers in (1, 2):
+        with ctx.Pool(workers) as pool:
+            res = pool.map(_collect, [(w, seconds) for w in range(workers)])
+        rate = sum(r[0] / r[1] for r in res)
+        out[f"workers_{workers}"] = {
+            "transitions_per_s": rate,
+            "sim_s_per_wall_s": sum(r[2] / r[1] for r in res),
+        }
+    rate2 = out["workers_2"]["transitions_per_s"]
+    out["speedup_2_vs_1"] = rate2 / out["workers_1"]["transitions_per_s"]
+    out["projected_hours_5e5_transitions_2_workers"] = 5e5 / rate2 / 3600.0
+    return out
+
+
+def main() -> None:
+    t_start = time.perf_counter()
+    result: dict[str, Any] = {
+        "machine": {"python": platform.python_version(), "cpus": mp.cpu_count()},
+        "sim_seconds_per_episode": SIM_SECONDS,
+        "scenes_per_count": len(SCENES),
+        "planner_in_loop": {},
+        "plain_sumo": {},
+        "ratio_planner_vs_plain": {},
+    }
+    for n in (10, 40, 80):
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(1) as pool:  # a fresh process per measurement: one libsumo each
+            loop = pool.apply(_planner_in_loop, (n,))
+            plain = pool.apply(_plain_sumo, (n,))
+        result["planner_in_loop"][str(n)] = loop
+        result["plain_sumo"][str(n)] = plain
+        result["ratio_planner_vs_plain"][str(n)] = loop["sim_s_per_wall_s"] / plain["sim_s_per_wall_s"]
+    result["collection"] = _collection(seconds=20.0)
+    result["benchmark_wall_s"] = time.perf_counter() - t_start
+    print(json.dumps(result, indent=2, sort_keys=False))
+
+
+if __name__ == "__main__":
+    main()
