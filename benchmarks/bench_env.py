@@ -5,6 +5,8 @@
   (transitions) per second, SUMO steps per second;
 * ``plain_sumo``: the same scenes stepped by SUMO alone (SUMO-driven ego, no planner, no
   observation): simulated seconds per wall second; ``ratio`` = planner-in-loop / plain;
+* ``critical_scenarios``: time to the 1000 m goal of the paper's two critical scenes for a
+  stay-in-gap agent, the long-term strategy of the paper and the SUMO (IDM) ego;
 * ``collection``: random-policy collection on the training distribution (0..70 vehicles)
   with 1 and with 2 worker processes run side by side, and the projected wall time for
   5e5 transitions with 2 workers.
@@ -120,6 +122,47 @@ def _collection(seconds: float) -> dict[str, Any]:
     return out
 
 
+def _critical() -> dict[str, Any]:
+    """The critical scenarios driven by three scripted agents: "stay" (always the ego's own
+    gap), "long_term" (the paper's strategy: g1 first, then the free lane) and "sumo" (IDM ego):
+    time to the goal (1000 m) and average speed."""
+    from sim.config import HighwayConfig
+    from sim.env import HighwayEnv
+    from sim.scenarios import critical_boxed_in, critical_brake_to_merge
+
+    out: dict[str, Any] = {}
+    plans = {
+        "critical_boxed_in": (lambda g: g.lane == 0, lambda g: g.leader == "C" and g.follower == "D"),
+        "critical_brake_to_merge": (lambda g: g.lane == 2, lambda g: g.leader == "Q" and g.follower is None),
+    }
+    for mode in ("options", "sumo"):
+        env = HighwayEnv(HighwayConfig(mode=mode))
+        for sc in (critical_boxed_in(), critical_brake_to_merge()):
+            for agent in ("stay", "long_term") if mode == "options" else ("sumo",):
+                _, info = env.reset(options={"scenario": sc})
+                done = False
+                while not done:
+                    a = 0
+                    if agent == "stay":
+                        a = next(
+                            i for i, p in enumerate(info["proposals"]) if p.gap.lane == env.world.ego_lane
+                        )
+                    elif agent == "long_term":
+                        ids = [p.gap.id for p in info["proposals"]]
+                        a = next((i for want in plans[sc.name] for i, g in enumerate(ids) if want(g)), 0)
+                    _, _, term, trunc, info = env.step(a)
+                    done = term or trunc
+                m = info["metrics"]
+                out.setdefault(sc.name, {})[agent] = {
+                    "duration_s": m["duration"],
+                    "average_speed": m["average_speed"],
+                    "lane_changes": m["lane_changes"],
+                    "end": m["end_reason"],
+                }
+        env.close()
+    return out
+
+
 def main() -> None:
     t_start = time.perf_counter()
     result: dict[str, Any] = {
@@ -139,6 +182,9 @@ def main() -> None:
         result["plain_sumo"][str(n)] = plain
         result["ratio_planner_vs_plain"][str(n)] = loop["sim_s_per_wall_s"] / plain["sim_s_per_wall_s"]
     result["collection"] = _collection(seconds=20.0)
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        result["critical_scenarios"] = pool.apply(_critical)
     result["benchmark_wall_s"] = time.perf_counter() - t_start
     print(json.dumps(result, indent=2, sort_keys=False))
 

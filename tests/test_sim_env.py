@@ -200,6 +200,40 @@ def test_critical_scenarios_start_in_their_documented_states(make_env: Any) -> N
         assert obs["action_mask"].tolist() == [1, 0, 0]
 
 
+@pytest.mark.parametrize(
+    ("scenario", "first", "then"),
+    [
+        (critical_boxed_in(), GapId(1, "C", "D"), 0),  # middle lane first, then the right lane
+        (critical_brake_to_merge(), GapId(1, "Q", None), 2),  # brake behind Q, then the left lane
+    ],
+)
+def test_critical_scenarios_reward_the_long_term_choice(
+    make_env: Any, scenario: Scenario, first: GapId, then: int
+) -> None:
+    env = make_env()
+
+    def drive(long_term: bool) -> dict[str, Any]:
+        _, info = env.reset(options={"scenario": scenario})
+        done = False
+        while not done:
+            ids = [p.gap.id for p in info["proposals"]]
+            lane = env.world.ego_lane
+            if long_term:
+                a = next((i for i, g in enumerate(ids) if g.lane == then), None)
+                a = ids.index(first) if a is None and first in ids else a
+            else:
+                a = None
+            a = a if a is not None else next(i for i, g in enumerate(ids) if g.lane == lane)
+            _, _, term, trunc, info = env.step(a)
+            done = term or trunc
+        return dict(info["metrics"])
+
+    stay, long_term = drive(False), drive(True)
+    assert stay["goal_reached"] and long_term["goal_reached"]
+    assert stay["lane_changes"] == 0 and long_term["lane_changes"] == 2
+    assert long_term["duration"] < 0.85 * stay["duration"]  # paper: only planning ahead pays
+
+
 def test_high_level_left_changes_lane_in_three_seconds(make_env: Any) -> None:
     env = make_env(mode="high_level", episode_duration=20.0)
     sc = Scenario(name="empty", seed=1, ego=EgoPlacement(lane=0, s=300.0, speed=25.0), vehicles=())
