@@ -243,7 +243,7 @@ class Planner:
         """The candidate problems one ``plan()`` cycle would decide (for benchmarks/checks)."""
         scene = validate_inputs(ego, objects, self.road, self.config.lane_occupancy_margin)
         gaps = enumerate_gaps(scene, self.road, self.config, None)
-        cycle = self._build(scene, gaps)
+        cycle = self._build(scene, gaps, self._own_gap(scene, gaps))
         return cycle.problems, cycle.profiles, gaps
 
     # ------------------------------------------------------------------ the cycle
@@ -274,12 +274,15 @@ class Planner:
         cfg = self.config
         scene = validate_inputs(ego, objects, self.road, cfg.lane_occupancy_margin)
         gaps = enumerate_gaps(scene, self.road, cfg, previous_gap)
+        # The ego's own gap (its leader is relevant for every lane change) comes from the full
+        # list, also when only one gap is replanned.
+        own = self._own_gap(scene, gaps)
         if only is not None:
             gaps = tuple(g for g in gaps if g.id == only)
         fallback = braking_trajectory(scene.ego, cfg)
         if not gaps:
             return PlanResult(ego_lane=scene.ego_lane, gaps=(), fallback=fallback)
-        cycle = self._build(scene, gaps)
+        cycle = self._build(scene, gaps, own)
         plans, n_solves, stats = self._decide(cycle)
         return PlanResult(
             ego_lane=scene.ego_lane,
@@ -387,10 +390,16 @@ class Planner:
 
     # ---- step 3: candidates
 
-    def _build(self, scene: Scene, gaps: tuple[Gap, ...]) -> _Cycle:
+    @staticmethod
+    def _own_gap(scene: Scene, gaps: tuple[Gap, ...]) -> Gap | None:
+        """The gap on the ego lane that contains the ego's centre."""
+        current = current_gap_id(scene, gaps)
+        return next((g for g in gaps if g.id == current), None)
+
+    def _build(self, scene: Scene, gaps: tuple[Gap, ...], own: Gap | None) -> _Cycle:
         cfg, lon = self.config, self._lon
         ego = scene.ego
-        current = current_gap_id(scene, gaps)
+        current = None if own is None else own.id
         ego_lane = scene.ego_lane
         lanes = sorted({g.lane for g in gaps if g.lane != ego_lane})
         profiles = self._lateral_profiles(ego, ego_lane, lanes)
@@ -402,10 +411,7 @@ class Planner:
         index = {oid: i for i, oid in enumerate(scene.ids)}
         sentinel = n_obj
         # Current-lane leader: the leader of the ego's own gap.
-        cur_leader = sentinel
-        for g in gaps:
-            if g.id == current and g.leader is not None:
-                cur_leader = index[g.leader.id]
+        cur_leader = sentinel if own is None or own.leader is None else index[own.leader.id]
         n_gaps = len(gaps)
         g_lead = np.full(n_gaps, sentinel, dtype=np.int64)
         g_fol = np.full(n_gaps, sentinel, dtype=np.int64)

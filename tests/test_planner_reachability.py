@@ -140,7 +140,11 @@ def test_best_trajectory_is_the_cheapest_reported_candidate_and_cost_terms_add_u
 
 
 def test_plan_gap_replans_only_that_gap_and_matches_plan() -> None:
-    objects = [ObjectState("x", s=30.0, speed=26.0, lane=2), ObjectState("y", s=-35.0, speed=24.0, lane=2)]
+    objects = [
+        ObjectState("own_leader", s=28.0, speed=20.0, lane=1),
+        ObjectState("x", s=30.0, speed=26.0, lane=2),
+        ObjectState("y", s=-35.0, speed=24.0, lane=2),
+    ]
     ego = ego_in(1)
     full = PLANNER.plan(ego, objects)
     gap_id = GapId(2, "x", "y")
