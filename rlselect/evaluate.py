@@ -1,0 +1,966 @@
+"""The paper's evaluation: every agent on the random suite and the two critical scenarios.
+
+A unit of work is one episode: (agent, model, scenario). ``model`` is the run seed for the
+random agent, the index of the trained checkpoint for a learned agent, and 0 for the
+deterministic greedy and SUMO agents. Units run in worker processes (``spawn`` context, one
+SUMO per process, environments and agents cached per worker), the finished ones are stored
+one JSON file each, atomically, under ``OUT/units/``; a restarted evaluation skips them.
+
+Outputs in ``OUT`` (see :func:`write_results`):
+
+* ``episodes.csv``: one row per episode (:class:`EpisodeRecord`).
+* ``speed_by_n.csv``: per agent and number of vehicles n, the average speed [m/s]: mean over
+  models of the per-model mean over the n's scenarios, its std over models, and the std over
+  all episodes; collisions, lane changes and planner fallbacks.
+* ``critical.csv``: per agent and critical scenario, average speed and duration (mean and std
+  over models), collisions and the fraction of runs that solved it.
+* ``summary.json``: all of the above plus the plan that produced them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import multiprocessing as mp
+import os
+import tempfile
+import time
+import traceback
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rlselect.agents import AGENT_KINDS, Agent, make_agent
+
+# ----------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True, slots=True)
+class ScenarioRef:
+    """A reproducible evaluation scenario."""
+
+    name: str
+    """Unique name, e.g. ``n40_s3`` or ``critical_boxed_in``."""
+    kind: str
+    """``random`` (the density suite) or ``critical``."""
+    n_vehicles: int
+    """Number of surrounding vehicles at the start."""
+    seed: int
+    """Scenario seed (the random suite) or the seed SUMO runs with (critical)."""
+
+
+@dataclass(frozen=True, slots=True)
+class EvalUnit:
+    """One episode to run."""
+
+    agent: str
+    model: int
+    scenario: ScenarioRef
+    checkpoint: str | None = None
+    """Checkpoint path of a learned agent's model ``model``; ``None`` otherwise."""
+
+    @property
+    def key(self) -> str:
+        """Stable identity, also the unit's file name stem."""
+        return f"{self.agent}/m{self.model:03d}/{self.scenario.name}"
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeRecord:
+    """The measured outcome of one episode."""
+
+    agent: str
+    model: int
+    scenario: str
+    kind: str
+    n_vehicles: int
+    seed: int
+    avg_speed: float
+    """Mean ego speed over the episode [m/s]."""
+    distance: float
+    """Distance travelled by the ego [m]."""
+    duration: float
+    """Simulated episode length [s]."""
+    lane_changes: int
+    collisions: int
+    min_ttc: float
+    """Smallest time-to-collision seen [s] (inf if never defined)."""
+    min_thw: float
+    """Smallest time headway seen [s] (inf if never defined)."""
+    fallbacks: int
+    """Decisions at which the planner had no reachable gap and drove its fallback."""
+    total_reward: float
+    """Sum of the per-decision rewards (undiscounted across decisions)."""
+    decisions: int
+    """Number of agent decisions (environment steps)."""
+    solved: bool
+    """Critical scenarios: the ego reached the scenario's goal (see docs/experiment.md)."""
+    wall_s: float
+    """Wall time of the episode [s]."""
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-safe dict (non-finite floats as strings ``inf``/``nan``)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float) and not math.isfinite(v):
+                v = str(v)
+            out[f.name] = v
+        return out
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> EpisodeRecord:
+        """Inverse of :meth:`to_json`."""
+        kwargs: dict[str, Any] = {}
+        for f in fields(cls):
+            v = data[f.name]
+            if f.type in ("float", float):
+                v = float(v)
+            elif f.type in ("int", int):
+                v = int(v)
+            elif f.type in ("bool", bool):
+                v = bool(v)
+            kwargs[f.name] = v
+        return cls(**kwargs)
+
+
+# ----------------------------------------------------------------------------- plan
+
+
+PAPER_N_VALUES: tuple[int, ...] = (10, 20, 30, 40, 50, 60, 70, 80)
+CRITICAL_SCENARIOS: tuple[str, ...] = ("critical_boxed_in", "critical_brake_to_merge")
+"""sim's names of the paper's two critical scenarios (its figures "7 cars" and "3 cars")."""
+SOLVED_MARGIN = 1.0
+"""A critical scenario is solved when the ego reaches its goal without collision at an average
+speed at least this much above the speed of the slow traffic it starts in [m/s]."""
+
+
+@dataclass(frozen=True, slots=True)
+class EvalPlan:
+    """What to evaluate. Defaults are the paper's suite."""
+
+    agents: tuple[str, ...] = tuple(AGENT_KINDS)
+    n_values: tuple[int, ...] = PAPER_N_VALUES
+    scenarios_per_n: int = 10
+    suite_seed: int = 100_000
+    """Seed base of the random suite: scenario i of density n has seed suite_seed + 100 n + i
+    (with the default, exactly ``sim.scenarios.evaluation_suite``)."""
+    critical: tuple[str, ...] = CRITICAL_SCENARIOS
+    random_runs: int = 10
+    """Runs (seeds) of the random agent."""
+    checkpoints: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    """Per learned agent, its checkpoint paths (one per training seed)."""
+    episode_seconds: float = 60.0
+    """Simulated length of a random-suite episode [s]; the critical scenarios bring their own
+    time limit and goal distance (sim.scenarios)."""
+    env_overrides: tuple[tuple[str, Any], ...] = ()
+    """Extra ``sim.HighwayConfig`` fields applied to every episode."""
+
+    def checkpoints_of(self, agent: str) -> tuple[str, ...]:
+        """Checkpoint paths of ``agent`` (empty for non-learned agents)."""
+        return dict(self.checkpoints).get(agent, ())
+
+    def scenarios(self) -> list[ScenarioRef]:
+        """The random suite (ordered by n, then index) followed by the critical scenarios."""
+        out = [
+            ScenarioRef(f"eval_n{n}_{i}", "random", n, self.suite_seed + 100 * n + i)
+            for n in self.n_values
+            for i in range(self.scenarios_per_n)
+        ]
+        out += [ScenarioRef(name, "critical", -1, -1) for name in self.critical]
+        return out
+
+    def units(self) -> list[EvalUnit]:
+        """Every episode of the plan."""
+        units: list[EvalUnit] = []
+        scenarios = self.scenarios()
+        for agent in self.agents:
+            kind = AGENT_KINDS[agent]
+            if kind.learned:
+                ckpts = self.checkpoints_of(agent)
+                if not ckpts:
+                    raise ValueError(f"learned agent {agent!r} has no checkpoints in the plan")
+                models: list[tuple[int, str | None]] = list(enumerate(ckpts))
+            elif kind.stochastic:
+                models = [(r, None) for r in range(self.random_runs)]
+            else:
+                models = [(0, None)]
+            for m, ckpt in models:
+                units += [EvalUnit(agent, m, sc, ckpt) for sc in scenarios]
+        return units
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-safe dict."""
+        d = asdict(self)
+        d["checkpoints"] = {a: list(p) for a, p in self.checkpoints}
+        d["env_overrides"] = dict(self.env_overrides)
+        return d
+
+
+# ----------------------------------------------------------------------------- storage
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (temporary file in the same directory, fsync, rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+class UnitStore:
+    """Finished units, one JSON file each under ``root/units/<agent>/m<model>/<scenario>.json``."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self.units_dir = self.root / "units"
+
+    def path(self, unit: EvalUnit) -> Path:
+        """File of ``unit``."""
+        return self.units_dir / f"{unit.key}.json"
+
+    def done(self, unit: EvalUnit) -> bool:
+        """True when ``unit`` has a readable stored record."""
+        return self.load(unit) is not None
+
+    def load(self, unit: EvalUnit) -> EpisodeRecord | None:
+        """The stored record of ``unit``; ``None`` if absent or unreadable (then it is rerun)."""
+        p = self.path(unit)
+        if not p.is_file():
+            return None
+        try:
+            return EpisodeRecord.from_json(json.loads(p.read_text(encoding="utf-8")))
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def save(self, unit: EvalUnit, record: EpisodeRecord) -> None:
+        """Store ``record`` for ``unit`` atomically."""
+        atomic_write_text(self.path(unit), json.dumps(record.to_json(), indent=1))
+
+
+# ----------------------------------------------------------------------------- running
+
+
+UnitRunner = Callable[[EvalUnit, EvalPlan, dict[str, Any]], EpisodeRecord]
+"""Runs one unit; the dict is a per-worker cache (environments, agents) it may fill."""
+
+
+@dataclass(frozen=True, slots=True)
+class EvalReport:
+    """What :func:`run_evaluation` did."""
+
+    records: tuple[EpisodeRecord, ...]
+    ran: int
+    """Units run in this call (the others were already stored)."""
+    failed: tuple[tuple[str, str], ...] = field(default=())
+    """(unit key, error text) of units that failed in every attempt."""
+    wall_s: float = 0.0
+
+
+def _order_for_balance(units: Sequence[EvalUnit]) -> list[EvalUnit]:
+    """Longest first (dense scenes, critical last among equals), for better load balance."""
+    return sorted(units, key=lambda u: (-u.scenario.n_vehicles, u.agent, u.model, u.scenario.name))
+
+
+def _close_cache(cache: dict[str, Any]) -> None:
+    for value in cache.values():
+        close = getattr(value, "close", None)
+        if callable(close):
+            with contextlib.suppress(Exception):
+                close()
+    cache.clear()
+
+
+def _worker_main(runner: UnitRunner, plan: EvalPlan, conn: Any) -> None:
+    """Worker process: receive units over ``conn``, send back records, until ``None`` arrives.
+
+    One duplex pipe per worker (not shared queues): a worker that dies mid-episode can
+    neither corrupt another worker's channel nor leave a lock held, and the parent always
+    knows which unit it was running.
+    """
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    cache: dict[str, Any] = {}
+    try:
+        while True:
+            unit = conn.recv()
+            if unit is None:
+                break
+            try:
+                record = runner(unit, plan, cache)
+                conn.send(("done", unit.key, record))
+            except Exception:
+                conn.send(("error", unit.key, traceback.format_exc()))
+                _close_cache(cache)  # a failed SUMO is not reused
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        _close_cache(cache)
+        conn.close()
+
+
+def run_evaluation(
+    plan: EvalPlan,
+    out_dir: Path,
+    *,
+    workers: int = 2,
+    runner: UnitRunner | None = None,
+    max_attempts: int = 2,
+    progress: bool = True,
+) -> EvalReport:
+    """Run every unit of ``plan`` not yet stored in ``out_dir``; return all records.
+
+    ``workers`` >= 1 spawns that many processes; 0 runs in this process (tests, debugging).
+    A unit that raises, or whose worker dies, is retried up to ``max_attempts`` times in
+    total; after that it is reported in ``failed`` and left unstored (a rerun retries it).
+    """
+    from tqdm import tqdm
+
+    runner = runner if runner is not None else run_unit_in_sim
+    store = UnitStore(out_dir)
+    units = plan.units()
+    pending = _order_for_balance([u for u in units if not store.done(u)])
+    by_key = {u.key: u for u in pending}
+    attempts: dict[str, int] = defaultdict(int)
+    failed: dict[str, str] = {}
+    t0 = time.perf_counter()
+    bar = tqdm(
+        total=len(units),
+        initial=len(units) - len(pending),
+        desc="evaluate",
+        unit="ep",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    try:
+        if workers <= 0:
+            cache: dict[str, Any] = {}
+            try:
+                for unit in pending:
+                    while True:
+                        attempts[unit.key] += 1
+                        try:
+                            store.save(unit, runner(unit, plan, cache))
+                            bar.update(1)
+                            break
+                        except Exception:
+                            _close_cache(cache)
+                            if attempts[unit.key] >= max_attempts:
+                                failed[unit.key] = traceback.format_exc()
+                                break
+            finally:
+                _close_cache(cache)
+        elif pending:
+            _run_parallel(plan, pending, by_key, store, runner, workers, max_attempts, attempts, failed, bar)
+    finally:
+        bar.close()
+    records = [r for r in (store.load(u) for u in units) if r is not None]
+    return EvalReport(
+        records=tuple(records),
+        ran=len(pending) - len(failed),
+        failed=tuple(sorted(failed.items())),
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+def _run_parallel(
+    plan: EvalPlan,
+    pending: list[EvalUnit],
+    by_key: dict[str, EvalUnit],
+    store: UnitStore,
+    runner: UnitRunner,
+    workers: int,
+    max_attempts: int,
+    attempts: dict[str, int],
+    failed: dict[str, str],
+    bar: Any,
+) -> None:
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")
+    todo = list(reversed(pending))  # pop() from the end = longest first
+    n_workers = max(1, min(workers, len(pending)))
+    busy: dict[int, str] = {}  # worker id -> unit key
+    procs: dict[int, Any] = {}
+    conns: dict[int, Any] = {}
+    next_id = 0
+
+    def start_worker() -> None:
+        nonlocal next_id
+        parent, child = ctx.Pipe(duplex=True)
+        p = ctx.Process(target=_worker_main, args=(runner, plan, child), daemon=True)
+        p.start()
+        child.close()
+        procs[next_id], conns[next_id] = p, parent
+        next_id += 1
+
+    def dispatch(wid: int) -> None:
+        for _ in range(3):  # a worker found dead on send is replaced, the unit not charged
+            if not todo:
+                return
+            unit = todo.pop()
+            try:
+                conns[wid].send(unit)
+            except OSError:
+                todo.append(unit)
+                stop_worker(wid)
+                start_worker()
+                wid = next_id - 1
+                continue
+            attempts[unit.key] += 1
+            busy[wid] = unit.key
+            return
+
+    def retry_or_fail(key: str, reason: str) -> None:
+        if attempts[key] >= max_attempts:
+            failed[key] = reason
+            bar.update(1)
+        else:
+            todo.append(by_key[key])
+
+    def stop_worker(wid: int) -> None:
+        with contextlib.suppress(OSError):
+            conns[wid].close()
+        procs[wid].join(timeout=5.0)
+        if procs[wid].is_alive():
+            procs[wid].terminate()
+            procs[wid].join(timeout=5.0)
+        del procs[wid], conns[wid]
+
+    for _ in range(n_workers):
+        start_worker()
+    try:
+        for wid in list(procs):
+            dispatch(wid)
+        while busy:
+            ready = wait([conns[w] for w in busy] + [procs[w].sentinel for w in busy], timeout=5.0)
+            for wid in list(busy):
+                conn, proc = conns[wid], procs[wid]
+                message = None
+                if conn in ready:
+                    try:
+                        message = conn.recv()
+                    except (EOFError, OSError):
+                        message = None
+                if message is None:
+                    if proc.is_alive() and proc.sentinel not in ready:
+                        continue
+                    key = busy.pop(wid)
+                    proc.join(timeout=1.0)
+                    retry_or_fail(key, f"worker died (exit code {proc.exitcode}) running {key}")
+                    stop_worker(wid)
+                    if todo:
+                        start_worker()
+                        dispatch(next_id - 1)
+                    continue
+                kind, key, payload = message
+                busy.pop(wid)
+                if kind == "done":
+                    store.save(by_key[key], payload)
+                    bar.update(1)
+                else:
+                    retry_or_fail(key, str(payload))
+                dispatch(wid)
+    finally:
+        for wid in list(procs):
+            with contextlib.suppress(OSError):
+                conns[wid].send(None)
+        for wid in list(procs):
+            stop_worker(wid)
+
+
+# ----------------------------------------------------------------------------- aggregation
+
+
+@dataclass(frozen=True, slots=True)
+class SpeedRow:
+    """Average speed of one agent at one density (random suite)."""
+
+    agent: str
+    n_vehicles: int
+    speed_mean: float
+    """Mean over models of the per-model mean speed over the n's scenarios [m/s]."""
+    speed_std_models: float
+    """Std (ddof 0) of the per-model means [m/s]; 0 with one model."""
+    speed_std_episodes: float
+    """Std over all episodes of this agent and n [m/s]."""
+    models: int
+    episodes: int
+    collisions: int
+    lane_changes_mean: float
+    """Per episode."""
+    fallbacks_mean: float
+    """Planner fallbacks per episode."""
+    reward_mean: float
+    """Total reward per episode."""
+
+
+@dataclass(frozen=True, slots=True)
+class CriticalRow:
+    """One agent in one critical scenario."""
+
+    agent: str
+    scenario: str
+    speed_mean: float
+    """[m/s], mean over models/runs."""
+    speed_std: float
+    duration_mean: float
+    """[s]."""
+    duration_std: float
+    solved_fraction: float
+    collisions: int
+    runs: int
+
+
+@dataclass(frozen=True, slots=True)
+class AgentTotals:
+    """Per agent over every episode of the random suite."""
+
+    agent: str
+    episodes: int
+    collisions: int
+    collision_episodes: int
+    lane_changes_mean: float
+    fallbacks_total: int
+    fallbacks_mean: float
+    speed_mean: float
+    min_ttc: float
+    min_thw: float
+
+
+@dataclass(frozen=True, slots=True)
+class Summary:
+    """Aggregated evaluation results."""
+
+    speed: tuple[SpeedRow, ...]
+    critical: tuple[CriticalRow, ...]
+    totals: tuple[AgentTotals, ...]
+
+    def agents(self) -> list[str]:
+        """Agents present, in the canonical order of :data:`AGENT_KINDS`."""
+        present = {r.agent for r in self.speed} | {r.agent for r in self.critical}
+        order = [a for a in AGENT_KINDS if a in present]
+        return order + sorted(present - set(order))
+
+    def speed_of(self, agent: str, n: int) -> SpeedRow | None:
+        """The row of ``agent`` at density ``n``."""
+        for r in self.speed:
+            if r.agent == agent and r.n_vehicles == n:
+                return r
+        return None
+
+    def critical_of(self, agent: str, scenario: str) -> CriticalRow | None:
+        """The row of ``agent`` in ``scenario``."""
+        for r in self.critical:
+            if r.agent == agent and r.scenario == scenario:
+                return r
+        return None
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-safe dict."""
+        return _json_safe(
+            {
+                "speed": [asdict(r) for r in self.speed],
+                "critical": [asdict(r) for r in self.critical],
+                "totals": [asdict(r) for r in self.totals],
+            }
+        )
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Summary:
+        """Inverse of :meth:`to_json`."""
+        return cls(
+            speed=tuple(SpeedRow(**_floats(r)) for r in data["speed"]),
+            critical=tuple(CriticalRow(**_floats(r)) for r in data["critical"]),
+            totals=tuple(AgentTotals(**_floats(r)) for r in data["totals"]),
+        )
+
+
+def _floats(row: Mapping[str, Any]) -> dict[str, Any]:
+    return {
+        k: (float(v) if isinstance(v, str) and v in ("inf", "-inf", "nan") else v) for k, v in row.items()
+    }
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def _mean(xs: Iterable[float]) -> float:
+    a = np.asarray(list(xs), dtype=np.float64)
+    return float(a.mean()) if a.size else float("nan")
+
+
+def _std(xs: Iterable[float]) -> float:
+    a = np.asarray(list(xs), dtype=np.float64)
+    return float(a.std()) if a.size else float("nan")
+
+
+def aggregate(records: Iterable[EpisodeRecord]) -> Summary:
+    """Aggregate episode records into the paper's tables (see the module docstring)."""
+    recs = list(records)
+    speed_rows: list[SpeedRow] = []
+    groups: dict[tuple[str, int], list[EpisodeRecord]] = defaultdict(list)
+    for r in recs:
+        if r.kind == "random":
+            groups[(r.agent, r.n_vehicles)].append(r)
+    for (agent, n), rs in groups.items():
+        per_model: dict[int, list[float]] = defaultdict(list)
+        for r in rs:
+            per_model[r.model].append(r.avg_speed)
+        model_means = [_mean(v) for v in per_model.values()]
+        speed_rows.append(
+            SpeedRow(
+                agent=agent,
+                n_vehicles=n,
+                speed_mean=_mean(model_means),
+                speed_std_models=_std(model_means),
+                speed_std_episodes=_std(r.avg_speed for r in rs),
+                models=len(per_model),
+                episodes=len(rs),
+                collisions=sum(r.collisions for r in rs),
+                lane_changes_mean=_mean(r.lane_changes for r in rs),
+                fallbacks_mean=_mean(r.fallbacks for r in rs),
+                reward_mean=_mean(r.total_reward for r in rs),
+            )
+        )
+    crit_rows: list[CriticalRow] = []
+    cgroups: dict[tuple[str, str], list[EpisodeRecord]] = defaultdict(list)
+    for r in recs:
+        if r.kind == "critical":
+            cgroups[(r.agent, r.scenario)].append(r)
+    for (agent, scenario), rs in cgroups.items():
+        crit_rows.append(
+            CriticalRow(
+                agent=agent,
+                scenario=scenario,
+                speed_mean=_mean(r.avg_speed for r in rs),
+                speed_std=_std(r.avg_speed for r in rs),
+                duration_mean=_mean(r.duration for r in rs),
+                duration_std=_std(r.duration for r in rs),
+                solved_fraction=_mean(float(r.solved) for r in rs),
+                collisions=sum(r.collisions for r in rs),
+                runs=len(rs),
+            )
+        )
+    totals: list[AgentTotals] = []
+    by_agent: dict[str, list[EpisodeRecord]] = defaultdict(list)
+    for r in recs:
+        if r.kind == "random":
+            by_agent[r.agent].append(r)
+    for agent, rs in by_agent.items():
+        totals.append(
+            AgentTotals(
+                agent=agent,
+                episodes=len(rs),
+                collisions=sum(r.collisions for r in rs),
+                collision_episodes=sum(1 for r in rs if r.collisions > 0),
+                lane_changes_mean=_mean(r.lane_changes for r in rs),
+                fallbacks_total=sum(r.fallbacks for r in rs),
+                fallbacks_mean=_mean(r.fallbacks for r in rs),
+                speed_mean=_mean(r.avg_speed for r in rs),
+                min_ttc=min((r.min_ttc for r in rs), default=float("inf")),
+                min_thw=min((r.min_thw for r in rs), default=float("inf")),
+            )
+        )
+    order = {a: i for i, a in enumerate(AGENT_KINDS)}
+
+    def akey(a: str) -> int:
+        return order.get(a, len(order))
+
+    return Summary(
+        speed=tuple(sorted(speed_rows, key=lambda r: (akey(r.agent), r.n_vehicles))),
+        critical=tuple(sorted(crit_rows, key=lambda r: (akey(r.agent), r.scenario))),
+        totals=tuple(sorted(totals, key=lambda r: akey(r.agent))),
+    )
+
+
+def _write_csv(path: Path, rows: Sequence[Any]) -> None:
+    if not rows:
+        atomic_write_text(path, "")
+        return
+    names = [f.name for f in fields(rows[0])]
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(names)
+    for r in rows:
+        w.writerow([_fmt(getattr(r, n)) for n in names])
+    atomic_write_text(path, buf.getvalue())
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return v
+
+
+@dataclass(frozen=True, slots=True)
+class ResultFiles:
+    """Paths written by :func:`write_results`."""
+
+    episodes_csv: Path
+    speed_csv: Path
+    critical_csv: Path
+    summary_json: Path
+
+
+def write_results(
+    records: Sequence[EpisodeRecord],
+    out_dir: Path,
+    plan: EvalPlan | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> tuple[Summary, ResultFiles]:
+    """Aggregate ``records`` and write the CSV and JSON files into ``out_dir``."""
+    out_dir = Path(out_dir)
+    summary = aggregate(records)
+    files = ResultFiles(
+        episodes_csv=out_dir / "episodes.csv",
+        speed_csv=out_dir / "speed_by_n.csv",
+        critical_csv=out_dir / "critical.csv",
+        summary_json=out_dir / "summary.json",
+    )
+    ordered = sorted(records, key=lambda r: (r.agent, r.model, r.kind, r.n_vehicles, r.scenario))
+    _write_csv(files.episodes_csv, ordered)
+    _write_csv(files.speed_csv, summary.speed)
+    _write_csv(files.critical_csv, summary.critical)
+    payload: dict[str, Any] = {"summary": summary.to_json(), "episodes": len(records)}
+    if plan is not None:
+        payload["plan"] = _json_safe(plan.to_json())
+    if extra:
+        payload["extra"] = _json_safe(dict(extra))
+    atomic_write_text(files.summary_json, json.dumps(payload, indent=1, default=str))
+    return summary, files
+
+
+def load_summary(path: Path) -> Summary:
+    """The :class:`Summary` stored in a ``summary.json``."""
+    data = json.loads(Path(path).read_text(encoding="utf-8"))
+    return Summary.from_json(data["summary"])
+
+
+def load_records(out_dir: Path) -> list[EpisodeRecord]:
+    """Every stored unit record under ``out_dir/units``."""
+    root = Path(out_dir) / "units"
+    recs = []
+    for p in sorted(root.rglob("*.json")):
+        try:
+            recs.append(EpisodeRecord.from_json(json.loads(p.read_text(encoding="utf-8"))))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return recs
+
+
+def with_checkpoints(plan: EvalPlan, checkpoints: Mapping[str, Sequence[str | Path]]) -> EvalPlan:
+    """``plan`` with the learned agents' checkpoint lists replaced."""
+    merged = dict(plan.checkpoints)
+    merged.update({a: tuple(str(p) for p in ps) for a, ps in checkpoints.items()})
+    return replace(plan, checkpoints=tuple(sorted(merged.items())))
+
+
+# ----------------------------------------------------------------------------- SUMO glue
+
+
+def build_agent(unit: EvalUnit) -> Agent:
+    """The agent of ``unit`` (random agents are seeded by the run index)."""
+    return make_agent(unit.agent, seed=unit.model, checkpoint=unit.checkpoint)
+
+
+def sim_scenario(ref: ScenarioRef) -> Any:
+    """The ``sim.scenarios.Scenario`` of ``ref``."""
+    from sim import scenarios
+
+    if ref.kind == "critical":
+        for sc in scenarios.critical_scenarios():
+            if sc.name == ref.name:
+                return sc
+        known = [sc.name for sc in scenarios.critical_scenarios()]
+        raise ValueError(f"unknown critical scenario {ref.name!r}; sim has {known}")
+    return scenarios.Scenario(name=ref.name, seed=ref.seed, n_vehicles=ref.n_vehicles)
+
+
+def make_env(mode: str, plan: EvalPlan) -> Any:
+    """``gymnasium.make("sim/Highway-v0")`` in ``mode`` with the plan's episode length and overrides."""
+    import gymnasium
+
+    import sim
+    from rlselect.collect import apply_overrides
+    from sim.config import HighwayConfig
+
+    config = HighwayConfig(mode=mode, episode_duration=plan.episode_seconds)  # type: ignore[arg-type]
+    config = apply_overrides(config, dict(plan.env_overrides))
+    return gymnasium.make(sim.ENV_ID, config=config)
+
+
+@dataclass(frozen=True, slots=True)
+class DecisionTrace:
+    """What happened at one decision of a replayed episode."""
+
+    time: float
+    """Simulated time of the decision [s]."""
+    action: int
+    chosen_lane: int
+    """Lane of the chosen gap (options) or the ego lane after the decision (others); -1 if none."""
+    gaps: tuple[tuple[int, float, float, bool], ...]
+    """Every proposal at the decision: (lane, rear s [m], front s [m], chosen?)."""
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeTrace:
+    """A replayed episode: the ego's path per SUMO step and the decisions."""
+
+    t: tuple[float, ...]
+    """[s]"""
+    s: tuple[float, ...]
+    """Ego centre position [m]."""
+    d: tuple[float, ...]
+    """Ego lateral offset from the right road edge [m]."""
+    speed: tuple[float, ...]
+    """[m/s]"""
+    decisions: tuple[DecisionTrace, ...]
+    metrics: dict[str, Any]
+
+
+def run_episode(
+    env: Any, agent: Agent, scenario: Any, trace: bool = False
+) -> tuple[dict[str, Any], EpisodeTrace | None]:
+    """Drive one episode of ``scenario`` with ``agent``; (sim's episode metrics, optional trace)."""
+    obs, info = env.reset(options={"scenario": scenario})
+    agent.reset()
+    ts: list[float] = []
+    ss: list[float] = []
+    ds: list[float] = []
+    vs: list[float] = []
+    decisions: list[DecisionTrace] = []
+    metrics = info.get("metrics")
+    while metrics is None:
+        action = agent.act(obs, info)
+        mask = np.asarray(obs["action_mask"])
+        if mask.any() and not mask[action]:
+            raise RuntimeError(f"{type(agent).__name__} returned masked-out action {action}")
+        if trace:
+            props = info.get("proposals") or ()
+            gaps = tuple(
+                (int(p.gap.lane), float(p.gap.rear_s), float(p.gap.front_s), i == action)
+                for i, p in enumerate(props)
+            )
+            lane = int(props[action].gap.lane) if action < len(props) else int(info.get("ego_lane", -1))
+            decisions.append(DecisionTrace(float(info.get("time", 0.0)), int(action), lane, gaps))
+        obs, _reward, terminated, truncated, info = env.step(action)
+        if trace and "trace" in info:
+            tr = info["trace"]
+            ts += [float(x) for x in tr["t"]]
+            ss += [float(x) for x in tr["s"]]
+            ds += [float(x) for x in tr["d"]]
+            vs += [float(x) for x in tr["speed"]]
+        metrics = info.get("metrics")
+        if metrics is None and (terminated or truncated):
+            raise RuntimeError("episode ended without metrics in info")
+    out = None
+    if trace:
+        out = EpisodeTrace(tuple(ts), tuple(ss), tuple(ds), tuple(vs), tuple(decisions), dict(metrics))
+    return dict(metrics), out
+
+
+def traffic_speed(scenario: Any) -> float:
+    """Speed of the slow traffic a critical scenario starts in [m/s]: its vehicles' top desired speed."""
+    vehicles = getattr(scenario, "vehicles", None) or ()
+    return max((float(v.desired_speed) for v in vehicles), default=0.0)
+
+
+def record_from_metrics(
+    unit: EvalUnit, scenario: Any, metrics: Mapping[str, Any], wall_s: float
+) -> EpisodeRecord:
+    """An :class:`EpisodeRecord` from sim's ``info["metrics"]``."""
+    collisions = int(metrics["collisions"])
+    avg_speed = float(metrics["average_speed"])
+    solved = (
+        unit.scenario.kind == "critical"
+        and bool(metrics["goal_reached"])
+        and collisions == 0
+        and avg_speed >= traffic_speed(scenario) + SOLVED_MARGIN
+    )
+    return EpisodeRecord(
+        agent=unit.agent,
+        model=unit.model,
+        scenario=unit.scenario.name,
+        kind=unit.scenario.kind,
+        n_vehicles=int(getattr(scenario, "vehicle_count", unit.scenario.n_vehicles)),
+        seed=int(getattr(scenario, "seed", unit.scenario.seed)),
+        avg_speed=avg_speed,
+        distance=float(metrics["distance"]),
+        duration=float(metrics["duration"]),
+        lane_changes=int(metrics["lane_changes"]),
+        collisions=collisions,
+        min_ttc=float(metrics["min_ttc"]),
+        min_thw=float(metrics["min_thw"]),
+        fallbacks=int(metrics["planner_fallbacks"]),
+        total_reward=float(metrics["total_reward"]),
+        decisions=int(metrics["decisions"]),
+        solved=solved,
+        wall_s=wall_s,
+    )
+
+
+def run_unit_in_sim(unit: EvalUnit, plan: EvalPlan, cache: dict[str, Any]) -> EpisodeRecord:
+    """Run ``unit`` in SUMO; ``cache`` keeps one environment per mode and the loaded agents."""
+    mode = AGENT_KINDS[unit.agent].env_mode
+    env_key = f"env:{mode}"
+    if env_key not in cache:
+        for key in [k for k in cache if k.startswith("env:")]:  # one SUMO per process
+            cache.pop(key).close()
+        cache[env_key] = make_env(mode, plan)
+    agent_key = f"agent:{unit.agent}:{unit.model}:{unit.checkpoint}"
+    if agent_key not in cache:
+        cache[agent_key] = build_agent(unit)
+    scenario = sim_scenario(unit.scenario)
+    t0 = time.perf_counter()
+    metrics, _ = run_episode(cache[env_key], cache[agent_key], scenario)
+    return record_from_metrics(unit, scenario, metrics, time.perf_counter() - t0)
+
+
+def replay(
+    agent: str,
+    scenario: str | ScenarioRef,
+    plan: EvalPlan | None = None,
+    model: int = 0,
+    checkpoint: str | None = None,
+) -> EpisodeTrace:
+    """Re-run one evaluation episode in this process and return its :class:`EpisodeTrace`.
+
+    ``scenario`` is a :class:`ScenarioRef` or the name of a critical scenario. The same
+    (agent, model, scenario) gives the same episode as in the evaluation.
+    """
+    plan = plan if plan is not None else EvalPlan()
+    ref = scenario if isinstance(scenario, ScenarioRef) else ScenarioRef(scenario, "critical", -1, -1)
+    unit = EvalUnit(agent, model, ref, checkpoint)
+    env = make_env(AGENT_KINDS[agent].env_mode, plan)
+    try:
+        _, tr = run_episode(env, build_agent(unit), sim_scenario(ref), trace=True)
+    finally:
+        env.close()
+    assert tr is not None
+    return tr

@@ -1,0 +1,230 @@
+"""Markdown report of an evaluation: the results tables and the figures.
+
+:func:`render_report` turns a :class:`rlselect.evaluate.Summary` into Markdown: the average
+speed per number of vehicles for every agent (mean +- std over models/runs), the critical
+scenarios (speed, duration, solved), collisions / lane changes / planner fallbacks, the
+figures (relative links) and a list of facts about the run (dataset sizes, training steps,
+models), followed by automatic checks of the paper's claims against the measured numbers.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rlselect.agents import AGENT_LABELS
+from rlselect.evaluate import Summary
+
+PAPER_ORDER: tuple[str, ...] = ("random", "sumo", "greedy", "highlevel", "options")
+"""The paper's ordering of average speeds, slowest first (high-level <= options)."""
+
+
+@dataclass(frozen=True, slots=True)
+class ReportContext:
+    """Facts about the run shown in the report."""
+
+    title: str = "AQL-MAP evaluation"
+    facts: tuple[tuple[str, str], ...] = ()
+    """(label, value) pairs, e.g. ("options dataset", "12 345 transitions")."""
+    figures: tuple[tuple[str, Path], ...] = ()
+    """(caption, PNG path) pairs."""
+    notes: tuple[str, ...] = field(default=())
+    """Free paragraphs appended at the end."""
+
+
+def _label(agent: str) -> str:
+    return AGENT_LABELS.get(agent, agent)
+
+
+def _pm(mean: float, std: float, digits: int = 2) -> str:
+    if not math.isfinite(mean):
+        return "n/a"
+    if std > 0:
+        return f"{mean:.{digits}f} ± {std:.{digits}f}"
+    return f"{mean:.{digits}f}"
+
+
+def speed_table(summary: Summary) -> str:
+    """Markdown table: rows n, columns agents, cells mean ± std over models [m/s]."""
+    agents = [a for a in summary.agents() if any(r.agent == a for r in summary.speed)]
+    ns = sorted({r.n_vehicles for r in summary.speed})
+    if not agents:
+        return "_no random-suite episodes_\n"
+    lines = ["| n | " + " | ".join(_label(a) for a in agents) + " |"]
+    lines.append("|---:|" + "---:|" * len(agents))
+    for n in ns:
+        cells = []
+        for a in agents:
+            row = summary.speed_of(a, n)
+            cells.append("" if row is None else _pm(row.speed_mean, row.speed_std_models))
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    means = []
+    for a in agents:
+        rows = [r for r in summary.speed if r.agent == a]
+        means.append(sum(r.speed_mean for r in rows) / len(rows))
+    lines.append("| **all** | " + " | ".join(f"**{m:.2f}**" for m in means) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def critical_table(summary: Summary) -> str:
+    """Markdown table of the critical scenarios."""
+    if not summary.critical:
+        return "_no critical-scenario episodes_\n"
+    lines = [
+        "| scenario | agent | runs | avg speed [m/s] | duration [s] | solved | collisions |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for sc in sorted({r.scenario for r in summary.critical}):
+        for a in summary.agents():
+            row = summary.critical_of(a, sc)
+            if row is None:
+                continue
+            lines.append(
+                f"| {sc} | {_label(a)} | {row.runs} | {_pm(row.speed_mean, row.speed_std)} | "
+                f"{_pm(row.duration_mean, row.duration_std, 1)} | {row.solved_fraction:.0%} | "
+                f"{row.collisions} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def totals_table(summary: Summary) -> str:
+    """Markdown table of collisions, lane changes, fallbacks and safety margins per agent."""
+    if not summary.totals:
+        return ""
+    lines = [
+        "| agent | episodes | collisions | episodes with a collision | lane changes / episode | "
+        "planner fallbacks / episode | min ttc [s] | min thw [s] |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for t in summary.totals:
+        lines.append(
+            f"| {_label(t.agent)} | {t.episodes} | {t.collisions} | {t.collision_episodes} | "
+            f"{t.lane_changes_mean:.2f} | {t.fallbacks_mean:.2f} | {t.min_ttc:.2f} | {t.min_thw:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def claim_checks(summary: Summary) -> list[tuple[str, bool | None, str]]:
+    """The paper's claims checked on ``summary``: (claim, holds? (None = not testable), detail)."""
+    out: list[tuple[str, bool | None, str]] = []
+    overall: dict[str, float] = {}
+    for a in summary.agents():
+        rows = [r for r in summary.speed if r.agent == a]
+        if rows:
+            overall[a] = sum(r.speed_mean for r in rows) / len(rows)
+    present = [a for a in PAPER_ORDER if a in overall]
+    if len(present) >= 2:
+        measured = sorted(present, key=lambda a: overall[a])
+        strict = [a for a in PAPER_ORDER[:-1] if a in present]
+        # high-level <= options: compare the paper's order with ties allowed only at the top
+        holds = all(overall[x] < overall[y] for x, y in itertools.pairwise(strict))
+        if "options" in overall and "highlevel" in overall:
+            holds = holds and overall["highlevel"] <= overall["options"]
+        out.append(
+            (
+                "ordering random < SUMO < greedy < high-level <= options (mean over densities)",
+                holds,
+                "measured: " + " < ".join(f"{_label(a)} {overall[a]:.2f}" for a in measured),
+            )
+        )
+    if "options" in overall:
+        ns = sorted({r.n_vehicles for r in summary.speed})
+        bad = []
+        for n in ns:
+            o = summary.speed_of("options", n)
+            for a in overall:
+                r = summary.speed_of(a, n)
+                if a != "options" and o is not None and r is not None and r.speed_mean > o.speed_mean:
+                    bad.append(f"n={n}: {_label(a)} {r.speed_mean:.2f} > {o.speed_mean:.2f}")
+        out.append(("options >= every baseline in every density", not bad, "; ".join(bad) or "holds"))
+    scen = sorted({r.scenario for r in summary.critical})
+    if scen:
+        solvers = {
+            a
+            for a in summary.agents()
+            if all(
+                (row := summary.critical_of(a, s)) is not None and row.solved_fraction >= 0.5 for s in scen
+            )
+        }
+        holds = solvers == {"options"}
+        out.append(
+            (
+                "only the options agent solves both critical scenarios (solved in >= 50 % of runs)",
+                holds,
+                "agents solving both: " + (", ".join(_label(a) for a in sorted(solvers)) or "none"),
+            )
+        )
+    planner_agents = [t for t in summary.totals if t.agent != "sumo"]
+    if planner_agents:
+        coll = {t.agent: t.collisions for t in planner_agents}
+        crit_coll = {a: sum(r.collisions for r in summary.critical if r.agent == a) for a in coll}
+        total = {a: coll[a] + crit_coll[a] for a in coll}
+        out.append(
+            (
+                "no agent built on the planner collides",
+                all(v == 0 for v in total.values()),
+                ", ".join(f"{_label(a)} {v}" for a, v in total.items()),
+            )
+        )
+    return out
+
+
+def _rel(path: Path, base: Path) -> str:
+    return Path(os.path.relpath(Path(path).resolve(), Path(base).resolve())).as_posix()
+
+
+def render_report(summary: Summary, context: ReportContext, base_dir: Path) -> str:
+    """The Markdown text; figure links are relative to ``base_dir`` (the report's folder)."""
+    parts = [f"# {context.title}\n"]
+    if context.facts:
+        parts.append("## Run\n")
+        parts += [f"- **{k}**: {v}" for k, v in context.facts]
+        parts.append("")
+    parts.append("## Average speed in the random suite [m/s]\n")
+    parts.append(
+        "Mean over models (learned agents) or runs (random agent) of the per-model mean over the "
+        "density's scenarios; ± is the standard deviation over models/runs.\n"
+    )
+    parts.append(speed_table(summary))
+    parts.append("## Critical scenarios\n")
+    parts.append(critical_table(summary))
+    parts.append("## Collisions, lane changes, planner fallbacks (random suite)\n")
+    parts.append(totals_table(summary))
+    if context.figures:
+        parts.append("## Figures\n")
+        for caption, path in context.figures:
+            parts.append(f"![{caption}]({_rel(path, base_dir)})\n\n*{caption}*\n")
+    checks = claim_checks(summary)
+    if checks:
+        parts.append("## The paper's claims on these numbers\n")
+        parts.append("| claim | holds | detail |\n|---|---|---|")
+        for claim, holds, detail in checks:
+            mark = "n/a" if holds is None else ("yes" if holds else "**no**")
+            parts.append(f"| {claim} | {mark} | {detail} |")
+        parts.append("")
+    for note in context.notes:
+        parts.append(note + "\n")
+    return "\n".join(parts).rstrip() + "\n"
+
+
+def write_report(summary: Summary, path: Path, context: ReportContext) -> Path:
+    """Write :func:`render_report` to ``path`` (Markdown) and return it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(render_report(summary, context, path.parent), encoding="utf-8")
+    return path
+
+
+def facts_from(mapping: Mapping[str, Any]) -> tuple[tuple[str, str], ...]:
+    """``ReportContext.facts`` from a mapping (values formatted with ``str``)."""
+    return tuple((str(k), str(v)) for k, v in mapping.items())
+
+
+def figures_from(pairs: Sequence[tuple[str, Path]]) -> tuple[tuple[str, Path], ...]:
+    """``ReportContext.figures`` from (caption, path) pairs."""
+    return tuple((c, Path(p)) for c, p in pairs)

@@ -1,0 +1,318 @@
+"""Hyper-parameter search over the paper's Table I spaces: Optuna, random sampling, Hyperband.
+
+The paper ran "over 500 random search runs ... using the Hyperband framework". Here each
+trial draws its hyper-parameters with Optuna's ``RandomSampler`` from Table I's spaces
+(:func:`suggest`), trains a fresh network with :class:`rlselect.trainer.Trainer` in
+``reports`` equal segments of its step budget, and after every segment reports an
+intermediate value to a ``HyperbandPruner`` (resource = gradient steps), which stops
+unpromising trials early.
+
+Objectives (``--objective``), both maximised:
+
+* ``eval`` (default, the real objective): the mean average ego speed [m/s] of the current
+  network driving a few seeded validation scenarios in SUMO (the paper's evaluation metric),
+  in the tuning process itself (one SUMO per process).
+* ``td`` (a cheap validation proxy, no SUMO): minus the mean squared double-Q Bellman error
+  on a held-out 10 % of the transitions. It measures how well the network fits the data, not
+  how well it drives, so use it for smoke runs and for ranking the learning rate / tau only.
+
+``--storage`` takes any Optuna storage URL (``sqlite:///study.db``, ``postgresql://...``):
+several processes or machines running ``python -m rlselect tune`` with the same
+``--storage`` and ``--study-name`` share one study (``load_if_exists``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from rlselect.dataset import TransitionTensors, load_tensors
+from rlselect.network import NetworkConfig
+from rlselect.trainer import TrainConfig, Trainer, double_q_targets
+
+LR_CHOICES: tuple[float, ...] = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
+"""Table I: learning rate and tau in [1e-1, 1e-2, ..., 1e-6]."""
+TAU_CHOICES: tuple[float, ...] = LR_CHOICES
+FC_CHOICES: tuple[int, ...] = (50, 80, 100, 200, 300)
+"""Table I: FC1 / FC2 width (both layers share it)."""
+PHI_HIDDEN_RANGE: tuple[int, int, int] = (10, 100, 10)
+"""(low, high, step) of phi's hidden width."""
+PHI_OUT_RANGE: tuple[int, int, int] = (50, 130, 10)
+RHO_HIDDEN_RANGE: tuple[int, int, int] = (50, 130, 10)
+RHO_OUT_RANGE: tuple[int, int, int] = (10, 100, 10)
+OBJECTIVES: tuple[str, ...] = ("eval", "td")
+
+
+@dataclass(frozen=True, slots=True)
+class TuneConfig:
+    """One tuning job (several jobs may share a study through ``storage``)."""
+
+    dataset: str
+    """Dataset directory (rlselect.dataset format)."""
+    out_dir: str
+    """Per-trial training directories go to ``out_dir/trial_<number>``."""
+    mode: str = "options"
+    """``options`` or ``highlevel``: which network the dataset trains."""
+    n_trials: int = 20
+    """Trials run by this process."""
+    steps: int = 75_000
+    """Step budget of a trial that is never pruned (Hyperband's max resource)."""
+    reports: int = 5
+    """Intermediate evaluations per trial (Hyperband's rungs live on these)."""
+    objective: str = "eval"
+    storage: str | None = None
+    """Optuna storage URL; None = in-memory (single process)."""
+    study_name: str = "aql-map"
+    seed: int = 0
+    """Sampler seed (combined with the trial number for the training seed)."""
+    reduction_factor: int = 3
+    batch_size: int = 64
+    gamma: float = 0.99
+    val_fraction: float = 0.1
+    """Held-out share for the ``td`` objective."""
+    eval_scenarios: tuple[tuple[int, int], ...] = ((20, 0), (40, 0), (60, 0))
+    """(n vehicles, seed) of the ``eval`` objective's validation scenarios (not in the test suite)."""
+    eval_seconds: float = 40.0
+    """Simulated length of a validation episode [s]."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("options", "highlevel"):
+            raise ValueError(f"TuneConfig.mode: {self.mode!r}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"TuneConfig.objective: {self.objective!r} not in {OBJECTIVES}")
+        if self.steps < 1 or self.reports < 1 or self.n_trials < 0:
+            raise ValueError("TuneConfig: steps, reports must be >= 1 and n_trials >= 0")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError("TuneConfig.val_fraction must be in (0, 1)")
+
+
+@dataclass(frozen=True, slots=True)
+class TuneResult:
+    """The study after this job."""
+
+    study_name: str
+    n_trials: int
+    """Trials in the study (all jobs)."""
+    n_complete: int
+    n_pruned: int
+    best_value: float | None
+    best_params: dict[str, Any]
+
+
+def suggest(trial: Any) -> dict[str, Any]:
+    """Draw one point of Table I's search space from an ``optuna.Trial``."""
+    return {
+        "lr": trial.suggest_categorical("lr", list(LR_CHOICES)),
+        "tau": trial.suggest_categorical("tau", list(TAU_CHOICES)),
+        "phi_hidden": trial.suggest_int("phi_hidden", *PHI_HIDDEN_RANGE[:2], step=PHI_HIDDEN_RANGE[2]),
+        "phi_out": trial.suggest_int("phi_out", *PHI_OUT_RANGE[:2], step=PHI_OUT_RANGE[2]),
+        "rho_hidden": trial.suggest_int("rho_hidden", *RHO_HIDDEN_RANGE[:2], step=RHO_HIDDEN_RANGE[2]),
+        "rho_out": trial.suggest_int("rho_out", *RHO_OUT_RANGE[:2], step=RHO_OUT_RANGE[2]),
+        "fc": trial.suggest_categorical("fc", list(FC_CHOICES)),
+    }
+
+
+def train_config_for(params: dict[str, Any], cfg: TuneConfig, seed: int) -> TrainConfig:
+    """The :class:`TrainConfig` of one trial's hyper-parameters."""
+    network = NetworkConfig(
+        mode=cfg.mode,
+        phi_hidden=int(params["phi_hidden"]),
+        phi_out=int(params["phi_out"]),
+        rho_hidden=int(params["rho_hidden"]),
+        rho_out=int(params["rho_out"]),
+        head_hidden=(int(params["fc"]), int(params["fc"])),
+    )
+    return TrainConfig(
+        steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        gamma=cfg.gamma,
+        lr=float(params["lr"]),
+        tau=float(params["tau"]),
+        seed=seed,
+        log_every=max(1, min(100, cfg.steps // max(1, cfg.reports))),
+        checkpoint_every=max(1, cfg.steps),
+        network=network,
+    )
+
+
+def split_validation(
+    data: TransitionTensors, fraction: float, seed: int
+) -> tuple[TransitionTensors, TransitionTensors]:
+    """(train, validation) split of ``data``; ``fraction`` of the rows (at least 1) held out."""
+    n = data.size
+    n_val = max(1, round(n * fraction))
+    if n_val >= n:
+        raise ValueError(f"dataset of {n} transitions is too small to hold out {n_val}")
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    return data.index(perm[n_val:]), data.index(perm[:n_val])
+
+
+def bellman_error(trainer: Trainer, data: TransitionTensors, batch: int = 4096) -> float:
+    """Mean squared double-Q Bellman error of ``trainer``'s networks on ``data``."""
+    total, count = 0.0, 0
+    trainer.online.eval()
+    with torch.no_grad():
+        for start in range(0, data.size, batch):
+            idx = torch.arange(start, min(start + batch, data.size))
+            b = data.index(idx)
+            y = double_q_targets(trainer.online, trainer.target, b, trainer.config.gamma)
+            q = trainer.online(b.obs).gather(1, b.action.unsqueeze(1)).squeeze(1)
+            err = (q - y) ** 2
+            total += float(err.sum())
+            count += int(err.numel())
+    trainer.online.train()
+    return total / max(1, count)
+
+
+def evaluate_checkpoint_speed(checkpoint: Path, cfg: TuneConfig, work_dir: Path) -> float:
+    """Mean average speed [m/s] of the checkpoint's agent on ``cfg.eval_scenarios`` (SUMO, in process)."""
+    from rlselect.evaluate import EvalPlan, EvalUnit, ScenarioRef, run_unit_in_sim
+
+    agent = "options" if cfg.mode == "options" else "highlevel"
+    plan = EvalPlan(agents=(agent,), episode_seconds=cfg.eval_seconds, critical=())
+    cache: dict[str, Any] = {}
+    speeds = []
+    try:
+        for n, seed in cfg.eval_scenarios:
+            sc = ScenarioRef(f"val_n{n}_s{seed}", "random", n, 10_000_000 + seed)
+            rec = run_unit_in_sim(EvalUnit(agent, 0, sc, str(checkpoint)), plan, cache)
+            speeds.append(rec.avg_speed)
+    finally:
+        for v in cache.values():
+            close = getattr(v, "close", None)
+            if callable(close):
+                close()
+    return float(sum(speeds) / len(speeds))
+
+
+def make_objective(cfg: TuneConfig, data: TransitionTensors) -> Callable[[Any], float]:
+    """The Optuna objective of ``cfg`` over ``data`` (the whole dataset, in memory)."""
+    import optuna
+
+    train_data, val_data = split_validation(data, cfg.val_fraction, cfg.seed)
+    if cfg.objective == "eval":
+        train_data = data  # the validation is driving, not held-out transitions
+
+    def objective(trial: optuna.Trial) -> float:
+        params = suggest(trial)
+        seed = cfg.seed * 100_003 + trial.number
+        tcfg = train_config_for(params, cfg, seed)
+        trial_dir = Path(cfg.out_dir) / f"trial_{trial.number:04d}"
+        trainer = Trainer(tcfg, train_data, out_dir=trial_dir)
+        value = -math.inf
+        for r in range(1, cfg.reports + 1):
+            step = max(1, round(cfg.steps * r / cfg.reports))
+            result = trainer.train(steps=step, progress=False)
+            if cfg.objective == "td":
+                value = -bellman_error(trainer, val_data)
+            else:
+                assert result.checkpoint is not None
+                value = evaluate_checkpoint_speed(result.checkpoint, cfg, trial_dir)
+            if not math.isfinite(value):
+                raise optuna.TrialPruned(f"non-finite objective at step {step}")
+            trial.report(value, step)
+            if trial.should_prune():
+                raise optuna.TrialPruned(f"pruned at step {step}")
+        return value
+
+    return objective
+
+
+def run_tuning(cfg: TuneConfig, data: TransitionTensors | None = None, progress: bool = False) -> TuneResult:
+    """Create or join the study of ``cfg`` and run ``cfg.n_trials`` trials in this process."""
+    import optuna
+
+    if data is None:
+        data = load_tensors(Path(cfg.dataset), mode=cfg.mode)
+    Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
+    pruner = optuna.pruners.HyperbandPruner(
+        min_resource=max(1, cfg.steps // cfg.reports),
+        max_resource=cfg.steps,
+        reduction_factor=cfg.reduction_factor,
+    )
+    study = optuna.create_study(
+        study_name=cfg.study_name,
+        storage=cfg.storage,
+        load_if_exists=True,
+        direction="maximize",
+        sampler=optuna.samplers.RandomSampler(seed=cfg.seed),
+        pruner=pruner,
+    )
+    if cfg.storage is not None and study.trials:
+        # A job joining a shared study must not replay the draws of the jobs before it.
+        study = optuna.load_study(
+            study_name=cfg.study_name,
+            storage=cfg.storage,
+            sampler=optuna.samplers.RandomSampler(seed=cfg.seed * 1_000_003 + len(study.trials)),
+            pruner=pruner,
+        )
+    study.set_user_attr("tune_config", json.loads(json.dumps(asdict(cfg), default=str)))
+    study.optimize(make_objective(cfg, data), n_trials=cfg.n_trials, show_progress_bar=progress)
+    states = [t.state for t in study.trials]
+    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    best = max(complete, key=lambda t: t.value if t.value is not None else -math.inf, default=None)
+    result = TuneResult(
+        study_name=cfg.study_name,
+        n_trials=len(states),
+        n_complete=len(complete),
+        n_pruned=sum(1 for s in states if s == optuna.trial.TrialState.PRUNED),
+        best_value=None if best is None else best.value,
+        best_params={} if best is None else dict(best.params),
+    )
+    (Path(cfg.out_dir) / "tune_result.json").write_text(json.dumps(asdict(result), indent=1, default=str))
+    return result
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``python -m rlselect tune``."""
+    d = TuneConfig(dataset="", out_dir="")
+    parser.add_argument("--data", required=True, help="dataset directory")
+    parser.add_argument("--out", required=True, help="directory for the trials' training runs")
+    parser.add_argument("--mode", choices=("options", "highlevel"), default=d.mode)
+    parser.add_argument("--trials", type=int, default=d.n_trials, help="trials run by this process")
+    parser.add_argument("--steps", type=int, default=d.steps, help="max gradient steps of a trial")
+    parser.add_argument("--reports", type=int, default=d.reports, help="intermediate values per trial")
+    parser.add_argument("--objective", choices=OBJECTIVES, default=d.objective)
+    parser.add_argument("--storage", default=None, help="Optuna storage URL, e.g. sqlite:///study.db")
+    parser.add_argument("--study-name", default=d.study_name)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--eval-seconds", type=float, default=d.eval_seconds)
+
+
+def config_from_args(args: argparse.Namespace) -> TuneConfig:
+    """The :class:`TuneConfig` of parsed CLI arguments."""
+    return TuneConfig(
+        dataset=args.data,
+        out_dir=args.out,
+        mode=args.mode,
+        n_trials=args.trials,
+        steps=args.steps,
+        reports=args.reports,
+        objective=args.objective,
+        storage=args.storage,
+        study_name=args.study_name,
+        seed=args.seed,
+        eval_seconds=args.eval_seconds,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m rlselect tune``: run trials, print the study's best so far as JSON."""
+    parser = argparse.ArgumentParser(prog="rlselect tune", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    result = run_tuning(config_from_args(args), progress=True)
+    print(json.dumps(asdict(result), indent=1, default=str))
+    return 0
+
+
+def with_steps(cfg: TuneConfig, steps: int) -> TuneConfig:
+    """``cfg`` with another step budget."""
+    return replace(cfg, steps=steps)

@@ -1,0 +1,177 @@
+"""Evaluation harness: units, parallel workers, resume, aggregation, CSV / JSON / PNG outputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from rlselect.evaluate import (
+    EpisodeRecord,
+    EvalPlan,
+    EvalUnit,
+    UnitStore,
+    aggregate,
+    load_summary,
+    run_evaluation,
+    write_results,
+)
+from rlselect.plots import write_plots
+from rlselect.report import ReportContext, claim_checks, write_report
+
+BASE = {"random": 20.0, "sumo": 22.0, "greedy": 23.0, "highlevel": 25.0, "options": 26.0}
+
+
+def fake_runner(unit: EvalUnit, plan: EvalPlan, cache: dict[str, Any]) -> EpisodeRecord:
+    """A deterministic stand-in for SUMO (module level: spawn workers import it)."""
+    crash_marker = dict(plan.env_overrides).get("crash_marker")
+    if crash_marker and unit.key == "greedy/m000/eval_n10_0" and not Path(crash_marker).exists():
+        Path(crash_marker).write_text("crashed once")
+        os._exit(3)  # a worker dying mid-episode
+    cache.setdefault("episodes", 0)
+    cache["episodes"] += 1
+    jitter = zlib.crc32(unit.key.encode()) % 100 / 100.0
+    n = max(unit.scenario.n_vehicles, 0)
+    speed = BASE[unit.agent] - 0.05 * n + jitter
+    critical = unit.scenario.kind == "critical"
+    return EpisodeRecord(
+        agent=unit.agent,
+        model=unit.model,
+        scenario=unit.scenario.name,
+        kind=unit.scenario.kind,
+        n_vehicles=unit.scenario.n_vehicles,
+        seed=unit.scenario.seed,
+        avg_speed=speed,
+        distance=speed * 30.0,
+        duration=30.0,
+        lane_changes=1,
+        collisions=0,
+        min_ttc=float("inf"),
+        min_thw=1.5,
+        fallbacks=0,
+        total_reward=30.0 * speed / 30.0,
+        decisions=30,
+        solved=critical and unit.agent == "options",
+        wall_s=0.0,
+    )
+
+
+def _plan(**kw: Any) -> EvalPlan:
+    defaults: dict[str, Any] = dict(
+        n_values=(10, 40),
+        scenarios_per_n=2,
+        random_runs=2,
+        checkpoints=(("highlevel", ("a.pt", "b.pt")), ("options", ("a.pt", "b.pt"))),
+    )
+    defaults.update(kw)
+    return EvalPlan(**defaults)
+
+
+def test_plan_units_cover_every_agent_model_and_scenario() -> None:
+    plan = _plan()
+    scenarios = plan.scenarios()
+    assert [s.name for s in scenarios] == [
+        "eval_n10_0",
+        "eval_n10_1",
+        "eval_n40_0",
+        "eval_n40_1",
+        "critical_boxed_in",
+        "critical_brake_to_merge",
+    ]
+    units = plan.units()
+    per_agent = {a: sum(u.agent == a for u in units) for a in plan.agents}
+    assert per_agent == {"random": 12, "greedy": 6, "sumo": 6, "highlevel": 12, "options": 12}
+    assert len({u.key for u in units}) == len(units)
+    with pytest.raises(ValueError, match="checkpoints"):
+        EvalPlan(agents=("options",)).units()
+    full = EvalPlan(checkpoints=(("highlevel", ("x",) * 10), ("options", ("x",) * 10)))
+    assert len(full.scenarios()) == 82  # the paper's 80 + 2 critical
+
+
+def test_parallel_evaluation_resumes_and_survives_a_dead_worker(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    plan = _plan(env_overrides=(("crash_marker", str(tmp_path / "crashed")),))
+    report = run_evaluation(plan, out, workers=2, runner=fake_runner, progress=False)
+    assert report.failed == ()
+    assert (tmp_path / "crashed").exists(), "the scripted worker crash did happen"
+    assert len(report.records) == len(plan.units()) == report.ran
+    store = UnitStore(out)
+    victims = plan.units()[:3]
+    for u in victims:
+        store.path(u).unlink()
+    store.path(plan.units()[3]).write_text("{ torn")  # a corrupt unit is rerun, not trusted
+    again = run_evaluation(plan, out, workers=0, runner=fake_runner, progress=False)
+    assert again.ran == 4
+    assert len(again.records) == len(plan.units())
+    assert sorted(r.to_json()["scenario"] for r in again.records) == sorted(
+        u.scenario.name for u in plan.units()
+    )
+
+
+def test_reduced_evaluation_writes_csv_json_png_and_report(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    plan = _plan()
+    report = run_evaluation(plan, out, workers=0, runner=fake_runner, progress=False)
+    summary, files = write_results(report.records, out, plan)
+    plots = write_plots(summary, out)
+    for p in (
+        files.episodes_csv,
+        files.speed_csv,
+        files.critical_csv,
+        files.summary_json,
+        plots.speed,
+        plots.critical,
+    ):
+        assert p.is_file() and p.stat().st_size > 0, p
+    assert plots.speed.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    header = files.speed_csv.read_text().splitlines()[0].split(",")
+    assert {
+        "agent",
+        "n_vehicles",
+        "speed_mean",
+        "speed_std_models",
+        "collisions",
+        "lane_changes_mean",
+        "fallbacks_mean",
+    } <= set(header)
+    crit_header = files.critical_csv.read_text().splitlines()[0].split(",")
+    assert {"scenario", "speed_mean", "duration_mean", "solved_fraction"} <= set(crit_header)
+    loaded = load_summary(files.summary_json)
+    assert loaded == summary
+    assert json.loads(files.summary_json.read_text())["plan"]["n_values"] == [10, 40]
+    row = summary.speed_of("random", 10)
+    assert row is not None and row.models == 2 and row.episodes == 4
+    # per-model means, then mean and std over models
+    per_model = [
+        sum(
+            r.avg_speed for r in report.records if r.agent == "random" and r.model == m and r.n_vehicles == 10
+        )
+        / 2
+        for m in (0, 1)
+    ]
+    assert row.speed_mean == pytest.approx(sum(per_model) / 2)
+    assert row.speed_std_models == pytest.approx(abs(per_model[0] - per_model[1]) / 2)
+    md = write_report(
+        summary,
+        out / "report.md",
+        ReportContext(figures=(("speed", plots.speed), ("critical", plots.critical))),
+    )
+    text = md.read_text()
+    assert "](speed_vs_density.png)" in text and "| 40 |" in text
+    checks = {c: h for c, h, _ in claim_checks(summary)}
+    assert all(checks.values()), checks
+
+
+def test_aggregate_counts_collisions_and_critical_solutions() -> None:
+    plan = _plan(agents=("greedy", "options"))
+    recs = [fake_runner(u, plan, {}) for u in plan.units()]
+    recs[0] = EpisodeRecord(**{**recs[0].to_json(), "collisions": 1, "min_ttc": 0.5})  # type: ignore[arg-type]
+    summary = aggregate(recs)
+    greedy = next(t for t in summary.totals if t.agent == "greedy")
+    assert greedy.collisions == 1 and greedy.min_ttc == 0.5
+    crit = summary.critical_of("options", "critical_boxed_in")
+    assert crit is not None and crit.solved_fraction == 1.0 and crit.runs == 2
