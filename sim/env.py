@@ -131,6 +131,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         self._steps_per_interval = c.steps_per_decision
         self._objects: tuple[ObjectState, ...] = ()
         self._result: PlanResult | None = None
+        self._check_result: PlanResult | None = None
         self._proposals: tuple[GapPlan, ...] = ()
         self._targets: tuple[GapPlan | None, ...] = ()
         self._mask = np.zeros(n_actions, dtype=np.int8)
@@ -175,6 +176,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         self._objects = self.sensor.reset(scenario.seed, self.world.ego, self.world.objects, 0.0)
         self.metrics.reset(scenario.name, scenario.seed, c.mode, self.world.ego)
         self._previous_gap, self._previous_action = None, None
+        self._check_result = None
         self._done = False
         reward, k, end = 0.0, 0, ""
         self._trace = {"t": [], "s": [], "d": [], "speed": []}
@@ -248,14 +250,18 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
             return self.planner.plan_gap(self.world.ego, self._objects, gap)
 
     def _decide_prepare(self) -> None:
-        """Full planning cycle at a decision point: proposals, targets and the mask."""
+        """Full planning cycle at a decision point: proposals, targets and the mask.
+
+        Reuses the full plan of the option's last check when it was made for this very state.
+        """
         c = self.config
         if c.mode == "sumo":
             self._result = None
             self._proposals = ()
             self._mask = np.ones(1, dtype=np.int8)
             return
-        result = self._plan(self._previous_gap)
+        fresh, self._check_result = self._check_result, None
+        result = fresh if fresh is not None else self._plan(self._previous_gap)
         self._result = result
         self._proposals = result.reachable[: c.max_gaps]
         if c.mode == "options":
@@ -395,7 +401,11 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
             if done:
                 end = "episode_end"
                 break
-            plan = self._plan_gap(gap)
+            # The 1-s check: a full plan (it doubles as the next decision's plan when the option
+            # ends here, which most options do; previous_gap = this gap, as that decision needs).
+            check = self._plan(gap)
+            self._check_result = check
+            plan = check.plan_for(gap)
             if plan is None:
                 end = "unavailable"
                 break
@@ -409,6 +419,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
                 end = "timeout"
                 break
             opt.trajectory, opt.age, opt.lost = plan.trajectory, 0.0, False
+            self._check_result = None
             fresh = True
         return total, k, end, gap, chosen.trajectory
 
