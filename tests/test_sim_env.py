@@ -16,11 +16,11 @@ from gymnasium.utils.env_checker import check_env
 
 import sim
 from gapplanner import GapId
-from sim.config import HighwayConfig, SensorConfig
+from sim.config import STEADY_TYPE, HighwayConfig, SensorConfig
 from sim.env import HighwayEnv, interval_reward
 from sim.errors import InvalidActionError
 from sim.scenarios import Scenario, critical_boxed_in, critical_brake_to_merge, random
-from sim.traffic import EgoPlacement
+from sim.traffic import EgoPlacement, VehiclePlacement
 
 pytestmark = pytest.mark.sumo
 
@@ -158,6 +158,19 @@ def test_options_duration_discounting_and_reasking(make_env: Any) -> None:
     obs, r, *_, info = env.step(ids.index(GapId(1, None, None)))
     assert info["duration"] >= 3
     check(info, float(r), env.config.change_penalty)
+
+
+def test_option_ends_when_its_gap_vanishes(make_env: Any) -> None:
+    env = make_env()
+    fast = VehiclePlacement("Z", 2, 210.0, 34.0, 34.0, STEADY_TYPE.id)  # enters sensor range in 1 s
+    lead = VehiclePlacement("X", 2, 340.0, 22.0, 22.0, STEADY_TYPE.id)
+    sc = Scenario(name="vanish", seed=1, ego=EgoPlacement(lane=1, s=300.0, speed=22.0), vehicles=(lead, fast))
+    _, info = env.reset(options={"scenario": sc})
+    ids = [p.gap.id for p in info["proposals"]]
+    _, _, _, _, info = env.step(ids.index(GapId(2, "X", None)))
+    # Z closed the open end: the gap's identity became (X, Z); the option ended at the first check.
+    assert info["duration"] == 1 and info["option_end"] == "unavailable"
+    assert GapId(2, "X", None) not in [p.gap.id for p in info["proposals"]]
 
 
 def test_masked_action_raises_by_default(make_env: Any) -> None:
