@@ -545,6 +545,7 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
     skip = set(manifest.episodes)  # failed episodes of earlier runs are tried again
     attempts: dict[int, int] = {}
     failures_in_a_row = 0
+    seen_errors: set[str] = set()
     max_failures_in_a_row = max(10, 3 * config.workers * config.max_attempts)
     retry: deque[EpisodeTask] = deque()
     next_index = 0
@@ -612,8 +613,14 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
         elif kind == "error":
             task = worker.task
             worker.task, worker.running = None, 0
-            tqdm.write(f"episode {task.index} (seed {task.seed}) raised:\n{message[2]}")
-            give_up_or_retry(task, str(message[2]))
+            text = str(message[2])
+            last_line = text.strip().splitlines()[-1] if text.strip() else "?"
+            if text not in seen_errors:  # the whole traceback once, then one line per repeat
+                seen_errors.add(text)
+                tqdm.write(f"episode {task.index} (seed {task.seed}) raised:\n{text}")
+            else:
+                tqdm.write(f"episode {task.index} (seed {task.seed}) raised {last_line}")
+            give_up_or_retry(task, text)
 
     def drain(worker: _Worker) -> bool:
         """Handle every pending message; False if the pipe is closed."""
