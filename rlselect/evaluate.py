@@ -19,6 +19,7 @@ Outputs in ``OUT`` (see :func:`write_results`):
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import csv
 import json
@@ -964,3 +965,96 @@ def replay(
         env.close()
     assert tr is not None
     return tr
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _parse_checkpoint(text: str) -> tuple[str, str]:
+    agent, sep, path = text.partition("=")
+    if not sep or agent not in AGENT_KINDS or not AGENT_KINDS[agent].learned:
+        learned = [a for a, k in AGENT_KINDS.items() if k.learned]
+        raise argparse.ArgumentTypeError(f"--checkpoint expects AGENT=PATH with AGENT in {learned}")
+    return agent, path
+
+
+def _parse_env(text: str) -> tuple[str, Any]:
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--env expects KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(raw)
+    except json.JSONDecodeError:
+        return key, raw
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``python -m rlselect evaluate``."""
+    d = EvalPlan()
+    parser.add_argument("--out", required=True, help="result directory (created / resumed)")
+    parser.add_argument("--agents", nargs="+", default=list(d.agents), choices=list(AGENT_KINDS))
+    parser.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        type=_parse_checkpoint,
+        metavar="AGENT=PATH",
+        help="a trained model of a learned agent (repeat once per model seed)",
+    )
+    parser.add_argument("--n-values", type=int, nargs="+", default=list(d.n_values))
+    parser.add_argument("--scenarios-per-n", type=int, default=d.scenarios_per_n)
+    parser.add_argument("--critical", nargs="*", default=list(d.critical), help="critical scenarios")
+    parser.add_argument("--random-runs", type=int, default=d.random_runs)
+    parser.add_argument("--episode-seconds", type=float, default=d.episode_seconds)
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (0: in process)")
+    parser.add_argument("--env", action="append", default=[], type=_parse_env, metavar="KEY=VALUE",
+                        help="sim.HighwayConfig override, JSON value, dotted keys (repeatable)")  # fmt: skip
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``evaluate`` from parsed arguments: units, results, figures, report; prints JSON."""
+    ckpts: dict[str, list[str]] = defaultdict(list)
+    for agent, path in args.checkpoint:
+        ckpts[agent].append(path)
+    plan = EvalPlan(
+        agents=tuple(args.agents),
+        n_values=tuple(args.n_values),
+        scenarios_per_n=args.scenarios_per_n,
+        critical=tuple(args.critical),
+        random_runs=args.random_runs,
+        checkpoints=tuple(sorted((a, tuple(p)) for a, p in ckpts.items())),
+        episode_seconds=args.episode_seconds,
+        env_overrides=tuple(sorted(dict(args.env).items())),
+    )
+    try:
+        plan.units()
+    except ValueError as exc:
+        print(f"evaluate: error: {exc}")
+        return 2
+    out = Path(args.out)
+    report = run_evaluation(plan, out, workers=args.workers, progress=not args.no_progress)
+    summary, files = write_results(report.records, out, plan)
+    written = [str(files.summary_json), str(files.speed_csv), str(files.critical_csv)]
+    if not args.no_plots:
+        from rlselect.plots import write_plots
+        from rlselect.report import ReportContext, write_report
+
+        plots = write_plots(summary, out)
+        context = ReportContext(
+            figures=(
+                ("Average speed against the number of vehicles (band: std over models/runs)", plots.speed),
+                ("Average speed and duration in the critical scenarios", plots.critical),
+            ),
+        )
+        written += [
+            str(plots.speed),
+            str(plots.critical),
+            str(write_report(summary, out / "report.md", context)),
+        ]
+    counts = {"episodes": len(report.records), "ran": report.ran, "failed": len(report.failed)}
+    print(json.dumps({**counts, "wall_s": round(report.wall_s, 1), "files": written}))
+    for key, err in report.failed:
+        print(f"evaluate: failed {key}: {err.strip().splitlines()[-1] if err.strip() else err}")
+    return 1 if report.failed else 0

@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -284,6 +284,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--study-name", default=d.study_name)
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--eval-seconds", type=float, default=d.eval_seconds)
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def config_from_args(args: argparse.Namespace) -> TuneConfig:
@@ -303,16 +304,13 @@ def config_from_args(args: argparse.Namespace) -> TuneConfig:
     )
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m rlselect tune``: run trials, print the study's best so far as JSON."""
-    parser = argparse.ArgumentParser(prog="rlselect tune", description=__doc__.split("\n\n")[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    result = run_tuning(config_from_args(args), progress=True)
-    print(json.dumps(asdict(result), indent=1, default=str))
-    return 0
-
-
 def with_steps(cfg: TuneConfig, steps: int) -> TuneConfig:
     """``cfg`` with another step budget."""
     return replace(cfg, steps=steps)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``python -m rlselect tune`` from parsed arguments (the CLI registry's entry point)."""
+    result = run_tuning(config_from_args(args), progress=not args.no_progress)
+    print(json.dumps(asdict(result), indent=1, default=str))
+    return 0

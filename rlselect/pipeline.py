@@ -1,0 +1,427 @@
+"""The whole experiment in one command: collect, train, evaluate, plot, report.
+
+``python -m rlselect demo --out runs/demo`` (= ``make demo``) runs the small configuration
+``rlselect/configs/demo.json`` (a few thousand transitions per dataset, two models per
+learned agent, a reduced suite with both critical scenarios; minutes on 2 cores).
+``python -m rlselect reproduce --config rlselect/configs/paper.json`` runs the paper-scale
+experiment (5e5 transitions per dataset, 10 models x 75K steps per learned agent, the full
+80 + 2 scenario suite); ``rlselect/configs/local.json`` is the reduction that was run on
+this project's 2-core machine (docs/results.md).
+
+Every stage resumes: collection continues its dataset, a model whose ``result.json``
+reports the full step count is not retrained (an interrupted one continues from its last
+checkpoint), evaluation skips stored units. Layout of ``OUT``::
+
+    OUT/config.json                      the configuration used
+    OUT/data/{options,highlevel}/        the two datasets (rlselect.dataset format)
+    OUT/train/{options,highlevel}/seed_<k>/   trainer runs, checkpoints/last.pt
+    OUT/eval/                            units/, episodes.csv, speed_by_n.csv, critical.csv,
+                                         summary.json, speed_vs_density.png, critical.png
+    OUT/report.md                        the report (tables, figures, run facts)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from rlselect.agents import AGENT_KINDS, AGENT_LABELS
+
+LEARNED: tuple[str, ...] = ("highlevel", "options")
+"""The learned agents; also the dataset / network modes (rlselect.network.MODES)."""
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+@dataclass(frozen=True, slots=True)
+class CollectStage:
+    """Data collection (paper, "Training data details"), the same for both datasets."""
+
+    transitions: int = 500_000
+    """Target transitions per dataset (the paper: ~5e5)."""
+    min_vehicles: int = 0
+    max_vehicles: int = 70
+    """Surrounding vehicles per episode, uniform in [min, max] (the paper: 0 to 70)."""
+    persistence: float = 0.8
+    """High-level policy: probability of repeating the previous action."""
+    seed: int = 1
+    """Run seed of the options dataset; the high-level dataset uses seed + 1."""
+    env: Mapping[str, Any] = field(default_factory=dict)
+    """sim.HighwayConfig overrides during collection (dotted keys)."""
+
+
+@dataclass(frozen=True, slots=True)
+class TrainStage:
+    """Training of every learned agent; defaults are Table I's final values."""
+
+    models: int = 10
+    """Models per learned agent, trained with seeds seed, seed + 1, ..."""
+    steps: int = 75_000
+    batch_size: int = 64
+    gamma: float = 0.99
+    lr: float = 1e-4
+    tau: float = 1e-4
+    phi_hidden: int = 20
+    phi_out: int = 80
+    rho_hidden: int = 80
+    rho_out: int = 20
+    fc: int = 100
+    """FC1 / FC2 width of the Q-head."""
+    seed: int = 0
+    checkpoint_every: int = 5_000
+
+
+@dataclass(frozen=True, slots=True)
+class EvalStage:
+    """Evaluation (paper, "Evaluation setup")."""
+
+    agents: tuple[str, ...] = tuple(AGENT_KINDS)
+    n_values: tuple[int, ...] = (10, 20, 30, 40, 50, 60, 70, 80)
+    scenarios_per_n: int = 10
+    random_runs: int = 10
+    critical: tuple[str, ...] = ("critical_boxed_in", "critical_brake_to_merge")
+    episode_seconds: float = 60.0
+    env: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class ExperimentConfig:
+    """A complete experiment (see ``rlselect/configs/*.json``)."""
+
+    name: str = "experiment"
+    workers: int = 2
+    """Worker processes of every stage (collection, training, evaluation)."""
+    collect: CollectStage = field(default_factory=CollectStage)
+    train: TrainStage = field(default_factory=TrainStage)
+    evaluate: EvalStage = field(default_factory=EvalStage)
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-safe dict (the format :func:`load_config` reads)."""
+        d = asdict(self)
+        d["collect"]["env"] = dict(self.collect.env)
+        d["evaluate"]["env"] = dict(self.evaluate.env)
+        return d
+
+
+def _build(cls: Any, data: Mapping[str, Any], where: str) -> Any:
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {unknown}; known: {sorted(known)}")
+    values = dict(data)
+    for f in fields(cls):
+        if f.name in values and isinstance(values[f.name], list):
+            values[f.name] = tuple(values[f.name])
+    return cls(**values)
+
+
+def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
+    """Parse a config mapping; unknown keys raise ``ValueError`` naming them."""
+    values = dict(data)
+    values.pop("comment", None)
+    values.pop("_doc", None)
+    parts: dict[str, Any] = {}
+    for key, cls in (("collect", CollectStage), ("train", TrainStage), ("evaluate", EvalStage)):
+        if key in values:
+            parts[key] = _build(cls, values.pop(key), key)
+    cfg: ExperimentConfig = _build(ExperimentConfig, {**values, **parts}, "config")
+    for a in cfg.evaluate.agents:
+        if a not in AGENT_KINDS:
+            raise ValueError(f"evaluate.agents: unknown agent {a!r}")
+    if cfg.train.models < 1 or cfg.collect.transitions < 1 or cfg.workers < 1:
+        raise ValueError("train.models, collect.transitions and workers must be >= 1")
+    return cfg
+
+
+def load_config(path: str | Path) -> ExperimentConfig:
+    """An :class:`ExperimentConfig` from a JSON file (``_doc`` / ``comment`` keys are ignored)."""
+    return config_from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
+
+
+# ----------------------------------------------------------------------------- stages
+
+
+def collect_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str, int]:
+    """Collect (or complete) both datasets; returns transitions per dataset."""
+    from rlselect.collect import CollectConfig, collect
+    from rlselect.dataset import read_manifest
+
+    sizes: dict[str, int] = {}
+    c = cfg.collect
+    for i, mode in enumerate(("options", "highlevel")):
+        root = out / "data" / mode
+        done = 0
+        if (root / "manifest.json").exists():
+            done = read_manifest(root).total
+        if done < c.transitions:
+            collect(
+                CollectConfig(
+                    out=str(root),
+                    transitions=c.transitions,
+                    workers=cfg.workers,
+                    mode=mode,
+                    seed=c.seed + i,
+                    min_vehicles=c.min_vehicles,
+                    max_vehicles=c.max_vehicles,
+                    persistence=c.persistence,
+                    env_overrides=dict(c.env),
+                ),
+                progress=progress,
+            )
+        sizes[mode] = read_manifest(root).total
+    return sizes
+
+
+@dataclass(frozen=True, slots=True)
+class TrainJob:
+    """One model to train."""
+
+    mode: str
+    seed: int
+    data: str
+    out: str
+    stage: TrainStage
+
+
+def _train_config(job: TrainJob) -> Any:
+    from rlselect.network import NetworkConfig
+    from rlselect.trainer import TrainConfig
+
+    s = job.stage
+    return TrainConfig(
+        steps=s.steps,
+        batch_size=s.batch_size,
+        gamma=s.gamma,
+        lr=s.lr,
+        tau=s.tau,
+        seed=job.seed,
+        log_every=max(1, min(100, s.steps)),
+        checkpoint_every=max(1, min(s.checkpoint_every, s.steps)),
+        network=NetworkConfig(
+            mode=job.mode,
+            phi_hidden=s.phi_hidden,
+            phi_out=s.phi_out,
+            rho_hidden=s.rho_hidden,
+            rho_out=s.rho_out,
+            head_hidden=(s.fc, s.fc),
+        ),
+    )
+
+
+def model_done(run_dir: Path, steps: int) -> bool:
+    """True when ``run_dir`` holds a finished run of ``steps`` steps with its checkpoint."""
+    result = run_dir / "result.json"
+    if not result.is_file() or not (run_dir / "checkpoints" / "last.pt").is_file():
+        return False
+    try:
+        return int(json.loads(result.read_text())["step"]) >= steps
+    except (ValueError, KeyError, OSError):
+        return False
+
+
+def train_job(job: TrainJob) -> dict[str, Any]:
+    """Train (or finish training) one model; returns its result (module level: a process job)."""
+    import torch
+
+    from rlselect.dataset import load_tensors
+    from rlselect.trainer import Trainer
+
+    torch.set_num_threads(1)
+    out = Path(job.out)
+    t0 = time.perf_counter()
+    data = load_tensors(Path(job.data), mode=job.mode)
+    trainer = Trainer(_train_config(job), data, out_dir=out)
+    trainer.resume()
+    result = trainer.train(progress=False)
+    return {
+        "mode": job.mode,
+        "seed": job.seed,
+        "step": result.step,
+        "wall_s": time.perf_counter() - t0,
+        "steps_per_s": result.steps_per_s,
+        "checkpoint": str(out / "checkpoints" / "last.pt"),
+    }
+
+
+def train_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str, list[str]]:
+    """Train every model not yet finished (in ``workers`` processes); checkpoints per agent."""
+    from tqdm import tqdm
+
+    s = cfg.train
+    jobs = [
+        TrainJob(
+            mode, s.seed + k, str(out / "data" / mode), str(out / "train" / mode / f"seed_{s.seed + k}"), s
+        )
+        for mode in LEARNED
+        if mode in cfg.evaluate.agents
+        for k in range(s.models)
+    ]
+    todo = [j for j in jobs if not model_done(Path(j.out), s.steps)]
+    with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="train", unit="model",
+              disable=not progress) as bar:  # fmt: skip
+        if todo:
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=max(1, min(cfg.workers, len(todo))), mp_context=ctx) as pool:
+                for _ in pool.map(train_job, todo):
+                    bar.update(1)
+    ckpts: dict[str, list[str]] = {}
+    for j in jobs:
+        ckpts.setdefault(j.mode, []).append(str(Path(j.out) / "checkpoints" / "last.pt"))
+    return ckpts
+
+
+def eval_plan(cfg: ExperimentConfig, checkpoints: Mapping[str, Sequence[str]]) -> Any:
+    """The :class:`rlselect.evaluate.EvalPlan` of ``cfg`` with the trained checkpoints."""
+    from rlselect.evaluate import EvalPlan
+
+    e = cfg.evaluate
+    return EvalPlan(
+        agents=e.agents,
+        n_values=e.n_values,
+        scenarios_per_n=e.scenarios_per_n,
+        random_runs=e.random_runs,
+        critical=e.critical,
+        checkpoints=tuple(sorted((a, tuple(p)) for a, p in checkpoints.items() if a in e.agents)),
+        episode_seconds=e.episode_seconds,
+        env_overrides=tuple(sorted(dict(e.env).items())),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class PipelineResult:
+    """What :func:`run_pipeline` produced."""
+
+    report: Path
+    summary_json: Path
+    wall_s: float
+    stage_s: dict[str, float]
+    dataset_sizes: dict[str, int]
+
+
+def _train_facts(out: Path, checkpoints: Mapping[str, Sequence[str]]) -> dict[str, str]:
+    facts: dict[str, str] = {}
+    for mode, paths in checkpoints.items():
+        steps, rates = [], []
+        for p in paths:
+            result = Path(p).parent.parent / "result.json"
+            if result.is_file():
+                r = json.loads(result.read_text())
+                steps.append(int(r["step"]))
+                rates.append(float(r.get("steps_per_s", 0.0)))
+        if steps:
+            facts[f"{AGENT_LABELS[mode]} models"] = (
+                f"{len(paths)} (seeds differ), {min(steps)} gradient steps each"
+                + (f", {sum(rates) / len(rates):.0f} steps/s on average (last session)" if any(rates) else "")
+            )
+    return facts
+
+
+def run_pipeline(
+    cfg: ExperimentConfig, out: Path, progress: bool = True, config_path: str = ""
+) -> PipelineResult:
+    """Run (or resume) every stage of ``cfg`` in ``out``; returns the report's path."""
+    from rlselect.evaluate import run_evaluation, write_results
+    from rlselect.plots import write_plots
+    from rlselect.report import ReportContext, write_report
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(cfg.to_json(), indent=1), encoding="utf-8")
+    t0 = time.perf_counter()
+    stage_s: dict[str, float] = {}
+    t = time.perf_counter()
+    sizes = collect_stage(cfg, out, progress)
+    stage_s["collect"] = time.perf_counter() - t
+    t = time.perf_counter()
+    checkpoints = train_stage(cfg, out, progress)
+    stage_s["train"] = time.perf_counter() - t
+    t = time.perf_counter()
+    plan = eval_plan(cfg, checkpoints)
+    eval_dir = out / "eval"
+    report = run_evaluation(plan, eval_dir, workers=cfg.workers, progress=progress)
+    if report.failed:
+        raise RuntimeError(f"{len(report.failed)} evaluation episodes failed, e.g. {report.failed[0][1]}")
+    summary, files = write_results(report.records, eval_dir, plan, extra={"config": cfg.to_json()})
+    plots = write_plots(summary, eval_dir)
+    stage_s["evaluate"] = time.perf_counter() - t
+    wall = time.perf_counter() - t0
+    e = cfg.evaluate
+    facts: dict[str, str] = {
+        "configuration": config_path or cfg.name,
+        "options dataset": f"{sizes['options']} transitions (random option policy)",
+        "high-level dataset": f"{sizes['highlevel']} transitions (persistent pseudo-random policy, "
+        f"p_keep = {cfg.collect.persistence})",
+        **_train_facts(out, checkpoints),
+        "hyper-parameters": f"lr {cfg.train.lr:g}, tau {cfg.train.tau:g}, batch {cfg.train.batch_size}, "
+        f"gamma {cfg.train.gamma}, phi {cfg.train.phi_hidden}/{cfg.train.phi_out}, "
+        f"rho {cfg.train.rho_hidden}/{cfg.train.rho_out}, FC {cfg.train.fc}/{cfg.train.fc}",
+        "random suite": f"n in {list(e.n_values)}, {e.scenarios_per_n} scenarios each, "
+        f"{e.episode_seconds:g} s episodes; random agent {e.random_runs} runs",
+        "critical scenarios": ", ".join(e.critical) or "none",
+        "episodes evaluated": str(len(report.records)),
+        "wall time of this call": f"{wall:.0f} s ("
+        + ", ".join(f"{k} {v:.0f} s" for k, v in stage_s.items())
+        + f"; {cfg.workers} workers, {os.cpu_count()} CPUs)",
+    }
+    context = ReportContext(
+        title=f"AQL-MAP: {cfg.name}",
+        facts=tuple(facts.items()),
+        figures=(
+            (
+                "Average speed against the number of surrounding vehicles (band: std over models/runs)",
+                plots.speed,
+            ),
+            ("a) average speed and b) duration in the critical scenarios (error bars: std)", plots.critical),
+        ),
+        notes=(
+            "A critical scenario counts as *solved* when the ego reaches the scenario's goal distance "
+            "without collision at an average speed at least 1 m/s above the speed of the slow traffic "
+            "it starts in (rlselect.evaluate.SOLVED_MARGIN).",
+        ),
+    )
+    path = write_report(summary, out / "report.md", context)
+    return PipelineResult(path, files.summary_json, wall, stage_s, sizes)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``python -m rlselect demo`` and ``python -m rlselect reproduce``."""
+    parser.add_argument("--out", default=None, help="run directory (default runs/<config name>)")
+    parser.add_argument(
+        "--config", default=None, help="experiment JSON (demo default: rlselect/configs/demo.json)"
+    )
+    parser.add_argument("--workers", type=int, default=None, help="override the config's worker count")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the pipeline of ``demo`` / ``reproduce``; the last line printed is the report path."""
+    command = getattr(args, "command", "demo")
+    if args.config is None:
+        if command == "reproduce":
+            print("reproduce: error: --config is required (e.g. rlselect/configs/paper.json)")
+            return 2
+        args.config = str(CONFIG_DIR / "demo.json")
+    try:
+        cfg = load_config(args.config)
+    except (OSError, ValueError, TypeError) as exc:
+        print(f"{command}: error: {args.config}: {exc}")
+        return 2
+    if args.workers is not None:
+        cfg = ExperimentConfig(cfg.name, args.workers, cfg.collect, cfg.train, cfg.evaluate)
+    out = Path(args.out) if args.out else Path("runs") / cfg.name
+    result = run_pipeline(cfg, out, progress=not args.no_progress, config_path=str(args.config))
+    stages = {k: round(v, 1) for k, v in result.stage_s.items()}
+    info = {"wall_s": round(result.wall_s, 1), "stages_s": stages, "datasets": result.dataset_sizes}
+    print(json.dumps({**info, "summary": str(result.summary_json)}))
+    print(f"report: {result.report}")
+    return 0
