@@ -9,7 +9,11 @@
   stay-in-gap agent, the long-term strategy of the paper and the SUMO (IDM) ego;
 * ``collection``: random-policy collection on the training distribution (0..70 vehicles)
   with 1 and with 2 worker processes run side by side, and the projected wall time for
-  5e5 transitions with 2 workers.
+  5e5 transitions with 2 workers (measured, and from the workers' CPU time as if each had a
+  free core: the 2-core machine is shared with other jobs).
+
+Every rate is also given per CPU second of the measuring process (``*_cpu_s``): on a shared
+machine wall-clock rates fall with the load, CPU-time rates much less.
 
 Run: ``.venv/bin/python benchmarks/bench_env.py`` (about 1.5 minutes on 2 cores).
 """
@@ -36,12 +40,12 @@ def _planner_in_loop(n: int) -> dict[str, float]:
     from sim.scenarios import random
 
     env = HighwayEnv(HighwayConfig(episode_duration=SIM_SECONDS))
-    sim_time = wall = 0.0
+    sim_time = wall = cpu = 0.0
     decisions = steps = 0
     for seed in SCENES:
         rng = np.random.default_rng(seed)
         obs, _ = env.reset(options={"scenario": random(n, 1000 + seed)})
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         done = False
         while not done:
             a = int(rng.choice(np.flatnonzero(obs["action_mask"])))
@@ -49,6 +53,7 @@ def _planner_in_loop(n: int) -> dict[str, float]:
             decisions += 1
             done = term or trunc
         wall += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         sim_time += info["time"]
         steps += round(info["time"] / env.config.step_length)
     env.close()
@@ -56,6 +61,8 @@ def _planner_in_loop(n: int) -> dict[str, float]:
         "sim_s_per_wall_s": sim_time / wall,
         "decisions_per_s": decisions / wall,
         "steps_per_s": steps / wall,
+        "sim_s_per_cpu_s": sim_time / cpu,
+        "decisions_per_cpu_s": decisions / cpu,
         "mean_option_s": sim_time / decisions,
     }
 
@@ -66,21 +73,23 @@ def _plain_sumo(n: int) -> dict[str, float]:
     from sim.world import HighwayWorld
 
     world = HighwayWorld(HighwayConfig(mode="sumo", episode_duration=SIM_SECONDS))
-    sim_time = wall = 0.0
+    sim_time = wall = cpu = 0.0
     n_steps = round(SIM_SECONDS / world.config.step_length)
     for seed in SCENES:
         world.reset(random(n, 1000 + seed), ego_mode="sumo")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(n_steps):
             world.step()
         wall += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         sim_time += world.time
     world.cleanup()
-    return {"sim_s_per_wall_s": sim_time / wall}
+    return {"sim_s_per_wall_s": sim_time / wall, "sim_s_per_cpu_s": sim_time / cpu}
 
 
-def _collect(args: tuple[int, float]) -> tuple[int, float, float]:
-    """Worker: random-policy collection for ``seconds`` of wall time; (transitions, wall, sim s)."""
+def _collect(args: tuple[int, float]) -> tuple[int, float, float, float]:
+    """Worker: random-policy collection for ``seconds`` of wall time;
+    (transitions, wall s, sim s, cpu s)."""
     worker, seconds = args
     from sim.config import HighwayConfig
     from sim.env import HighwayEnv
@@ -88,7 +97,7 @@ def _collect(args: tuple[int, float]) -> tuple[int, float, float]:
     env = HighwayEnv(HighwayConfig(episode_duration=60.0))
     rng = np.random.default_rng(worker)
     transitions, sim_time = 0, 0.0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     episode = 0
     while time.perf_counter() - t0 < seconds:
         obs, _ = env.reset(seed=10_000 * worker + episode)
@@ -100,9 +109,9 @@ def _collect(args: tuple[int, float]) -> tuple[int, float, float]:
             transitions += 1
             sim_time += info["duration"]
             done = term or trunc
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     env.close()
-    return transitions, wall, sim_time
+    return transitions, wall, sim_time, cpu
 
 
 def _collection(seconds: float) -> dict[str, Any]:
@@ -115,10 +124,15 @@ def _collection(seconds: float) -> dict[str, Any]:
         out[f"workers_{workers}"] = {
             "transitions_per_s": rate,
             "sim_s_per_wall_s": sum(r[2] / r[1] for r in res),
+            "transitions_per_cpu_s_per_worker": sum(r[0] for r in res) / sum(r[3] for r in res),
+            "cpu_share": sum(r[3] for r in res) / sum(r[1] for r in res),
         }
     rate2 = out["workers_2"]["transitions_per_s"]
     out["speedup_2_vs_1"] = rate2 / out["workers_1"]["transitions_per_s"]
     out["projected_hours_5e5_transitions_2_workers"] = 5e5 / rate2 / 3600.0
+    # The same projection if both workers had a whole core each (the machine is shared).
+    per_cpu = out["workers_2"]["transitions_per_cpu_s_per_worker"]
+    out["projected_hours_5e5_transitions_2_free_cores"] = 5e5 / (2.0 * per_cpu) / 3600.0
     return out
 
 
@@ -172,6 +186,7 @@ def main() -> None:
         "planner_in_loop": {},
         "plain_sumo": {},
         "ratio_planner_vs_plain": {},
+        "ratio_planner_vs_plain_cpu": {},
     }
     for n in (10, 40, 80):
         ctx = mp.get_context("spawn")
@@ -181,6 +196,7 @@ def main() -> None:
         result["planner_in_loop"][str(n)] = loop
         result["plain_sumo"][str(n)] = plain
         result["ratio_planner_vs_plain"][str(n)] = loop["sim_s_per_wall_s"] / plain["sim_s_per_wall_s"]
+        result["ratio_planner_vs_plain_cpu"][str(n)] = loop["sim_s_per_cpu_s"] / plain["sim_s_per_cpu_s"]
     result["collection"] = _collection(seconds=20.0)
     ctx = mp.get_context("spawn")
     with ctx.Pool(1) as pool:
