@@ -27,9 +27,10 @@ class Command(NamedTuple):
 COMMANDS: tuple[Command, ...] = (
     Command("collect", "rlselect.collect", "collect a transition dataset in SUMO (parallel)"),
     Command("train", "rlselect.trainer", "train the Q-network on a dataset (Algorithm 1)"),
-    # one line per further command, e.g.
-    # Command("evaluate", "rlselect.evaluate", "evaluate agents on the paper's scenarios"),
-    Command("evaluate", "rlselect.evaluate", "evaluate agents on the paper's scenarios (parallel, resumable)"),
+    # further commands, one line each:
+    Command(
+        "evaluate", "rlselect.evaluate", "evaluate agents on the paper's scenarios (parallel, resumable)"
+    ),
     Command("tune", "rlselect.tune", "Optuna + Hyperband search over Table I's hyper-parameter spaces"),
     Command("demo", "rlselect.pipeline", "small end-to-end pipeline: collect, train, evaluate, plot, report"),
     Command("reproduce", "rlselect.pipeline", "the paper-scale experiment from a JSON config (resumable)"),
