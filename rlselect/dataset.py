@@ -129,6 +129,10 @@ class ChunkRecord:
     """File size [bytes]."""
     sha256: str
     """Hex digest of the file."""
+    vehicles_used: int = -1
+    """1 + the last vehicle slot any of its observations uses (-1: unknown)."""
+    gaps_used: int = -1
+    """1 + the last gap slot any of its observations uses or proposes (-1: unknown)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,6 +179,8 @@ class Manifest:
                     "count": c.count,
                     "bytes": c.bytes,
                     "sha256": c.sha256,
+                    "vehicles_used": c.vehicles_used,
+                    "gaps_used": c.gaps_used,
                 }
                 for c in self.chunks
             ],
@@ -201,6 +207,8 @@ class Manifest:
                     count=int(c["count"]),
                     bytes=int(c["bytes"]),
                     sha256=str(c["sha256"]),
+                    vehicles_used=int(c.get("vehicles_used", -1)),
+                    gaps_used=int(c.get("gaps_used", -1)),
                 )
                 for c in data["chunks"]
             )
@@ -340,6 +348,7 @@ def write_chunk(root: Path, episode: int, seed: int, arrays: Mapping[str, NDArra
     path = Path(root) / rel
     with atomic_write(path) as handle:
         np.savez_compressed(handle, allow_pickle=False, **{k: arrays[k] for k in CHUNK_KEYS})
+    vehicles_used, gaps_used = used_extents(arrays)
     return ChunkRecord(
         file=rel,
         episode=int(episode),
@@ -347,7 +356,23 @@ def write_chunk(root: Path, episode: int, seed: int, arrays: Mapping[str, NDArra
         count=counts.pop(),
         bytes=path.stat().st_size,
         sha256=sha256_file(path),
+        vehicles_used=vehicles_used,
+        gaps_used=gaps_used,
     )
+
+
+def used_extents(arrays: Mapping[str, NDArray[Any]]) -> tuple[int, int]:
+    """(vehicle slots, gap slots) that the transitions use: 1 + the last slot that holds a real
+    vehicle, and 1 + the last slot that holds a gap with non-zero features or (when the action
+    mask has one entry per gap) a proposal or a chosen action."""
+    vehicles = _used_extent([arrays["obs/vehicles_mask"], arrays["next_obs/vehicles_mask"]])
+    gap_masks = [np.any(arrays[f"{p}/gaps"] != 0, axis=-1) for p in ("obs", "next_obs")]
+    if arrays["obs/action_mask"].shape[1:] == arrays["obs/gaps"].shape[1:2]:  # options-shaped
+        gap_masks += [arrays["obs/action_mask"], arrays["next_obs/action_mask"]]
+        actions = arrays["action"]
+        gap_masks.append(np.zeros((1, 1), bool) if not actions.size else
+                         np.arange(int(actions.max()) + 1)[None, :] >= 0)  # fmt: skip
+    return vehicles, _used_extent(gap_masks)
 
 
 def chunk_schema(arrays: Mapping[str, NDArray[Any]]) -> dict[str, tuple[list[int], str]]:
@@ -379,6 +404,8 @@ def _record_json(record: ChunkRecord) -> str:
             "count": record.count,
             "bytes": record.bytes,
             "sha256": record.sha256,
+            "vehicles_used": record.vehicles_used,
+            "gaps_used": record.gaps_used,
         }
     )
 
@@ -559,8 +586,24 @@ def load_transitions(
     n = manifest.total
     full_v = schema["obs/vehicles"][0][0]
     full_g = schema["obs/gaps"][0][0]
+    highlevel = mode == "highlevel"
+    known = all(c.vehicles_used >= 0 and c.gaps_used >= 0 for c in manifest.chunks)
+    v_keep, g_keep = full_v, full_g
+    if trim and known:  # trimmed sizes from the manifest: allocate only what is kept
+        v_keep = max(1, *(c.vehicles_used for c in manifest.chunks))
+        g_keep = max(1, *(c.gaps_used for c in manifest.chunks))
+
+    def kept_shape(key: str) -> list[int]:
+        shape = list(schema[key][0])
+        name = key.split("/")[-1]
+        if name in ("vehicles", "vehicles_mask"):
+            shape[0] = v_keep
+        elif name == "gaps" or (name == "action_mask" and not highlevel):
+            shape[0] = g_keep
+        return shape
+
     out: dict[str, NDArray[Any]] = {
-        k: np.zeros((n, *schema[k][0]), dtype=np.dtype(schema[k][1])) for k in CHUNK_KEYS
+        k: np.zeros((n, *kept_shape(k)), dtype=np.dtype(schema[k][1])) for k in CHUNK_KEYS
     }
     row = 0
     for record in manifest.chunks:
@@ -570,15 +613,12 @@ def load_transitions(
                 raise CorruptChunkError(
                     record.file, f"{k} has shape {arrays[k].shape[1:]}, schema {schema[k][0]}"
                 )
-            out[k][row : row + record.count] = arrays[k]
+            width = out[k].shape[1] if out[k].ndim > 1 else None
+            out[k][row : row + record.count] = arrays[k] if width is None else arrays[k][:, :width]
         row += record.count
-    highlevel = mode == "highlevel"
-    v_keep, g_keep = full_v, full_g
-    if trim:
-        v_keep = max(1, _used_extent([out["obs/vehicles_mask"], out["next_obs/vehicles_mask"]]))
-        g_keep = max(1, _used_extent([out["obs/action_mask"], out["next_obs/action_mask"]]))
-        if not highlevel:
-            g_keep = max(g_keep, int(out["action"].max(initial=0)) + 1)
+    if trim and not known:  # older manifests: measure on the loaded arrays
+        v_used, g_used = used_extents(out)
+        v_keep, g_keep = max(1, v_used), max(1, g_used)
 
     def obs(prefix: str) -> ObsArrays:
         a_keep = schema["obs/action_mask"][0][0] if highlevel else g_keep

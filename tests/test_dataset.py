@@ -207,3 +207,36 @@ def test_recommit_replaces_episode_and_empty_episode(tmp_path: Path) -> None:
     manifest = commit_chunk(manifest, write_chunk(tmp_path, 2, 8, empty), chunk_schema(empty))
     write_manifest(tmp_path, manifest)
     assert load_transitions(tmp_path).size == 6
+
+
+def test_trim_from_manifest_equals_trim_after_loading(tmp_path: Path) -> None:
+    manifest = _dataset(tmp_path)
+    assert all(c.vehicles_used >= 0 and c.gaps_used >= 0 for c in manifest.chunks)
+    fast = load_transitions(tmp_path)
+    # an older manifest without the per-chunk extents: measured after loading, same result
+    legacy = Manifest(
+        chunks=tuple(
+            c.__class__(c.file, c.episode, c.seed, c.count, c.bytes, c.sha256) for c in manifest.chunks
+        ),
+        schema=manifest.schema,
+    )
+    write_manifest(tmp_path, legacy)
+    slow = load_transitions(tmp_path)
+    for a, b in zip(fast.obs + fast.next_obs, slow.obs + slow.next_obs, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_highlevel_keeps_its_action_mask_and_gap_features(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    buf = EpisodeBuffer()
+    for _ in range(4):
+        obs, nxt = _obs(rng, 2, 4), _obs(rng, 3, 2)
+        obs["action_mask"] = nxt["action_mask"] = np.array([1, 0, 1], np.int8)
+        buf.add(obs, 2, 1.0, nxt, 1, False)
+    arrays = buf.arrays()
+    manifest = commit_chunk(Manifest(), write_chunk(tmp_path, 0, 0, arrays), chunk_schema(arrays))
+    write_manifest(tmp_path, manifest)
+    data = load_transitions(tmp_path, mode="highlevel")
+    assert data.obs.action_mask.shape == (4, 3)
+    assert data.obs.gaps.shape == (4, 4, 5)  # the four gaps with features are kept
+    np.testing.assert_array_equal(data.obs.gaps, arrays["obs/gaps"][:, :4])
