@@ -96,8 +96,8 @@ def critical_boxed_in() -> Scenario:
 
     Everybody drives 20 m/s, the surrounding vehicles at their desired speed and without
     lane changes ("steady" type). Staying (g0, behind A) or changing into the middle-lane gap
-    g1 (between C and D; reachable only with a lane change longer than 3 s, so not by the
-    high-level agent) are the proposals; once in the middle lane,
+    g1 (between C and D; tuned so that a planner needing bumper gaps needs a 4-5 s change,
+    see docs/environment.md) are the proposals; once in the middle lane,
     the empty stretch of the right lane ahead of F (g2) opens up, where the ego can reach its
     desired 30 m/s.
     """
@@ -127,8 +127,8 @@ def critical_brake_to_merge() -> Scenario:
     The ego (right lane) and three vehicles drive 22 m/s, the vehicles at their desired
     speed. P blocks the ego's lane; Q (middle lane, just ahead of the ego) and S (middle lane,
     further ahead) leave no room to accelerate into the middle lane. Only braking to drop back
-    behind Q reaches the middle-lane gap g1 (open gap behind Q; needs a lane change longer than
-    3 s), from where the empty left lane allows 30 m/s.
+    behind Q reaches the middle-lane gap g1 (the open gap behind Q), from where the empty left
+    lane allows 30 m/s.
     """
     v = 22.0
     vehicles = (
