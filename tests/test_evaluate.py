@@ -175,3 +175,28 @@ def test_aggregate_counts_collisions_and_critical_solutions() -> None:
     assert greedy.collisions == 1 and greedy.min_ttc == 0.5
     crit = summary.critical_of("options", "critical_boxed_in")
     assert crit is not None and crit.solved_fraction == 1.0 and crit.runs == 2
+
+
+@pytest.mark.sumo
+def test_reduced_sumo_evaluation_cli_writes_csv_json_png(tmp_path: Path) -> None:
+    """``python -m rlselect evaluate`` on real SUMO: 3 agents, 1 random + 1 critical scenario."""
+    from rlselect.cli import main
+
+    out = tmp_path / "eval"
+    argv = ["evaluate", "--out", str(out), "--agents", "random", "greedy", "sumo",
+            "--n-values", "20", "--scenarios-per-n", "1", "--random-runs", "1",
+            "--critical", "critical_brake_to_merge", "--episode-seconds", "8",
+            "--workers", "1", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    for name in ("episodes.csv", "speed_by_n.csv", "critical.csv", "summary.json",
+                 "speed_vs_density.png", "critical.png", "report.md"):  # fmt: skip
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    summary = load_summary(out / "summary.json")
+    for agent in ("random", "greedy", "sumo"):
+        row = summary.speed_of(agent, 20)
+        assert row is not None and 0.0 < row.speed_mean < 40.0
+        assert summary.critical_of(agent, "critical_brake_to_merge") is not None
+    rows = (out / "episodes.csv").read_text().splitlines()
+    assert len(rows) == 1 + 6
+    assert main(argv) == 0  # resumed: nothing left to run
+    assert json.loads((out / "summary.json").read_text())["episodes"] == 6

@@ -1,0 +1,65 @@
+"""The one-command pipeline: config parsing and a tiny end-to-end demo through the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from rlselect.pipeline import CONFIG_DIR, config_from_dict, load_config
+
+TINY = {
+    "name": "tiny",
+    "workers": 2,
+    "collect": {"transitions": 40, "seed": 1},
+    "train": {"models": 1, "steps": 30, "checkpoint_every": 30},
+    "evaluate": {"n_values": [10], "scenarios_per_n": 1, "random_runs": 1, "episode_seconds": 6.0},
+}
+
+
+def test_shipped_configs_parse() -> None:
+    paper = load_config(CONFIG_DIR / "paper.json")
+    assert paper.collect.transitions == 500_000
+    assert (paper.train.models, paper.train.steps, paper.train.lr, paper.train.tau) == (
+        10,
+        75_000,
+        1e-4,
+        1e-4,
+    )
+    assert paper.evaluate.n_values == (10, 20, 30, 40, 50, 60, 70, 80)
+    assert len(paper.evaluate.critical) == 2 and paper.evaluate.random_runs == 10
+    for name in ("local.json", "demo.json"):
+        cfg = load_config(CONFIG_DIR / name)
+        assert set(cfg.evaluate.agents) == {"random", "greedy", "sumo", "highlevel", "options"}
+        assert len(cfg.evaluate.critical) == 2
+
+
+def test_unknown_config_keys_are_named() -> None:
+    with pytest.raises(ValueError, match="trainn"):
+        config_from_dict({"trainn": {}})
+    with pytest.raises(ValueError, match="stepz"):
+        config_from_dict({"train": {"stepz": 3}})
+
+
+@pytest.mark.sumo
+def test_demo_cli_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``python -m rlselect demo`` with a tiny config: every stage, all five agents, a report."""
+    from rlselect.cli import main
+
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(TINY))
+    out = tmp_path / "run"
+    assert main(["demo", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last == f"report: {out / 'report.md'}"
+    report = (out / "report.md").read_text()
+    for label in ("Random", "Greedy", "SUMO (IDM)", "High-level DQN", "AQL-MAP options"):
+        assert label in report
+    assert "critical_boxed_in" in report and "critical_brake_to_merge" in report
+    for name in ("speed_vs_density.png", "critical.png", "summary.json", "speed_by_n.csv"):
+        assert (out / "eval" / name).is_file()
+    assert (out / "train" / "options" / "seed_0" / "checkpoints" / "last.pt").is_file()
+    assert (out / "train" / "highlevel" / "seed_0" / "checkpoints" / "last.pt").is_file()
+    summary = json.loads((out / "eval" / "summary.json").read_text())
+    assert summary["episodes"] == 5 * 3  # five agents x (1 random + 2 critical scenarios)
