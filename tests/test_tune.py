@@ -46,3 +46,16 @@ def test_two_tiny_trials_share_an_sqlite_study(tmp_path: Path) -> None:
 def test_bad_config_is_rejected() -> None:
     with pytest.raises(ValueError, match="objective"):
         TuneConfig(dataset="", out_dir="", objective="loss")
+
+
+@pytest.mark.sumo
+def test_eval_objective_drives_the_trained_network_in_sumo(tmp_path: Path) -> None:
+    """The real objective: a trial's network drives a validation scenario; value = avg speed."""
+    data = random_transitions(100, max_vehicles=8, max_gaps=6, seed=2)
+    cfg = TuneConfig(
+        dataset="", out_dir=str(tmp_path / "trials"), n_trials=1, steps=10, reports=1,
+        objective="eval", eval_scenarios=((10, 0),), eval_seconds=5.0,
+    )  # fmt: skip
+    result = run_tuning(cfg, data)
+    assert result.n_complete == 1
+    assert result.best_value is not None and 0.0 < result.best_value < 40.0
