@@ -34,6 +34,11 @@ class PlannerConfig:
     """Planning time step [s]; the horizon must be a whole number of steps."""
     lane_change_durations: tuple[float, ...] = (3.0, 4.0, 5.0)
     """Lateral manoeuvre durations tried for every lane-change gap [s]."""
+    lane_change_delays: tuple[float, ...] = (0.0, 2.0)
+    """Start delays of the lane changes [s]: the ego first holds its current lane centre, then
+    changes lanes. Every (delay, duration) pair with delay + duration <= horizon is tried (both
+    rounded to whole steps). 0.0 alone gives only immediate lane changes; the default adds one
+    2 s delay (chosen by measurement, see docs/planner.md)."""
     desired_speed: float = 30.0
     """Ego desired speed [m/s]."""
     max_speed: float = 36.0
@@ -106,6 +111,21 @@ class PlannerConfig:
                     "lane_change_durations",
                     f"{T} s is outside [dt, horizon] = [{self.dt}, {self.horizon}]",
                 )
+        if not isinstance(self.lane_change_delays, tuple | list) or not self.lane_change_delays:
+            raise PlannerConfigError("lane_change_delays", "must be a non-empty tuple of delays [s]")
+        object.__setattr__(self, "lane_change_delays", tuple(self.lane_change_delays))
+        for T in self.lane_change_delays:
+            if not (isinstance(T, float | int) and not isinstance(T, bool) and 0.0 <= T < self.horizon):
+                raise PlannerConfigError(
+                    "lane_change_delays", f"{T!r} s is outside [0, horizon) = [0, {self.horizon})"
+                )
+        steps_n = round(steps)
+        if not any(
+            round(D / self.dt) + round(T / self.dt) <= steps_n
+            for D in self.lane_change_delays
+            for T in self.lane_change_durations
+        ):
+            raise PlannerConfigError("lane_change_delays", "no (delay, duration) pair fits into the horizon")
         if self.desired_speed > self.max_speed:
             raise PlannerConfigError("desired_speed", "must not exceed max_speed")
         for f in fields(self.weights):

@@ -80,6 +80,9 @@ class LateralProfile:
     target_lane: int
     duration: float | None
     """Lane-change duration [s]; ``None`` for keep lane."""
+    delay: float | None
+    """Start delay of the lane change [s] (the ego holds its lane centre until then);
+    ``None`` for keep lane."""
     ok: bool
     """The profile exists and satisfies the lateral limits."""
     d: FloatArray
@@ -97,7 +100,18 @@ class LateralProfile:
     occupies: BoolArray
     """(n_lanes, N+1): the ego body overlaps lane j at knot k by more than the margin."""
     n_solves: int
-    """QPs this profile handed to the solver (0 when the closed form was optimal)."""
+    """QPs this profile handed to the solver this cycle (0 when the closed form was optimal; a
+    hold shared by several delayed profiles is counted on the first)."""
+
+
+@dataclass(frozen=True, slots=True)
+class _Pair:
+    """One lane-change timing: start after ``delay`` [s] (knot ``k_delay``), take ``duration``."""
+
+    k_delay: int
+    delay: float
+    k_duration: int
+    duration: float
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -170,36 +184,58 @@ class Planner:
         self._lon_upper = np.concatenate(
             [np.full(n, cfg.max_accel), np.full(n, cfg.max_speed), np.full(3 * n, np.inf)]
         )
-        # Lane changes: unique end knots (several durations may round to the same knot).
-        ends: dict[int, float] = {}
+        # Lane changes: unique (delay knot, duration knot) pairs that fit into the horizon
+        # (several values may round to the same knot; the first configured one is reported).
+        durations: dict[int, float] = {}
         for T in cfg.lane_change_durations:
-            k = lane_change_end_knot(T, cfg.dt)
-            ends.setdefault(k, T)
-        self._changes: tuple[tuple[int, float], ...] = tuple(sorted(ends.items()))
+            durations.setdefault(lane_change_end_knot(T, cfg.dt), T)
+        delays: dict[int, float] = {}
+        for D in cfg.lane_change_delays:
+            delays.setdefault(lane_change_end_knot(D, cfg.dt), D)
+        self._pairs: tuple[_Pair, ...] = tuple(
+            _Pair(k_d, D, k_t, T)
+            for k_d, D in sorted(delays.items())
+            for k_t, T in sorted(durations.items())
+            if k_d + k_t <= n
+        )
+        self._holds: tuple[int, ...] = tuple(sorted({p.k_delay for p in self._pairs if p.k_delay > 0}))
         # Reachable-set relaxation for the exact pre-check: a(t) between the knot bounds.
         self._half_t2 = 0.5 * self._t1**2
         lm = self._lat.maps
         self._lat_Mp_T = np.ascontiguousarray(lm.Mp.T)
         self._lat_Mv_T = np.ascontiguousarray(lm.Mv.T)
         self._lat_Ma_T = np.ascontiguousarray(lm.Ma.T)
-        # Closed-form lane-change minimisers stacked (K, N, 4); end knots without a closed form
-        # (fewer than 3 intervals) get zeros and are marked invalid per cycle.
-        self._lat_X = (
-            np.stack([self._lat.x_change.get(k, np.zeros((n, 4))) for k, _ in self._changes])
-            if self._changes
-            else np.zeros((0, n, 4))
+        # Closed-form minimisers of every manoeuvre key (None = keep lane, k = ends at knot k),
+        # stacked (K, N, 4); keys without a closed form (fewer than 3 intervals) get zeros and
+        # are invalid.
+        keys: list[int | None] = [None, *sorted({p.k_duration for p in self._pairs} | set(self._holds))]
+        self._key_row: dict[int | None, int] = {k: r for r, k in enumerate(keys)}
+        self._lat_X = np.stack(
+            [self._lat.x_keep if k is None else self._lat.x_change.get(k, np.zeros((n, 4))) for k in keys]
         )
-        # Row r of _lat_after_end: knots at/after the end of manoeuvre r (row 0: keep lane).
-        after = np.zeros((1 + len(self._changes), n + 1), dtype=np.bool_)
-        for r, (k, _) in enumerate(self._changes, start=1):
-            after[r, k:] = True
-        self._lat_after_end = after
-        self._end_row: dict[int | None, int] = {None: 0}
-        for r, (k, _) in enumerate(self._changes, start=1):
-            self._end_row[k] = r
         centres = np.array([self.road.lane_center(j) for j in range(self.road.n_lanes)])
         self._lane_left = centres - 0.5 * self.road.lane_width
         self._lane_right = centres + 0.5 * self.road.lane_width
+        # The lane-change part of a delayed manoeuvre starts at rest on the current lane centre,
+        # so it depends only on (current lane, target lane, duration): solved once here.
+        self._from_rest: dict[tuple[int, int, int], tuple[FloatArray, bool]] = {}
+        if self._holds:
+            rest_keys = [
+                (j, j + side, p.k_duration)
+                for j in range(self.road.n_lanes)
+                for side in (-1, 1)
+                if 0 <= j + side < self.road.n_lanes
+                for p in self._pairs
+                if p.k_delay > 0
+            ]
+            rest_keys = list(dict.fromkeys(rest_keys))
+            x_rest = np.zeros((len(rest_keys), 3))
+            x_rest[:, 0] = [centres[j] for j, _, _ in rest_keys]
+            u_rest, _, ok_rest = self._lateral_jerks(
+                x_rest, centres[[lane for _, lane, _ in rest_keys]], [k for _, _, k in rest_keys]
+            )
+            for i, key in enumerate(rest_keys):
+                self._from_rest[key] = (u_rest[i], bool(ok_rest[i]))
 
     # ------------------------------------------------------------------ public API
 
@@ -295,47 +331,41 @@ class Planner:
 
     # ---- step 2: lateral profiles
 
-    def _lateral_profiles(self, ego: EgoState, ego_lane: int, lanes: Sequence[int]) -> list[LateralProfile]:
-        """Keep lane (index 0), then every lane change to each lane of ``lanes``.
+    def _lateral_jerks(
+        self, x0: FloatArray, targets: FloatArray, keys: Sequence[int | None]
+    ) -> tuple[FloatArray, IntArray, BoolArray]:
+        """Optimal lateral jerks of manoeuvres ``keys`` (None = keep lane, k = ends at knot k).
 
-        The closed-form minimisers of all profiles come from one batched product; only a
-        profile that violates the lateral acceleration limit is handed to the solver.
+        Args:
+            x0: initial lateral states (d, d', d''), (P, 3) [m, m/s, m/s^2].
+            targets: target offsets, (P,) [m].
+            keys: manoeuvre of each row.
+
+        Returns:
+            Jerks (P, N) [m/s^3], solver calls (P,), and whether each exists (P,).
+
+        The closed-form minimisers come from one batched product; only a row that violates the
+        lateral acceleration limit is handed to the solver, as the QP reduced to the null space
+        of its equalities.
         """
-        cfg, lat, road = self.config, self._lat, self.road
-        m = lat.maps
-        x0 = np.array([ego.d, ego.lat_speed, ego.lat_accel])
-        targets = [road.lane_center(ego_lane)]
-        ends: list[int | None] = [None]
-        lanes_of = [ego_lane]
-        durations: list[float | None] = [None]
-        for lane in lanes:
-            for k, T in self._changes:
-                targets.append(road.lane_center(lane))
-                ends.append(k)
-                lanes_of.append(lane)
-                durations.append(T)
-        P = np.empty((len(targets), 4))
+        lat, m = self._lat, self._lat.maps
+        n_p = len(keys)
+        P = np.empty((n_p, 4))
         P[:, :3] = x0
         P[:, 3] = targets
-        n_change = len(self._changes)
-        U = np.empty((len(targets), self._n))
-        U[0] = lat.x_keep @ P[0]
-        if len(lanes):
-            U[1:] = np.einsum("kij,lkj->lki", self._lat_X, P[1:].reshape(len(lanes), n_change, 4)).reshape(
-                -1, self._n
-            )
-        free_a = m.Fa @ x0
-        A_all = free_a[None, :] + U @ self._lat_Ma_T
-        n_solves = np.zeros(len(targets), dtype=np.int64)
-        valid = np.array([k is None or k in lat.x_change for k in ends], dtype=np.bool_)
-        amax = cfg.max_lat_accel
+        X = self._lat_X[[self._key_row[k] for k in keys]]  # (P, N, 4)
+        U = np.einsum("pij,pj->pi", X, P)
+        A_all = x0 @ m.Fa.T + U @ self._lat_Ma_T
+        n_solves = np.zeros(n_p, dtype=np.int64)
+        valid = np.array([k is None or k in lat.x_change for k in keys], dtype=np.bool_)
+        amax = self.config.max_lat_accel
         for i in np.flatnonzero(
             valid & (np.abs(A_all[:, 1:]).max(axis=1) > amax + SHORTCUT_TOLERANCE)
         ).tolist():
             # Reduced QP in the null space of the manoeuvre's equalities (no linear term).
-            red = lat.reduced[ends[i]]
+            red = lat.reduced[keys[i]]
             a_p = A_all[i, 1 : red.n_rows + 1]
-            solver = self._lat_solvers.get(ends[i])
+            solver = self._lat_solvers.get(keys[i])
             n_solves[i] = 1
             sol = (
                 _safe_solve(solver, np.zeros(red.H.shape[0]), -amax - a_p, amax - a_p)
@@ -346,38 +376,100 @@ class Planner:
                 U[i] = U[i] + red.Z @ sol.x
             else:
                 valid[i] = False
+        return U, n_solves, valid
+
+    def _lateral_profiles(self, ego: EgoState, ego_lane: int, lanes: Sequence[int]) -> list[LateralProfile]:
+        """Keep lane (index 0), then every (delay, duration) lane change to each of ``lanes``.
+
+        Immediate lane changes start from the measured lateral state. A delayed one is the hold
+        (the jerk-optimal return to the current-lane centre at rest by the delay knot, under the
+        lateral acceleration limit: shared by both neighbour lanes) followed by the lane change
+        from rest (precomputed in ``__init__``); the state at the delay knot is fixed, so the two
+        parts are solved independently and exactly.
+        """
+        cfg, road = self.config, self.road
+        m = self._lat.maps
+        n = self._n
+        x0 = np.array([ego.d, ego.lat_speed, ego.lat_accel])
+        centre = road.lane_center(ego_lane)
+        # Rows solved from the measured state: keep lane, immediate changes, holds.
+        keys: list[int | None] = [None]
+        targets = [centre]
+        for lane in lanes:
+            for pair in self._pairs:
+                if pair.k_delay == 0:
+                    keys.append(pair.k_duration)
+                    targets.append(road.lane_center(lane))
+        n_direct = len(keys)
+        keys.extend(self._holds)
+        targets.extend([centre] * len(self._holds))
+        U_direct, solves_direct, valid_direct = self._lateral_jerks(
+            np.broadcast_to(x0, (len(keys), 3)), np.array(targets), keys
+        )
+        hold_row = {k: n_direct + i for i, k in enumerate(self._holds)}
+        hold_counted: set[int] = set()
+
+        n_prof = 1 + len(lanes) * len(self._pairs)
+        U = np.zeros((n_prof, n))
+        tgt = np.empty(n_prof)
+        end_knot = np.full(n_prof, n + 1, dtype=np.int64)
+        valid = np.zeros(n_prof, dtype=np.bool_)
+        n_solves = np.zeros(n_prof, dtype=np.int64)
+        lanes_of = [ego_lane]
+        durations: list[float | None] = [None]
+        delays: list[float | None] = [None]
+        U[0], tgt[0], valid[0], n_solves[0] = U_direct[0], centre, valid_direct[0], solves_direct[0]
+        i, r = 1, 1
+        for lane in lanes:
+            for pair in self._pairs:
+                tgt[i] = road.lane_center(lane)
+                end_knot[i] = pair.k_delay + pair.k_duration
+                lanes_of.append(lane)
+                durations.append(pair.duration)
+                delays.append(pair.delay)
+                if pair.k_delay == 0:
+                    U[i], valid[i], n_solves[i] = U_direct[r], valid_direct[r], solves_direct[r]
+                    r += 1
+                else:
+                    h = hold_row[pair.k_delay]
+                    u_rest, ok_rest = self._from_rest[(ego_lane, lane, pair.k_duration)]
+                    U[i, : pair.k_delay] = U_direct[h, : pair.k_delay]
+                    U[i, pair.k_delay : end_knot[i]] = u_rest[: pair.k_duration]
+                    valid[i] = valid_direct[h] and ok_rest
+                    if h not in hold_counted:  # a hold shared by several profiles counts once
+                        hold_counted.add(h)
+                        n_solves[i] = solves_direct[h]
+                i += 1
         D = (m.Fp @ x0)[None, :] + U @ self._lat_Mp_T
         DV = (m.Fv @ x0)[None, :] + U @ self._lat_Mv_T
-        DA = free_a[None, :] + U @ self._lat_Ma_T
+        DA = (m.Fa @ x0)[None, :] + U @ self._lat_Ma_T
         tol = cfg.feasibility_tolerance
-        tgt = P[:, 3:4]
         ok = valid & (np.abs(DA[:, 1:]).max(axis=1) <= cfg.max_lat_accel + tol)
-        rows = np.array([self._end_row[k] for k in ends], dtype=np.int64)
-        end_err = np.where(self._lat_after_end[rows], np.abs(D - tgt), 0.0)
+        after_end = np.arange(n + 1)[None, :] >= end_knot[:, None]
+        end_err = np.where(after_end, np.abs(D - tgt[:, None]), 0.0)
         ok &= end_err.max(axis=1) <= tol
         w = cfg.weights
         c_jerk = w.lat_jerk * np.einsum("ij,ij->i", U, U)
-        c_lane = w.lane_center * np.sum((D[:, 1:] - tgt) ** 2, axis=1)
+        c_lane = w.lane_center * np.sum((D[:, 1:] - tgt[:, None]) ** 2, axis=1)
         occ = self._occupancy(D, ego.width)  # (P, n_lanes, N+1)
         occ[~ok] = False
-        out = []
-        for i in range(len(targets)):
-            out.append(
-                LateralProfile(
-                    target_lane=lanes_of[i],
-                    duration=durations[i],
-                    ok=bool(ok[i]),
-                    d=D[i],
-                    lat_speed=DV[i],
-                    lat_accel=DA[i],
-                    lat_jerk=U[i],
-                    cost_jerk=float(c_jerk[i]),
-                    cost_lane=float(c_lane[i]),
-                    occupies=occ[i],
-                    n_solves=int(n_solves[i]),
-                )
+        return [
+            LateralProfile(
+                target_lane=lanes_of[i],
+                duration=durations[i],
+                delay=delays[i],
+                ok=bool(ok[i]),
+                d=D[i],
+                lat_speed=DV[i],
+                lat_accel=DA[i],
+                lat_jerk=U[i],
+                cost_jerk=float(c_jerk[i]),
+                cost_lane=float(c_lane[i]),
+                occupies=occ[i],
+                n_solves=int(n_solves[i]),
             )
-        return out
+            for i in range(n_prof)
+        ]
 
     def _occupancy(self, d: FloatArray, width: float) -> BoolArray:
         """(P, n_lanes, K) for offsets ``d`` (P, K): the body [d - w/2, d + w/2] overlaps
@@ -407,22 +499,30 @@ class Planner:
         for i, prof in enumerate(profiles[1:], start=1):
             lane_profiles.setdefault(prof.target_lane, []).append(i)
 
-        n_obj = scene.n
+        # Only the vehicles bounding a gap (and the current-lane leader) are ever relevant: they
+        # get compact rows 0..m-1 (first come, first served); row m is the "no vehicle" sentinel.
         index = {oid: i for i, oid in enumerate(scene.ids)}
-        sentinel = n_obj
+        slot: dict[str, int] = {}
+
+        def row(obj: ObjectState | None) -> int:
+            if obj is None:
+                return -1
+            k = slot.get(obj.id)
+            if k is None:
+                k = slot[obj.id] = len(slot)
+            return k
+
         # Current-lane leader: the leader of the ego's own gap.
-        cur_leader = sentinel if own is None or own.leader is None else index[own.leader.id]
+        cur_leader = row(None if own is None else own.leader)
         n_gaps = len(gaps)
-        g_lead = np.full(n_gaps, sentinel, dtype=np.int64)
-        g_fol = np.full(n_gaps, sentinel, dtype=np.int64)
+        g_lead = np.empty(n_gaps, dtype=np.int64)
+        g_fol = np.empty(n_gaps, dtype=np.int64)
         blocked = np.zeros(n_gaps, dtype=np.bool_)
         cand_gap: list[int] = []
         cand_prof: list[int] = []
         for gi, g in enumerate(gaps):
-            if g.leader is not None:
-                g_lead[gi] = index[g.leader.id]
-            if g.follower is not None:
-                g_fol[gi] = index[g.follower.id]
+            g_lead[gi] = row(g.leader)
+            g_fol[gi] = row(g.follower)
             if g.lane == ego_lane:
                 if g.id == current:
                     cand_gap.append(gi)
@@ -435,16 +535,24 @@ class Planner:
                     cand_prof.append(pi)
         c_gap = np.array(cand_gap, dtype=np.int64)
         c_prof = np.array(cand_prof, dtype=np.int64)
+        n_obj = len(slot)
+        sentinel = n_obj
+        used = np.array([index[oid] for oid in slot], dtype=np.int64)
+        g_lead[g_lead < 0] = sentinel
+        g_fol[g_fol < 0] = sentinel
+        if cur_leader < 0:
+            cur_leader = sentinel
 
-        # Constant-velocity predictions on knots 1..N and the bounds they imply, per object
-        # (row n_obj is the "no vehicle" sentinel): [leader s+hv, follower s, leader ttc,
+        # Constant-velocity predictions on knots 1..N and the bounds they imply, per relevant
+        # vehicle (row n_obj is the sentinel): [leader s+hv, follower s, leader ttc,
         # follower ttc], each (n+1, N). ttc >= T is linear: rows on s_k + T v_k (tightened by a
         # micrometre against rounding).
         h, d0, L, T_ttc = cfg.time_headway, cfg.min_distance, ego.length, cfg.min_ttc
         pred = np.zeros((n_obj + 1, self._n))
-        pred[:n_obj] = predict_constant_velocity(scene.s, scene.speed, self._t1)
-        speed = np.append(scene.speed, 0.0)
-        half_len = (0.5 * (np.append(scene.length, 0.0) + L))[:, None]
+        pred[:n_obj] = predict_constant_velocity(scene.s[used], scene.speed[used], self._t1)
+        speed = np.append(scene.speed[used], 0.0)
+        length = np.append(scene.length[used], 0.0)
+        half_len = (0.5 * (length + L))[:, None]
         bounds = np.empty((4, n_obj + 1, self._n))
         bounds[0] = pred - half_len - d0
         bounds[1] = pred + half_len + d0 + h * speed[:, None]
@@ -499,7 +607,7 @@ class Planner:
             blocked=blocked,
             pred=pred,
             speed=speed,
-            length=np.append(scene.length, 0.0),
+            length=length,
             cur_idx=cur_idx,
             lead_idx=lead_idx,
             fol_idx=fol_idx,
@@ -760,6 +868,7 @@ class Planner:
                         min_ttc=np.inf,
                         min_thw=np.inf,
                         lane_change_duration=None,
+                        lane_change_delay=None,
                         reason=reason,
                     )
                 )
@@ -794,6 +903,7 @@ class Planner:
                     min_ttc=float(ttc_all[r]),
                     min_thw=float(thw_all[r]),
                     lane_change_duration=prof.duration,
+                    lane_change_delay=prof.delay,
                 )
             )
         return tuple(plans)
@@ -809,11 +919,12 @@ class _Cycle:
     problems: LongitudinalProblems
     blocked: BoolArray
     pred: FloatArray
-    """Predicted centres on knots 1..N, (n+1, N); the last row is the 'no vehicle' sentinel."""
+    """Predicted centres on knots 1..N of the m relevant vehicles, (m+1, N); the last row is
+    the 'no vehicle' sentinel (``cur_idx``/``lead_idx``/``fol_idx`` index these rows)."""
     speed: FloatArray
-    """(n+1,)."""
+    """(m+1,)."""
     length: FloatArray
-    """(n+1,)."""
+    """(m+1,)."""
     cur_idx: IntArray
     lead_idx: IntArray
     fol_idx: IntArray

@@ -255,7 +255,9 @@ class LateralQP:
     x_keep: FloatArray
     """Unconstrained keep-lane minimiser per parameter, (N, 4)."""
     x_change: dict[int, FloatArray]
-    """Per lane-change end knot k_T: minimiser under the end-point equalities, (N, 4).
+    """Per manoeuvre end knot k_T (every lane-change duration, and every positive delay: the
+    hold that brings the ego to its lane centre at rest): minimiser under the end-point
+    equalities, (N, 4).
 
     Exact KKT solution; it is the QP optimum whenever it also respects the acceleration limit.
     """
@@ -299,7 +301,10 @@ def build_lateral_qp(config: PlannerConfig) -> LateralQP:
     maps = build_integrator_maps(n, dt)
     x_change: dict[int, FloatArray] = {}
     n_rows = A.shape[0]
-    for T in config.lane_change_durations:
+    # Lane changes end at round(T / dt); a delayed lane change first returns to (and holds) the
+    # current-lane centre, a manoeuvre of the same kind ending at the delay knot.
+    manoeuvre_ends = [*config.lane_change_durations, *(D for D in config.lane_change_delays if D > 0.0)]
+    for T in manoeuvre_ends:
         k_end = lane_change_end_knot(T, dt)
         if k_end in x_change or k_end < 3:
             continue  # fewer than 3 intervals cannot meet the 3 end conditions

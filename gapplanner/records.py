@@ -212,6 +212,9 @@ class GapPlan:
     """Duration of the lateral manoeuvre of the best trajectory [s]; ``None`` when keeping the lane."""
     reason: str = ""
     """Why the gap is unreachable ("" when reachable), e.g. "infeasible", "ttc", "blocked"."""
+    lane_change_delay: float | None = None
+    """Start delay of that lane change [s] (the ego holds its lane centre until then; 0.0 =
+    immediate); ``None`` when keeping the lane."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -19,6 +19,11 @@ TOL = 0.01  # the issue's 1 cm (and 1 cm/s, 1 cm/s^2)
 ROAD = StraightRoad(n_lanes=3, lane_width=3.2)
 CONFIG = PlannerConfig()
 PLANNER = Planner(CONFIG, ROAD)
+# Lane-change timings exercised by the property test (all other parameters as CONFIG).
+DELAY_PLANNERS = {
+    delays: Planner(PlannerConfig(lane_change_delays=delays), ROAD)
+    for delays in ((0.0,), CONFIG.lane_change_delays, (0.0, 1.0, 3.0))
+}
 
 
 def integrate(p0: float, v0: float, a0: float, jerk: np.ndarray, dt: float) -> tuple[list[float], ...]:
@@ -41,9 +46,9 @@ def ego_lane_of(d: float) -> int:
 
 
 def own_leader(ego: EgoState, objects: list[ObjectState]) -> ObjectState | None:
-    """Nearest vehicle ahead of the ego in its lane (the leader of its own gap)."""
+    """Nearest vehicle ahead of the ego in its lane within sensor range (its own gap's leader)."""
     lane = ego_lane_of(ego.d)
-    ahead = [o for o in objects if in_lane(o, lane) and o.s > ego.s]
+    ahead = [o for o in objects if in_lane(o, lane) and ego.s < o.s <= ego.s + CONFIG.sensor_range]
     return min(ahead, key=lambda o: o.s) if ahead else None
 
 
@@ -103,14 +108,23 @@ def check_plan(ego: EgoState, objects: list[ObjectState], plan: GapPlan) -> list
             if gap <= 0 or ttc < cfg.min_ttc - 1e-9 or thw < cfg.min_thw - 1e-9:
                 problems.append(f"ttc {ttc:.2f} / thw {thw:.2f} against {obj.id} at k={k}")
     if plan.lane_change_duration is not None:
-        k_end = round(plan.lane_change_duration / dt)
+        delay = plan.lane_change_delay
+        assert delay is not None
+        k_delay = round(delay / dt)
+        k_end = k_delay + round(plan.lane_change_duration / dt)
         centre = ROAD.lane_center(target)
-        if max(abs(x - centre) for x in d[k_end:]) > TOL:
+        if k_end > n or max(abs(x - centre) for x in d[k_end:]) > TOL:
             problems.append("lane change does not end on the target lane centre")
+        if k_delay > 0 and (abs(d[k_delay] - ROAD.lane_center(lane0)) > TOL or abs(_dv[k_delay]) > TOL):
+            problems.append("a delayed lane change does not start at rest on the current lane centre")
     return problems
 
 
-def random_traffic(seed: int, n_vehicles: int) -> tuple[EgoState, list[ObjectState]]:
+def random_traffic(
+    seed: int, n_vehicles: int, same_speed: bool = False
+) -> tuple[EgoState, list[ObjectState]]:
+    """Random 3-lane traffic; ``same_speed``: every vehicle drives at the ego's speed (the scenes
+    where a gap beside or behind needs braking in lane first: delayed lane changes)."""
     rng = np.random.default_rng(seed)
     lane = int(rng.integers(3))
     ego = EgoState(
@@ -130,19 +144,27 @@ def random_traffic(seed: int, n_vehicles: int) -> tuple[EgoState, list[ObjectSta
             taken[ln].append(s)
             objects.append(
                 ObjectState(
-                    id=f"o{len(objects)}", s=s, d=ROAD.lane_center(ln), speed=float(rng.uniform(8.0, 34.0))
+                    id=f"o{len(objects)}",
+                    s=s,
+                    d=ROAD.lane_center(ln),
+                    speed=ego.speed if same_speed else float(rng.uniform(8.0, 34.0)),
                 )
             )
     return ego, objects
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**31 - 1), n_vehicles=st.integers(0, 14))
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n_vehicles=st.integers(0, 14),
+    same_speed=st.booleans(),
+    delays=st.sampled_from(sorted(DELAY_PLANNERS)),
+)
 def test_every_returned_trajectory_satisfies_every_bound_and_safe_distance(
-    seed: int, n_vehicles: int
+    seed: int, n_vehicles: int, same_speed: bool, delays: tuple[float, ...]
 ) -> None:
-    ego, objects = random_traffic(seed, n_vehicles)
-    result = PLANNER.plan(ego, objects)
+    ego, objects = random_traffic(seed, n_vehicles, same_speed)
+    result = DELAY_PLANNERS[delays].plan(ego, objects)
     for plan in result.gaps:
         assert plan.reachable == (plan.trajectory is not None)
         if plan.reachable:
@@ -178,3 +200,16 @@ def test_random_traffic_checks_are_not_vacuous() -> None:
             keeps += plan.lane_change_duration is None
             changes += plan.lane_change_duration is not None
     assert keeps >= 10 and changes >= 10
+
+
+def test_random_traffic_checks_exercise_delayed_lane_changes() -> None:
+    """Over fixed same-speed seeds the checker sees delayed lane changes (ego mid-lane offsets
+    and lateral speeds included) and finds nothing wrong with them."""
+    planner = DELAY_PLANNERS[(0.0, 1.0, 3.0)]
+    delayed = 0
+    for seed in range(40):
+        ego, objects = random_traffic(seed, 8, same_speed=True)
+        for plan in planner.plan(ego, objects).reachable:
+            assert check_plan(ego, objects, plan) == []
+            delayed += (plan.lane_change_delay or 0.0) > 0.0
+    assert delayed >= 5
