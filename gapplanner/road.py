@@ -14,7 +14,14 @@ import math
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
+import numpy as np
+from numpy.typing import NDArray
+
 from gapplanner.errors import PlannerConfigError
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 
 @runtime_checkable
@@ -83,7 +90,46 @@ class StraightRoad:
                 out.append(lane)
         return tuple(out)
 
+    def lane_of_many(self, d: FloatArray) -> IntArray:
+        """:meth:`lane_of` of every offset of ``d`` (n,) [m]: lane indices (n,), -1 off the road."""
+        on_road = (d >= 0.0) & (d <= self.n_lanes * self.lane_width)
+        lane = np.minimum(np.floor_divide(np.where(on_road, d, 0.0), self.lane_width), self.n_lanes - 1)
+        return np.where(on_road, lane, -1).astype(np.int64)
+
+    def overlap_matrix(self, d: FloatArray, width: FloatArray, margin: float = 0.0) -> BoolArray:
+        """:meth:`lanes_overlapped` as a matrix: (n, n_lanes), True where the body of ``width``
+        (n,) [m] centred at ``d`` (n,) [m] overlaps the lane by more than ``margin`` [m]."""
+        lanes = np.arange(self.n_lanes)
+        left_edge, right_edge = lanes * self.lane_width, (lanes + 1) * self.lane_width
+        lo, hi = (d - 0.5 * width)[:, None], (d + 0.5 * width)[:, None]
+        return np.asarray(np.minimum(hi, right_edge) - np.maximum(lo, left_edge) > margin)
+
     @property
     def width(self) -> float:
         """Total road width [m]."""
         return self.n_lanes * self.lane_width
+
+
+def lane_of_many(road: Road, d: FloatArray) -> IntArray:
+    """Lane index of every offset of ``d`` (n,) [m] on ``road``, -1 off the road: shape (n,).
+
+    Vectorised for roads with a ``lane_of_many`` method (:class:`StraightRoad`), else one
+    :meth:`Road.lane_of` call per entry.
+    """
+    vectorised = getattr(road, "lane_of_many", None)
+    if vectorised is not None:
+        return np.asarray(vectorised(d), dtype=np.int64)
+    return np.array([road.lane_of(float(x)) for x in d], dtype=np.int64)
+
+
+def overlap_matrix(road: Road, d: FloatArray, width: FloatArray, margin: float = 0.0) -> BoolArray:
+    """(n, n_lanes): bodies of ``width`` (n,) [m] centred at ``d`` (n,) [m] overlap each lane by
+    more than ``margin`` [m]. Vectorised for roads with an ``overlap_matrix`` method, else one
+    :meth:`Road.lanes_overlapped` call per body."""
+    vectorised = getattr(road, "overlap_matrix", None)
+    if vectorised is not None:
+        return np.asarray(vectorised(d, width, margin), dtype=np.bool_)
+    out = np.zeros((d.shape[0], road.n_lanes), dtype=np.bool_)
+    for i in range(d.shape[0]):
+        out[i, list(road.lanes_overlapped(float(d[i]), float(width[i]), margin))] = True
+    return out

@@ -7,6 +7,7 @@ never sees a numpy or solver traceback for bad input.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -15,10 +16,12 @@ from numpy.typing import NDArray
 
 from gapplanner.errors import PlannerInputError
 from gapplanner.records import EgoState, FloatArray, ObjectState
-from gapplanner.road import Road
+from gapplanner.road import Road, lane_of_many, overlap_matrix
 
 _EGO_FIELDS = ("s", "d", "speed", "accel", "lat_speed", "lat_accel", "length", "width")
 _OBJECT_FIELDS = ("s", "speed", "length", "width")
+_OBJECT_GETTER = operator.attrgetter(*_OBJECT_FIELDS, "d", "lane", "id")
+"""One object's (s, speed, length, width, d, lane, id)."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -91,17 +94,76 @@ def _object_lane(i: int, obj: ObjectState, road: Road) -> tuple[int, float]:
 def _first_overlap(
     s: FloatArray, d: FloatArray, length: FloatArray, width: FloatArray
 ) -> tuple[int, int] | None:
-    """Indices (i, j), i < j, of the first pair of overlapping bodies, else ``None``."""
+    """Indices (i, j), i < j, of the first pair (by i, then j) of overlapping bodies, else ``None``.
+
+    Bodies overlap when ``|s_i - s_j| < (L_i + L_j) / 2`` and ``|d_i - d_j| < (W_i + W_j) / 2``.
+    Only pairs closer than the longest body along ``s`` can overlap: they are found on the
+    sorted positions with one ``searchsorted`` and checked exactly.
+    """
     n = s.shape[0]
     if n < 2:
         return None
-    ds = np.abs(s[:, None] - s[None, :]) < 0.5 * (length[:, None] + length[None, :])
-    dd = np.abs(d[:, None] - d[None, :]) < 0.5 * (width[:, None] + width[None, :])
-    hit = np.triu(ds & dd, k=1)
+    order = np.argsort(s, kind="stable")
+    ss = s[order]
+    stop = np.searchsorted(ss, ss + length.max(), side="left")
+    counts = stop - np.arange(1, n + 1)  # sorted successors of each body within the window
+    total = int(counts.sum())
+    if total == 0:
+        return None
+    first = np.repeat(np.arange(n), counts)
+    second = first + 1 + np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    a, b = order[first], order[second]
+    hit = (np.abs(s[a] - s[b]) < 0.5 * (length[a] + length[b])) & (
+        np.abs(d[a] - d[b]) < 0.5 * (width[a] + width[b])
+    )
     if not hit.any():
         return None
-    i, j = np.argwhere(hit)[0]
-    return int(i), int(j)
+    lo, hi = np.minimum(a[hit], b[hit]), np.maximum(a[hit], b[hit])
+    k = int(np.argmin(lo * n + hi))
+    return int(lo[k]), int(hi[k])
+
+
+def _object_lanes(
+    objs: tuple[ObjectState, ...], lanes: Sequence[object], ds: Sequence[object], road: Road
+) -> tuple[NDArray[np.int64], FloatArray]:
+    """Primary lanes (n,) and lateral offsets (n,) [m] of all objects, vectorised.
+
+    Same verdicts as :func:`_object_lane` per object: when any object is invalid, the first
+    one is handed to it, which raises the error naming its field.
+    """
+    n = len(objs)
+    lane_types, d_types = set(map(type, lanes)), set(map(type, ds))
+    plain = all(t is type(None) or (issubclass(t, int | np.integer)) for t in lane_types) and all(
+        t is type(None) or issubclass(t, int | float) for t in d_types
+    )
+    if not plain:  # exotic types: the scalar path decides (and raises)
+        pairs = [_object_lane(i, o, road) for i, o in enumerate(objs)]
+        return np.array([p[0] for p in pairs], dtype=np.int64), np.array([p[1] for p in pairs])
+    if lane_types <= {type(None)} and d_types <= {float}:  # the common case: only d, as floats
+        d = np.array(ds, dtype=np.float64)
+        lane_of_d = lane_of_many(road, np.where(np.isfinite(d), d, -1.0))
+        bad = lane_of_d < 0
+        if bad.any():
+            i = int(np.argmax(bad))
+            _object_lane(i, objs[i], road)  # raises the error of object i
+        return lane_of_d, d
+    lane_given = np.array([x is not None for x in lanes], dtype=np.bool_)
+    d_given = np.array([x is not None for x in ds], dtype=np.bool_)
+    lane_in = np.array([x if x is not None else 0 for x in lanes], dtype=np.float64)
+    d = np.array([x if x is not None else 0.0 for x in ds], dtype=np.float64)
+    lane_ok = (lane_in >= 0) & (lane_in < road.n_lanes)
+    lane_of_d = lane_of_many(road, np.where(np.isfinite(d), d, -1.0))
+    d_ok = np.isfinite(d) & (lane_of_d >= 0)
+    bad = np.where(lane_given, ~lane_ok | (d_given & ~d_ok), ~d_given | ~d_ok)
+    if bad.any():
+        i = int(np.argmax(bad))
+        _object_lane(i, objs[i], road)  # raises the error of object i
+        raise PlannerInputError(f"objects[{i}]", "invalid lane or d")  # not reached
+    lane_idx = np.where(lane_given, lane_in, 0).astype(np.int64)
+    centres = np.array([road.lane_center(j) for j in range(road.n_lanes)], dtype=np.float64)
+    d_out = np.where(d_given, d, centres[lane_idx]) if n else d
+    lane_out = np.where(lane_given, lane_idx, lane_of_d).astype(np.int64)
+    return lane_out, d_out
 
 
 def validate_inputs(
@@ -117,11 +179,16 @@ def validate_inputs(
         raise PlannerInputError("objects", "must be a sequence of ObjectState")
     objs = tuple(objects)
     n = len(objs)
-    for i, obj in enumerate(objs):
-        if not isinstance(obj, ObjectState):
-            raise PlannerInputError(f"objects[{i}]", f"must be an ObjectState, got {type(obj).__name__}")
+    if set(map(type, objs)) - {ObjectState}:
+        for i, obj in enumerate(objs):
+            if not isinstance(obj, ObjectState):
+                raise PlannerInputError(f"objects[{i}]", f"must be an ObjectState, got {type(obj).__name__}")
+    columns = list(zip(*map(_OBJECT_GETTER, objs), strict=True)) if n else [()] * 7
     try:
-        table = np.array([[getattr(o, f) for f in _OBJECT_FIELDS] for o in objs], dtype=np.float64)
+        # (4, n + 1): the fields of _OBJECT_FIELDS, the (validated) ego as the last body.
+        full = np.array(
+            [(*columns[k], getattr(ego, f)) for k, f in enumerate(_OBJECT_FIELDS)], dtype=np.float64
+        )
     except (TypeError, ValueError) as exc:
         where = next(
             (i, f)
@@ -130,11 +197,11 @@ def validate_inputs(
             if not isinstance(getattr(o, f), int | float)
         )
         raise PlannerInputError(f"objects[{where[0]}].{where[1]}", "must be a number") from exc
-    table = table.reshape(n, len(_OBJECT_FIELDS))
-    if not np.isfinite(table).all():
-        i, k = np.argwhere(~np.isfinite(table))[0]
+    finite = np.isfinite(full[:, :n])
+    if not finite.all():
+        i, k = np.argwhere(~finite.T)[0]
         raise PlannerInputError(f"objects[{i}].{_OBJECT_FIELDS[k]}", "must be finite")
-    s, speed, length, width = (table[:, k].copy() for k in range(len(_OBJECT_FIELDS)))
+    s, speed, length, width = full[0, :n], full[1, :n], full[2, :n], full[3, :n]
     for name, arr, lower_ok in (
         ("speed", speed, True),
         ("length", length, False),
@@ -144,33 +211,29 @@ def validate_inputs(
         if bad.any():
             i = int(np.argmax(bad))
             raise PlannerInputError(f"objects[{i}].{name}", f"must be {'>=' if lower_ok else '>'} 0")
-    ids = tuple(o.id for o in objs)
-    seen: dict[str, int] = {}
-    for i, oid in enumerate(ids):
-        if not isinstance(oid, str) or not oid:
-            raise PlannerInputError(f"objects[{i}].id", "must be a non-empty string")
-        if oid in seen:
-            raise PlannerInputError(f"objects[{i}].id", f"duplicate id {oid!r} (also objects[{seen[oid]}])")
-        seen[oid] = i
-    lanes_and_d = [_object_lane(i, o, road) for i, o in enumerate(objs)]
-    lane = np.array([ld[0] for ld in lanes_and_d], dtype=np.int64)
-    d = np.array([ld[1] for ld in lanes_and_d], dtype=np.float64)
+    ids = tuple(columns[6])
+    if set(map(type, ids)) - {str} or len(id_set := set(ids)) != n or "" in id_set:
+        seen: dict[str, int] = {}
+        for i, oid in enumerate(ids):
+            if not isinstance(oid, str) or not oid:
+                raise PlannerInputError(f"objects[{i}].id", "must be a non-empty string")
+            if oid in seen:
+                raise PlannerInputError(
+                    f"objects[{i}].id", f"duplicate id {oid!r} (also objects[{seen[oid]}])"
+                )
+            seen[oid] = i
+    lane, d = _object_lanes(objs, columns[5], columns[4], road)
 
     # Overlaps, ego included as the last body.
-    all_s = np.append(s, ego.s)
-    all_d = np.append(d, ego.d)
-    pair = _first_overlap(all_s, all_d, np.append(length, ego.length), np.append(width, ego.width))
+    pair = _first_overlap(full[0], np.append(d, ego.d), full[2], full[3])
     if pair is not None:
         i, j = pair
         other = "the ego" if j == n else f"objects[{j}] ({ids[j]!r})"
         raise PlannerInputError(f"objects[{i}]", f"{ids[i]!r} overlaps {other}")
 
-    in_lane = np.zeros((n, road.n_lanes), dtype=np.bool_)
+    in_lane = overlap_matrix(road, d, width, occupancy_margin)
     if n:
         in_lane[np.arange(n), lane] = True
-        for i in range(n):
-            for extra in road.lanes_overlapped(float(d[i]), float(width[i]), occupancy_margin):
-                in_lane[i, extra] = True
     return Scene(
         ego=ego,
         ego_lane=ego_lane,
