@@ -89,6 +89,10 @@ def bench_collection(root: Path, transitions: int, workers: int) -> dict[str, An
         "episodes": result.episodes,
         "wall_s": round(result.wall_s, 2),
         "transitions_per_s": round(result.transitions_per_s, 1),
+        "startup_s": round(result.startup_s, 2),
+        "transitions_per_s_after_startup": round(
+            result.new_transitions / max(result.wall_s - result.startup_s, 1e-9), 1
+        ),
         "worker_cpu_s": round(worker_cpu, 2),
         "parent_cpu_s": round(parent_cpu, 2),
         "worker_restarts": result.worker_restarts,
@@ -139,6 +143,9 @@ def main() -> None:
                 "one_worker": one,
                 "two_workers": two,
                 "speedup_2_vs_1": round(two["transitions_per_s"] / one["transitions_per_s"], 2),
+                "speedup_2_vs_1_after_startup": round(
+                    two["transitions_per_s_after_startup"] / one["transitions_per_s_after_startup"], 2
+                ),
                 # transitions per worker-CPU-second, 2 workers vs 1: what is left of the ideal
                 # 2x once other processes' load is taken out (1.0 = no parallel overhead)
                 "cpu_efficiency_2_vs_1": round(

@@ -176,6 +176,8 @@ class CollectResult:
     """Workers replaced after a crash in this call."""
     wall_s: float
     """Wall time of this call [s]."""
+    startup_s: float = 0.0
+    """Wall time until every first-generation worker was ready (imports, env factory) [s]."""
 
     @property
     def transitions_per_s(self) -> float:
@@ -550,6 +552,7 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
     retry: deque[EpisodeTask] = deque()
     next_index = 0
     restarts = 0
+    startup_s: float | None = None
     env_described = read_metadata(root).get("env") is not None
 
     def next_task() -> EpisodeTask:
@@ -590,10 +593,12 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
             retry.appendleft(task)
 
     def handle(worker: _Worker, message: tuple[Any, ...]) -> None:
-        nonlocal manifest, env_described, failures_in_a_row
+        nonlocal manifest, env_described, failures_in_a_row, startup_s
         kind, index = message[0], message[1]
         if kind == "ready":
             worker.ready = True
+            if startup_s is None and all(w.ready for w in workers):
+                startup_s = time.perf_counter() - t0
             return
         if worker.task is None or worker.task.index != index:
             return
@@ -689,6 +694,7 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
         failed=len(manifest.failed),
         worker_restarts=restarts,
         wall_s=time.perf_counter() - t0,
+        startup_s=startup_s or 0.0,
     )
 
 
