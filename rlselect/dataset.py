@@ -164,13 +164,23 @@ class Manifest:
         """Indices of the committed episodes."""
         return frozenset(c.episode for c in self.chunks)
 
-    def to_json(self) -> dict[str, Any]:
-        """JSON-serialisable form."""
+    def header_json(self) -> dict[str, Any]:
+        """Everything but the chunk list, JSON-serialisable."""
         return {
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
             "total": self.total,
             "schema": None if self.schema is None else dict(self.schema),
+            "failed": [
+                {"episode": f.episode, "seed": f.seed, "attempts": f.attempts, "reason": f.reason}
+                for f in self.failed
+            ],
+        }
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-serialisable form (all chunks inline)."""
+        return {
+            **self.header_json(),
             "chunks": [
                 {
                     "file": c.file,
@@ -183,10 +193,6 @@ class Manifest:
                     "gaps_used": c.gaps_used,
                 }
                 for c in self.chunks
-            ],
-            "failed": [
-                {"episode": f.episode, "seed": f.seed, "attempts": f.attempts, "reason": f.reason}
-                for f in self.failed
             ],
         }
 
@@ -384,7 +390,10 @@ def chunk_schema(arrays: Mapping[str, NDArray[Any]]) -> dict[str, tuple[list[int
 
 
 def read_manifest(root: Path) -> Manifest:
-    """Read ``root/manifest.json``; raises :class:`ManifestError` if absent or malformed."""
+    """Read ``root/manifest.json`` and its sealed segments (checksummed).
+
+    Raises :class:`ManifestError` if absent, malformed or a segment is missing / corrupt.
+    """
     path = Path(root) / MANIFEST_NAME
     try:
         data = json.loads(path.read_text("utf-8"))
@@ -392,6 +401,18 @@ def read_manifest(root: Path) -> Manifest:
         raise ManifestError(f"no manifest at {path}") from exc
     except (OSError, json.JSONDecodeError) as exc:
         raise ManifestError(f"unreadable manifest {path}: {exc}") from exc
+    sealed: list[Any] = []
+    for segment in data.get("segments", []):
+        seg_path = Path(root) / str(segment["file"])
+        try:
+            raw = seg_path.read_bytes()
+        except OSError as exc:
+            raise ManifestError(f"manifest segment {segment['file']!r} unreadable: {exc}") from exc
+        if hashlib.sha256(raw).hexdigest() != segment["sha256"]:
+            raise ManifestError(f"manifest segment {segment['file']!r} fails its sha256")
+        sealed.extend(json.loads(raw))
+    if sealed:
+        data = {**data, "chunks": sealed + list(data.get("chunks", []))}
     return Manifest.from_json(data)
 
 
@@ -410,37 +431,79 @@ def _record_json(record: ChunkRecord) -> str:
     )
 
 
-class ManifestWriter:
-    """Writes manifests atomically; each chunk record is serialised once and cached, so a
-    commit costs a string join and one file write (one chunk per line in the file)."""
+SEGMENT_DIR = "manifest.d"
+SEGMENT_SIZE = 1000
+"""Chunk records per sealed manifest segment."""
 
-    def __init__(self, root: Path) -> None:
-        self.path = Path(root) / MANIFEST_NAME
+
+class ManifestWriter:
+    """Writes manifests atomically at a cost that does not grow with the dataset.
+
+    The chunk list is stored as immutable, content-addressed segment files of
+    :data:`SEGMENT_SIZE` records (``manifest.d/seg_<k>_<sha>.json``, listed with their sha256 in
+    ``manifest.json``) plus an open tail kept in ``manifest.json`` itself. A commit rewrites
+    only ``manifest.json`` (header + < SEGMENT_SIZE records); a full tail is first sealed into a
+    new segment file. A crash at any point leaves a manifest that references complete files.
+    """
+
+    def __init__(self, root: Path, segment_size: int = SEGMENT_SIZE) -> None:
+        self.root = Path(root)
+        self.segment_size = segment_size
         self._cache: dict[ChunkRecord, str] = {}
+        self._segments: list[tuple[tuple[ChunkRecord, ...], dict[str, Any]]] = []
+
+    def _line(self, record: ChunkRecord) -> str:
+        text = self._cache.get(record)
+        if text is None:
+            text = self._cache[record] = _record_json(record)
+        return text
+
+    def _seal(self, k: int, records: tuple[ChunkRecord, ...]) -> dict[str, Any]:
+        body = ("[\n" + ",\n".join(self._line(r) for r in records) + "\n]\n").encode("utf-8")
+        digest = hashlib.sha256(body).hexdigest()
+        rel = f"{SEGMENT_DIR}/seg_{k:05d}_{digest[:16]}.json"
+        if not (self.root / rel).exists():
+            with atomic_write(self.root / rel) as handle:
+                handle.write(body)
+        return {"file": rel, "chunks": len(records), "sha256": digest}
 
     def write(self, manifest: Manifest) -> None:
-        """Replace the manifest file atomically by ``manifest``."""
-        data = manifest.to_json()
-        data.pop("chunks")
-        lines = []
-        for record in manifest.chunks:
-            text = self._cache.get(record)
-            if text is None:
-                text = self._cache[record] = _record_json(record)
-            lines.append(text)
-        head = json.dumps(data)
-        body = head[:-1] + ', "chunks": [\n' + ",\n".join(lines) + "\n]}\n"
-        with atomic_write(self.path) as handle:
+        """Replace the manifest atomically by ``manifest``."""
+        chunks = manifest.chunks
+        n_sealed = (len(chunks) // self.segment_size) * self.segment_size
+        segments: list[tuple[tuple[ChunkRecord, ...], dict[str, Any]]] = []
+        for k, start in enumerate(range(0, n_sealed, self.segment_size)):
+            records = chunks[start : start + self.segment_size]
+            if k < len(self._segments) and self._segments[k][0] == records:
+                segments.append(self._segments[k])
+            else:
+                segments.append((records, self._seal(k, records)))
+        self._segments = segments
+        header = manifest.header_json()
+        header["segments"] = [entry for _, entry in segments]
+        tail = [self._line(r) for r in chunks[n_sealed:]]
+        body = json.dumps(header)[:-1] + ', "chunks": [\n' + ",\n".join(tail) + "\n]}\n"
+        with atomic_write(self.root / MANIFEST_NAME) as handle:
             handle.write(body.encode("utf-8"))
+        self._remove_stale_segments({entry["file"] for _, entry in segments})
+
+    def _remove_stale_segments(self, keep: set[str]) -> None:
+        directory = self.root / SEGMENT_DIR
+        if not directory.is_dir():
+            return
+        for path in directory.glob("seg_*.json"):
+            if f"{SEGMENT_DIR}/{path.name}" not in keep:
+                with contextlib.suppress(FileNotFoundError):
+                    path.unlink()
 
 
 def write_manifest(root: Path, manifest: Manifest) -> None:
-    """Write the manifest atomically (see :class:`ManifestWriter` for repeated commits)."""
+    """Write the manifest atomically (use one :class:`ManifestWriter` for repeated commits)."""
     ManifestWriter(root).write(manifest)
 
 
 def commit_chunk(manifest: Manifest, record: ChunkRecord, schema: Mapping[str, Any]) -> Manifest:
-    """Manifest with ``record`` added (replacing an older record of the same episode).
+    """Manifest with ``record`` appended (or replacing the record of the same episode in place).
 
     Raises :class:`DatasetError` if the chunk's schema differs from the dataset's.
     """
@@ -449,9 +512,15 @@ def commit_chunk(manifest: Manifest, record: ChunkRecord, schema: Mapping[str, A
         raise DatasetError(
             f"chunk {record.file!r} has schema {schema}, the dataset has {dict(manifest.schema)}"
         )
-    kept = [c for c in manifest.chunks if c.episode != record.episode]
-    chunks = tuple(sorted([*kept, record], key=lambda c: c.episode))
-    failed = tuple(f for f in manifest.failed if f.episode != record.episode)
+    old = [i for i, c in enumerate(manifest.chunks) if c.episode == record.episode]
+    if old:  # a redone episode replaces its record in place
+        i = old[0]
+        chunks = (*manifest.chunks[:i], record, *manifest.chunks[i + 1 :])
+    else:  # commit order (the order the loader concatenates in)
+        chunks = (*manifest.chunks, record)
+    failed = manifest.failed
+    if any(f.episode == record.episode for f in failed):
+        failed = tuple(f for f in failed if f.episode != record.episode)
     return Manifest(chunks=chunks, failed=failed, schema=schema)
 
 

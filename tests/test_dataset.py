@@ -240,3 +240,32 @@ def test_highlevel_keeps_its_action_mask_and_gap_features(tmp_path: Path) -> Non
     assert data.obs.action_mask.shape == (4, 3)
     assert data.obs.gaps.shape == (4, 4, 5)  # the four gaps with features are kept
     np.testing.assert_array_equal(data.obs.gaps, arrays["obs/gaps"][:, :4])
+
+
+def test_manifest_segments_round_trip_and_are_checked(tmp_path: Path) -> None:
+    from rlselect.dataset import SEGMENT_DIR, ManifestWriter
+
+    writer = ManifestWriter(tmp_path, segment_size=3)
+    manifest = Manifest()
+    for i in range(7):
+        arrays = _episode(200 + i, 2)
+        manifest = commit_chunk(manifest, write_chunk(tmp_path, i, 200 + i, arrays), chunk_schema(arrays))
+        writer.write(manifest)
+    segments = sorted((tmp_path / SEGMENT_DIR).glob("seg_*.json"))
+    assert len(segments) == 2  # 2 sealed segments of 3 records, 1 record in the open tail
+    assert len(json.loads((tmp_path / "manifest.json").read_text())["chunks"]) == 1
+    assert read_manifest(tmp_path) == manifest
+    assert load_transitions(tmp_path).size == 14
+    # redoing an episode of a sealed segment seals a new file and drops the stale one
+    arrays = _episode(999, 3)
+    manifest = commit_chunk(manifest, write_chunk(tmp_path, 1, 999, arrays), chunk_schema(arrays))
+    writer.write(manifest)
+    assert read_manifest(tmp_path) == manifest
+    after = sorted((tmp_path / SEGMENT_DIR).glob("seg_*.json"))
+    assert len(after) == 2 and after[1] == segments[1] and after[0] != segments[0]
+    # a fresh writer (a resumed run) reproduces the same files
+    ManifestWriter(tmp_path, segment_size=3).write(manifest)
+    assert sorted((tmp_path / SEGMENT_DIR).glob("seg_*.json")) == after
+    after[1].write_text(after[1].read_text().replace('"count": 2', '"count": 5', 1))
+    with pytest.raises(ManifestError, match="sha256"):
+        read_manifest(tmp_path)
