@@ -27,6 +27,7 @@ class Command(NamedTuple):
 COMMANDS: tuple[Command, ...] = (
     Command("collect", "rlselect.collect", "collect a transition dataset in SUMO (parallel)"),
     Command("train", "rlselect.trainer", "train the Q-network on a dataset (Algorithm 1)"),
+    Command("verify", "rlselect.dataset", "check a dataset's chunks against its manifest (sha256)"),
     # further commands, one line each:
     Command(
         "evaluate", "rlselect.evaluate", "evaluate agents on the paper's scenarios (parallel, resumable)"

@@ -32,6 +32,7 @@ never a torn one. Files are read with ``np.load(..., allow_pickle=False)``.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import hashlib
 import json
@@ -754,3 +755,24 @@ def __getattr__(name: str) -> Any:
 
         return getattr(batch, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``python -m rlselect verify``."""
+    parser.add_argument("data", help="dataset directory")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Verify every chunk of a dataset; prints a JSON summary, exit code 1 naming a bad chunk."""
+    try:
+        manifest = verify_dataset(Path(args.data))
+    except DatasetError as exc:
+        print(json.dumps({"ok": False, "error": type(exc).__name__, "message": str(exc),
+                          "chunk": getattr(exc, "chunk", None)}))  # fmt: skip
+        return 1
+    print(json.dumps({"ok": True, "transitions": manifest.total, "chunks": len(manifest.chunks),
+                      "failed_episodes": len(manifest.failed)}))  # fmt: skip
+    return 0

@@ -59,3 +59,22 @@ def test_registry_plugs_in_new_commands(capsys: pytest.CaptureFixture[str]) -> N
     parser = build_parser(COMMANDS)
     with pytest.raises(SystemExit):
         parser.parse_args(["nope"])
+
+
+def test_verify_names_a_corrupted_chunk(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from rlselect.collect import CollectConfig, collect
+    from rlselect.dataset import read_manifest
+
+    root = tmp_path / "data"
+    collect(CollectConfig(out=str(root), transitions=15, workers=1, env_factory="fake_highway_env:make_env"),
+            progress=False)  # fmt: skip
+    assert main(["verify", str(root)]) == 0
+    assert json.loads(capsys.readouterr().out)["ok"] is True
+    victim = read_manifest(root).chunks[0].file
+    path = root / victim
+    raw = bytearray(path.read_bytes())
+    raw[-30] ^= 0x55
+    path.write_bytes(bytes(raw))
+    assert main(["verify", str(root)]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["error"] == "CorruptChunkError" and report["chunk"] == victim and not report["ok"]
