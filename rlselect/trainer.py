@@ -435,11 +435,6 @@ def with_mode(config: TrainConfig, mode: str) -> TrainConfig:
     return replace(config, network=replace(config.network, mode=mode))
 
 
-def config_json(config: TrainConfig) -> str:
-    """Pretty JSON of a config."""
-    return json.dumps(config.to_dict(), indent=1)
-
-
 # ----------------------------------------------------------------------------- CLI
 
 
