@@ -293,10 +293,7 @@ def _worker_main(runner: UnitRunner, plan: EvalPlan, conn: Any) -> None:
     neither corrupt another worker's channel nor leave a lock held, and the parent always
     knows which unit it was running.
     """
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
-
-    torch.set_num_threads(1)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # read by torch when an agent first loads it
     cache: dict[str, Any] = {}
     try:
         while True:

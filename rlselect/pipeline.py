@@ -266,7 +266,11 @@ def train_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str, l
     todo = [j for j in jobs if not model_done(Path(j.out), s.steps)]
     with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="train", unit="model",
               disable=not progress) as bar:  # fmt: skip
-        if todo:
+        if len(todo) == 1 or cfg.workers == 1:
+            for job in todo:  # no process to spawn for a single worker
+                train_job(job)
+                bar.update(1)
+        elif todo:
             ctx = mp.get_context("spawn")
             with ProcessPoolExecutor(max_workers=max(1, min(cfg.workers, len(todo))), mp_context=ctx) as pool:
                 for _ in pool.map(train_job, todo):

@@ -186,7 +186,7 @@ def test_reduced_sumo_evaluation_cli_writes_csv_json_png(tmp_path: Path) -> None
     argv = ["evaluate", "--out", str(out), "--agents", "random", "greedy", "sumo",
             "--n-values", "20", "--scenarios-per-n", "1", "--random-runs", "1",
             "--critical", "critical_brake_to_merge", "--episode-seconds", "8",
-            "--workers", "1", "--no-progress"]  # fmt: skip
+            "--workers", "0", "--no-progress"]  # fmt: skip
     assert main(argv) == 0
     for name in ("episodes.csv", "speed_by_n.csv", "critical.csv", "summary.json",
                  "speed_vs_density.png", "critical.png", "report.md"):  # fmt: skip

@@ -11,7 +11,7 @@ from rlselect.pipeline import CONFIG_DIR, config_from_dict, load_config
 
 TINY = {
     "name": "tiny",
-    "workers": 2,
+    "workers": 1,
     "collect": {"transitions": 40, "seed": 1},
     "train": {"models": 1, "steps": 30, "checkpoint_every": 30},
     "evaluate": {"n_values": [10], "scenarios_per_n": 1, "random_runs": 1, "episode_seconds": 6.0},
