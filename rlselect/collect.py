@@ -111,6 +111,9 @@ class CollectConfig:
     """Cut an episode after this many decisions (its last transition is marked truncated)."""
     max_attempts: int = 3
     """Tries per episode (crashes and exceptions) before it is recorded as failed."""
+    stall_timeout_s: float = 300.0
+    """A busy worker silent for this long (no progress report) is killed and its episode
+    redone, e.g. a hung simulator [s]."""
     env_factory: str = DEFAULT_ENV_FACTORY
     """``"module:function"`` building the environment (see :data:`EnvFactory`)."""
     env_overrides: Mapping[str, Any] = field(default_factory=dict)
@@ -128,6 +131,7 @@ class CollectConfig:
             "max_episode_transitions": self.max_episode_transitions is None
             or self.max_episode_transitions > 0,
             "max_attempts": self.max_attempts > 0,
+            "stall_timeout_s": self.stall_timeout_s > 0,
             "env_factory": ":" in self.env_factory,
         }
         for name, ok in checks.items():
@@ -143,7 +147,7 @@ class CollectConfig:
     def identity(self) -> dict[str, Any]:
         """The fields that determine the data (a resume must not change them)."""
         data = self.to_dict()
-        for key in ("out", "transitions", "workers", "max_attempts"):
+        for key in ("out", "transitions", "workers", "max_attempts", "stall_timeout_s"):
             data.pop(key)
         return data
 
@@ -464,6 +468,8 @@ class _Worker:
     """The worker has started up (imported its env factory) and takes tasks."""
     running: int = 0
     """Transitions of the running episode reported so far."""
+    last_heard: float = 0.0
+    """``time.monotonic()`` of the last message or task assignment."""
 
 
 def _start_worker(ctx: Any, config: CollectConfig) -> _Worker:
@@ -595,6 +601,7 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
     def handle(worker: _Worker, message: tuple[Any, ...]) -> None:
         nonlocal manifest, env_described, failures_in_a_row, startup_s
         kind, index = message[0], message[1]
+        worker.last_heard = time.monotonic()
         if kind == "ready":
             worker.ready = True
             if startup_s is None and all(w.ready for w in workers):
@@ -642,6 +649,7 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
             for worker in workers:
                 if worker.ready and worker.task is None and worker.process.is_alive():
                     worker.task = next_task()
+                    worker.last_heard = time.monotonic()
                     with contextlib.suppress(BrokenPipeError, OSError):  # found dead below
                         worker.conn.send(asdict(worker.task))
             waitables: list[Any] = [w.conn for w in workers]
@@ -649,6 +657,15 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
             multiprocessing.connection.wait(waitables, timeout=0.5)
             for i, worker in enumerate(workers):
                 alive = drain(worker) and worker.process.is_alive()
+                stalled = (
+                    alive
+                    and worker.task is not None
+                    and time.monotonic() - worker.last_heard > config.stall_timeout_s
+                )
+                if stalled:
+                    tqdm.write(f"worker {worker.process.pid} silent for {config.stall_timeout_s} s: killed")
+                    worker.process.kill()
+                    alive = False
                 if alive:
                     continue
                 worker.process.join(timeout=1.0)
@@ -741,6 +758,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--persistence", type=float, default=0.8, help="high-level: P(keep previous action)")
     parser.add_argument("--max-episode-transitions", type=int, default=None)
     parser.add_argument("--max-attempts", type=int, default=3)
+    parser.add_argument("--stall-timeout", type=float, default=300.0,
+                        help="kill a busy worker silent for this many seconds (default 300)")  # fmt: skip
     parser.add_argument("--env-factory", default=DEFAULT_ENV_FACTORY, help="module:function")
     parser.add_argument(
         "--env",
@@ -766,6 +785,7 @@ def run(args: argparse.Namespace) -> int:
         persistence=args.persistence,
         max_episode_transitions=args.max_episode_transitions,
         max_attempts=args.max_attempts,
+        stall_timeout_s=args.stall_timeout,
         env_factory=args.env_factory,
         env_overrides=dict(args.env),
     )

@@ -2,8 +2,9 @@
 
 It follows the observation contract of docs/architecture.md with small paddings, needs no
 SUMO, and can crash on purpose: ``kill_episode_seed`` + ``kill_flag`` make the process
-SIGKILL itself mid-episode once (the flag file records that it happened), ``raise_episode_seed``
-raises an exception mid-episode every time, ``step_sleep_s`` slows steps down.
+SIGKILL itself mid-episode once (the flag file records that it happened), ``hang_episode_seed``
++ ``hang_flag`` make it hang once, ``raise_episode_seed`` raises an exception mid-episode every
+time, ``step_sleep_s`` slows steps down.
 """
 
 from __future__ import annotations
@@ -77,6 +78,11 @@ class FakeHighwayEnv:
         if kill_now and flag and not Path(flag).exists():
             Path(flag).write_text(str(os.getpid()))
             os.kill(os.getpid(), signal.SIGKILL)
+        hang_flag = self.overrides.get("hang_flag")
+        hang_now = self._seed == self.overrides.get("hang_episode_seed") and self._t == 2
+        if hang_now and hang_flag and not Path(hang_flag).exists():
+            Path(hang_flag).write_text(str(os.getpid()))
+            time.sleep(3600)  # a hung simulator
         obs = self._obs()
         self._last = obs
         terminated = self._t >= self._length and self._seed % 2 == 0
