@@ -5,12 +5,13 @@ Prints ONE JSON object. For random 3-lane scenes with 10, 40 and 80 vehicles (pl
 (validation, gap enumeration, lateral manoeuvres, every candidate, checks, records), the gaps
 and QPs per cycle, how many candidates the unconstrained shortcut decided, and, in the same
 run, the same QPs solved naively: one CasADi ``Opti`` problem built and solved (IPOPT) per QP,
-lateral and longitudinal, on a few of the same scenes. The OSQP back-end is timed as well.
+lateral and longitudinal, on a few of the same scenes. The OSQP back-end is timed as well, and
+the default configuration without delayed lane changes (``lane_change_delays=(0.0,)``).
 
 Run on one core::
 
     OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \\
-        taskset -c 0 .venv/bin/python benchmarks/bench_planner.py
+        taskset -c 1 .venv/bin/python benchmarks/bench_planner.py
 """
 
 from __future__ import annotations
@@ -63,11 +64,16 @@ def random_scene(
 
 
 def _timed_cycles(
-    planner: Planner, scenes: list[tuple[EgoState, list[ObjectState]]], repeats: int
+    planner: Planner,
+    scenes: list[tuple[EgoState, list[ObjectState]]],
+    repeats: int,
+    reachable: list[int] | None = None,
 ) -> tuple[list[float], list[int], list[int], list[float], list[int]]:
     lat_ms, gaps, qps, shortcut, candidates = [], [], [], [], []
     for ego, objects in scenes:
         result = planner.plan(ego, objects)  # warm-up, and the per-cycle counts
+        if reachable is not None:
+            reachable.append(len(result.reachable))
         gaps.append(len(result.gaps))
         qps.append(result.n_qp_solves)
         candidates.append(result.n_candidates)
@@ -110,7 +116,7 @@ def _naive_lon(cfg: PlannerConfig, pr: LongitudinalProblems, c: int) -> None:
         opti.solve()
 
 
-def _naive_lat(cfg: PlannerConfig, ego: EgoState, prof: LateralProfile, target: float) -> None:
+def _naive_lat(cfg: PlannerConfig, ego: EgoState, prof: LateralProfile, target: float, hold: float) -> None:
     import casadi as ca
 
     n, dt, w = cfg.n_steps, cfg.dt, cfg.weights
@@ -125,7 +131,10 @@ def _naive_lat(cfg: PlannerConfig, ego: EgoState, prof: LateralProfile, target: 
         opti.subject_to(x[2, k + 1] == da + dt * u[k])
     opti.subject_to(opti.bounded(-cfg.max_lat_accel, x[2, 1:], cfg.max_lat_accel))
     if prof.duration is not None:
-        k_end = round(prof.duration / dt)
+        k_delay = round((prof.delay or 0.0) / dt)
+        k_end = k_delay + round(prof.duration / dt)
+        if k_delay > 0:  # delayed: at rest on the current lane centre at the delay
+            opti.subject_to(x[:, k_delay] == np.array([hold, 0.0, 0.0]))
         opti.subject_to(x[:, k_end] == np.array([target, 0.0, 0.0]))
         if k_end < n:
             opti.subject_to(u[k_end:] == 0)
@@ -140,8 +149,9 @@ def naive_cycle_ms(planner: Planner, ego: EgoState, objects: list[ObjectState]) 
     cfg, road = planner.config, planner.road
     problems, profiles, _ = planner.longitudinal_problems(ego, objects)
     t0 = time.perf_counter()
+    hold = road.lane_center(road.lane_of(ego.d))
     for prof in profiles:
-        _naive_lat(cfg, ego, prof, road.lane_center(prof.target_lane))
+        _naive_lat(cfg, ego, prof, road.lane_center(prof.target_lane), hold)
     for c in range(problems.s_target.shape[0]):
         _naive_lon(cfg, problems, c)
     return 1e3 * (time.perf_counter() - t0), len(profiles) + int(problems.s_target.shape[0])
@@ -170,6 +180,8 @@ def main() -> None:
     cfg = PlannerConfig()
     daqp_planner = Planner(cfg, road)
     osqp_planner = Planner(PlannerConfig(solver="osqp"), road)
+    # Immediate lane changes only (lane_change_delays=(0.0,)): what the delays cost and gain.
+    immediate_planner = Planner(PlannerConfig(lane_change_delays=(0.0,)), road)
     out: dict[str, object] = {
         "command": "python benchmarks/bench_planner.py "
         + " ".join(
@@ -184,12 +196,18 @@ def main() -> None:
         "horizon_s": cfg.horizon,
         "dt_s": cfg.dt,
         "lane_change_durations_s": list(cfg.lane_change_durations),
+        "lane_change_delays_s": list(cfg.lane_change_delays),
         "sizes": {},
     }
     sizes: dict[str, object] = {}
     for size in args.sizes:
         scenes = [random_scene(size, args.seed + 1000 * size + i, road) for i in range(args.scenes)]
-        lat_ms, gaps, qps, shortcut, cands = _timed_cycles(daqp_planner, scenes, args.repeats)
+        reach: list[int] = []
+        reach_immediate: list[int] = []
+        lat_ms, gaps, qps, shortcut, cands = _timed_cycles(daqp_planner, scenes, args.repeats, reach)
+        imm_ms, _, imm_qps, _, imm_cands = _timed_cycles(
+            immediate_planner, scenes, args.repeats, reach_immediate
+        )
         osqp_ms, _, osqp_qps, _, _ = _timed_cycles(osqp_planner, scenes, max(1, args.repeats // 5))
         # Naive: the same problems, one Opti per QP, on the first few scenes.
         naive_ms, naive_qps, fast_ms = [], [], []
@@ -209,6 +227,13 @@ def main() -> None:
             "qp_solves_per_cycle": round(float(np.mean(qps)), 2),
             "osqp_qp_solves_per_cycle": round(float(np.mean(osqp_qps)), 2),
             "shortcut_fraction": round(float(np.mean(shortcut)), 3),
+            "reachable_per_cycle": round(float(np.mean(reach)), 3),
+            "immediate_only": {
+                "daqp": _stats(imm_ms),
+                "candidates_per_cycle": round(float(np.mean(imm_cands)), 2),
+                "qp_solves_per_cycle": round(float(np.mean(imm_qps)), 2),
+                "reachable_per_cycle": round(float(np.mean(reach_immediate)), 3),
+            },
             "naive": {
                 "scenes": len(naive_ms),
                 "qps_per_cycle": round(float(np.mean(naive_qps)), 2),

@@ -9,7 +9,13 @@ jerk-minimising, safety-checked trajectory to each, and reports which gaps are r
     planner = Planner(PlannerConfig(), StraightRoad(n_lanes=3, lane_width=3.2))
     result = planner.plan(ego, objects)
     trajectory = result.trajectory_to(result.reachable[0].gap.id)
+
+The Kalman tracker (``Detection``, ``TrackerConfig``, ``KalmanTracker``, ``Track``) is exported
+too, imported on first use: filterpy and scipy.stats take about as long to import as the
+planner itself.
 """
+
+from typing import TYPE_CHECKING
 
 from gapplanner.config import CostWeights, PlannerConfig
 from gapplanner.errors import PlannerConfigError, PlannerInputError
@@ -34,15 +40,32 @@ from gapplanner.safety import ttc_thw
 from gapplanner.solvers import QPSolution, QPSolver, available_solvers, make_solver
 from gapplanner.validation import Scene, objects_from_arrays, validate_inputs
 
+if TYPE_CHECKING:
+    from gapplanner.tracking import Detection, KalmanTracker, Track, TrackerConfig
+
+_TRACKING_NAMES = ("Detection", "KalmanTracker", "Track", "TrackerConfig")
+
+
+def __getattr__(name: str) -> object:
+    """The tracker's public names, imported from :mod:`gapplanner.tracking` on first use."""
+    if name in _TRACKING_NAMES:
+        from gapplanner import tracking
+
+        return getattr(tracking, name)
+    raise AttributeError(f"module 'gapplanner' has no attribute {name!r}")
+
+
 __all__ = [
     "GAP_FEATURE_NAMES",
     "CostTerms",
     "CostWeights",
+    "Detection",
     "EgoState",
     "Gap",
     "GapFeatures",
     "GapId",
     "GapPlan",
+    "KalmanTracker",
     "LateralProfile",
     "LongitudinalProblems",
     "ObjectState",
@@ -56,6 +79,8 @@ __all__ = [
     "Road",
     "Scene",
     "StraightRoad",
+    "Track",
+    "TrackerConfig",
     "Trajectory",
     "available_solvers",
     "braking_trajectory",

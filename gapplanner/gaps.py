@@ -34,11 +34,11 @@ def _features(
     ego = scene.ego
     sr = config.sensor_range
     return GapFeatures(
-        rel_distance=(0.5 * (rear_s + front_s) - ego.s) / sr,
-        rel_velocity=(speed - ego.speed) / config.desired_speed,
-        rel_lane=gap_id.lane - scene.ego_lane,
-        length=(front_s - rear_s) / sr,
-        association=0 if gap_id == previous_gap else 1,
+        (0.5 * (rear_s + front_s) - ego.s) / sr,
+        (speed - ego.speed) / config.desired_speed,
+        gap_id.lane - scene.ego_lane,
+        (front_s - rear_s) / sr,
+        0 if gap_id == previous_gap else 1,
     )
 
 
@@ -55,34 +55,35 @@ def enumerate_gaps(
     sr = config.sensor_range
     lo, hi = ego.s - sr, ego.s + sr
     visible = np.abs(scene.s - ego.s) <= sr
+    half = 0.5 * scene.length
+    rear_all, front_all = (scene.s + half).tolist(), (scene.s - half).tolist()
+    objects = scene.objects
     gaps: list[Gap] = []
     for lane in candidate_lanes(scene.ego_lane, road):
         idx = np.flatnonzero(visible & scene.in_lane[:, lane])
-        idx = idx[np.argsort(scene.s[idx], kind="stable")]
-        members: list[ObjectState | None] = [None, *(scene.objects[i] for i in idx), None]
-        rears = [lo, *(scene.s[i] + 0.5 * scene.length[i] for i in idx)]  # follower front bumpers
-        fronts = [*(scene.s[i] - 0.5 * scene.length[i] for i in idx), hi]  # leader rear bumpers
-        for k in range(len(idx) + 1):
+        order = idx[np.argsort(scene.s[idx], kind="stable")].tolist()
+        members: list[ObjectState | None] = [None, *(objects[i] for i in order), None]
+        rears = [lo, *(rear_all[i] for i in order)]  # follower front bumpers
+        fronts = [*(front_all[i] for i in order), hi]  # leader rear bumpers
+        for k in range(len(order) + 1):
             follower, leader = members[k], members[k + 1]
-            rear_s, front_s = float(rears[k]), float(fronts[k])
+            rear_s, front_s = rears[k], fronts[k]
             if front_s - rear_s <= 0.0:
                 continue
             gap_id = GapId(
-                lane=lane,
-                leader=None if leader is None else leader.id,
-                follower=None if follower is None else follower.id,
+                lane, None if leader is None else leader.id, None if follower is None else follower.id
             )
             speed = config.desired_speed if leader is None else leader.speed
             gaps.append(
                 Gap(
-                    id=gap_id,
-                    lane=lane,
-                    rear_s=rear_s,
-                    front_s=front_s,
-                    speed=speed,
-                    leader=leader,
-                    follower=follower,
-                    features=_features(scene, gap_id, rear_s, front_s, speed, config, previous_gap),
+                    gap_id,
+                    lane,
+                    rear_s,
+                    front_s,
+                    speed,
+                    leader,
+                    follower,
+                    _features(scene, gap_id, rear_s, front_s, speed, config, previous_gap),
                 )
             )
     return tuple(gaps)

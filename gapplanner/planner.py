@@ -41,6 +41,7 @@ from gapplanner.qp import (
     build_lateral_qp,
     build_longitudinal_qp,
     lane_change_end_knot,
+    lateral_infeasible,
 )
 from gapplanner.records import (
     CostTerms,
@@ -177,9 +178,9 @@ class Planner:
         self._t1 = self._t[1:]
         m = self._lon.maps
         # Rows of the knots 1..N, transposed for (C, N) = (C, N_u) @ (N_u, N) products.
-        self._Mp_T = np.ascontiguousarray(m.Mp[1:].T)
-        self._Mv_T = np.ascontiguousarray(m.Mv[1:].T)
-        self._Ma_T = np.ascontiguousarray(m.Ma[1:].T)
+        # Stacked [s | v | a] maps: (N_u, 3N) and (3, 3N), one product per batch of candidates.
+        self._M_T = np.ascontiguousarray(np.concatenate([m.Mp[1:], m.Mv[1:], m.Ma[1:]]).T)
+        self._F_T = np.ascontiguousarray(np.concatenate([m.Fp[1:], m.Fv[1:], m.Fa[1:]]).T)
         self._lon_lower = np.concatenate([np.full(n, -cfg.max_decel), np.zeros(n), np.full(3 * n, -np.inf)])
         self._lon_upper = np.concatenate(
             [np.full(n, cfg.max_accel), np.full(n, cfg.max_speed), np.full(3 * n, np.inf)]
@@ -202,9 +203,9 @@ class Planner:
         # Reachable-set relaxation for the exact pre-check: a(t) between the knot bounds.
         self._half_t2 = 0.5 * self._t1**2
         lm = self._lat.maps
-        self._lat_Mp_T = np.ascontiguousarray(lm.Mp.T)
-        self._lat_Mv_T = np.ascontiguousarray(lm.Mv.T)
         self._lat_Ma_T = np.ascontiguousarray(lm.Ma.T)
+        self._lat_M_T = np.ascontiguousarray(np.concatenate([lm.Mp, lm.Mv, lm.Ma]).T)  # (N, 3(N+1))
+        self._lat_F_T = np.ascontiguousarray(np.concatenate([lm.Fp, lm.Fv, lm.Fa]).T)  # (3, 3(N+1))
         # Closed-form minimisers of every manoeuvre key (None = keep lane, k = ends at knot k),
         # stacked (K, N, 4); keys without a closed form (fewer than 3 intervals) get zeros and
         # are invalid.
@@ -344,9 +345,10 @@ class Planner:
         Returns:
             Jerks (P, N) [m/s^3], solver calls (P,), and whether each exists (P,).
 
-        The closed-form minimisers come from one batched product; only a row that violates the
-        lateral acceleration limit is handed to the solver, as the QP reduced to the null space
-        of its equalities.
+        The closed-form minimisers come from one batched product; a row that violates the
+        lateral acceleration limit is either certified infeasible in closed form
+        (:func:`~gapplanner.qp.lateral_infeasible`) or handed to the solver, as the QP reduced
+        to the null space of its equalities.
         """
         lat, m = self._lat, self._lat.maps
         n_p = len(keys)
@@ -362,8 +364,11 @@ class Planner:
         for i in np.flatnonzero(
             valid & (np.abs(A_all[:, 1:]).max(axis=1) > amax + SHORTCUT_TOLERANCE)
         ).tolist():
-            # Reduced QP in the null space of the manoeuvre's equalities (no linear term).
             red = lat.reduced[keys[i]]
+            if lateral_infeasible(red, x0[i], float(targets[i])):  # exact, no solver needed
+                valid[i] = False
+                continue
+            # Reduced QP in the null space of the manoeuvre's equalities (no linear term).
             a_p = A_all[i, 1 : red.n_rows + 1]
             solver = self._lat_solvers.get(keys[i])
             n_solves[i] = 1
@@ -388,7 +393,6 @@ class Planner:
         parts are solved independently and exactly.
         """
         cfg, road = self.config, self.road
-        m = self._lat.maps
         n = self._n
         x0 = np.array([ego.d, ego.lat_speed, ego.lat_accel])
         centre = road.lane_center(ego_lane)
@@ -440,9 +444,9 @@ class Planner:
                         hold_counted.add(h)
                         n_solves[i] = solves_direct[h]
                 i += 1
-        D = (m.Fp @ x0)[None, :] + U @ self._lat_Mp_T
-        DV = (m.Fv @ x0)[None, :] + U @ self._lat_Mv_T
-        DA = (m.Fa @ x0)[None, :] + U @ self._lat_Ma_T
+        K = n + 1
+        DDA = (x0 @ self._lat_F_T)[None, :] + U @ self._lat_M_T
+        D, DV, DA = DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
         tol = cfg.feasibility_tolerance
         ok = valid & (np.abs(DA[:, 1:]).max(axis=1) <= cfg.max_lat_accel + tol)
         after_end = np.arange(n + 1)[None, :] >= end_knot[:, None]
@@ -620,10 +624,9 @@ class Planner:
 
     def _states(self, U: FloatArray, x0: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(C, N) positions, speeds, accelerations at knots 1..N for jerks ``U`` (C, N)."""
-        m = self._lon.maps
-        s = (m.Fp[1:] @ x0)[None, :] + U @ self._Mp_T
-        v = (m.Fv[1:] @ x0)[None, :] + U @ self._Mv_T
-        a = (m.Fa[1:] @ x0)[None, :] + U @ self._Ma_T
+        n = self._n
+        sva = (x0 @ self._F_T)[None, :] + U @ self._M_T
+        s, v, a = sva[:, :n], sva[:, n : 2 * n], sva[:, 2 * n :]
         return s, v, a
 
     def _violation(
@@ -843,35 +846,27 @@ class Planner:
     ) -> tuple[GapPlan, ...]:
         pr = cyc.problems
         x0 = pr.x0
-        gap_reason = np.zeros(len(cyc.gaps), dtype=np.int64)
+        n_gaps = len(cyc.gaps)
+        gap_reason = np.zeros(n_gaps, dtype=np.int64)
         np.maximum.at(gap_reason, pr.gap_index, verdict)
+        has_candidate = (np.bincount(pr.gap_index, minlength=n_gaps) > 0).tolist()
         rows = best[best >= 0]
         terms = self._lon_cost(U[rows], v[rows], s[rows], pr.s_target[rows]) if rows.size else None
         position = {int(r): i for i, r in enumerate(rows.tolist())}
         plans: list[GapPlan] = []
         t = self._t
-        for gi, gap in enumerate(cyc.gaps):
-            r = int(best[gi])
+        inf = np.inf
+        for gap, r, blocked, has_cand, code in zip(
+            cyc.gaps, best.tolist(), cyc.blocked.tolist(), has_candidate, gap_reason.tolist(), strict=True
+        ):
             if r < 0:
-                if cyc.blocked[gi]:
+                if blocked:
                     reason = "blocked"
-                elif not (pr.gap_index == gi).any():
+                elif not has_cand:
                     reason = "lateral"
                 else:
-                    reason = _REASONS[int(gap_reason[gi])] or "infeasible"
-                plans.append(
-                    GapPlan(
-                        gap=gap,
-                        reachable=False,
-                        trajectory=None,
-                        cost=None,
-                        min_ttc=np.inf,
-                        min_thw=np.inf,
-                        lane_change_duration=None,
-                        lane_change_delay=None,
-                        reason=reason,
-                    )
-                )
+                    reason = _REASONS[code] or "infeasible"
+                plans.append(GapPlan(gap, False, None, None, inf, inf, None, reason, None))
                 continue
             prof = cyc.profiles[int(pr.profile_index[r])]
             j = position[r]

@@ -227,6 +227,13 @@ class ReducedLateral:
     """(K, r) lateral accelerations at knots 1..K per unit of ``w``."""
     n_rows: int
     """K: knots 1..K carry an acceleration row (later knots are fixed by the equalities)."""
+    reach_offset: FloatArray
+    """(2, 3): with ``x0 = (d0, d0', d0'')``, the end (speed, offset) when every free knot
+    acceleration is 0 is ``reach_offset @ x0`` (see :func:`lateral_infeasible`)."""
+    reach_dirs: FloatArray
+    """(R, 2) unit directions: the normals and directions of the zonogon's generators."""
+    reach_support: FloatArray
+    """(R,) support of the reachable (end speed, end offset) set in each direction."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -317,16 +324,70 @@ def build_lateral_qp(config: PlannerConfig) -> LateralQP:
         x_change[k_end] = -H_inv @ G - HiE @ lam_map
     x_keep = -H_inv @ G
     reduced: dict[int | None, ReducedLateral] = {
-        None: ReducedLateral(X=x_keep, Z=np.eye(n), H=H, A=maps.Ma[1:].copy(), n_rows=n)
+        None: ReducedLateral(
+            X=x_keep,
+            Z=np.eye(n),
+            H=H,
+            A=maps.Ma[1:].copy(),
+            n_rows=n,
+            reach_offset=np.zeros((2, 3)),
+            reach_dirs=np.zeros((0, 2)),
+            reach_support=np.zeros(0),
+        )
     }
     for k_end, X in x_change.items():
         E = A[_equality_mask(n, k_end, n_rows)]
         Z = scipy.linalg.null_space(E)
         Z[np.abs(Z) < 1e-14] = 0.0
+        reach_offset, reach_dirs, reach_support = _end_reach(maps, k_end, config.max_lat_accel)
         reduced[k_end] = ReducedLateral(
-            X=X, Z=Z, H=_positive_definite(Z.T @ H @ Z), A=maps.Ma[1:k_end] @ Z, n_rows=k_end - 1
+            X=X,
+            Z=Z,
+            H=_positive_definite(Z.T @ H @ Z),
+            A=maps.Ma[1:k_end] @ Z,
+            n_rows=k_end - 1,
+            reach_offset=reach_offset,
+            reach_dirs=reach_dirs,
+            reach_support=reach_support,
         )
     return LateralQP(maps=maps, H=H, G=G, A=A, B=B, x_keep=x_keep, x_change=x_change, reduced=reduced)
+
+
+def _end_reach(maps: IntegratorMaps, k_end: int, a_max: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The set of (speed, offset) at knot ``k_end`` reachable with ``a = 0`` there.
+
+    The jerk is piecewise constant, so the acceleration is piecewise linear between the knot
+    values ``a_1..a_{k-1}`` (free, ``|a_j| <= a_max``), ``a_0`` (given) and ``a_k = 0``; the end
+    (speed, offset) is affine in them: ``reach_offset @ x0 + sum_j a_j g_j``. Its set is a zonogon
+    ``Z = sum_j [-a_max, a_max] g_j``, and ``p`` lies in ``Z`` iff ``|n . p| <= h_Z(n)`` for
+    the normals ``n`` of its generators (``h_Z(n) = a_max sum_j |n . g_j|``); the generators'
+    own directions are added for degenerate (flat) zonogons.
+    """
+    n, dt = maps.n_steps, maps.dt
+    k = k_end
+    Dm = np.zeros((n, k - 1))  # jerks per free knot acceleration: u_j = (a_{j+1} - a_j) / dt
+    for m in range(k - 1):
+        Dm[m, m] = 1.0 / dt
+        Dm[m + 1, m] = -1.0 / dt
+    e0 = np.zeros(n)
+    e0[0] = -1.0 / dt  # u_0 = (a_1 - a_0) / dt
+    Mk = np.stack([maps.Mv[k], maps.Mp[k]])  # (2, N)
+    gens = Mk @ Dm  # (2, k-1)
+    reach_offset = np.stack([maps.Fv[k], maps.Fp[k]]) + np.outer(Mk @ e0, [0.0, 0.0, 1.0])
+    dirs = np.concatenate([np.stack([-gens[1], gens[0]], axis=1), gens.T])  # (2(k-1), 2)
+    norms = np.linalg.norm(dirs, axis=1)
+    dirs = dirs[norms > 1e-12] / norms[norms > 1e-12, None]
+    support = a_max * np.abs(dirs @ gens).sum(axis=1)
+    return reach_offset, dirs, support
+
+
+def lateral_infeasible(red: ReducedLateral, x0: FloatArray, d_target: float, margin: float = 1e-7) -> bool:
+    """Exact certificate that no lateral manoeuvre ``red`` from ``x0 = (d, d', d'')`` reaches
+    ``d_target`` at rest within the acceleration limit (False when unsure: within ``margin``)."""
+    if red.reach_support.size == 0:
+        return False
+    p = np.array([0.0, d_target]) - red.reach_offset @ x0
+    return bool((np.abs(red.reach_dirs @ p) > red.reach_support + margin).any())
 
 
 def _equality_mask(n: int, k_end: int, n_rows: int) -> NDArray[np.bool_]:

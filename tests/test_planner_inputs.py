@@ -75,3 +75,16 @@ def test_unexpected_internal_failure_is_wrapped_as_planner_input_error() -> None
     planner.road = Broken()
     with pytest.raises(PlannerInputError):
         planner.plan(EGO, [])
+
+
+def test_tracker_names_are_exported_from_the_package() -> None:
+    import gapplanner
+    from gapplanner import Detection, KalmanTracker, Track, TrackerConfig, tracking
+
+    assert (Detection, KalmanTracker, Track, TrackerConfig) == (
+        tracking.Detection,
+        tracking.KalmanTracker,
+        tracking.Track,
+        tracking.TrackerConfig,
+    )
+    assert {"Detection", "KalmanTracker", "Track", "TrackerConfig"} <= set(gapplanner.__all__)

@@ -111,3 +111,34 @@ def test_reduced_lateral_problem_keeps_the_end_conditions() -> None:
         u = red.X @ p + red.Z @ rng.normal(size=red.Z.shape[1])
         d = lat.maps.Fp @ p[:3] + lat.maps.Mp @ u
         assert np.abs(d[k_end:] - 4.8).max() < 1e-9
+
+
+def test_lateral_infeasibility_certificate_agrees_with_the_solver() -> None:
+    """The closed-form reachability test (zonogon of the end speed and offset) certifies
+    infeasible exactly the lateral manoeuvres the solver finds infeasible, never a feasible one."""
+    from gapplanner import Planner, StraightRoad
+    from gapplanner.qp import lateral_infeasible
+
+    planner = Planner(PlannerConfig(lane_change_delays=(0.0, 1.0, 2.0)), StraightRoad(3, 3.2))
+    lat = planner._lat
+    rng = np.random.default_rng(5)
+    keys = [k for k in lat.reduced if k is not None]
+    certified = 0
+    for _ in range(400):
+        x0 = np.array([4.8 + rng.uniform(-1.0, 1.0), rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5)])
+        k = keys[int(rng.integers(len(keys)))]
+        target = float(rng.choice([1.6, 4.8, 8.0]))
+        U, _, valid = planner._lateral_jerks(x0[None], np.array([target]), [k])
+        accel = lat.maps.Fa @ x0 + lat.maps.Ma @ U[0]
+        # _lateral_jerks itself uses the certificate: re-solve without it for the reference.
+        red = lat.reduced[k]
+        a_p = (lat.maps.Fa @ x0 + lat.maps.Ma @ (red.X @ np.append(x0, target)))[1 : red.n_rows + 1]
+        amax = planner.config.max_lat_accel
+        sol = planner._lat_solvers[k].solve(np.zeros(red.H.shape[0]), -amax - a_p, amax - a_p)
+        feasible = sol.solved or np.abs(a_p).max() <= amax
+        infeasible = lateral_infeasible(red, x0, target)
+        certified += infeasible
+        assert infeasible == (not feasible), (x0, k, target)
+        if valid[0]:
+            assert np.abs(accel[1:]).max() <= amax + 1e-6
+    assert certified > 50
