@@ -68,7 +68,11 @@ def _timed_cycles(
     scenes: list[tuple[EgoState, list[ObjectState]]],
     repeats: int,
     reachable: list[int] | None = None,
+    cpu_ms: list[float] | None = None,
 ) -> tuple[list[float], list[int], list[int], list[float], list[int]]:
+    """Wall-clock latencies [ms] of ``repeats`` cycles per scene and the per-scene counts; the
+    thread CPU times [ms] go to ``cpu_ms`` (on a shared machine they exclude time spent waiting
+    for the core), the reachable gaps per scene to ``reachable``."""
     lat_ms, gaps, qps, shortcut, candidates = [], [], [], [], []
     for ego, objects in scenes:
         result = planner.plan(ego, objects)  # warm-up, and the per-cycle counts
@@ -79,9 +83,11 @@ def _timed_cycles(
         candidates.append(result.n_candidates)
         shortcut.append(result.stats["n_shortcut"] / max(result.n_candidates, 1))
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             planner.plan(ego, objects)
             lat_ms.append(1e3 * (time.perf_counter() - t0))
+            if cpu_ms is not None:
+                cpu_ms.append(1e3 * (time.thread_time() - c0))
     return lat_ms, gaps, qps, shortcut, candidates
 
 
@@ -204,9 +210,11 @@ def main() -> None:
         scenes = [random_scene(size, args.seed + 1000 * size + i, road) for i in range(args.scenes)]
         reach: list[int] = []
         reach_immediate: list[int] = []
-        lat_ms, gaps, qps, shortcut, cands = _timed_cycles(daqp_planner, scenes, args.repeats, reach)
+        cpu_ms: list[float] = []
+        imm_cpu_ms: list[float] = []
+        lat_ms, gaps, qps, shortcut, cands = _timed_cycles(daqp_planner, scenes, args.repeats, reach, cpu_ms)
         imm_ms, _, imm_qps, _, imm_cands = _timed_cycles(
-            immediate_planner, scenes, args.repeats, reach_immediate
+            immediate_planner, scenes, args.repeats, reach_immediate, imm_cpu_ms
         )
         osqp_ms, _, osqp_qps, _, _ = _timed_cycles(osqp_planner, scenes, max(1, args.repeats // 5))
         # Naive: the same problems, one Opti per QP, on the first few scenes.
@@ -221,6 +229,7 @@ def main() -> None:
             fast_ms.append(1e3 * (time.perf_counter() - t0) / args.repeats)
         sizes[str(size)] = {
             "daqp": _stats(lat_ms),
+            "daqp_cpu": _stats(cpu_ms),
             "osqp": _stats(osqp_ms),
             "gaps_per_cycle": round(float(np.mean(gaps)), 2),
             "candidates_per_cycle": round(float(np.mean(cands)), 2),
@@ -230,6 +239,7 @@ def main() -> None:
             "reachable_per_cycle": round(float(np.mean(reach)), 3),
             "immediate_only": {
                 "daqp": _stats(imm_ms),
+                "daqp_cpu": _stats(imm_cpu_ms),
                 "candidates_per_cycle": round(float(np.mean(imm_cands)), 2),
                 "qp_solves_per_cycle": round(float(np.mean(imm_qps)), 2),
                 "reachable_per_cycle": round(float(np.mean(reach_immediate)), 3),

@@ -499,9 +499,12 @@ class Planner:
         ego_lane = scene.ego_lane
         lanes = sorted({g.lane for g in gaps if g.lane != ego_lane})
         profiles = self._lateral_profiles(ego, ego_lane, lanes)
+        # A lane change without a valid lateral profile gets no candidate (its gap reports
+        # "lateral" when no other manoeuvre is left; any other verdict ranks above it anyway).
         lane_profiles: dict[int, list[int]] = {}
         for i, prof in enumerate(profiles[1:], start=1):
-            lane_profiles.setdefault(prof.target_lane, []).append(i)
+            if prof.ok:
+                lane_profiles.setdefault(prof.target_lane, []).append(i)
 
         # Only the vehicles bounding a gap (and the current-lane leader) are ever relevant: they
         # get compact rows 0..m-1 (first come, first served); row m is the "no vehicle" sentinel.
