@@ -5,10 +5,10 @@ One planning cycle (paper, sections "AQL-MAP Framework" and "Trajectory Planning
 1. validate the input (:mod:`gapplanner.validation`) and enumerate the gaps
    (:mod:`gapplanner.gaps`);
 2. plan the lateral manoeuvres once: keep lane, and a lane change of every configured
-   duration to each neighbour lane; from each profile follows, knot by knot, which lanes
-   the ego's body occupies;
+   (delay, duration) to each neighbour lane (a delayed one holds the current lane centre
+   first); from each profile follows, knot by knot, which lanes the ego's body occupies;
 3. build one longitudinal candidate per (gap, manoeuvre): keep lane for the ego's own gap,
-   every lane-change duration for a neighbour-lane gap (other ego-lane gaps are "blocked"),
+   every valid lane change for a neighbour-lane gap (other ego-lane gaps are "blocked"),
    with the safe-distance bounds of its relevant vehicles (the paper's footnote);
 4. decide every candidate exactly and as cheaply as possible: infeasibility pre-checks, the
    unconstrained minimiser (optimal whenever it satisfies every constraint), the QP solver for
