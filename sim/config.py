@@ -343,7 +343,8 @@ class HighwayConfig:
     planner: PlannerConfig | None = None
     """Planner configuration; ``None`` derives it from this config (dt = step_length,
     desired speed, sensor range, max_lat_accel 2.5 m/s^2 so that a 3 s lane change (peak
-    2.05 m/s^2) is possible; lane_change_durations = (3.0,) in high-level mode)."""
+    2.05 m/s^2) is possible; in high-level mode lane_change_durations = (3.0,) and
+    lane_change_delays = (0.0,): the fixed, immediate 3 s lane change)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -426,7 +427,7 @@ class HighwayConfig:
                 max_lat_accel=2.5,
             )
         if self.mode == "high_level":
-            base = replace(base, lane_change_durations=(3.0,))
+            base = replace(base, lane_change_durations=(3.0,), lane_change_delays=(0.0,))
         return base
 
     @classmethod
