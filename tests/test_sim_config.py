@@ -52,7 +52,8 @@ def test_defaults_are_valid_and_planner_follows_mode() -> None:
     c = HighwayConfig()
     assert c.steps_per_decision == 5
     assert c.planner_config().dt == c.step_length
-    assert HighwayConfig(mode="high_level").planner_config().lane_change_durations == (3.0,)
+    high = HighwayConfig(mode="high_level").planner_config()
+    assert high.lane_change_durations == (3.0,) and high.lane_change_delays == (0.0,)
 
 
 def test_evaluation_suite_is_ten_scenarios_per_count() -> None:
