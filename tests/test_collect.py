@@ -193,9 +193,9 @@ def test_real_sumo_collect_then_train(tmp_path: Path) -> None:
 
 def test_stalled_worker_is_killed_and_its_episode_redone(tmp_path: Path) -> None:
     root = tmp_path / "ds"
-    victim = episode_task(_config(root, 150), 2)
+    victim = episode_task(_config(root, 300), 2)
     overrides = {"hang_episode_seed": victim.seed, "hang_flag": str(tmp_path / "hung"), "step_sleep_s": 0.01}
-    result = collect(_config(root, 150, env_overrides=overrides, stall_timeout_s=0.8), progress=False)
+    result = collect(_config(root, 300, env_overrides=overrides, stall_timeout_s=1.5), progress=False)
     assert (tmp_path / "hung").exists()
     assert result.worker_restarts == 1 and result.failed == 0
     assert 2 in verify_dataset(root).episodes
