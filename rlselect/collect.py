@@ -181,7 +181,8 @@ class CollectResult:
     wall_s: float
     """Wall time of this call [s]."""
     startup_s: float = 0.0
-    """Wall time until every first-generation worker was ready (imports, env factory) [s]."""
+    """Wall time until every first-generation worker was ready: interpreter start and the env
+    factory's import; the environment itself is built during the first episode [s]."""
 
     @property
     def transitions_per_s(self) -> float:
