@@ -181,8 +181,8 @@ class CollectResult:
     wall_s: float
     """Wall time of this call [s]."""
     startup_s: float = 0.0
-    """Wall time until every first-generation worker was ready: interpreter start and the env
-    factory's import; the environment itself is built during the first episode [s]."""
+    """Wall time until every first-generation worker was ready: interpreter start, imports and
+    building its environment [s]."""
 
     @property
     def transitions_per_s(self) -> float:
@@ -413,14 +413,20 @@ def _record_to_dict(record: ChunkRecord) -> dict[str, Any]:
 def worker_main(conn: Connection, config_json: str, root: str) -> None:
     """Worker process: receive tasks, run episodes, report results, until ``None`` arrives.
 
-    Messages to the parent: ``("ready", -1)`` once set up, ``("progress", index, n)``,
+    Messages to the parent: ``("ready", -1)`` once the environment is built (or
+    ``("fatal", -1, traceback)`` if it cannot be, then the worker exits), ``("progress", index, n)``,
     ``("done", index, record, schema, env_description)``, ``("error", index, traceback)``.
     After an exception the environment is closed and rebuilt for the next task.
     """
     config = config_from_json(config_json)
-    factory = load_factory(config.env_factory)
     env: EnvLike | None = None
     try:
+        try:  # build the environment up front: a broken env is a start-up failure
+            factory = load_factory(config.env_factory)
+            env = factory(config.mode, config.env_overrides)
+        except Exception:
+            conn.send(("fatal", -1, traceback.format_exc(limit=20)))
+            return
         conn.send(("ready", -1))
         while True:
             message = conn.recv()
@@ -471,6 +477,8 @@ class _Worker:
     """Transitions of the running episode reported so far."""
     last_heard: float = 0.0
     """``time.monotonic()`` of the last message or task assignment."""
+    fatal: str = ""
+    """Traceback of a failed start-up, if any."""
 
 
 def _start_worker(ctx: Any, config: CollectConfig) -> _Worker:
@@ -532,11 +540,16 @@ def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
                 "created_unix": time.time(),
             },
         )
-    for stale in (root / CHUNK_DIR).glob(".*.tmp"):  # temp files of killed workers
-        with contextlib.suppress(FileNotFoundError):
-            stale.unlink()
+    _remove_temp_files(root)
     write_manifest(root, manifest)
     return manifest
+
+
+def _remove_temp_files(root: Path) -> None:
+    """Delete temporary chunk files left by killed or terminated workers (none may be running)."""
+    for stale in (root / CHUNK_DIR).glob(".*.tmp"):
+        with contextlib.suppress(FileNotFoundError):
+            stale.unlink()
 
 
 def collect(config: CollectConfig, progress: bool = True) -> CollectResult:
@@ -608,6 +621,12 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
             if startup_s is None and all(w.ready for w in workers):
                 startup_s = time.perf_counter() - t0
             return
+        if kind == "fatal":
+            worker.fatal = str(message[2])
+            if worker.fatal not in seen_errors:
+                seen_errors.add(worker.fatal)
+                tqdm.write(f"worker {worker.process.pid} cannot build its environment:\n{worker.fatal}")
+            return
         if worker.task is None or worker.task.index != index:
             return
         if kind == "progress":
@@ -678,9 +697,10 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
                 if not worker.ready:
                     failures_in_a_row += 1
                     if failures_in_a_row > max_failures_in_a_row:
+                        last = worker.fatal.strip().splitlines()[-1] if worker.fatal else ""
                         raise CollectError(
-                            f"workers keep dying at start-up (exit code {code}); is the env "
-                            f"factory {config.env_factory!r} importable in a fresh process?"
+                            f"workers keep dying at start-up (exit code {code}) {last}; can the "
+                            f"env factory {config.env_factory!r} build an env in a fresh process?"
                         )
                 if worker.task is not None:
                     task = worker.task
@@ -704,7 +724,8 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
             bar.refresh()
     finally:
         bar.close()
-        _stop_workers(workers)
+        _stop_workers(workers)  # busy ones are terminated, possibly while writing a chunk
+        _remove_temp_files(root)
     return CollectResult(
         transitions=manifest.total,
         episodes=len(manifest.chunks),

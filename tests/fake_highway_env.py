@@ -4,7 +4,7 @@ It follows the observation contract of docs/architecture.md with small paddings,
 SUMO, and can crash on purpose: ``kill_episode_seed`` + ``kill_flag`` make the process
 SIGKILL itself mid-episode once (the flag file records that it happened), ``hang_episode_seed``
 + ``hang_flag`` make it hang once, ``raise_episode_seed`` raises an exception mid-episode every
-time, ``step_sleep_s`` slows steps down.
+time, ``fail_init`` makes the constructor raise, ``step_sleep_s`` slows steps down.
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ class FakeHighwayEnv:
     """Episodes of 3..8 decisions; option durations 1..3 intervals; a few vehicles and gaps."""
 
     def __init__(self, mode: str, overrides: Mapping[str, Any]) -> None:
+        if overrides.get("fail_init"):
+            raise RuntimeError("fake simulator cannot start")
         self.mode = mode
         self.overrides = dict(overrides)
         self.config = {"fake": True, "mode": mode, **self.overrides}

@@ -117,6 +117,13 @@ def test_unimportable_factory_is_a_clear_error(tmp_path: Path) -> None:
         collect(config, progress=False)
 
 
+def test_env_that_cannot_start_is_a_start_up_error_not_a_failed_episode(tmp_path: Path) -> None:
+    config = _config(tmp_path / "ds", 5, env_overrides={"fail_init": True})
+    with pytest.raises(CollectError, match=r"start-up.*fake simulator cannot start"):
+        collect(config, progress=False)
+    assert read_manifest(tmp_path / "ds").failed == ()  # no episode was blamed
+
+
 def test_episode_tasks_are_deterministic_and_cover_the_vehicle_range() -> None:
     config = CollectConfig(out="x", transitions=1, seed=7)
     tasks = [episode_task(config, i) for i in range(400)]
