@@ -6,7 +6,8 @@ Prints ONE JSON object. For random 3-lane scenes with 10, 40 and 80 vehicles (pl
 and QPs per cycle, how many candidates the unconstrained shortcut decided, and, in the same
 run, the same QPs solved naively: one CasADi ``Opti`` problem built and solved (IPOPT) per QP,
 lateral and longitudinal, on a few of the same scenes. The OSQP back-end is timed as well, and
-the default configuration without delayed lane changes (``lane_change_delays=(0.0,)``).
+the default configuration without delayed lane changes (``lane_change_delays=(0.0,)``), and
+``plan_gap`` toward one chosen gap per scene (what the environment calls every step).
 
 Run on one core::
 
@@ -89,6 +90,31 @@ def _timed_cycles(
             if cpu_ms is not None:
                 cpu_ms.append(1e3 * (time.thread_time() - c0))
     return lat_ms, gaps, qps, shortcut, candidates
+
+
+def _timed_plan_gap(
+    planner: Planner,
+    scenes: list[tuple[EgoState, list[ObjectState]]],
+    repeats: int,
+    seed: int,
+) -> tuple[list[float], list[float], float]:
+    """Wall-clock and thread-CPU latencies [ms] of ``plan_gap`` toward one gap per scene, as
+    the environment follows a chosen option: a random reachable gap (the own gap when none
+    is reachable). Also returns the share of lane-change gaps among the chosen ones."""
+    rng = np.random.default_rng(seed)
+    wall, cpu, changes = [], [], 0
+    for ego, objects in scenes:
+        result = planner.plan(ego, objects)
+        pool = result.reachable or tuple(g for g in result.gaps if g.gap.lane == result.ego_lane)
+        gap_id = pool[int(rng.integers(len(pool)))].gap.id
+        changes += gap_id.lane != result.ego_lane
+        planner.plan_gap(ego, objects, gap_id)  # warm-up
+        for _ in range(repeats):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            planner.plan_gap(ego, objects, gap_id)
+            wall.append(1e3 * (time.perf_counter() - t0))
+            cpu.append(1e3 * (time.thread_time() - c0))
+    return wall, cpu, changes / max(len(scenes), 1)
 
 
 def _naive_lon(cfg: PlannerConfig, pr: LongitudinalProblems, c: int) -> None:
@@ -216,6 +242,9 @@ def main() -> None:
         imm_ms, _, imm_qps, _, imm_cands = _timed_cycles(
             immediate_planner, scenes, args.repeats, reach_immediate, imm_cpu_ms
         )
+        gap_ms, gap_cpu_ms, gap_changes = _timed_plan_gap(
+            daqp_planner, scenes, args.repeats, args.seed + size
+        )
         osqp_ms, _, osqp_qps, _, _ = _timed_cycles(osqp_planner, scenes, max(1, args.repeats // 5))
         # Naive: the same problems, one Opti per QP, on the first few scenes.
         naive_ms, naive_qps, fast_ms = [], [], []
@@ -231,6 +260,11 @@ def main() -> None:
             "daqp": _stats(lat_ms),
             "daqp_cpu": _stats(cpu_ms),
             "osqp": _stats(osqp_ms),
+            "plan_gap": {
+                "daqp": _stats(gap_ms),
+                "daqp_cpu": _stats(gap_cpu_ms),
+                "lane_change_share": round(gap_changes, 3),
+            },
             "gaps_per_cycle": round(float(np.mean(gaps)), 2),
             "candidates_per_cycle": round(float(np.mean(cands)), 2),
             "qp_solves_per_cycle": round(float(np.mean(qps)), 2),

@@ -9,6 +9,8 @@ whole visible stretch of an empty lane. Each gap keeps a stable identity
 
 from __future__ import annotations
 
+from collections.abc import Collection
+
 import numpy as np
 
 from gapplanner.config import PlannerConfig
@@ -43,13 +45,18 @@ def _features(
 
 
 def enumerate_gaps(
-    scene: Scene, road: Road, config: PlannerConfig, previous_gap: GapId | None = None
+    scene: Scene,
+    road: Road,
+    config: PlannerConfig,
+    previous_gap: GapId | None = None,
+    lanes: Collection[int] | None = None,
 ) -> tuple[Gap, ...]:
     """Every gap within sensor range on the ego lane and its neighbours.
 
     Ordered by (lane, rear_s). Open ends are bounded by ego s -/+ sensor range; gaps with no
     free length (vehicles touching or beyond the sensor edge) are left out. A gap moves with
-    its leader's speed, or with the desired speed when it has no leader.
+    its leader's speed, or with the desired speed when it has no leader. ``lanes`` restricts
+    the result to those of the candidate lanes (the gaps of a lane do not depend on the others).
     """
     ego = scene.ego
     sr = config.sensor_range
@@ -60,6 +67,8 @@ def enumerate_gaps(
     objects = scene.objects
     gaps: list[Gap] = []
     for lane in candidate_lanes(scene.ego_lane, road):
+        if lanes is not None and lane not in lanes:
+            continue
         idx = np.flatnonzero(visible & scene.in_lane[:, lane])
         order = idx[np.argsort(scene.s[idx], kind="stable")].tolist()
         members: list[ObjectState | None] = [None, *(objects[i] for i in order), None]

@@ -9,7 +9,8 @@ One planning cycle (paper, sections "AQL-MAP Framework" and "Trajectory Planning
    first); from each profile follows, knot by knot, which lanes the ego's body occupies;
 3. build one longitudinal candidate per (gap, manoeuvre): keep lane for the ego's own gap,
    every valid lane change for a neighbour-lane gap (other ego-lane gaps are "blocked"),
-   with the safe-distance bounds of its relevant vehicles (the paper's footnote);
+   with the safe-distance bounds of its relevant vehicles (the paper's footnote; keep lane
+   ignores the own lane's follower, a lane change respects the target lane's follower);
 4. decide every candidate exactly and as cheaply as possible: infeasibility pre-checks, the
    unconstrained minimiser (optimal whenever it satisfies every constraint), the QP solver for
    the rest, branch-and-bound over the candidates of a gap (a candidate whose unconstrained
@@ -33,7 +34,7 @@ from numpy.typing import NDArray
 from gapplanner.config import PlannerConfig
 from gapplanner.errors import PlannerInputError
 from gapplanner.fallback import braking_trajectory
-from gapplanner.gaps import current_gap_id, enumerate_gaps
+from gapplanner.gaps import candidate_lanes, current_gap_id, enumerate_gaps
 from gapplanner.prediction import planning_grid, predict_constant_velocity
 from gapplanner.qp import (
     LateralQP,
@@ -72,6 +73,17 @@ SHORTCUT_TOLERANCE = 1e-9
 _OK, _LATERAL, _INFEASIBLE, _SOLVER, _CONSTRAINT, _THW, _TTC = range(7)
 _REASONS = ("", "lateral", "infeasible", "solver", "constraint", "thw", "ttc")
 _INFEASIBLE_STATUS = frozenset({"infeasible", "primal infeasible"})
+
+
+def _rowwise(X: FloatArray, M: FloatArray) -> FloatArray:
+    """``X @ M`` for ``X`` (P, K) and ``M`` (K, Q): (P, Q), one BLAS call per row.
+
+    A batched BLAS product rounds a row differently depending on the other rows of the batch;
+    row by row, a candidate's numbers do not depend on which other candidates share its cycle,
+    so :meth:`Planner.plan_gap` (one gap) reproduces :meth:`Planner.plan` bit for bit.
+    """
+    X = np.ascontiguousarray(X)
+    return np.matmul(X[:, None, :], M)[:, 0]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -261,7 +273,7 @@ class Planner:
         """
         if previous_gap is not None and not isinstance(previous_gap, GapId):
             raise PlannerInputError("previous_gap", "must be a GapId or None")
-        return self._guarded(ego, objects, previous_gap, None)
+        return self._guarded(ego, objects, previous_gap)
 
     def plan_gap(self, ego: EgoState, objects: Sequence[ObjectState], gap_id: GapId) -> GapPlan | None:
         """Replan only the gap ``gap_id`` (to follow a chosen option cheaply).
@@ -271,8 +283,14 @@ class Planner:
         """
         if not isinstance(gap_id, GapId):
             raise PlannerInputError("gap_id", "must be a GapId")
-        result = self._guarded(ego, objects, gap_id, gap_id)
-        return result.plan_for(gap_id)
+        try:
+            return self._plan_one(ego, objects, gap_id)
+        except PlannerInputError:
+            raise
+        except Exception as exc:  # no numpy / solver traceback escapes as anything else
+            raise PlannerInputError(
+                "input", f"planning failed on this input ({type(exc).__name__}: {exc})"
+            ) from exc
 
     def longitudinal_problems(
         self, ego: EgoState, objects: Sequence[ObjectState]
@@ -290,10 +308,9 @@ class Planner:
         ego: EgoState,
         objects: Sequence[ObjectState],
         previous_gap: GapId | None,
-        only: GapId | None,
     ) -> PlanResult:
         try:
-            return self._plan(ego, objects, previous_gap, only)
+            return self._plan(ego, objects, previous_gap)
         except PlannerInputError:
             raise
         except Exception as exc:  # no numpy / solver traceback escapes as anything else
@@ -306,16 +323,11 @@ class Planner:
         ego: EgoState,
         objects: Sequence[ObjectState],
         previous_gap: GapId | None,
-        only: GapId | None,
     ) -> PlanResult:
         cfg = self.config
         scene = validate_inputs(ego, objects, self.road, cfg.lane_occupancy_margin)
         gaps = enumerate_gaps(scene, self.road, cfg, previous_gap)
-        # The ego's own gap (its leader is relevant for every lane change) comes from the full
-        # list, also when only one gap is replanned.
         own = self._own_gap(scene, gaps)
-        if only is not None:
-            gaps = tuple(g for g in gaps if g.id == only)
         fallback = braking_trajectory(scene.ego, cfg)
         if not gaps:
             return PlanResult(ego_lane=scene.ego_lane, gaps=(), fallback=fallback)
@@ -329,6 +341,34 @@ class Planner:
             n_candidates=int(cycle.problems.s_target.shape[0]),
             stats=stats,
         )
+
+    def _plan_one(self, ego: EgoState, objects: Sequence[ObjectState], gap_id: GapId) -> GapPlan | None:
+        """:meth:`plan_gap`: the work of one gap only, with the numbers of a full cycle.
+
+        Validation is the same; gaps are enumerated on the ego lane (the ego's own gap, whose
+        leader constrains every lane change while the ego is still in its lane) and on the gap's
+        lane only; lateral profiles are planned for that lane only and candidates built for that
+        gap only; no fallback. Every per-candidate number is computed row by row
+        (:func:`_rowwise`, element-wise operations, per-row reductions), and the branch and bound
+        runs per gap, so the result equals ``plan(ego, objects, gap_id).plan_for(gap_id)``.
+        """
+        cfg = self.config
+        scene = validate_inputs(ego, objects, self.road, cfg.lane_occupancy_margin)
+        ego_lane = scene.ego_lane
+        if gap_id.lane not in candidate_lanes(ego_lane, self.road):
+            return None
+        ego_gaps = enumerate_gaps(scene, self.road, cfg, gap_id, lanes=(ego_lane,))
+        own = self._own_gap(scene, ego_gaps)
+        lane_gaps = (
+            ego_gaps
+            if gap_id.lane == ego_lane
+            else enumerate_gaps(scene, self.road, cfg, gap_id, lanes=(gap_id.lane,))
+        )
+        gaps = tuple(g for g in lane_gaps if g.id == gap_id)
+        if not gaps:
+            return None
+        plans, _, _ = self._decide(self._build(scene, gaps, own))
+        return plans[0]
 
     # ---- step 2: lateral profiles
 
@@ -357,7 +397,7 @@ class Planner:
         P[:, 3] = targets
         X = self._lat_X[[self._key_row[k] for k in keys]]  # (P, N, 4)
         U = np.einsum("pij,pj->pi", X, P)
-        A_all = x0 @ m.Fa.T + U @ self._lat_Ma_T
+        A_all = _rowwise(x0, m.Fa.T) + _rowwise(U, self._lat_Ma_T)
         n_solves = np.zeros(n_p, dtype=np.int64)
         valid = np.array([k is None or k in lat.x_change for k in keys], dtype=np.bool_)
         amax = self.config.max_lat_accel
@@ -445,7 +485,7 @@ class Planner:
                         n_solves[i] = solves_direct[h]
                 i += 1
         K = n + 1
-        DDA = (x0 @ self._lat_F_T)[None, :] + U @ self._lat_M_T
+        DDA = (x0 @ self._lat_F_T)[None, :] + _rowwise(U, self._lat_M_T)
         D, DV, DA = DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
         tol = cfg.feasibility_tolerance
         ok = valid & (np.abs(DA[:, 1:]).max(axis=1) <= cfg.max_lat_accel + tol)
@@ -493,6 +533,16 @@ class Planner:
         return next((g for g in gaps if g.id == current), None)
 
     def _build(self, scene: Scene, gaps: tuple[Gap, ...], own: Gap | None) -> _Cycle:
+        """Candidates of ``gaps`` with the bounds of their relevant vehicles.
+
+        Relevant vehicles: keep lane (the own gap ``own``) -> its leader only, at every knot; the
+        follower of the ego's own lane is *not* constrained or checked: the ego cannot cure a
+        tailgater (it can only brake, which makes it worse), the rear distance is the
+        follower's responsibility, and braking stays bounded by ``max_decel`` anyway. Lane
+        change -> the current lane's leader while the ego occupies its lane, the target gap's
+        leader and follower from the knot it enters the target lane (the ego cuts in ahead of
+        that follower, so keeping its safe distance is the ego's duty).
+        """
         cfg, lon = self.config, self._lon
         ego = scene.ego
         current = None if own is None else own.id
@@ -529,7 +579,8 @@ class Planner:
         cand_prof: list[int] = []
         for gi, g in enumerate(gaps):
             g_lead[gi] = row(g.leader)
-            g_fol[gi] = row(g.follower)
+            # Keep lane (the own gap): the follower is not a relevant vehicle (see _build's doc).
+            g_fol[gi] = row(None if g.id == current else g.follower)
             if g.lane == ego_lane:
                 if g.id == current:
                     cand_gap.append(gi)
@@ -571,6 +622,7 @@ class Planner:
         p_base = np.array([ego.s, ego.speed, ego.accel, cfg.desired_speed, 0.0])
         # Gap target point at T: the free-driving end position clipped into the gap's safe
         # interval [follower bound, leader bound - h * v_leader] at the last knot.
+        # (The own gap has no relevant follower, so its rear end is open: -inf.)
         lo_T = bounds[1, g_fol, -1]
         hi_T = bounds[0, g_lead, -1] - h * speed[g_lead]
         free_T = float(lon.free_end @ p_base)
@@ -583,6 +635,9 @@ class Planner:
         keep = (c_prof == 0)[:, None]
         tgt_lane = np.array([gaps[gi].lane for gi in cand_gap], dtype=np.int64)
         mask_tgt = keep | occ[c_prof, tgt_lane] if n_c else np.zeros((0, self._n), np.bool_)
+        # The target gap's follower only for a lane change (the ego cuts in ahead of it); the own
+        # lane's follower is the follower's responsibility, so keep lane ignores it.
+        mask_tfol = ~keep & mask_tgt
         mask_cur = ~keep & occ[c_prof, ego_lane] if n_c else np.zeros((0, self._n), np.bool_)
         cur_idx = np.full(n_c, cur_leader, dtype=np.int64)
         lead_idx = g_lead[c_gap]
@@ -592,7 +647,7 @@ class Planner:
         cur_b = bounds[0::2, cur_idx]
         fol_b = bounds[1::2, fol_idx]
         upper2 = np.minimum(np.where(mask_cur, cur_b, inf), np.where(mask_tgt, lead_b, inf))
-        lower2 = np.where(mask_tgt, fol_b, -inf)
+        lower2 = np.where(mask_tfol, fol_b, -inf)
         upper, t_upper = upper2[0], upper2[1]
         lower, t_lower = lower2[0], lower2[1]
         problems = LongitudinalProblems(
@@ -620,7 +675,7 @@ class Planner:
             fol_idx=fol_idx,
             mask_cur=mask_cur & (cur_idx != sentinel)[:, None],
             mask_lead=mask_tgt & (lead_idx != sentinel)[:, None],
-            mask_fol=mask_tgt & (fol_idx != sentinel)[:, None],
+            mask_fol=mask_tfol & (fol_idx != sentinel)[:, None],
         )
 
     # ---- step 4: decide
@@ -628,7 +683,7 @@ class Planner:
     def _states(self, U: FloatArray, x0: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(C, N) positions, speeds, accelerations at knots 1..N for jerks ``U`` (C, N)."""
         n = self._n
-        sva = (x0 @ self._F_T)[None, :] + U @ self._M_T
+        sva = (x0 @ self._F_T)[None, :] + _rowwise(U, self._M_T)
         s, v, a = sva[:, :n], sva[:, n : 2 * n], sva[:, 2 * n :]
         return s, v, a
 

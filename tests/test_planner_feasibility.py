@@ -3,6 +3,12 @@
 The checker below is written from first principles and shares no code with the planner: it
 re-integrates the jerks itself, decides lane occupancy from the lane edges itself, picks the
 relevant vehicles by the paper's rule itself, and evaluates ttc/thw from their definitions.
+
+Relevant-vehicle rule checked here (docs/planner.md, "Relevant vehicles"): keep lane -> the
+leader of the ego's own gap at every knot (the own lane's follower is not the ego's to keep
+away: it is neither constrained nor checked); lane change -> the current lane's leader while
+the ego's body is in its lane, the target gap's leader and follower while it is in the target
+lane.
 """
 
 from __future__ import annotations
@@ -84,11 +90,10 @@ def check_plan(ego: EgoState, objects: list[ObjectState], plan: GapPlan) -> list
         if abs(da[k]) > cfg.max_lat_accel + TOL:
             problems.append(f"lateral accel {da[k]:.3f} at k={k}")
         relevant: list[tuple[ObjectState, str]] = []
-        if keep or occupies(d[k], ego.width, target):
-            if plan.gap.leader is not None:
-                relevant.append((plan.gap.leader, "leader"))
-            if plan.gap.follower is not None:
-                relevant.append((plan.gap.follower, "follower"))
+        if (keep or occupies(d[k], ego.width, target)) and plan.gap.leader is not None:
+            relevant.append((plan.gap.leader, "leader"))
+        if not keep and occupies(d[k], ego.width, target) and plan.gap.follower is not None:
+            relevant.append((plan.gap.follower, "follower"))
         if not keep and occupies(d[k], ego.width, lane0) and cur_leader is not None:
             relevant.append((cur_leader, "leader"))
         for obj, role in relevant:
@@ -213,3 +218,23 @@ def test_random_traffic_checks_exercise_delayed_lane_changes() -> None:
             assert check_plan(ego, objects, plan) == []
             delayed += (plan.lane_change_delay or 0.0) > 0.0
     assert delayed >= 5
+
+
+def test_checker_catches_a_lane_change_that_cuts_in_too_close_ahead_of_the_follower() -> None:
+    """The target lane's follower is still checked: a lane change ending right ahead of it fails."""
+    ego = EgoState(s=0.0, d=ROAD.lane_center(1), speed=20.0)
+    objects = [ObjectState("far", s=-60.0, speed=20.0, lane=2)]
+    plan = PLANNER.plan(ego, objects).plan_for(GapId(lane=2, leader=None, follower="far"))
+    assert plan is not None and plan.reachable
+    close = ObjectState("far", s=-6.0, speed=26.0, lane=2)
+    bad = GapPlan(
+        plan.gap.__class__(plan.gap.id, 2, -3.5, 80.0, 30.0, None, close, plan.gap.features),
+        True,
+        plan.trajectory,
+        plan.cost,
+        0.0,
+        0.0,
+        plan.lane_change_duration,
+        lane_change_delay=plan.lane_change_delay,
+    )
+    assert any("follower" in p for p in check_plan(ego, [close], bad))

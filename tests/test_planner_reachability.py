@@ -174,3 +174,27 @@ def test_reachable_trajectories_are_not_flagged_as_fallback() -> None:
     for plan in result.reachable:
         assert plan.trajectory is not None and not plan.trajectory.is_fallback
         assert result.trajectory_to(plan.gap.id) is plan.trajectory
+
+
+def test_a_tailgating_follower_leaves_keep_lane_reachable_without_braking() -> None:
+    """The own lane's follower 3 m behind at the ego's speed is not the ego's to cure: keep
+    lane stays reachable and does not brake (lane changes still respect the target follower)."""
+    ego = ego_in(1, speed=25.0)
+    tailgater = ObjectState("tail", s=-8.0, speed=25.0, lane=1)  # 8 - (5 + 5) / 2 = 3 m gap
+    result = PLANNER.plan(ego, [tailgater])
+    keep = result.plan_for(GapId(1, None, "tail"))
+    assert keep is not None and keep.reachable and keep.lane_change_duration is None
+    assert keep.trajectory is not None and not result.is_fallback
+    assert keep.trajectory.accel.min() >= -1e-9
+    assert np.all(np.diff(keep.trajectory.speed) >= -1e-9)
+    one = PLANNER.plan_gap(ego, [tailgater], GapId(1, None, "tail"))
+    assert one is not None and one.reachable
+
+
+def test_a_lane_change_right_ahead_of_the_target_lane_follower_is_unreachable() -> None:
+    """The same vehicle 3 m behind on the target lane is a hard constraint for a lane change."""
+    ego = ego_in(1, speed=25.0)
+    plan = PLANNER.plan(ego, [ObjectState("tail", s=-8.0, speed=25.0, lane=2)]).plan_for(
+        GapId(2, None, "tail")
+    )
+    assert plan is not None and not plan.reachable
