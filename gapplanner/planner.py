@@ -445,12 +445,13 @@ class Planner:
                     keys.append(pair.k_duration)
                     targets.append(road.lane_center(lane))
         n_direct = len(keys)
-        keys.extend(self._holds)
-        targets.extend([centre] * len(self._holds))
+        holds = self._holds if lanes else ()  # keep lane alone needs no hold
+        keys.extend(holds)
+        targets.extend([centre] * len(holds))
         U_direct, solves_direct, valid_direct = self._lateral_jerks(
             np.broadcast_to(x0, (len(keys), 3)), np.array(targets), keys
         )
-        hold_row = {k: n_direct + i for i, k in enumerate(self._holds)}
+        hold_row = {k: n_direct + i for i, k in enumerate(holds)}
         hold_counted: set[int] = set()
 
         n_prof = 1 + len(lanes) * len(self._pairs)
@@ -765,10 +766,13 @@ class Planner:
         s, v, a = self._states(U, x0)
         viol = self._violation(s, v, a, pr, slice(None))
         shortcut = live & (viol <= SHORTCUT_TOLERANCE)
-        lon_lb = self._lon_cost(U, v, s, pr.s_target).sum(axis=0)
+        # Weighted (jerk, speed, gap fit) terms (3, C) and violations (C,) of the current U of
+        # each candidate: computed once per U (the shortcut rows keep theirs, solved rows are
+        # refreshed after their solve) and reused by the checks and the records.
+        lon_terms = self._lon_cost(U, v, s, pr.s_target)
+        lon_lb = lon_terms.sum(axis=0)
         bound = lat_cost[pr.profile_index] + lon_lb  # exact lower bound of each candidate's cost
 
-        total = np.full(C, np.inf)
         ttc_all = np.full(C, np.inf)
         thw_all = np.full(C, np.inf)
         best = np.full(n_gaps, -1, dtype=np.int64)
@@ -778,15 +782,11 @@ class Planner:
         def evaluate(rows: IntArray) -> None:
             if rows.shape[0] == 0:
                 return
-            ss, vv, aa = s[rows], v[rows], a[rows]
-            vio = self._violation(ss, vv, aa, pr, rows)
-            ttc_r, thw_r = self._safety(cyc, rows, ss, vv)
+            vio = viol[rows]
+            ttc_r, thw_r = self._safety(cyc, rows, s[rows], v[rows])
             ttc_all[rows] = ttc_r
             thw_all[rows] = thw_r
-            cost = lat_cost[pr.profile_index[rows]] + self._lon_cost(U[rows], vv, ss, pr.s_target[rows]).sum(
-                axis=0
-            )
-            total[rows] = cost
+            cost = lat_cost[pr.profile_index[rows]] + lon_terms[:, rows].sum(axis=0)
             code = np.where(
                 vio > tol,
                 _CONSTRAINT,
@@ -809,11 +809,12 @@ class Planner:
         n_solves = sum(p.n_solves for p in cyc.profiles)
         n_lon_solves = 0
         n_pruned = 0
-        off = lon.B @ x0
-        base_lo = self._lon_lower - off
-        base_up = self._lon_upper - off
-        q_base = lon.G @ p_base
-        q_tgt = lon.G[:, 4]
+        if pending:  # the solver's vectors, only when something reaches the solver
+            off = lon.B @ x0
+            base_lo = self._lon_lower - off
+            base_up = self._lon_upper - off
+            q_base = lon.G @ p_base
+            q_tgt = lon.G[:, 4]
         n = self._n
         # Round 0 is evaluated together with the shortcut candidates; its picks are bounded by
         # the shortcut costs only provisionally (they may still fail ttc/thw), so nothing is
@@ -859,12 +860,14 @@ class Planner:
             rows = np.array(solved, dtype=np.int64)
             if rows.size:
                 s[rows], v[rows], a[rows] = self._states(U[rows], x0)
+                viol[rows] = self._violation(s[rows], v[rows], a[rows], pr, rows)
+                lon_terms[:, rows] = self._lon_cost(U[rows], v[rows], s[rows], pr.s_target[rows])
             if first_round:
                 rows = np.concatenate([sc_rows, rows])
                 first_round = False
             evaluate(rows)
 
-        plans = self._records(cyc, best, verdict, total, ttc_all, thw_all, U, s, v, a)
+        plans = self._records(cyc, best, verdict, lon_terms, ttc_all, thw_all, U, s, v, a)
         stats = {
             "n_gaps": float(n_gaps),
             "n_candidates": float(C),
@@ -894,7 +897,7 @@ class Planner:
         cyc: _Cycle,
         best: IntArray,
         verdict: IntArray,
-        total: FloatArray,
+        lon_terms: FloatArray,
         ttc_all: FloatArray,
         thw_all: FloatArray,
         U: FloatArray,
@@ -908,9 +911,6 @@ class Planner:
         gap_reason = np.zeros(n_gaps, dtype=np.int64)
         np.maximum.at(gap_reason, pr.gap_index, verdict)
         has_candidate = (np.bincount(pr.gap_index, minlength=n_gaps) > 0).tolist()
-        rows = best[best >= 0]
-        terms = self._lon_cost(U[rows], v[rows], s[rows], pr.s_target[rows]) if rows.size else None
-        position = {int(r): i for i, r in enumerate(rows.tolist())}
         plans: list[GapPlan] = []
         t = self._t
         inf = np.inf
@@ -927,8 +927,6 @@ class Planner:
                 plans.append(GapPlan(gap, False, None, None, inf, inf, None, reason, None))
                 continue
             prof = cyc.profiles[int(pr.profile_index[r])]
-            j = position[r]
-            assert terms is not None
             traj = Trajectory(
                 t=t,
                 s=np.concatenate([[x0[0]], s[r]]),
@@ -941,11 +939,11 @@ class Planner:
                 lat_jerk=prof.lat_jerk,
             )
             cost = CostTerms(
-                lon_jerk=float(terms[0, j]),
+                lon_jerk=float(lon_terms[0, r]),
                 lat_jerk=prof.cost_jerk,
-                speed=float(terms[1, j]),
+                speed=float(lon_terms[1, r]),
                 lane_center=prof.cost_lane,
-                gap_fit=float(terms[2, j]),
+                gap_fit=float(lon_terms[2, r]),
             )
             plans.append(
                 GapPlan(
