@@ -378,7 +378,7 @@ class Planner:
         """Optimal lateral jerks of manoeuvres ``keys`` (None = keep lane, k = ends at knot k).
 
         Args:
-            x0: initial lateral states (d, d', d''), (P, 3) [m, m/s, m/s^2].
+            x0: initial lateral states (d, d', d''), (P, 3) [m, m/s, m/s^2], or one (3,) for all.
             targets: target offsets, (P,) [m].
             keys: manoeuvre of each row.
 
@@ -397,7 +397,8 @@ class Planner:
         P[:, 3] = targets
         X = self._lat_X[[self._key_row[k] for k in keys]]  # (P, N, 4)
         U = np.einsum("pij,pj->pi", X, P)
-        A_all = _rowwise(x0, m.Fa.T) + _rowwise(U, self._lat_Ma_T)
+        a_x0 = (x0 @ m.Fa.T)[None, :] if x0.ndim == 1 else _rowwise(x0, m.Fa.T)
+        A_all = a_x0 + _rowwise(U, self._lat_Ma_T)
         n_solves = np.zeros(n_p, dtype=np.int64)
         valid = np.array([k is None or k in lat.x_change for k in keys], dtype=np.bool_)
         amax = self.config.max_lat_accel
@@ -405,7 +406,8 @@ class Planner:
             valid & (np.abs(A_all[:, 1:]).max(axis=1) > amax + SHORTCUT_TOLERANCE)
         ).tolist():
             red = lat.reduced[keys[i]]
-            if lateral_infeasible(red, x0[i], float(targets[i])):  # exact, no solver needed
+            x0_i = x0 if x0.ndim == 1 else x0[i]
+            if lateral_infeasible(red, x0_i, float(targets[i])):  # exact, no solver needed
                 valid[i] = False
                 continue
             # Reduced QP in the null space of the manoeuvre's equalities (no linear term).
@@ -423,8 +425,13 @@ class Planner:
                 valid[i] = False
         return U, n_solves, valid
 
-    def _lateral_profiles(self, ego: EgoState, ego_lane: int, lanes: Sequence[int]) -> list[LateralProfile]:
+    def _lateral_profiles(
+        self, ego: EgoState, ego_lane: int, lanes: Sequence[int]
+    ) -> tuple[list[LateralProfile], BoolArray, BoolArray, FloatArray]:
         """Keep lane (index 0), then every (delay, duration) lane change to each of ``lanes``.
+
+        Returns the P profiles and, as arrays, their occupancy (P, n_lanes, N+1), validity (P,)
+        and lateral cost (P,) (jerk + lane-centre terms).
 
         Immediate lane changes start from the measured lateral state. A delayed one is the hold
         (the jerk-optimal return to the current-lane centre at rest by the delay knot, under the
@@ -448,9 +455,7 @@ class Planner:
         holds = self._holds if lanes else ()  # keep lane alone needs no hold
         keys.extend(holds)
         targets.extend([centre] * len(holds))
-        U_direct, solves_direct, valid_direct = self._lateral_jerks(
-            np.broadcast_to(x0, (len(keys), 3)), np.array(targets), keys
-        )
+        U_direct, solves_direct, valid_direct = self._lateral_jerks(x0, np.array(targets), keys)
         hold_row = {k: n_direct + i for i, k in enumerate(holds)}
         hold_counted: set[int] = set()
 
@@ -498,23 +503,25 @@ class Planner:
         c_lane = w.lane_center * np.sum((D[:, 1:] - tgt[:, None]) ** 2, axis=1)
         occ = self._occupancy(D, ego.width)  # (P, n_lanes, N+1)
         occ[~ok] = False
-        return [
+        ok_l, c_jerk_l, c_lane_l, solves_l = ok.tolist(), c_jerk.tolist(), c_lane.tolist(), n_solves.tolist()
+        profiles = [
             LateralProfile(
                 target_lane=lanes_of[i],
                 duration=durations[i],
                 delay=delays[i],
-                ok=bool(ok[i]),
+                ok=ok_l[i],
                 d=D[i],
                 lat_speed=DV[i],
                 lat_accel=DA[i],
                 lat_jerk=U[i],
-                cost_jerk=float(c_jerk[i]),
-                cost_lane=float(c_lane[i]),
+                cost_jerk=c_jerk_l[i],
+                cost_lane=c_lane_l[i],
                 occupies=occ[i],
-                n_solves=int(n_solves[i]),
+                n_solves=solves_l[i],
             )
             for i in range(n_prof)
         ]
+        return profiles, occ, ok, c_jerk + c_lane
 
     def _occupancy(self, d: FloatArray, width: float) -> BoolArray:
         """(P, n_lanes, K) for offsets ``d`` (P, K): the body [d - w/2, d + w/2] overlaps
@@ -549,7 +556,7 @@ class Planner:
         current = None if own is None else own.id
         ego_lane = scene.ego_lane
         lanes = sorted({g.lane for g in gaps if g.lane != ego_lane})
-        profiles = self._lateral_profiles(ego, ego_lane, lanes)
+        profiles, occ_all, prof_ok, lat_cost = self._lateral_profiles(ego, ego_lane, lanes)
         # A lane change without a valid lateral profile gets no candidate (its gap reports
         # "lateral" when no other manoeuvre is left; any other verdict ranks above it anyway).
         lane_profiles: dict[int, list[int]] = {}
@@ -559,7 +566,6 @@ class Planner:
 
         # Only the vehicles bounding a gap (and the current-lane leader) are ever relevant: they
         # get compact rows 0..m-1 (first come, first served); row m is the "no vehicle" sentinel.
-        index = {oid: i for i, oid in enumerate(scene.ids)}
         slot: dict[str, int] = {}
 
         def row(obj: ObjectState | None) -> int:
@@ -596,7 +602,8 @@ class Planner:
         c_prof = np.array(cand_prof, dtype=np.int64)
         n_obj = len(slot)
         sentinel = n_obj
-        used = np.array([index[oid] for oid in slot], dtype=np.int64)
+        ids = scene.ids
+        used = np.array([ids.index(oid) for oid in slot], dtype=np.int64)
         g_lead[g_lead < 0] = sentinel
         g_fol[g_fol < 0] = sentinel
         if cur_leader < 0:
@@ -609,8 +616,10 @@ class Planner:
         h, d0, L, T_ttc = cfg.time_headway, cfg.min_distance, ego.length, cfg.min_ttc
         pred = np.zeros((n_obj + 1, self._n))
         pred[:n_obj] = predict_constant_velocity(scene.s[used], scene.speed[used], self._t1)
-        speed = np.append(scene.speed[used], 0.0)
-        length = np.append(scene.length[used], 0.0)
+        speed = np.zeros(n_obj + 1)
+        speed[:n_obj] = scene.speed[used]
+        length = np.zeros(n_obj + 1)
+        length[:n_obj] = scene.length[used]
         half_len = (0.5 * (length + L))[:, None]
         bounds = np.empty((4, n_obj + 1, self._n))
         bounds[0] = pred - half_len - d0
@@ -627,12 +636,12 @@ class Planner:
         lo_T = bounds[1, g_fol, -1]
         hi_T = bounds[0, g_lead, -1] - h * speed[g_lead]
         free_T = float(lon.free_end @ p_base)
-        g_target = np.clip(free_T, lo_T, hi_T)
+        g_target = np.minimum(np.maximum(free_T, lo_T), hi_T)
         squeezed = lo_T > hi_T  # both finite: the gap is too short at T, aim at its middle
         g_target[squeezed] = 0.5 * (lo_T[squeezed] + hi_T[squeezed])
 
         n_c = len(cand_gap)
-        occ = np.stack([p.occupies[:, 1:] for p in profiles])  # (P, n_lanes, N)
+        occ = occ_all[:, :, 1:]  # (P, n_lanes, N)
         keep = (c_prof == 0)[:, None]
         tgt_lane = np.array([gaps[gi].lane for gi in cand_gap], dtype=np.int64)
         mask_tgt = keep | occ[c_prof, tgt_lane] if n_c else np.zeros((0, self._n), np.bool_)
@@ -666,6 +675,8 @@ class Planner:
             scene=scene,
             gaps=gaps,
             profiles=tuple(profiles),
+            prof_ok=prof_ok,
+            lat_cost=lat_cost,
             problems=problems,
             blocked=blocked,
             pred=pred,
@@ -740,8 +751,7 @@ class Planner:
         x0 = pr.x0
         lower, upper = pr.follow_lower, pr.lead_upper
         verdict = np.full(C, _OK, dtype=np.int64)
-        prof_ok = np.array([p.ok for p in cyc.profiles], dtype=np.bool_)
-        lat_cost = np.array([p.cost_jerk + p.cost_lane for p in cyc.profiles])
+        prof_ok, lat_cost = cyc.prof_ok, cyc.lat_cost
         verdict[~prof_ok[pr.profile_index]] = _LATERAL
 
         # Exact infeasibility pre-checks (relaxations, never reject a feasible candidate):
@@ -882,13 +892,13 @@ class Planner:
     def _lon_cost(self, U: FloatArray, v: FloatArray, s: FloatArray, s_target: FloatArray) -> FloatArray:
         """Weighted (jerk, speed, gap fit) terms, (3, C)."""
         w = self.config.weights
-        return np.stack(
-            [
-                w.lon_jerk * np.einsum("ij,ij->i", U, U),
-                w.speed * np.sum((v - self.config.desired_speed) ** 2, axis=1),
-                w.gap_fit * (s[:, -1] - s_target) ** 2,
-            ]
-        )
+        out = np.empty((3, U.shape[0]))
+        out[0] = w.lon_jerk * np.einsum("ij,ij->i", U, U)
+        dv = v - self.config.desired_speed
+        out[1] = w.speed * np.einsum("ij,ij->i", dv, dv)
+        ds = s[:, -1] - s_target
+        out[2] = w.gap_fit * (ds * ds)
+        return out
 
     # ---- step 5: records
 
@@ -967,6 +977,10 @@ class _Cycle:
     scene: Scene
     gaps: tuple[Gap, ...]
     profiles: tuple[LateralProfile, ...]
+    prof_ok: BoolArray
+    """(P,) validity of each profile."""
+    lat_cost: FloatArray
+    """(P,) lateral cost (jerk + lane-centre terms) of each profile."""
     problems: LongitudinalProblems
     blocked: BoolArray
     pred: FloatArray
