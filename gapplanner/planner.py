@@ -278,8 +278,15 @@ class Planner:
     def plan_gap(self, ego: EgoState, objects: Sequence[ObjectState], gap_id: GapId) -> GapPlan | None:
         """Replan only the gap ``gap_id`` (to follow a chosen option cheaply).
 
+        Does only that gap's work (see :meth:`_plan_one`); with a stateless solver (DAQP, the
+        default) the result equals ``plan(ego, objects, gap_id).plan_for(gap_id)`` bit for bit.
+
         Returns:
-            Its :class:`GapPlan`, or ``None`` when that gap no longer exists.
+            Its :class:`GapPlan`, or ``None`` when that gap no longer exists (or is not on the
+            ego lane or a lane directly beside it).
+
+        Raises:
+            PlannerInputError: bad input, naming the field.
         """
         if not isinstance(gap_id, GapId):
             raise PlannerInputError("gap_id", "must be a GapId")
