@@ -25,8 +25,9 @@ All constant data (CasADi-exported matrices, bound vectors, the solver set-up) i
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,6 +62,7 @@ from gapplanner.solvers import QPSolution, QPSolver, SolverFactory, solver_facto
 from gapplanner.validation import Scene, validate_inputs
 
 IntArray = NDArray[np.int64]
+_T = TypeVar("_T")
 BoolArray = NDArray[np.bool_]
 
 _ROW_MARGIN = 1e-6
@@ -273,7 +275,7 @@ class Planner:
         """
         if previous_gap is not None and not isinstance(previous_gap, GapId):
             raise PlannerInputError("previous_gap", "must be a GapId or None")
-        return self._guarded(ego, objects, previous_gap)
+        return _without_traceback(self._plan, ego, objects, previous_gap)
 
     def plan_gap(self, ego: EgoState, objects: Sequence[ObjectState], gap_id: GapId) -> GapPlan | None:
         """Replan only the gap ``gap_id`` (to follow a chosen option cheaply).
@@ -290,14 +292,7 @@ class Planner:
         """
         if not isinstance(gap_id, GapId):
             raise PlannerInputError("gap_id", "must be a GapId")
-        try:
-            return self._plan_one(ego, objects, gap_id)
-        except PlannerInputError:
-            raise
-        except Exception as exc:  # no numpy / solver traceback escapes as anything else
-            raise PlannerInputError(
-                "input", f"planning failed on this input ({type(exc).__name__}: {exc})"
-            ) from exc
+        return _without_traceback(self._plan_one, ego, objects, gap_id)
 
     def longitudinal_problems(
         self, ego: EgoState, objects: Sequence[ObjectState]
@@ -309,21 +304,6 @@ class Planner:
         return cycle.problems, cycle.profiles, gaps
 
     # ------------------------------------------------------------------ the cycle
-
-    def _guarded(
-        self,
-        ego: EgoState,
-        objects: Sequence[ObjectState],
-        previous_gap: GapId | None,
-    ) -> PlanResult:
-        try:
-            return self._plan(ego, objects, previous_gap)
-        except PlannerInputError:
-            raise
-        except Exception as exc:  # no numpy / solver traceback escapes as anything else
-            raise PlannerInputError(
-                "input", f"planning failed on this input ({type(exc).__name__}: {exc})"
-            ) from exc
 
     def _plan(
         self,
@@ -1015,3 +995,16 @@ def _safe_solve(solver: QPSolver, q: FloatArray, l: FloatArray, u: FloatArray) -
 
 def _default_factory(name: str) -> SolverFactory:
     return solver_factory(name)
+
+
+def _without_traceback(fn: Callable[..., _T], *args: object) -> _T:
+    """Call ``fn``; anything but a :class:`PlannerInputError` becomes one, so that no numpy or
+    solver traceback escapes the public API."""
+    try:
+        return fn(*args)
+    except PlannerInputError:
+        raise
+    except Exception as exc:
+        raise PlannerInputError(
+            "input", f"planning failed on this input ({type(exc).__name__}: {exc})"
+        ) from exc
