@@ -29,6 +29,7 @@ import os
 import tempfile
 import time
 import traceback
+import zlib
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -782,9 +783,16 @@ def with_checkpoints(plan: EvalPlan, checkpoints: Mapping[str, Sequence[str | Pa
 # ----------------------------------------------------------------------------- SUMO glue
 
 
+def agent_seed(unit: EvalUnit) -> int:
+    """Seed of the random agent of ``unit``: derived from (run index, scenario) alone, so its
+    draws do not depend on which worker ran which episodes before, nor on their order."""
+    ref = unit.scenario
+    return zlib.crc32(f"{unit.model}:{ref.kind}:{ref.name}:{ref.seed}".encode())
+
+
 def build_agent(unit: EvalUnit) -> Agent:
-    """The agent of ``unit`` (random agents are seeded by the run index)."""
-    return make_agent(unit.agent, seed=unit.model, checkpoint=unit.checkpoint)
+    """A fresh agent for ``unit`` (a random agent seeded by :func:`agent_seed`)."""
+    return make_agent(unit.agent, seed=agent_seed(unit), checkpoint=unit.checkpoint)
 
 
 def sim_scenario(ref: ScenarioRef) -> Any:
@@ -931,12 +939,18 @@ def run_unit_in_sim(unit: EvalUnit, plan: EvalPlan, cache: dict[str, Any]) -> Ep
         for key in [k for k in cache if k.startswith("env:")]:  # one SUMO per process
             cache.pop(key).close()
         cache[env_key] = make_env(mode, plan)
+    # Learned agents are cached (their checkpoint is loaded once per process); every other
+    # agent is built for its unit, so an episode never depends on the episodes run before it.
     agent_key = f"agent:{unit.agent}:{unit.model}:{unit.checkpoint}"
-    if agent_key not in cache:
-        cache[agent_key] = build_agent(unit)
+    if unit.checkpoint is None:
+        agent = build_agent(unit)
+    else:
+        if agent_key not in cache:
+            cache[agent_key] = build_agent(unit)
+        agent = cache[agent_key]
     scenario = sim_scenario(unit.scenario)
     t0 = time.perf_counter()
-    metrics, _ = run_episode(cache[env_key], cache[agent_key], scenario)
+    metrics, _ = run_episode(cache[env_key], agent, scenario)
     return record_from_metrics(unit, scenario, metrics, time.perf_counter() - t0)
 
 
