@@ -36,6 +36,7 @@ import argparse
 import contextlib
 import hashlib
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -741,10 +742,36 @@ def to_tensors(data: TransitionArrays) -> TransitionTensors:
     )
 
 
+class DiscountMismatchError(DatasetError):
+    """The trainer's gamma differs from the gamma the environment discounted the options with."""
+
+
+def check_discount(root: Path, gamma: float) -> None:
+    """Refuse to train with ``gamma`` on data whose option rewards used another discount.
+
+    The environment discounts the reward *inside* an option with its own gamma
+    (``metadata.json``: ``env.gamma``); the trainer discounts the next state with gamma^k.
+    Both must be the same number, or the targets mix two discount factors.
+    """
+    env_gamma = read_metadata(Path(root)).get("env", {}).get("gamma")
+    if env_gamma is not None and not math.isclose(float(env_gamma), gamma, rel_tol=0.0, abs_tol=1e-12):
+        raise DiscountMismatchError(
+            f"{root}: the data was collected with gamma = {env_gamma} (env.gamma in {METADATA_NAME}), "
+            f"training asks for gamma = {gamma}"
+        )
+
+
 def load_tensors(
-    root: Path, verify: bool = True, trim: bool = True, mode: str | None = None
+    root: Path,
+    verify: bool = True,
+    trim: bool = True,
+    mode: str | None = None,
+    gamma: float | None = None,
 ) -> TransitionTensors:
-    """:func:`load_transitions` followed by :func:`to_tensors`."""
+    """:func:`load_transitions` followed by :func:`to_tensors`; with ``gamma`` given, first
+    :func:`check_discount`."""
+    if gamma is not None:
+        check_discount(root, gamma)
     return to_tensors(load_transitions(root, verify=verify, trim=trim, mode=mode))
 
 

@@ -236,7 +236,7 @@ def train_job(job: TrainJob) -> dict[str, Any]:
     torch.set_num_threads(1)
     out = Path(job.out)
     t0 = time.perf_counter()
-    data = load_tensors(Path(job.data), mode=job.mode)
+    data = load_tensors(Path(job.data), mode=job.mode, gamma=job.stage.gamma)
     trainer = Trainer(_train_config(job), data, out_dir=out)
     trainer.resume()
     result = trainer.train(progress=False)

@@ -498,7 +498,7 @@ def run(args: argparse.Namespace) -> int:
         network=network,
     )
     try:
-        data = load_tensors(Path(args.data), verify=not args.no_verify, mode=mode)
+        data = load_tensors(Path(args.data), verify=not args.no_verify, mode=mode, gamma=args.gamma)
     except DatasetError as exc:
         print(f"train: error: {exc}")
         return 2

@@ -230,7 +230,7 @@ def run_tuning(cfg: TuneConfig, data: TransitionTensors | None = None, progress:
     import optuna
 
     if data is None:
-        data = load_tensors(Path(cfg.dataset), mode=cfg.mode)
+        data = load_tensors(Path(cfg.dataset), mode=cfg.mode, gamma=cfg.gamma)
     Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
     pruner = optuna.pruners.HyperbandPruner(
         min_resource=max(1, cfg.steps // cfg.reports),
