@@ -38,6 +38,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from multiprocessing.connection import Connection
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Protocol, SupportsFloat
 
 import numpy as np
@@ -62,7 +63,7 @@ from rlselect.dataset import (
 )
 
 COLLECT_MODES: tuple[str, ...] = ("options", "highlevel")
-MODE_ALIASES: Mapping[str, str] = {"high_level": "highlevel", "high-level": "highlevel"}
+MODE_ALIASES: Mapping[str, str] = MappingProxyType({"high_level": "highlevel", "high-level": "highlevel"})
 DEFAULT_ENV_FACTORY = "rlselect.collect:make_sumo_env"
 PROGRESS_PERIOD_S = 0.25
 """Workers report their running episode's transition count at most this often [s]."""

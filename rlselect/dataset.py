@@ -20,8 +20,8 @@ key                    shape               dtype    content
 ``action``             (T,)                int64    index of the chosen gap / high-level action
 ``reward``             (T,)                float32  reward of the option (discounted inside it)
 ``duration``           (T,)                float32  option length k [decision intervals]
-``terminal``           (T,)                bool     the episode ended (collision / goal), no bootstrap
-``truncated``          (T,)                bool     cut by a time limit (bootstrapped)
+``terminal``           (T,)                bool     the episode ended (a collision), no bootstrap
+``truncated``          (T,)                bool     cut by the time limit, road end or goal (bootstrapped)
 =====================  ==================  =======  ============================================
 
 This module needs no torch (collection workers import it); :func:`to_tensors` imports torch
@@ -43,6 +43,7 @@ import zipfile
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -54,20 +55,24 @@ if TYPE_CHECKING:
 OBS_KEYS: tuple[str, ...] = ("ego", "vehicles", "vehicles_mask", "gaps", "action_mask")
 """Keys of an observation dictionary (docs/architecture.md)."""
 
-OBS_DTYPES: Mapping[str, type[np.generic]] = {
-    "ego": np.float32,
-    "vehicles": np.float32,
-    "vehicles_mask": np.int8,
-    "gaps": np.float32,
-    "action_mask": np.int8,
-}
-SCALAR_DTYPES: Mapping[str, type[np.generic]] = {
-    "action": np.int64,
-    "reward": np.float32,
-    "duration": np.float32,
-    "terminal": np.bool_,
-    "truncated": np.bool_,
-}
+OBS_DTYPES: Mapping[str, type[np.generic]] = MappingProxyType(
+    {
+        "ego": np.float32,
+        "vehicles": np.float32,
+        "vehicles_mask": np.int8,
+        "gaps": np.float32,
+        "action_mask": np.int8,
+    }
+)
+SCALAR_DTYPES: Mapping[str, type[np.generic]] = MappingProxyType(
+    {
+        "action": np.int64,
+        "reward": np.float32,
+        "duration": np.float32,
+        "terminal": np.bool_,
+        "truncated": np.bool_,
+    }
+)
 CHUNK_KEYS: tuple[str, ...] = (
     *(f"obs/{k}" for k in OBS_KEYS),
     *(f"next_obs/{k}" for k in OBS_KEYS),
