@@ -98,6 +98,65 @@ def enumerate_gaps(
     return tuple(gaps)
 
 
+def own_and_chosen_gap(
+    scene: Scene, road: Road, config: PlannerConfig, gap_id: GapId
+) -> tuple[Gap | None, Gap | None]:
+    """The ego's own gap and the gap ``gap_id``, each ``None`` when it does not exist.
+
+    Both are the very records :func:`enumerate_gaps` (with ``previous_gap=gap_id``) lists,
+    but only these two are built: the ego's own gap is the first ego-lane gap containing the
+    ego's centre (:func:`current_gap_id`), the chosen one is found by its identity.
+    """
+    ego = scene.ego
+    sr = config.sensor_range
+    lo, hi = ego.s - sr, ego.s + sr
+    ego_lane = scene.ego_lane
+    if gap_id.lane not in candidate_lanes(ego_lane, road):
+        return None, None
+    visible = np.abs(scene.s - ego.s) <= sr
+    half = 0.5 * scene.length
+    rear_all, front_all = (scene.s + half).tolist(), (scene.s - half).tolist()
+    objects = scene.objects
+    found: dict[str, Gap | None] = {"own": None, "chosen": None}
+
+    def make(lane: int, order: list[int], k: int, rear_s: float, front_s: float) -> Gap:
+        follower = None if k == 0 else objects[order[k - 1]]
+        leader = None if k == len(order) else objects[order[k]]
+        gid = GapId(lane, None if leader is None else leader.id, None if follower is None else follower.id)
+        speed = config.desired_speed if leader is None else leader.speed
+        return Gap(
+            gid,
+            lane,
+            rear_s,
+            front_s,
+            speed,
+            leader,
+            follower,
+            _features(scene, gid, rear_s, front_s, speed, config, gap_id),
+        )
+
+    for lane in dict.fromkeys((ego_lane, gap_id.lane)):
+        idx = np.flatnonzero(visible & scene.in_lane[:, lane])
+        order = idx[np.argsort(scene.s[idx], kind="stable")].tolist()
+        rears = [lo, *(rear_all[i] for i in order)]  # follower front bumpers
+        fronts = [*(front_all[i] for i in order), hi]  # leader rear bumpers
+        ids: list[str | None] = [None, *(objects[i].id for i in order), None]
+        for k in range(len(order) + 1):
+            rear_s, front_s = rears[k], fronts[k]
+            if front_s - rear_s <= 0.0:
+                continue
+            if lane == ego_lane and found["own"] is None and rear_s <= ego.s <= front_s:
+                found["own"] = make(lane, order, k, rear_s, front_s)
+            if (
+                lane == gap_id.lane
+                and found["chosen"] is None
+                and ids[k + 1] == gap_id.leader
+                and ids[k] == gap_id.follower
+            ):
+                found["chosen"] = make(lane, order, k, rear_s, front_s)
+    return found["own"], found["chosen"]
+
+
 def current_gap_id(scene: Scene, gaps: tuple[Gap, ...]) -> GapId | None:
     """Identity of the gap on the ego lane that contains the ego's centre, if any."""
     for gap in gaps:

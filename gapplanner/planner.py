@@ -25,6 +25,7 @@ All constant data (CasADi-exported matrices, bound vectors, the solver set-up) i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
@@ -35,7 +36,7 @@ from numpy.typing import NDArray
 from gapplanner.config import PlannerConfig
 from gapplanner.errors import PlannerInputError
 from gapplanner.fallback import braking_trajectory
-from gapplanner.gaps import candidate_lanes, current_gap_id, enumerate_gaps
+from gapplanner.gaps import current_gap_id, enumerate_gaps, own_and_chosen_gap
 from gapplanner.prediction import planning_grid, predict_constant_velocity
 from gapplanner.qp import (
     LateralQP,
@@ -127,6 +128,22 @@ class _Pair:
     delay: float
     k_duration: int
     duration: float
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _KeepLane:
+    """The keep-lane profile of one lateral state, as :meth:`Planner._lateral_profiles` returns it
+    (one profile: occupancy (1, n_lanes, N+1), validity (1,), lateral cost (1,))."""
+
+    profile: LateralProfile
+    occ: BoolArray
+    ok: BoolArray
+    cost: FloatArray
+
+
+def _is_zero(x: float) -> bool:
+    """``x`` is +0.0 (not -0.0, whose products could carry a different sign of zero)."""
+    return x == 0.0 and math.copysign(1.0, x) > 0.0
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -228,6 +245,7 @@ class Planner:
         self._lat_X = np.stack(
             [self._lat.x_keep if k is None else self._lat.x_change.get(k, np.zeros((n, 4))) for k in keys]
         )
+        self._lat_X_keep = np.ascontiguousarray(self._lat_X[[self._key_row[None]]])  # (1, N, 4)
         centres = np.array([self.road.lane_center(j) for j in range(self.road.n_lanes)])
         self._lane_left = centres - 0.5 * self.road.lane_width
         self._lane_right = centres + 0.5 * self.road.lane_width
@@ -251,6 +269,14 @@ class Planner:
             )
             for i, key in enumerate(rest_keys):
                 self._from_rest[key] = (u_rest[i], bool(ok_rest[i]))
+        # Keep lane at rest on a lane centre (lateral state zero, the common case while
+        # following the own gap): the profile depends only on (lane, ego width), so it is
+        # planned once here for the default ego width, by the same code as any other cycle.
+        self._rest_width: float = EgoState(s=0.0, d=0.0, speed=0.0).width
+        self._keep_at_rest: tuple[_KeepLane, ...] = tuple(
+            self._keep_lane_profile(np.array([centres[j], 0.0, 0.0]), j, float(self._rest_width))
+            for j in range(self.road.n_lanes)
+        )
 
     # ------------------------------------------------------------------ public API
 
@@ -341,20 +367,11 @@ class Planner:
         """
         cfg = self.config
         scene = validate_inputs(ego, objects, self.road, cfg.lane_occupancy_margin)
-        ego_lane = scene.ego_lane
-        if gap_id.lane not in candidate_lanes(ego_lane, self.road):
+        own, chosen = own_and_chosen_gap(scene, self.road, cfg, gap_id)
+        if chosen is None:
             return None
-        ego_gaps = enumerate_gaps(scene, self.road, cfg, gap_id, lanes=(ego_lane,))
-        own = self._own_gap(scene, ego_gaps)
-        lane_gaps = (
-            ego_gaps
-            if gap_id.lane == ego_lane
-            else enumerate_gaps(scene, self.road, cfg, gap_id, lanes=(gap_id.lane,))
-        )
-        gaps = tuple(g for g in lane_gaps if g.id == gap_id)
-        if not gaps:
-            return None
-        plans, _, _ = self._decide(self._build(scene, gaps, own))
+        gaps = (chosen,)
+        plans, _, _ = self._decide(self._build(scene, gaps, own), with_stats=False)
         return plans[0]
 
     # ---- step 2: lateral profiles
@@ -426,9 +443,74 @@ class Planner:
         from rest (precomputed in ``__init__``); the state at the delay knot is fixed, so the two
         parts are solved independently and exactly.
         """
+        at_rest = ego.width == self._rest_width and _is_zero(ego.lat_speed) and _is_zero(ego.lat_accel)
+        if not lanes and at_rest:
+            centre = self.road.lane_center(ego_lane)
+            if ego.d == centre and math.copysign(1.0, ego.d) == math.copysign(1.0, centre):
+                rest = self._keep_at_rest[ego_lane]
+                return [rest.profile], rest.occ, rest.ok, rest.cost
+        x0 = np.array([ego.d, ego.lat_speed, ego.lat_accel])
+        if not lanes:
+            keep = self._keep_lane_closed_form(x0, ego_lane, ego.width)
+            if keep is not None:
+                return [keep.profile], keep.occ, keep.ok, keep.cost
+        return self._plan_lateral(x0, ego_lane, lanes, ego.width)
+
+    def _keep_lane_closed_form(self, x0: FloatArray, ego_lane: int, width: float) -> _KeepLane | None:
+        """Keep lane alone from ``x0`` (3,) when its closed-form minimiser is within the lateral
+        acceleration limit (``None`` otherwise: :meth:`_plan_lateral` decides).
+
+        The same operations as :meth:`_lateral_jerks` and :meth:`_plan_lateral` on one row, so
+        the numbers are those of the general path, without its bookkeeping.
+        """
+        cfg = self.config
+        centre = self.road.lane_center(ego_lane)
+        P = np.empty((1, 4))
+        P[:, :3] = x0
+        P[:, 3] = centre
+        U = np.einsum("pij,pj->pi", self._lat_X_keep, P)
+        A = (x0 @ self._lat.maps.Fa.T)[None, :] + _rowwise(U, self._lat_Ma_T)
+        amax = cfg.max_lat_accel
+        if np.abs(A[:, 1:]).max() > amax + SHORTCUT_TOLERANCE:
+            return None
+        K = self._n + 1
+        DDA = (x0 @ self._lat_F_T)[None, :] + _rowwise(U, self._lat_M_T)
+        D, DV, DA = DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
+        ok = np.abs(DA[:, 1:]).max(axis=1) <= amax + cfg.feasibility_tolerance
+        w = cfg.weights
+        c_jerk = w.lat_jerk * np.einsum("ij,ij->i", U, U)
+        c_lane = w.lane_center * np.sum((D[:, 1:] - np.array([centre])[:, None]) ** 2, axis=1)
+        occ = self._occupancy(D, width)
+        ok_0 = bool(ok[0])
+        if not ok_0:
+            occ[:] = False
+        profile = LateralProfile(
+            target_lane=ego_lane,
+            duration=None,
+            delay=None,
+            ok=ok_0,
+            d=D[0],
+            lat_speed=DV[0],
+            lat_accel=DA[0],
+            lat_jerk=U[0],
+            cost_jerk=float(c_jerk[0]),
+            cost_lane=float(c_lane[0]),
+            occupies=occ[0],
+            n_solves=0,
+        )
+        return _KeepLane(profile, occ, ok, c_jerk + c_lane)
+
+    def _keep_lane_profile(self, x0: FloatArray, ego_lane: int, width: float) -> _KeepLane:
+        """Keep lane alone from the lateral state ``x0`` (d, d', d'') (3,) [m, m/s, m/s^2]."""
+        profiles, occ, ok, cost = self._plan_lateral(x0, ego_lane, (), width)
+        return _KeepLane(profiles[0], occ, ok, cost)
+
+    def _plan_lateral(
+        self, x0: FloatArray, ego_lane: int, lanes: Sequence[int], width: float
+    ) -> tuple[list[LateralProfile], BoolArray, BoolArray, FloatArray]:
+        """:meth:`_lateral_profiles` from the lateral state ``x0`` (3,) of an ego ``width`` [m] wide."""
         cfg, road = self.config, self.road
         n = self._n
-        x0 = np.array([ego.d, ego.lat_speed, ego.lat_accel])
         centre = road.lane_center(ego_lane)
         # Rows solved from the measured state: keep lane, immediate changes, holds.
         keys: list[int | None] = [None]
@@ -482,13 +564,14 @@ class Planner:
         D, DV, DA = DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
         tol = cfg.feasibility_tolerance
         ok = valid & (np.abs(DA[:, 1:]).max(axis=1) <= cfg.max_lat_accel + tol)
-        after_end = np.arange(n + 1)[None, :] >= end_knot[:, None]
-        end_err = np.where(after_end, np.abs(D - tgt[:, None]), 0.0)
-        ok &= end_err.max(axis=1) <= tol
+        if lanes or tol < 0.0:  # keep lane alone has no end knot (end_err would be 0)
+            after_end = np.arange(n + 1)[None, :] >= end_knot[:, None]
+            end_err = np.where(after_end, np.abs(D - tgt[:, None]), 0.0)
+            ok &= end_err.max(axis=1) <= tol
         w = cfg.weights
         c_jerk = w.lat_jerk * np.einsum("ij,ij->i", U, U)
         c_lane = w.lane_center * np.sum((D[:, 1:] - tgt[:, None]) ** 2, axis=1)
-        occ = self._occupancy(D, ego.width)  # (P, n_lanes, N+1)
+        occ = self._occupancy(D, width)  # (P, n_lanes, N+1)
         occ[~ok] = False
         ok_l, c_jerk_l, c_lane_l, solves_l = ok.tolist(), c_jerk.tolist(), c_lane.tolist(), n_solves.tolist()
         profiles = [
@@ -658,6 +741,19 @@ class Planner:
             gap_index=c_gap,
             profile_index=c_prof,
         )
+        # The relevant roles (current-lane leader, target leader, target follower) that apply to
+        # some candidate at some knot, stacked for the ttc/thw checks: (R, C) and (R, C, N).
+        roles = [
+            (idx, mask)
+            for idx, mask in (
+                (cur_idx, mask_cur & (cur_idx != sentinel)[:, None]),
+                (lead_idx, mask_tgt & (lead_idx != sentinel)[:, None]),
+                (fol_idx, mask_tfol & (fol_idx != sentinel)[:, None]),
+            )
+            if mask.any()
+        ]
+        role_idx = np.array([idx for idx, _ in roles], dtype=np.int64).reshape(len(roles), n_c)
+        role_mask = np.array([mask for _, mask in roles], dtype=np.bool_).reshape(len(roles), n_c, self._n)
         return _Cycle(
             scene=scene,
             gaps=gaps,
@@ -672,9 +768,8 @@ class Planner:
             cur_idx=cur_idx,
             lead_idx=lead_idx,
             fol_idx=fol_idx,
-            mask_cur=mask_cur & (cur_idx != sentinel)[:, None],
-            mask_lead=mask_tgt & (lead_idx != sentinel)[:, None],
-            mask_fol=mask_tfol & (fol_idx != sentinel)[:, None],
+            role_idx=role_idx,
+            role_mask=role_mask,
         )
 
     # ---- step 4: decide
@@ -712,11 +807,15 @@ class Planner:
     ) -> tuple[FloatArray, FloatArray]:
         """Minimum ttc and thw (C,) of candidates ``rows`` against their relevant vehicles.
 
-        The three relevant roles (current-lane leader, target leader, target follower) are
-        stacked on a leading axis and evaluated in one vectorised call, each at its knots.
+        The relevant roles (current-lane leader, target leader, target follower) that apply to
+        any candidate of the cycle are stacked on a leading axis and evaluated in one vectorised
+        call, each at its knots (a role that never applies would only add ``inf``).
         """
-        ref = np.stack([cyc.cur_idx[rows], cyc.lead_idx[rows], cyc.fol_idx[rows]])  # (3, C)
-        mask = np.stack([cyc.mask_cur[rows], cyc.mask_lead[rows], cyc.mask_fol[rows]])
+        if cyc.role_idx.shape[0] == 0:
+            none = np.full(rows.shape[0], np.inf)
+            return none, none.copy()
+        ref = cyc.role_idx[:, rows]  # (R, C)
+        mask = cyc.role_mask[:, rows]
         ttc, thw = ttc_thw(
             s[None],
             v[None],
@@ -730,7 +829,11 @@ class Planner:
             np.where(mask, thw, np.inf).min(axis=(0, 2)),
         )
 
-    def _decide(self, cyc: _Cycle) -> tuple[tuple[GapPlan, ...], int, dict[str, float]]:
+    def _decide(
+        self, cyc: _Cycle, *, with_stats: bool = True
+    ) -> tuple[tuple[GapPlan, ...], int, dict[str, float]]:
+        """Verdicts and records of every gap of the cycle, the solver calls and (unless
+        ``with_stats`` is false: an empty dict) the cycle's statistics."""
         cfg, lon = self.config, self._lon
         pr = cyc.problems
         C = pr.s_target.shape[0]
@@ -865,6 +968,8 @@ class Planner:
             evaluate(rows)
 
         plans = self._records(cyc, best, verdict, lon_terms, ttc_all, thw_all, U, s, v, a)
+        if not with_stats:
+            return plans, n_solves + n_lon_solves, {}
         stats = {
             "n_gaps": float(n_gaps),
             "n_candidates": float(C),
@@ -907,9 +1012,12 @@ class Planner:
         n_gaps = len(cyc.gaps)
         gap_reason = np.zeros(n_gaps, dtype=np.int64)
         np.maximum.at(gap_reason, pr.gap_index, verdict)
-        has_candidate = (np.bincount(pr.gap_index, minlength=n_gaps) > 0).tolist()
+        has = np.zeros(n_gaps, dtype=np.bool_)
+        has[pr.gap_index] = True
+        has_candidate = has.tolist()
         plans: list[GapPlan] = []
         t = self._t
+        n1 = self._n + 1
         inf = np.inf
         for gap, r, blocked, has_cand, code in zip(
             cyc.gaps, best.tolist(), cyc.blocked.tolist(), has_candidate, gap_reason.tolist(), strict=True
@@ -924,12 +1032,17 @@ class Planner:
                 plans.append(GapPlan(gap, False, None, None, inf, inf, None, reason, None))
                 continue
             prof = cyc.profiles[int(pr.profile_index[r])]
+            sva = np.empty((3, n1))  # (s, speed, accel) at knots 0..N, one buffer
+            sva[:, 0] = x0
+            sva[0, 1:] = s[r]
+            sva[1, 1:] = v[r]
+            sva[2, 1:] = a[r]
             traj = Trajectory(
                 t=t,
-                s=np.concatenate([[x0[0]], s[r]]),
+                s=sva[0],
                 d=prof.d,
-                speed=np.concatenate([[x0[1]], v[r]]),
-                accel=np.concatenate([[x0[2]], a[r]]),
+                speed=sva[1],
+                accel=sva[2],
                 jerk=U[r].copy(),
                 lat_speed=prof.lat_speed,
                 lat_accel=prof.lat_accel,
@@ -957,9 +1070,10 @@ class Planner:
         return tuple(plans)
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(slots=True, eq=False)
 class _Cycle:
-    """Everything one cycle derives from its input (internal)."""
+    """Everything one cycle derives from its input (internal; not frozen, which makes its
+    construction cheaper, but never modified after it)."""
 
     scene: Scene
     gaps: tuple[Gap, ...]
@@ -980,9 +1094,10 @@ class _Cycle:
     cur_idx: IntArray
     lead_idx: IntArray
     fol_idx: IntArray
-    mask_cur: BoolArray
-    mask_lead: BoolArray
-    mask_fol: BoolArray
+    role_idx: IntArray
+    """(R, C) row into ``pred`` of each applying relevant role (see :meth:`Planner._safety`)."""
+    role_mask: BoolArray
+    """(R, C, N) knots at which each role applies to each candidate."""
 
 
 def _safe_solve(solver: QPSolver, q: FloatArray, l: FloatArray, u: FloatArray) -> QPSolution:

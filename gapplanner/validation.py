@@ -91,6 +91,47 @@ def _object_lane(i: int, obj: ObjectState, road: Road) -> tuple[int, float]:
     return (int(obj.lane) if obj.lane is not None else lane_of_d), float(obj.d)
 
 
+_SMALLEST_SUBNORMAL = 5e-324
+_POSITIVE_LIMITS = np.array([[0.0], [_SMALLEST_SUBNORMAL], [_SMALLEST_SUBNORMAL]])
+"""Lower limits of (speed, length, width), (3, 1): x >= 0, and x > 0 written as x >= 5e-324."""
+_POSITIVE_LIMITS.setflags(write=False)
+
+
+def _check_signs(speed: FloatArray, length: FloatArray, width: FloatArray) -> None:
+    """Raise for the first object with a negative speed or a non-positive length/width (n,)."""
+    for name, arr, lower_ok in (("speed", speed, True), ("length", length, False), ("width", width, False)):
+        bad = arr < 0.0 if lower_ok else arr <= 0.0
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise PlannerInputError(f"objects[{i}].{name}", f"must be {'>=' if lower_ok else '>'} 0")
+
+
+def _any_overlap(s: FloatArray, d: FloatArray, length: FloatArray, width: FloatArray) -> bool:
+    """Whether any two bodies overlap (the same pairs and test as :func:`_first_overlap`).
+
+    Walks the sorted positions by neighbour distance k = 1, 2, ...: the k-th sorted successor
+    of a body is a candidate while it lies within the longest body length (the same window as
+    :func:`_first_overlap`'s ``searchsorted``); the walk stops at the first k with none.
+    """
+    n = s.shape[0]
+    if n < 2:
+        return False
+    order = np.argsort(s, kind="stable")
+    ss = s[order]
+    reach = ss + length.max()
+    for k in range(1, n):
+        close = np.flatnonzero(ss[k:] < reach[:-k])
+        if close.shape[0] == 0:
+            return False
+        a, b = order[close], order[close + k]
+        if (
+            (np.abs(s[a] - s[b]) < 0.5 * (length[a] + length[b]))
+            & (np.abs(d[a] - d[b]) < 0.5 * (width[a] + width[b]))
+        ).any():
+            return True
+    return False
+
+
 def _first_overlap(
     s: FloatArray, d: FloatArray, length: FloatArray, width: FloatArray
 ) -> tuple[int, int] | None:
@@ -202,15 +243,10 @@ def validate_inputs(
         i, k = np.argwhere(~finite.T)[0]
         raise PlannerInputError(f"objects[{i}].{_OBJECT_FIELDS[k]}", "must be finite")
     s, speed, length, width = full[0, :n], full[1, :n], full[2, :n], full[3, :n]
-    for name, arr, lower_ok in (
-        ("speed", speed, True),
-        ("length", length, False),
-        ("width", width, False),
-    ):
-        bad = arr < 0.0 if lower_ok else arr <= 0.0
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise PlannerInputError(f"objects[{i}].{name}", f"must be {'>=' if lower_ok else '>'} 0")
+    # One pass for speed >= 0, length > 0, width > 0 (x > 0 iff x >= the smallest subnormal);
+    # on a failure, the per-field loop names the first bad object of the first bad field.
+    if (full[1:, :n] < _POSITIVE_LIMITS).any():
+        _check_signs(speed, length, width)
     ids = tuple(columns[6])
     if set(map(type, ids)) - {str} or len(id_set := set(ids)) != n or "" in id_set:
         seen: dict[str, int] = {}
@@ -225,7 +261,12 @@ def validate_inputs(
     lane, d = _object_lanes(objs, columns[5], columns[4], road)
 
     # Overlaps, ego included as the last body.
-    pair = _first_overlap(full[0], np.append(d, ego.d), full[2], full[3])
+    d_all = np.append(d, ego.d)
+    pair = (
+        _first_overlap(full[0], d_all, full[2], full[3])
+        if _any_overlap(full[0], d_all, full[2], full[3])
+        else None
+    )
     if pair is not None:
         i, j = pair
         other = "the ego" if j == n else f"objects[{j}] ({ids[j]!r})"
