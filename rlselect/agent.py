@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from rlselect.network import NetworkConfig, ObsTensors, QNetwork, build_network
+from rlselect.network import NetworkConfig, ObsTensors, QNetwork, build_network, greedy_actions
 from rlselect.trainer import TrainConfig, load_checkpoint
 
 
@@ -75,10 +75,11 @@ class GapAgent:
 
         Raises :class:`NoProposalError` if nothing is proposed.
         """
-        q = self.q_values(obs)
-        if not np.isfinite(q).any():
+        with torch.inference_mode():
+            actions, valid = greedy_actions(self.network(obs_batch(obs)))
+        if not bool(valid[0]):
             raise NoProposalError("the observation's action_mask proposes no action")
-        return int(np.argmax(q))
+        return int(actions[0])
 
     def __call__(self, obs: Mapping[str, Any]) -> int:
         return self.act(obs)
