@@ -2,8 +2,11 @@
 
 Longitudinally the acceleration ramps with constant jerk from its current value to
 ``-max_decel`` and stays there until standstill, where speed and acceleration become 0.
-Laterally the same law brings the lateral speed to zero within ``max_lat_accel``, so the ego
-stops drifting and stays in its lane. No solver is involved.
+Laterally the same law brings the lateral speed to zero within ``max_lat_accel``; given the
+road, a minimum-jerk quintic then brings the ego back to the centre of the lane it stopped
+drifting in (so a lane change cut short does not leave it straddling two lanes), with its
+duration chosen so that the peak lateral acceleration 5.7735 |delta d| / T^2 stays within
+``max_lat_accel``. No solver is involved.
 """
 
 from __future__ import annotations
@@ -12,9 +15,32 @@ import numpy as np
 
 from gapplanner.config import PlannerConfig
 from gapplanner.records import EgoState, FloatArray, Trajectory
+from gapplanner.road import Road
 
 DEFAULT_RAMP_JERK = 10.0
 """Jerk of the acceleration ramp toward full braking [m/s^3]."""
+
+QUINTIC_PEAK_ACCEL = 10.0 / np.sqrt(3.0)
+"""Peak |acceleration| of the rest-to-rest minimum-jerk quintic, in units of delta / T^2."""
+
+
+def _return_to_center(
+    delta: float, t0: float, max_accel: float, t: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Offset, speed, acceleration at ``t`` of a rest-to-rest quintic by ``delta`` [m] from ``t0``.
+
+    Werling et al. (2010): d(sigma) = delta (10 sigma^3 - 15 sigma^4 + 6 sigma^5), sigma = (t - t0) / T,
+    with the shortest T whose peak acceleration stays within ``max_accel``.
+    """
+    if delta == 0.0:
+        zeros = np.zeros_like(t)
+        return zeros, zeros, zeros
+    T = float(np.sqrt(QUINTIC_PEAK_ACCEL * abs(delta) / max_accel))
+    sig = np.clip((t - t0) / T, 0.0, 1.0)
+    d = delta * (10.0 * sig**3 - 15.0 * sig**4 + 6.0 * sig**5)
+    v = delta / T * (30.0 * sig**2 - 60.0 * sig**3 + 30.0 * sig**4)
+    a = delta / T**2 * (60.0 * sig - 180.0 * sig**2 + 120.0 * sig**3)
+    return d, v, a
 
 
 def _brake_1d(
@@ -51,13 +77,16 @@ def _brake_1d(
     return x, v, a
 
 
-def braking_trajectory(ego: EgoState, config: PlannerConfig, jerk: float = DEFAULT_RAMP_JERK) -> Trajectory:
+def braking_trajectory(
+    ego: EgoState, config: PlannerConfig, jerk: float = DEFAULT_RAMP_JERK, road: Road | None = None
+) -> Trajectory:
     """The flagged fallback: stay in lane and brake to standstill within the limits.
 
     Args:
         ego: current ego state.
         config: gives the grid, ``max_decel`` and ``max_lat_accel``.
         jerk: rate of the acceleration ramps [m/s^3].
+        road: when given, the ego returns to the centre of the lane it stops drifting in.
 
     Returns:
         A :class:`Trajectory` with ``is_fallback=True``; jerks are the finite differences of the
@@ -73,15 +102,26 @@ def braking_trajectory(ego: EgoState, config: PlannerConfig, jerk: float = DEFAU
         dd, dv, da = zeros, zeros, zeros
     else:
         dd, dv, da = _brake_1d(0.0, abs(ego.lat_speed), sign * ego.lat_accel, config.max_lat_accel, jerk, t)
+    d, lat_v, lat_a = ego.d + sign * dd, sign * dv, sign * da
+    if road is not None:
+        at_rest = np.flatnonzero((dv == 0.0) & (da == 0.0))
+        if at_rest.size:  # the drift has stopped within the horizon: go back to a lane centre
+            k = int(at_rest[0])
+            lane = road.lane_of(float(d[k]))
+            if lane >= 0:
+                rd, rv, ra = _return_to_center(
+                    road.lane_center(lane) - float(d[k]), float(t[k]), config.max_lat_accel, t
+                )
+                d, lat_v, lat_a = d + rd, lat_v + rv, lat_a + ra
     return Trajectory(
         t=t,
         s=s,
-        d=ego.d + sign * dd,
+        d=d,
         speed=v,
         accel=a,
         jerk=np.diff(a) / config.dt,
-        lat_speed=sign * dv,
-        lat_accel=sign * da,
-        lat_jerk=np.diff(sign * da) / config.dt,
+        lat_speed=lat_v,
+        lat_accel=lat_a,
+        lat_jerk=np.diff(lat_a) / config.dt,
         is_fallback=True,
     )
