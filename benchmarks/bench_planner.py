@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -115,6 +116,38 @@ def _timed_plan_gap(
             wall.append(1e3 * (time.perf_counter() - t0))
             cpu.append(1e3 * (time.thread_time() - c0))
     return wall, cpu, changes / max(len(scenes), 1)
+
+
+def _timed_plan_gap_kinds(
+    planner: Planner,
+    scenes: list[tuple[EgoState, list[ObjectState]]],
+    repeats: int,
+    seed: int,
+) -> dict[str, list[float]]:
+    """Thread-CPU latencies [ms] of ``plan_gap`` per kind of gap, on every scene that has one:
+    ``keep_lane`` (the own gap), ``keep_lane_at_rest`` (the own gap, the ego moved onto its
+    lane centre with zero lateral speed and acceleration) and ``lane_change`` (a random
+    neighbour-lane gap)."""
+    rng = np.random.default_rng(seed)
+    out: dict[str, list[float]] = {"keep_lane": [], "keep_lane_at_rest": [], "lane_change": []}
+    for ego, objects in scenes:
+        result = planner.plan(ego, objects)
+        lane = result.ego_lane
+        own = [p.gap.id for p in result.gaps if p.gap.lane == lane and p.gap.rear_s <= ego.s <= p.gap.front_s]
+        side = [p.gap.id for p in result.gaps if p.gap.lane != lane]
+        rest = dataclasses.replace(ego, d=planner.road.lane_center(lane), lat_speed=0.0, lat_accel=0.0)
+        jobs = []
+        if own:
+            jobs += [("keep_lane", ego, own[0]), ("keep_lane_at_rest", rest, own[0])]
+        if side:
+            jobs.append(("lane_change", ego, side[int(rng.integers(len(side)))]))
+        for kind, e, gap_id in jobs:
+            planner.plan_gap(e, objects, gap_id)  # warm-up
+            for _ in range(repeats):
+                c0 = time.thread_time()
+                planner.plan_gap(e, objects, gap_id)
+                out[kind].append(1e3 * (time.thread_time() - c0))
+    return out
 
 
 def _naive_lon(cfg: PlannerConfig, pr: LongitudinalProblems, c: int) -> None:
@@ -245,6 +278,7 @@ def main() -> None:
         gap_ms, gap_cpu_ms, gap_changes = _timed_plan_gap(
             daqp_planner, scenes, args.repeats, args.seed + size
         )
+        gap_kinds = _timed_plan_gap_kinds(daqp_planner, scenes, args.repeats, args.seed + size)
         osqp_ms, _, osqp_qps, _, _ = _timed_cycles(osqp_planner, scenes, max(1, args.repeats // 5))
         # Naive: the same problems, one Opti per QP, on the first few scenes.
         naive_ms, naive_qps, fast_ms = [], [], []
@@ -264,6 +298,7 @@ def main() -> None:
                 "daqp": _stats(gap_ms),
                 "daqp_cpu": _stats(gap_cpu_ms),
                 "lane_change_share": round(gap_changes, 3),
+                "daqp_cpu_by_kind": {kind: _stats(ms) for kind, ms in gap_kinds.items() if ms},
             },
             "gaps_per_cycle": round(float(np.mean(gaps)), 2),
             "candidates_per_cycle": round(float(np.mean(cands)), 2),

@@ -141,6 +141,20 @@ class _KeepLane:
     cost: FloatArray
 
 
+def _filled(n: int, value: float) -> FloatArray:
+    """``np.full(n, value)`` (n,) at less call overhead."""
+    out = np.empty(n)
+    out.fill(value)
+    return out
+
+
+def _filled_int(n: int, value: int) -> IntArray:
+    """``np.full(n, value, dtype=np.int64)`` (n,) at less call overhead."""
+    out = np.empty(n, dtype=np.int64)
+    out.fill(value)
+    return out
+
+
 def _is_zero(x: float) -> bool:
     """``x`` is +0.0 (not -0.0, whose products could carry a different sign of zero)."""
     return x == 0.0 and math.copysign(1.0, x) > 0.0
@@ -249,6 +263,8 @@ class Planner:
         centres = np.array([self.road.lane_center(j) for j in range(self.road.n_lanes)])
         self._lane_left = centres - 0.5 * self.road.lane_width
         self._lane_right = centres + 0.5 * self.road.lane_width
+        self._lane_left_b = self._lane_left[None, :, None]  # (1, n_lanes, 1)
+        self._lane_right_b = self._lane_right[None, :, None]
         # The lane-change part of a delayed manoeuvre starts at rest on the current lane centre,
         # so it depends only on (current lane, target lane, duration): solved once here.
         self._from_rest: dict[tuple[int, int, int], tuple[FloatArray, bool]] = {}
@@ -341,7 +357,7 @@ class Planner:
         scene = validate_inputs(ego, objects, self.road, cfg.lane_occupancy_margin)
         gaps = enumerate_gaps(scene, self.road, cfg, previous_gap)
         own = self._own_gap(scene, gaps)
-        fallback = braking_trajectory(scene.ego, cfg)
+        fallback = braking_trajectory(scene.ego, cfg, road=self.road)
         if not gaps:
             return PlanResult(ego_lane=scene.ego_lane, gaps=(), fallback=fallback)
         cycle = self._build(scene, gaps, own)
@@ -371,7 +387,9 @@ class Planner:
         if chosen is None:
             return None
         gaps = (chosen,)
-        plans, _, _ = self._decide(self._build(scene, gaps, own), with_stats=False)
+        keep = own is not None and chosen.id == own.id  # the ego's own gap: keep lane alone
+        cycle = self._build_keep(scene, chosen) if keep else self._build(scene, gaps, own)
+        plans, _, _ = self._decide(cycle, with_stats=False)
         return plans[0]
 
     # ---- step 2: lateral profiles
@@ -531,7 +549,7 @@ class Planner:
         n_prof = 1 + len(lanes) * len(self._pairs)
         U = np.zeros((n_prof, n))
         tgt = np.empty(n_prof)
-        end_knot = np.full(n_prof, n + 1, dtype=np.int64)
+        end_knot = _filled_int(n_prof, n + 1)
         valid = np.zeros(n_prof, dtype=np.bool_)
         n_solves = np.zeros(n_prof, dtype=np.int64)
         lanes_of = [ego_lane]
@@ -597,8 +615,8 @@ class Planner:
         """(P, n_lanes, K) for offsets ``d`` (P, K): the body [d - w/2, d + w/2] overlaps
         lane j by more than the occupancy margin."""
         lo, hi = d - 0.5 * width, d + 0.5 * width
-        overlap = np.minimum(hi[:, None, :], self._lane_right[None, :, None]) - np.maximum(
-            lo[:, None, :], self._lane_left[None, :, None]
+        overlap = np.minimum(hi[:, None, :], self._lane_right_b) - np.maximum(
+            lo[:, None, :], self._lane_left_b
         )
         return np.asarray(overlap > self.config.lane_occupancy_margin)
 
@@ -609,6 +627,72 @@ class Planner:
         """The gap on the ego lane that contains the ego's centre."""
         current = current_gap_id(scene, gaps)
         return next((g for g in gaps if g.id == current), None)
+
+    def _build_keep(self, scene: Scene, own: Gap) -> _Cycle:
+        """:meth:`_build` of the own gap alone (keep lane, one candidate), without the general
+        bookkeeping: its only relevant vehicle is the own gap's leader, so the numbers are those
+        rows of :meth:`_build`'s arrays, computed by the same operations."""
+        cfg, lon = self.config, self._lon
+        ego = scene.ego
+        n = self._n
+        profiles, _, prof_ok, lat_cost = self._lateral_profiles(ego, scene.ego_lane, ())
+        leader = own.leader
+        n_obj = 0 if leader is None else 1
+        h, d0, L, T_ttc = cfg.time_headway, cfg.min_distance, ego.length, cfg.min_ttc
+        pred = np.zeros((n_obj + 1, n))
+        speed = np.zeros(n_obj + 1)
+        length = np.zeros(n_obj + 1)
+        upper = np.full((1, n), np.inf)
+        t_upper = np.full((1, n), np.inf)
+        if leader is not None:
+            used = np.array([scene.ids.index(leader.id)], dtype=np.int64)
+            pred[:1] = predict_constant_velocity(scene.s[used], scene.speed[used], self._t1)
+            speed[0] = scene.speed[used[0]]
+            length[0] = scene.length[used[0]]
+            half_len = (0.5 * (length + L))[:1, None]
+            upper[:] = pred[:1] - half_len - d0
+            t_upper[:] = pred[:1] - half_len + (T_ttc * speed[:1] - _ROW_MARGIN)[:, None]
+        lower = np.full((1, n), -np.inf)
+        p_base = np.array([ego.s, ego.speed, ego.accel, cfg.desired_speed, 0.0])
+        # Target point: the free-driving end position, clipped below the leader's bound (the own
+        # gap has no relevant follower); the same operations as in _build.
+        lo_T = lower[:, -1]
+        hi_T = upper[:, -1] - h * speed[:1]
+        free_T = float(lon.free_end @ p_base)
+        g_target = np.minimum(np.maximum(free_T, lo_T), hi_T)
+        squeezed = lo_T > hi_T
+        g_target[squeezed] = 0.5 * (lo_T[squeezed] + hi_T[squeezed])
+        c_gap = np.zeros(1, dtype=np.int64)
+        lead_idx = np.zeros(1, dtype=np.int64)  # the leader's row, or the sentinel (row 0 too)
+        sentinel = np.full(1, n_obj, dtype=np.int64)
+        problems = LongitudinalProblems(
+            x0=np.array([ego.s, ego.speed, ego.accel]),
+            v_des=cfg.desired_speed,
+            s_target=g_target,
+            lead_upper=upper,
+            follow_lower=lower,
+            ttc_upper=t_upper,
+            ttc_lower=lower.copy(),
+            gap_index=c_gap,
+            profile_index=c_gap.copy(),
+        )
+        return _Cycle(
+            scene=scene,
+            gaps=(own,),
+            profiles=tuple(profiles),
+            prof_ok=prof_ok,
+            lat_cost=lat_cost,
+            problems=problems,
+            blocked=np.zeros(1, dtype=np.bool_),
+            pred=pred,
+            speed=speed,
+            length=length,
+            cur_idx=lead_idx if n_obj else sentinel,
+            lead_idx=lead_idx if n_obj else sentinel,
+            fol_idx=sentinel,
+            role_idx=lead_idx[None] if n_obj else np.zeros((0, 1), dtype=np.int64),
+            role_mask=np.ones((n_obj, 1, n), dtype=np.bool_),
+        )
 
     def _build(self, scene: Scene, gaps: tuple[Gap, ...], own: Gap | None) -> _Cycle:
         """Candidates of ``gaps`` with the bounds of their relevant vehicles.
@@ -719,7 +803,7 @@ class Planner:
         # lane's follower is the follower's responsibility, so keep lane ignores it.
         mask_tfol = ~keep & mask_tgt
         mask_cur = ~keep & occ[c_prof, ego_lane] if n_c else np.zeros((0, self._n), np.bool_)
-        cur_idx = np.full(n_c, cur_leader, dtype=np.int64)
+        cur_idx = _filled_int(n_c, cur_leader)
         lead_idx = g_lead[c_gap]
         fol_idx = g_fol[c_gap]
         inf = np.inf
@@ -812,7 +896,7 @@ class Planner:
         call, each at its knots (a role that never applies would only add ``inf``).
         """
         if cyc.role_idx.shape[0] == 0:
-            none = np.full(rows.shape[0], np.inf)
+            none = _filled(rows.shape[0], np.inf)
             return none, none.copy()
         ref = cyc.role_idx[:, rows]  # (R, C)
         mask = cyc.role_mask[:, rows]
@@ -840,7 +924,7 @@ class Planner:
         n_gaps = len(cyc.gaps)
         x0 = pr.x0
         lower, upper = pr.follow_lower, pr.lead_upper
-        verdict = np.full(C, _OK, dtype=np.int64)
+        verdict = _filled_int(C, _OK)
         prof_ok, lat_cost = cyc.prof_ok, cyc.lat_cost
         verdict[~prof_ok[pr.profile_index]] = _LATERAL
 
@@ -873,10 +957,10 @@ class Planner:
         lon_lb = lon_terms.sum(axis=0)
         bound = lat_cost[pr.profile_index] + lon_lb  # exact lower bound of each candidate's cost
 
-        ttc_all = np.full(C, np.inf)
-        thw_all = np.full(C, np.inf)
-        best = np.full(n_gaps, -1, dtype=np.int64)
-        best_cost = np.full(n_gaps, np.inf)
+        ttc_all = _filled(C, np.inf)
+        thw_all = _filled(C, np.inf)
+        best = _filled_int(n_gaps, -1)
+        best_cost = _filled(n_gaps, np.inf)
         tol = cfg.feasibility_tolerance
 
         def evaluate(rows: IntArray) -> None:
@@ -920,9 +1004,10 @@ class Planner:
         # the shortcut costs only provisionally (they may still fail ttc/thw), so nothing is
         # discarded before the real best costs are known.
         first_round = True
-        provisional = np.full(n_gaps, np.inf)
+        provisional = _filled(n_gaps, np.inf)
         sc_rows = np.flatnonzero(shortcut)
-        np.minimum.at(provisional, pr.gap_index[sc_rows], bound[sc_rows])
+        if sc_rows.size:
+            np.minimum.at(provisional, pr.gap_index[sc_rows], bound[sc_rows])
         while pending or first_round:
             picks: list[int] = []
             for gi in list(pending):
@@ -959,9 +1044,11 @@ class Planner:
                     verdict[r] = _INFEASIBLE if sol.status in _INFEASIBLE_STATUS else _SOLVER
             rows = np.array(solved, dtype=np.int64)
             if rows.size:
-                s[rows], v[rows], a[rows] = self._states(U[rows], x0)
-                viol[rows] = self._violation(s[rows], v[rows], a[rows], pr, rows)
-                lon_terms[:, rows] = self._lon_cost(U[rows], v[rows], s[rows], pr.s_target[rows])
+                U_r = U[rows]
+                s_r, v_r, a_r = self._states(U_r, x0)
+                s[rows], v[rows], a[rows] = s_r, v_r, a_r
+                viol[rows] = self._violation(s_r, v_r, a_r, pr, rows)
+                lon_terms[:, rows] = self._lon_cost(U_r, v_r, s_r, pr.s_target[rows])
             if first_round:
                 rows = np.concatenate([sc_rows, rows])
                 first_round = False
@@ -1010,8 +1097,11 @@ class Planner:
         pr = cyc.problems
         x0 = pr.x0
         n_gaps = len(cyc.gaps)
-        gap_reason = np.zeros(n_gaps, dtype=np.int64)
-        np.maximum.at(gap_reason, pr.gap_index, verdict)
+        if n_gaps == 1:  # plan_gap: every candidate belongs to the one gap
+            gap_reason = np.array([int(verdict.max()) if verdict.size else 0], dtype=np.int64)
+        else:
+            gap_reason = np.zeros(n_gaps, dtype=np.int64)
+            np.maximum.at(gap_reason, pr.gap_index, verdict)
         has = np.zeros(n_gaps, dtype=np.bool_)
         has[pr.gap_index] = True
         has_candidate = has.tolist()

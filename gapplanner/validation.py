@@ -106,32 +106,6 @@ def _check_signs(speed: FloatArray, length: FloatArray, width: FloatArray) -> No
             raise PlannerInputError(f"objects[{i}].{name}", f"must be {'>=' if lower_ok else '>'} 0")
 
 
-def _any_overlap(s: FloatArray, d: FloatArray, length: FloatArray, width: FloatArray) -> bool:
-    """Whether any two bodies overlap (the same pairs and test as :func:`_first_overlap`).
-
-    Walks the sorted positions by neighbour distance k = 1, 2, ...: the k-th sorted successor
-    of a body is a candidate while it lies within the longest body length (the same window as
-    :func:`_first_overlap`'s ``searchsorted``); the walk stops at the first k with none.
-    """
-    n = s.shape[0]
-    if n < 2:
-        return False
-    order = np.argsort(s, kind="stable")
-    ss = s[order]
-    reach = ss + length.max()
-    for k in range(1, n):
-        close = np.flatnonzero(ss[k:] < reach[:-k])
-        if close.shape[0] == 0:
-            return False
-        a, b = order[close], order[close + k]
-        if (
-            (np.abs(s[a] - s[b]) < 0.5 * (length[a] + length[b]))
-            & (np.abs(d[a] - d[b]) < 0.5 * (width[a] + width[b]))
-        ).any():
-            return True
-    return False
-
-
 def _first_overlap(
     s: FloatArray, d: FloatArray, length: FloatArray, width: FloatArray
 ) -> tuple[int, int] | None:
@@ -262,11 +236,7 @@ def validate_inputs(
 
     # Overlaps, ego included as the last body.
     d_all = np.append(d, ego.d)
-    pair = (
-        _first_overlap(full[0], d_all, full[2], full[3])
-        if _any_overlap(full[0], d_all, full[2], full[3])
-        else None
-    )
+    pair = _first_overlap(full[0], d_all, full[2], full[3])
     if pair is not None:
         i, j = pair
         other = "the ego" if j == n else f"objects[{j}] ({ids[j]!r})"

@@ -120,21 +120,6 @@ def test_constant_velocity_prediction_is_linear_in_time() -> None:
     np.testing.assert_allclose(pred[1], 50.0)
 
 
-@pytest.mark.parametrize("seed", range(300))
-def test_the_quick_overlap_test_agrees_with_the_first_overlap_search(seed: int) -> None:
-    """``_any_overlap`` (the one-pass check) is true exactly when ``_first_overlap`` finds a pair,
-    on random bodies (touching, nested, equal positions, mixed lengths)."""
-    from gapplanner.validation import _any_overlap, _first_overlap
-
-    rng = np.random.default_rng(seed)
-    n = int(rng.integers(0, 40))
-    s = np.round(rng.uniform(-60.0, 60.0, n), int(rng.integers(0, 3)))
-    d = rng.choice([1.6, 4.8, 8.0, 3.2], n) + rng.choice([0.0, 0.9], n)
-    length = rng.choice([4.0, 5.0, 12.0, 0.5], n)
-    width = rng.choice([1.8, 2.5], n)
-    assert _any_overlap(s, d, length, width) == (_first_overlap(s, d, length, width) is not None)
-
-
 def test_validation_names_the_first_bad_size_field_in_one_pass() -> None:
     """speed, length and width are checked together; the error still names the first bad field."""
     objs = [
