@@ -19,10 +19,18 @@ One SUMO step (``step_length``, 0.2 s) = perceive, replan, actuate. Decisions fa
 * **high_level** (``mode="high_level"``): ``Discrete(3)``: 0 keep, 1 left, 2 right, one
   interval per step, lane changes of exactly 3 s. Keep follows the ego's current gap (its
   lane's gap containing the ego's centre; the planner's fallback when that is unreachable,
-  so keep is always possible); left/right follow the cheapest reachable gap of that lane and
-  are masked when there is none.
+  so keep is always possible); left/right follow the cheapest reachable gap of the lane left /
+  right of the ego centre's lane and are masked when there is none. During an unfinished lane
+  change (the centre not yet within ``reach_lateral_tolerance`` of a lane centre line) the
+  action that started it targets the same lane again, so repeating it continues the change
+  rather than aiming one lane further once the centre has crossed the boundary.
 * **sumo** (``mode="sumo"``): the ego is driven by SUMO (IDM baseline); ``Discrete(1)``, one
   interval per step.
+
+At most ``max_gaps`` proposals are offered (the first ones in ``PlanResult`` order); a decision
+with more reachable gaps is counted in ``metrics.truncated_proposals``. Only a planner
+rejection of overlapping bodies is repaired (:func:`sim.sensor.separate`, then planned once
+more); any other raises :class:`sim.errors.PlanningError` naming the scenario and seed.
 
 When no gap at all is reachable at a decision, the environment drives the planner's fallback
 (stay in lane, brake) in further 1-s intervals, counted in the same step's return and
@@ -38,9 +46,9 @@ for the first choice of an episode).
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, SupportsFloat
+from typing import Any, SupportsFloat, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -58,14 +66,21 @@ from gapplanner import (
     Trajectory,
 )
 from sim.config import HighwayConfig
-from sim.errors import HighwayConfigError, InvalidActionError
+from sim.errors import HighwayConfigError, InvalidActionError, PlanningError
 from sim.metrics import MetricsRecorder
 from sim.scenarios import Scenario
-from sim.sensor import Sensor, separate
+from sim.sensor import Sensor, lateral_offset, separate
 from sim.world import HighwayWorld
 
 Obs = dict[str, NDArray[Any]]
 KEEP, LEFT, RIGHT = 0, 1, 2
+_T = TypeVar("_T")
+
+
+def is_overlap_error(exc: PlannerInputError) -> bool:
+    """Whether the planner rejected its input because two bodies overlap (objects or the ego),
+    the one rejection :func:`sim.sensor.separate` repairs (noise-sized track overlaps)."""
+    return exc.field.startswith("objects") and "overlaps" in exc.message
 
 
 @dataclass(slots=True)
@@ -114,7 +129,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         self.world = HighwayWorld(c)
         self.road = self.world.road
         self.planner = Planner(c.planner_config(), self.road)
-        self.sensor = Sensor(c.sensor, c.step_length)
+        self.sensor = Sensor(c.sensor, c.step_length, self.road)
         self.metrics = MetricsRecorder(self.road)
         n_actions = {"options": c.max_gaps, "high_level": 3, "sumo": 1}[c.mode]
         self.action_space = spaces.Discrete(n_actions)
@@ -137,6 +152,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         self._mask = np.zeros(n_actions, dtype=np.int8)
         self._previous_gap: GapId | None = None
         self._previous_action: int | None = None
+        self._lane_change: tuple[int, int] | None = None
         self._episode_limit = c.episode_duration
         self._goal_s: float | None = None
         self._done = True
@@ -176,6 +192,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         self._objects = self.sensor.reset(scenario.seed, self.world.ego, self.world.objects, 0.0)
         self.metrics.reset(scenario.name, scenario.seed, c.mode, self.world.ego)
         self._previous_gap, self._previous_action = None, None
+        self._lane_change = None
         self._check_result = None
         self._done = False
         reward, k, end = 0.0, 0, ""
@@ -236,18 +253,36 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         self._objects = self.sensor.perceive(self.world.ego, self.world.objects, self.world.time)
 
     def _plan(self, previous_gap: GapId | None) -> PlanResult:
-        try:
-            return self.planner.plan(self.world.ego, self._objects, previous_gap)
-        except PlannerInputError:
-            self._objects = separate(self.world.ego, self._objects)
-            return self.planner.plan(self.world.ego, self._objects, previous_gap)
+        return self._call_planner(self.planner.plan, previous_gap)
 
     def _plan_gap(self, gap: GapId) -> GapPlan | None:
+        return self._call_planner(self.planner.plan_gap, gap)
+
+    def _call_planner(self, fn: Callable[[EgoState, tuple[ObjectState, ...], Any], _T], arg: Any) -> _T:
+        """``fn(ego, objects, arg)``; an overlap of bodies (noise-sized, from the tracker) is
+        repaired by :func:`separate` and planned once more, any other rejection raises
+        :class:`PlanningError` naming the scenario and seed.
+
+        Raises:
+            PlanningError: the planner rejected the input (not an overlap, or still after
+                separating).
+        """
+        ego = self.world.ego
         try:
-            return self.planner.plan_gap(self.world.ego, self._objects, gap)
-        except PlannerInputError:
-            self._objects = separate(self.world.ego, self._objects)
-            return self.planner.plan_gap(self.world.ego, self._objects, gap)
+            return fn(ego, self._objects, arg)
+        except PlannerInputError as exc:
+            if not is_overlap_error(exc):
+                raise self._planning_error(exc, "") from exc
+        self._objects = separate(ego, self._objects, self.road)
+        try:
+            return fn(ego, self._objects, arg)
+        except PlannerInputError as exc:
+            raise self._planning_error(exc, " (after separating overlapping bodies)") from exc
+
+    def _planning_error(self, exc: PlannerInputError, note: str) -> PlanningError:
+        sc = self.scenario
+        name, seed = (sc.name, sc.seed) if sc is not None else ("-", -1)
+        return PlanningError(name, seed, self.world.time, exc.field, exc.message + note)
 
     def _decide_prepare(self) -> None:
         """Full planning cycle at a decision point: proposals, targets and the mask.
@@ -263,18 +298,45 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         fresh, self._check_result = self._check_result, None
         result = fresh if fresh is not None else self._plan(self._previous_gap)
         self._result = result
+        # The observation holds max_gaps proposals; further ones are dropped (PlanResult order
+        # kept) and the decision is counted.
+        if len(result.reachable) > c.max_gaps:
+            self.metrics.truncated_proposals += 1
         self._proposals = result.reachable[: c.max_gaps]
         if c.mode == "options":
             mask = np.zeros(c.max_gaps, dtype=np.int8)
             mask[: len(self._proposals)] = 1
         else:
-            lane = result.ego_lane
+            left_lane, right_lane = self._high_level_lanes(result.ego_lane)
             current = self._current_gap(result)
-            left = self._best_in_lane(result, lane + 1)
-            right = self._best_in_lane(result, lane - 1)
+            left = self._best_in_lane(result, left_lane)
+            right = self._best_in_lane(result, right_lane)
             self._targets = (current, left, right)
             mask = np.array([1, left is not None, right is not None], dtype=np.int8)
         self._mask = mask
+
+    def _high_level_lanes(self, lane: int) -> tuple[int, int]:
+        """Target lanes of *left* and *right* for the ego's centre in ``lane``.
+
+        Normally ``lane + 1`` and ``lane - 1``. While a lane change is unfinished (the ego's
+        centre is not yet within ``reach_lateral_tolerance`` of a lane centre line), the action
+        that started it targets the same lane again, so that repeating it continues the change
+        instead of aiming one lane further once the centre has crossed the boundary.
+        """
+        change = self._lane_change
+        if change is not None:
+            ego = self.world.ego
+            own = self.road.lane_of(ego.d)
+            if own >= 0 and abs(ego.d - self.road.lane_center(own)) <= self.config.reach_lateral_tolerance:
+                change = self._lane_change = None
+        left, right = lane + 1, lane - 1
+        if change is not None:
+            target, action = change
+            if action == LEFT:
+                left = target
+            else:
+                right = target
+        return left, right
 
     def _current_gap(self, result: PlanResult) -> GapPlan | None:
         ego = self.world.ego
@@ -427,6 +489,8 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         c = self.config
         assert self._result is not None
         target = self._targets[action]
+        if action != KEEP and target is not None:
+            self._lane_change = (target.gap.lane, action)
         if target is not None and target.reachable and target.trajectory is not None:
             opt = _Option(gap=target.gap.id, trajectory=target.trajectory)
         else:  # keep with an unreachable own gap: the fallback, replanned toward the gap
@@ -482,7 +546,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         objs = sorted(self._objects, key=lambda o: abs(o.s - ego.s))[: c.max_vehicles]
         sr = c.sensor.range
         for i, o in enumerate(objs):
-            o_lane = self.road.lane_of(o.d if o.d is not None else 0.0)
+            o_lane = o.lane if o.lane is not None else self.road.lane_of(lateral_offset(o, self.road))
             veh[i] = ((o.s - ego.s) / sr, (o.speed - ego.speed) / c.desired_speed, float(o_lane - lane))
             vmask[i] = 1
         gaps = np.zeros((c.max_gaps, 5), dtype=np.float32)

@@ -35,6 +35,36 @@ class SumoError(RuntimeError):
         self.message = message
 
 
+class EgoLostError(SumoError):
+    """The planner-driven ego is no longer on the road in SUMO (off-road or removed).
+
+    Names the scenario, seed and simulation ``time`` [s]; ``s``, ``d`` [m] are the ego centre
+    last commanded in the road frame.
+    """
+
+    def __init__(self, scenario: str, seed: int, time: float, s: float, d: float, message: str) -> None:
+        where = f"t={time:.1f} s, last commanded centre s={s:.2f} m, d={d:.2f} m"
+        super().__init__(scenario, seed, f"{where}: {message}")
+        self.time = time
+        self.s = s
+        self.d = d
+
+
+class PlanningError(RuntimeError):
+    """The planner rejected the environment's input for a reason other than overlapping
+    (noise-sized) bodies; names the scenario, seed and the planner's field and message."""
+
+    def __init__(self, scenario: str, seed: int, time: float, field: str, message: str) -> None:
+        super().__init__(
+            f"planner failed in scenario {scenario!r} (seed {seed}) at t={time:.1f} s: {field}: {message}"
+        )
+        self.scenario = scenario
+        self.seed = seed
+        self.time = time
+        self.field = field
+        self.message = message
+
+
 class InvalidActionError(ValueError):
     """The action passed to ``step`` is not allowed by the current action mask."""
 

@@ -46,6 +46,9 @@ class EpisodeMetrics:
     """Times the agent was asked (env steps)."""
     invalid_actions: int
     """Masked actions replaced under ``invalid_action="keep"``."""
+    truncated_proposals: int
+    """Decision points (the reset's included) at which more than ``max_gaps`` gaps were
+    reachable, so the proposals were cut to the first ``max_gaps`` in ``PlanResult`` order."""
     total_reward: float
     """Undiscounted sum of the 1-s rewards."""
     goal_reached: bool
@@ -79,6 +82,7 @@ class MetricsRecorder:
         self.fallbacks = 0
         self.decisions = 0
         self.invalid_actions = 0
+        self.truncated_proposals = 0
         self.total_reward = 0.0
         self.goal_reached = False
         self.end_reason = "running"
@@ -115,6 +119,7 @@ class MetricsRecorder:
             planner_fallbacks=self.fallbacks,
             decisions=self.decisions,
             invalid_actions=self.invalid_actions,
+            truncated_proposals=self.truncated_proposals,
             total_reward=self.total_reward,
             goal_reached=self.goal_reached,
             end_reason=self.end_reason,

@@ -10,6 +10,9 @@ so the first observation already holds confirmed tracks.
 
 Tracks may overlap each other or the ego by a noise-sized amount; :func:`separate` pushes
 them apart (the planner rejects overlapping inputs).
+
+An object given only by its lane (``d is None``) is taken at that lane's centre line
+(:func:`lateral_offset`), as the planner does.
 """
 
 from __future__ import annotations
@@ -19,16 +22,37 @@ from collections.abc import Sequence
 import numpy as np
 
 from gapplanner.records import EgoState, ObjectState
+from gapplanner.road import Road
 from gapplanner.tracking import Detection, KalmanTracker, TrackerConfig
 from sim.config import SensorConfig
 
 
-class Sensor:
-    """Range-limited, optionally noisy object sensor (one per world)."""
+def lateral_offset(obj: ObjectState, road: Road) -> float:
+    """Lateral offset d [m] of ``obj``'s centre: its ``d``, else the centre line of its ``lane``.
 
-    def __init__(self, config: SensorConfig, step_length: float) -> None:
+    Raises:
+        ValueError: the object has neither (the planner rejects such an object too).
+    """
+    if obj.d is not None:
+        return float(obj.d)
+    if obj.lane is not None:
+        return road.lane_center(int(obj.lane))
+    raise ValueError(f"object {obj.id!r} has neither d nor lane")
+
+
+class Sensor:
+    """Range-limited, optionally noisy object sensor (one per world).
+
+    Args:
+        config: the sensor's range, noise and dropouts.
+        step_length: time between two frames [s].
+        road: the road (lane centres of objects given only by their lane).
+    """
+
+    def __init__(self, config: SensorConfig, step_length: float, road: Road) -> None:
         self.config = config
         self._dt = step_length
+        self._road = road
         self._rng = np.random.default_rng(0)
         self._tracker: KalmanTracker | None = None
         if config.noisy:
@@ -64,7 +88,13 @@ class Sensor:
             dt = back * self._dt
             earlier = [
                 ObjectState(
-                    id=o.id, s=o.s - o.speed * dt, speed=o.speed, length=o.length, width=o.width, d=o.d
+                    id=o.id,
+                    s=o.s - o.speed * dt,
+                    speed=o.speed,
+                    length=o.length,
+                    width=o.width,
+                    d=o.d,
+                    lane=o.lane,
                 )
                 for o in seen
             ]
@@ -82,7 +112,7 @@ class Sensor:
         assert self._tracker is not None
         tracks = self._tracker.update(self._detections(seen), t)
         r = self.config.range
-        return separate(ego, [o for o in tracks if abs(o.s - ego.s) <= r])
+        return separate(ego, [o for o in tracks if abs(o.s - ego.s) <= r], self._road)
 
     def _detections(self, seen: Sequence[ObjectState]) -> list[Detection]:
         c = self.config
@@ -95,7 +125,7 @@ class Sensor:
         for k, o in enumerate(seen):
             if not keep[k]:
                 continue
-            d = o.d if o.d is not None else 0.0
+            d = lateral_offset(o, self._road)
             out.append(
                 Detection(
                     s=o.s + float(noise[k, 0]),
@@ -110,18 +140,19 @@ class Sensor:
 
 
 def separate(
-    ego: EgoState, objects: Sequence[ObjectState], clearance: float = 0.05
+    ego: EgoState, objects: Sequence[ObjectState], road: Road, clearance: float = 0.05
 ) -> tuple[ObjectState, ...]:
     """``objects`` with overlapping bodies pushed apart longitudinally.
 
     A body overlapping the ego, or a body nearer the ego, is moved away from the ego until
     the two are ``clearance`` [m] apart. Positions of non-overlapping objects are unchanged.
+    Objects given only by their lane count at its centre line (:func:`lateral_offset`).
     """
     n = len(objects)
     if n == 0:
         return ()
     s = np.array([o.s for o in objects])
-    d = np.array([o.d if o.d is not None else 0.0 for o in objects])
+    d = np.array([lateral_offset(o, road) for o in objects])
     length = np.array([o.length for o in objects])
     width = np.array([o.width for o in objects])
     all_s, all_d = np.append(s, ego.s), np.append(d, ego.d)

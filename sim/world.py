@@ -7,7 +7,11 @@ The ego is either
   ``vehicle.moveToXY(..., keepRoute=2)`` at the planned state one step ahead (exact
   longitudinal and lateral position, heading from the planned velocities) and its speed is
   set with ``vehicle.setSpeed``. SUMO applies the move after the other vehicles' own moves, so
-  they see and react to the ego as to any vehicle on the sublanes it occupies; or
+  they see and react to the ego as to any vehicle on the sublanes it occupies. The commanded
+  offset is clamped to the road, and the lane handed to moveToXY is that of the front bumper
+  (the point SUMO places), so that SUMO never puts the ego off-road (see
+  :meth:`HighwayWorld._front_pose`); an ego that still vanishes raises
+  :class:`sim.errors.EgoLostError`; or
 * **SUMO-driven** (``ego_mode="sumo"``, the IDM baseline): the vType ``ego_idm`` (IDM car
   following, SL2015 lane changing with lcKeepRight 0, lcCooperative 0, eager and assertive
   speed-gain changes; overtaking on the right allowed by --lanechange.overtake-right).
@@ -32,6 +36,7 @@ from libsumo import constants as tc
 from gapplanner.records import EgoState, ObjectState, Trajectory
 from gapplanner.road import StraightRoad
 from sim.config import EGO_IDM_TYPE_ID, EGO_TYPE_ID, STEADY_TYPE, HighwayConfig
+from sim.errors import EgoLostError
 from sim.network import EDGE_ID, ROUTE_ID, ensure_network, ensure_vtypes
 from sim.scenarios import Scenario, materialize
 from sim.sumo_runtime import SumoRuntime
@@ -215,7 +220,7 @@ class HighwayWorld:
         rt = self.runtime
         res = rt.call(libsumo.vehicle.getContextSubscriptionResults, EGO_ID)
         if EGO_ID not in res:
-            raise rt.fail("the ego vehicle left the simulation")
+            raise self._ego_lost()
         y0 = self.network.y_right_edge
         objects: list[ObjectState] = []
         ego_vals = None
@@ -270,16 +275,23 @@ class HighwayWorld:
         lat_accel: float = 0.0,
     ) -> None:
         """Command the planner-driven ego to be at centre ``(s, d)`` [m] with ``speed`` [m/s]
-        after the next step; the derivatives are kept as its state for the next plan."""
+        after the next step; the derivatives are kept as its state for the next plan.
+
+        ``d`` is clamped to [w/2, road width - w/2] (w = ego width: the body stays on the
+        road; an outward lateral speed and acceleration are zeroed there). See
+        :meth:`_front_pose` for the lane handed to SUMO.
+        """
         if self.ego_mode != "planner":
             raise self.runtime.fail("place_ego needs the planner-driven ego")
         speed = max(speed, 0.0)
-        theta = math.atan2(lat_speed, speed) if speed > 0.1 else 0.0
-        half = 0.5 * EGO_LENGTH
-        x = s + half * math.cos(theta)
-        y = self.network.y_of(d) + half * math.sin(theta)
-        angle = 90.0 - math.degrees(theta)
-        lane = min(max(self.road.lane_of(d), 0), self.config.n_lanes - 1)
+        # The body stays on the road: d within [w/2, road width - w/2]; an outward lateral
+        # motion is stopped there.
+        lo, hi = 0.5 * EGO_WIDTH, self.road.width - 0.5 * EGO_WIDTH
+        if d < lo or d > hi:
+            d = min(max(d, lo), hi)
+            if (d == lo and lat_speed < 0.0) or (d == hi and lat_speed > 0.0):
+                lat_speed, lat_accel = 0.0, 0.0
+        x, y, angle, lane = self._front_pose(s, d, speed, lat_speed)
         rt = self.runtime
         rt.call(libsumo.vehicle.moveToXY, EGO_ID, EDGE_ID, lane, x, y, angle, 2)
         rt.call(libsumo.vehicle.setSpeed, EGO_ID, speed)
@@ -293,6 +305,54 @@ class HighwayWorld:
             length=EGO_LENGTH,
             width=EGO_WIDTH,
         )
+
+    def _front_pose(
+        self, s: float, d: float, speed: float, lat_speed: float
+    ) -> tuple[float, float, float, int]:
+        """SUMO pose of the ego centred at ``(s, d)`` [m] moving at ``(speed, lat_speed)`` [m/s]:
+        front-bumper ``x``, ``y`` [m], navigational angle [deg] and the lane index to hand to
+        ``moveToXY``.
+
+        SUMO places the *front bumper* and measures its lateral offset from the centre line of
+        the lane passed (keepRoute=2 prefers that lane); when the offset reaches half the lane
+        width plus half the vehicle width (2.5 m here) the vehicle is put off-road: it drops
+        out of every lane, of the context subscription and of the others' perception. At low
+        speed and high lateral speed the heading is large (30-50 deg at 1-3 m/s during a 3 s
+        lane change), so the front bumper can lie 1-2.5 m beside the centre. The lane passed is
+        therefore the lane of the front bumper itself, and the heading is limited so that the
+        front bumper stays on the road.
+        """
+        theta = math.atan2(lat_speed, speed) if speed > 0.1 else 0.0
+        half = 0.5 * EGO_LENGTH
+        width = self.road.width
+        d_front = d + half * math.sin(theta)
+        if d_front > width:
+            theta = math.asin(min((width - d) / half, 1.0))
+        elif d_front < 0.0:
+            theta = -math.asin(min(d / half, 1.0))
+        d_front = d + half * math.sin(theta)
+        x = s + half * math.cos(theta)
+        y = self.network.y_of(d_front)
+        angle = 90.0 - math.degrees(theta)
+        lane = min(max(self.road.lane_of(d_front), 0), self.config.n_lanes - 1)
+        return x, y, angle, lane
+
+    def _ego_lost(self) -> EgoLostError:
+        """The typed error for an ego that vanished from its own context subscription."""
+        rt = self.runtime
+        sc = self.scenario
+        name, seed = (sc.name, sc.seed) if sc is not None else ("-", -1)
+        e = self._ego
+        if EGO_ID in rt.call(libsumo.vehicle.getIDList):
+            lane_id = rt.call(libsumo.vehicle.getLaneID, EGO_ID)
+            x, y = rt.call(libsumo.vehicle.getPosition, EGO_ID)
+            what = (
+                f"the ego went off the road in SUMO (lane {lane_id!r}, front bumper at x={x:.2f} m, "
+                f"d={y - self.network.y_right_edge:.2f} m)"
+            )
+        else:
+            what = "the ego vehicle left the simulation"
+        return EgoLostError(name, seed, self.time, e.s, e.d, what)
 
     def drive(self, trajectory: Trajectory, elapsed: float = 0.0) -> None:
         """Command the ego to the state of ``trajectory`` at ``elapsed + step_length`` [s]

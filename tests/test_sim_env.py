@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gc
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import gymnasium
@@ -13,12 +13,13 @@ import numpy as np
 import psutil
 import pytest
 from gymnasium.utils.env_checker import check_env
+from numpy.typing import NDArray
 
 import sim
-from gapplanner import GapId
+from gapplanner import GapId, ObjectState
 from sim.config import STEADY_TYPE, HighwayConfig, SensorConfig
 from sim.env import KEEP, LEFT, RIGHT, HighwayEnv, interval_reward
-from sim.errors import InvalidActionError
+from sim.errors import InvalidActionError, PlanningError
 from sim.scenarios import Scenario, critical_boxed_in, critical_brake_to_merge, random
 from sim.traffic import EgoPlacement, VehiclePlacement
 
@@ -122,9 +123,14 @@ def test_same_seed_gives_the_same_trajectory(make_env: Any) -> None:
 def test_episodes_run_to_the_end(make_env: Any, n: int) -> None:
     env = make_env(episode_duration=12.0)
     _, m = _run(env, seed=n + 1, scenario=random(n, n + 1))
-    assert m["end_reason"] in ("time_limit", "collision")
-    assert m["duration"] == pytest.approx(12.0) or m["collisions"] == 1
-    assert m["distance"] > 0 and m["decisions"] >= 1
+    report = f"{n} vehicles: {m['collisions']} collision(s), end {m['end_reason']!r} at {m['duration']} s"
+    if n <= 10:  # the planner-driven ego must not crash in free or light traffic
+        assert m["collisions"] == 0 and m["end_reason"] == "time_limit", report
+        assert m["duration"] == pytest.approx(12.0), report
+    else:  # dense traffic: SUMO's vehicles may still drive into the ego; the count is reported
+        assert m["end_reason"] in ("time_limit", "collision"), report
+        assert m["duration"] == pytest.approx(12.0) or m["collisions"] == 1, report
+    assert m["distance"] > 0 and m["decisions"] >= 1, report
 
 
 def test_options_duration_discounting_and_reasking(make_env: Any) -> None:
@@ -254,7 +260,7 @@ def test_high_level_left_changes_lane_in_three_seconds(make_env: Any) -> None:
     obs, _ = env.reset(options={"scenario": sc})
     assert obs["action_mask"].tolist() == [1, 1, 0]
     lanes = []
-    for a in (1, 1, 0, 0, 0):  # a third 'left' would target lane 2: the ego crossed at ~1.5 s
+    for a in (1, 1, 0, 0, 0):  # two 'left', then keep: one lane change
         obs, _r, _, _, info = env.step(a)
         assert info["duration"] == 1
         lanes.append(info["ego_lane"])
@@ -295,16 +301,133 @@ def test_noisy_sensor_runs_on_the_kalman_tracker(make_env: Any) -> None:
 
 
 def test_reset_and_close_many_times_without_leaking(make_env: Any) -> None:
+    """Issue 3.12: hundreds of resets and closes in one process, without errors or growing
+    memory (200 cycles, SUMO closed every 3rd; the growth is measured after a warm-up of 20)."""
     env = make_env(episode_duration=2.0)
     proc = psutil.Process()
-    for i in range(60):
+    cycles, warmup = 200, 20
+    for i in range(cycles):
         env.reset(seed=i, options={"scenario": random(20, i)})
         env.step(0)
         if i % 3 == 0:
             env.close()
-        if i == 19:
+        if i == warmup - 1:
             gc.collect()
             base = proc.memory_info().rss
     gc.collect()
     growth = proc.memory_info().rss - base
-    assert growth < 20e6, f"memory grew by {growth / 1e6:.1f} MB over 40 resets"
+    assert growth < 20e6, f"memory grew by {growth / 1e6:.1f} MB over {cycles - warmup} resets"
+
+
+@pytest.mark.parametrize(("start", "target"), [(0, 1), (1, 2)])
+def test_high_level_repeated_left_continues_the_same_lane_change(
+    make_env: Any, start: int, target: int
+) -> None:
+    """A 'left' repeated while the change is unfinished (centre already across the boundary,
+    not yet at the target lane's centre line) keeps the target lane instead of aiming one
+    lane further (a double lane change), and the mask allows it (also into the leftmost lane)."""
+    env = make_env(mode="high_level", episode_duration=20.0)
+    sc = Scenario(name="empty", seed=1, ego=EgoPlacement(lane=start, s=300.0, speed=25.0), vehicles=())
+    obs, _ = env.reset(options={"scenario": sc})
+    road = env.road
+    obs, *_ = env.step(LEFT)
+    obs, *_, info = env.step(LEFT)
+    assert info["ego_lane"] == target  # the centre crossed at ~1.5 s
+    assert abs(env.world.ego.d - road.lane_center(target)) > env.config.reach_lateral_tolerance
+    assert obs["action_mask"][LEFT] == 1
+    obs, *_, info = env.step(LEFT)
+    assert info["trajectory"].d[-1] == pytest.approx(road.lane_center(target), abs=0.05)
+    assert max(info["trace"]["d"]) < road.lane_center(target) + 0.3
+    assert abs(env.world.ego.d - road.lane_center(target)) <= env.config.reach_lateral_tolerance
+    # Finished: 'left' targets the next lane again (masked at the left road edge).
+    has_next = target + 1 < env.config.n_lanes
+    assert obs["action_mask"][LEFT] == int(has_next)
+    if has_next:
+        obs, *_, info = env.step(LEFT)
+        assert info["trajectory"].d[-1] == pytest.approx(road.lane_center(target + 1), abs=0.05)
+
+
+def test_lane_only_objects_are_observed_on_their_lane(make_env: Any) -> None:
+    env = make_env(episode_duration=5.0)
+    sc = Scenario(name="empty", seed=1, ego=EgoPlacement(lane=1, s=300.0, speed=25.0), vehicles=())
+    env.reset(options={"scenario": sc})
+    env._objects = (
+        ObjectState("L", s=320.0, speed=25.0, lane=2),
+        ObjectState("R", s=280.0, speed=25.0, lane=0),
+    )
+    obs = env._observation()
+    assert obs["vehicles"][:2, 2].tolist() == [1.0, -1.0]  # relative lanes (at d = 0: -1, -1)
+
+
+def test_only_overlaps_are_separated_other_planner_rejections_raise(make_env: Any) -> None:
+    env = make_env(episode_duration=5.0)
+    sc = Scenario(name="plan_errors", seed=4321, ego=EgoPlacement(lane=1, s=300.0, speed=25.0), vehicles=())
+    env.reset(options={"scenario": sc})
+    ego = env.world.ego
+    # A (noise-sized) overlap with the ego: separated, planned again.
+    env._objects = (ObjectState("T", s=ego.s + 4.9, speed=25.0, d=ego.d),)
+    result = env._plan(None)  # (nothing is reachable 5 cm behind T; the plan itself succeeds)
+    assert result.ego_lane == 1 and env._objects[0].s == pytest.approx(ego.s + 5.05)
+    # Anything else propagates, named, and the objects are left as they were.
+    bad = (ObjectState("X", s=ego.s + 30.0, speed=25.0, d=-4.0),)  # off the road
+    env._objects = bad
+    for call in (lambda: env._plan(None), lambda: env._plan_gap(GapId(1, None, None))):
+        with pytest.raises(PlanningError) as err:
+            call()
+        assert err.value.scenario == "plan_errors" and err.value.seed == 4321
+        assert err.value.field == "objects[0].d"
+        assert "plan_errors" in str(err.value) and "4321" in str(err.value)
+        assert env._objects is bad
+
+
+def test_proposals_beyond_max_gaps_are_counted_and_keep_their_order(make_env: Any) -> None:
+    env = make_env(max_gaps=2, episode_duration=3.0)
+    sc = Scenario(name="empty", seed=1, ego=EgoPlacement(lane=1, s=300.0, speed=25.0), vehicles=())
+    obs, info = env.reset(options={"scenario": sc})
+    assert env._result is not None and len(env._result.reachable) == 3  # one gap per lane
+    assert info["proposals"] == env._result.reachable[:2] and obs["gaps"].shape == (2, 5)
+    assert env.metrics.truncated_proposals == 1
+    done = False
+    while not done:  # stay in the own gap: 1-s options, three reachable gaps at every decision
+        own = next(i for i, p in enumerate(info["proposals"]) if p.gap.lane == env.world.ego_lane)
+        _, _, term, trunc, info = env.step(own)
+        done = term or trunc
+    m = info["metrics"]
+    assert m["decisions"] == 3 and m["truncated_proposals"] == 4  # the reset's and 3 more
+    env = make_env(episode_duration=3.0)
+    _, m = _run(env, seed=1, scenario=sc)
+    assert m["truncated_proposals"] == 0
+
+
+def _persistent_policy(seed: int, persistence: float = 0.8) -> Callable[[NDArray[np.int8]], int]:
+    """rlselect's high-level behaviour policy: keep the previous action with probability
+    ``persistence`` if it is allowed, else uniform over the allowed ones (rng [seed, 1])."""
+    rng = np.random.default_rng([seed, 1])
+    previous: list[int] = []
+
+    def act(mask: NDArray[np.int8]) -> int:
+        valid = np.flatnonzero(mask)
+        keep = rng.random() < persistence
+        if previous and keep and previous[-1] in valid:
+            return previous[-1]
+        previous.append(int(rng.choice(valid)))
+        return previous[-1]
+
+    return act
+
+
+def test_high_level_collection_episode_that_lost_the_ego_runs_past_the_old_failure(make_env: Any) -> None:
+    """Regression: high-level collection of this episode (episode 595 of run seed 2) failed 3 times
+    with "the ego vehicle left the simulation" at t = 56.6 s (planner of eb5838d: a 3 s lane
+    change started at standstill; see test_slow_lane_change_out_of_the_middle_lane_keeps_the_ego_on_the_road
+    for the cause). Replayed with collection's policy until shortly after that point."""
+    seed = 244258142
+    env = make_env(mode="high_level", episode_duration=58.0)
+    obs, _ = env.reset(seed=seed, options={"scenario": random(33, seed)})
+    act = _persistent_policy(seed)
+    done = False
+    while not done:
+        obs, _, term, trunc, info = env.step(act(obs["action_mask"]))
+        done = term or trunc
+    m = info["metrics"]
+    assert m["end_reason"] == "time_limit" and m["duration"] == pytest.approx(58.0)

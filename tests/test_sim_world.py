@@ -9,10 +9,10 @@ import libsumo
 import pytest
 
 from sim.config import STEADY_TYPE, HighwayConfig
-from sim.errors import SumoError
+from sim.errors import EgoLostError, SumoError
 from sim.scenarios import Scenario, random
 from sim.traffic import EgoPlacement, VehiclePlacement
-from sim.world import HighwayWorld
+from sim.world import EGO_WIDTH, HighwayWorld
 
 pytestmark = pytest.mark.sumo
 
@@ -135,3 +135,56 @@ def test_second_simulation_in_one_process_is_refused(world: HighwayWorld) -> Non
     with pytest.raises(SumoError, match="already running"):
         other.reset(random(0, seed=2))
     other.cleanup()
+
+
+@pytest.mark.parametrize("target", [2, 0])
+def test_slow_lane_change_out_of_the_middle_lane_keeps_the_ego_on_the_road(
+    world: HighwayWorld, target: int
+) -> None:
+    """Regression: high-level collection of random(33, 244258142) died with "the ego vehicle
+    left the simulation" in a 3 s lane change started at ~0 m/s. At low speed the heading is
+    large (~40 deg here), the front bumper (the point moveToXY places) lies ~1.7 m beside the
+    centre, and with the lane of the *centre* as hint SUMO put the ego off-road."""
+    v = 2.0
+    sc = Scenario(name="slow_change", seed=5, ego=EgoPlacement(lane=1, s=300.0, speed=v), vehicles=())
+    world.reset(sc)
+    d0, d1 = world.road.lane_center(1), world.road.lane_center(target)
+    for k in range(1, 21):  # a 3 s minimum-jerk lane change at 2 m/s, then 1 s straight
+        tau = min(k * 0.2 / 3.0, 1.0)
+        frac = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+        rate = 30 * tau**2 * (1 - tau) ** 2 / 3.0  # d frac / dt [1/s]
+        e = world.ego
+        world.place_ego(e.s + v * 0.2, d0 + frac * (d1 - d0), v, lat_speed=rate * (d1 - d0))
+        assert not world.step().collision
+        assert libsumo.vehicle.getLaneID("ego") != ""  # on a lane: the others perceive it
+        assert world.ego.d == pytest.approx(d0 + frac * (d1 - d0), abs=1e-6)
+    assert world.ego_lane == target
+
+
+def test_commanded_offset_is_clamped_to_the_road(world: HighwayWorld) -> None:
+    world.reset(Scenario(name="edge", seed=6, ego=EgoPlacement(lane=2, s=300.0, speed=20.0), vehicles=()))
+    top = world.road.width - 0.5 * EGO_WIDTH
+    for d in (9.0, 10.5, 12.0):  # beyond the left road edge (9.6 m)
+        e = world.ego
+        world.place_ego(e.s + 4.0, d, 20.0, lat_speed=1.5, lat_accel=0.5)
+        assert world.ego.d == top and world.ego.lat_speed == 0.0 and world.ego.lat_accel == 0.0
+        world.step()
+        assert world.ego.d == pytest.approx(top, abs=1e-6) and world.ego_lane == 2
+    e = world.ego
+    world.place_ego(e.s + 4.0, -3.0, 20.0, lat_speed=-1.0)  # beyond the right edge
+    world.step()
+    assert world.ego.d == pytest.approx(0.5 * EGO_WIDTH, abs=1e-6) and world.ego_lane == 0
+
+
+def test_ego_off_the_road_is_a_typed_error_naming_scenario_and_seed(world: HighwayWorld) -> None:
+    world.reset(random(0, seed=77))
+    e = world.ego
+    # Put the ego off-road behind the world's back, as the old lane hint did: its front bumper
+    # 2.7 m left of the centre line of the lane passed, heading 47 deg.
+    y = world.network.y_of(world.road.lane_center(1) + 2.7)
+    libsumo.vehicle.moveToXY("ego", "hw", 1, e.s + 2.5, y, 43.0, 2)
+    with pytest.raises(EgoLostError) as err:
+        world.step()
+    assert isinstance(err.value, SumoError)
+    assert err.value.scenario == "random_n0_s77" and err.value.seed == 77
+    assert "random_n0_s77" in str(err.value) and "77" in str(err.value) and "off the road" in str(err.value)
