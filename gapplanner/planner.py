@@ -260,6 +260,15 @@ class Planner:
             [self._lat.x_keep if k is None else self._lat.x_change.get(k, np.zeros((n, 4))) for k in keys]
         )
         self._lat_X_keep = np.ascontiguousarray(self._lat_X[[self._key_row[None]]])  # (1, N, 4)
+        # The key batches of _lateral_profiles for 0, 1 and 2 neighbour lanes (read-only).
+        self._lat_batches: dict[tuple[int | None, ...], tuple[FloatArray, BoolArray]] = {}
+        for n_side in (0, 1, 2):
+            direct = [p.k_duration for p in self._pairs if p.k_delay == 0] * n_side
+            batch_keys = (None, *direct, *(self._holds if n_side else ()))
+            X_b, valid_b = self._gather_lat_batch(batch_keys)
+            X_b.setflags(write=False)
+            valid_b.setflags(write=False)
+            self._lat_batches[batch_keys] = (X_b, valid_b)
         centres = np.array([self.road.lane_center(j) for j in range(self.road.n_lanes)])
         self._lane_left = centres - 0.5 * self.road.lane_width
         self._lane_right = centres + 0.5 * self.road.lane_width
@@ -394,6 +403,21 @@ class Planner:
 
     # ---- step 2: lateral profiles
 
+    def _lat_batch(self, keys: tuple[int | None, ...]) -> tuple[FloatArray, BoolArray]:
+        """The closed-form maps (P, N, 4) and the existence (P,) of manoeuvres ``keys``; the
+        batches a cycle uses (keep lane, then the lane changes of 0, 1 or 2 lanes) come from
+        ``__init__``, others are gathered."""
+        batch = self._lat_batches.get(keys)
+        if batch is None:
+            batch = self._gather_lat_batch(keys)
+        return batch
+
+    def _gather_lat_batch(self, keys: tuple[int | None, ...]) -> tuple[FloatArray, BoolArray]:
+        """:meth:`_lat_batch` by gathering the rows of ``self._lat_X``."""
+        X = self._lat_X[[self._key_row[k] for k in keys]]  # (P, N, 4)
+        valid = np.array([k is None or k in self._lat.x_change for k in keys], dtype=np.bool_)
+        return X, valid
+
     def _lateral_jerks(
         self, x0: FloatArray, targets: FloatArray, keys: Sequence[int | None]
     ) -> tuple[FloatArray, IntArray, BoolArray]:
@@ -417,12 +441,12 @@ class Planner:
         P = np.empty((n_p, 4))
         P[:, :3] = x0
         P[:, 3] = targets
-        X = self._lat_X[[self._key_row[k] for k in keys]]  # (P, N, 4)
+        X, valid_keys = self._lat_batch(tuple(keys))
         U = np.einsum("pij,pj->pi", X, P)
         a_x0 = (x0 @ m.Fa.T)[None, :] if x0.ndim == 1 else _rowwise(x0, m.Fa.T)
         A_all = a_x0 + _rowwise(U, self._lat_Ma_T)
         n_solves = np.zeros(n_p, dtype=np.int64)
-        valid = np.array([k is None or k in lat.x_change for k in keys], dtype=np.bool_)
+        valid = valid_keys.copy()
         amax = self.config.max_lat_accel
         for i in np.flatnonzero(
             valid & (np.abs(A_all[:, 1:]).max(axis=1) > amax + SHORTCUT_TOLERANCE)
@@ -692,6 +716,7 @@ class Planner:
             fol_idx=sentinel,
             role_idx=lead_idx[None] if n_obj else np.zeros((0, 1), dtype=np.int64),
             role_mask=np.ones((n_obj, 1, n), dtype=np.bool_),
+            open_below=True,
         )
 
     def _build(self, scene: Scene, gaps: tuple[Gap, ...], own: Gap | None) -> _Cycle:
@@ -872,18 +897,24 @@ class Planner:
         a: FloatArray,
         pr: LongitudinalProblems,
         rows: IntArray | slice,
+        open_below: bool = False,
     ) -> FloatArray:
         """Largest violation of any row of candidates ``rows``, (C,) [m, m/s, m/s^2].
 
-        Recomputed from the states, independent of what a solver reports.
+        Recomputed from the states, independent of what a solver reports. ``open_below``: every
+        lower bound (``follow_lower``, ``ttc_lower``) is ``-inf``, so their terms (``-inf``) are
+        left out; the maximum is the same.
         """
         cfg = self.config
         viol = np.maximum(a - cfg.max_accel, -cfg.max_decel - a)
         viol = np.maximum(viol, np.maximum(v - cfg.max_speed, -v))
         viol = np.maximum(viol, s + cfg.time_headway * v - pr.lead_upper[rows])
-        viol = np.maximum(viol, pr.follow_lower[rows] - s)
         st = s + cfg.min_ttc * v
-        viol = np.maximum(viol, np.maximum(st - pr.ttc_upper[rows], pr.ttc_lower[rows] - st))
+        if open_below:
+            viol = np.maximum(viol, st - pr.ttc_upper[rows])
+        else:
+            viol = np.maximum(viol, pr.follow_lower[rows] - s)
+            viol = np.maximum(viol, np.maximum(st - pr.ttc_upper[rows], pr.ttc_lower[rows] - st))
         return np.asarray(viol.max(axis=1))
 
     def _safety(
@@ -932,14 +963,18 @@ class Planner:
         # s_k <= s_k + h v_k (v_k >= 0) and a(t) between min(a0,-dmax) and max(a0,amax).
         a_hi = max(x0[2], cfg.max_accel)
         a_lo = min(x0[2], -cfg.max_decel)
-        s_max = x0[0] + x0[1] * self._t1 + a_hi * self._half_t2
         s_min = x0[0] + x0[1] * self._t1 + a_lo * self._half_t2
-        impossible = (
-            (lower > upper).any(axis=1)
-            | (pr.ttc_lower > pr.ttc_upper).any(axis=1)
-            | (lower > s_max[None, :]).any(axis=1)
-            | (upper < s_min[None, :]).any(axis=1)
-        )
+        open_below = cyc.open_below
+        if open_below:  # lower bounds all -inf: only the leader side can be unreachable
+            impossible = (upper < s_min[None, :]).any(axis=1)
+        else:
+            s_max = x0[0] + x0[1] * self._t1 + a_hi * self._half_t2
+            impossible = (
+                (lower > upper).any(axis=1)
+                | (pr.ttc_lower > pr.ttc_upper).any(axis=1)
+                | (lower > s_max[None, :]).any(axis=1)
+                | (upper < s_min[None, :]).any(axis=1)
+            )
         verdict[(verdict == _OK) & impossible] = _INFEASIBLE
         live = verdict == _OK
 
@@ -948,7 +983,7 @@ class Planner:
         u_base = lon.x_unc @ p_base
         U = u_base[None, :] + pr.s_target[:, None] * lon.x_unc[:, 4][None, :]
         s, v, a = self._states(U, x0)
-        viol = self._violation(s, v, a, pr, slice(None))
+        viol = self._violation(s, v, a, pr, slice(None), open_below)
         shortcut = live & (viol <= SHORTCUT_TOLERANCE)
         # Weighted (jerk, speed, gap fit) terms (3, C) and violations (C,) of the current U of
         # each candidate: computed once per U (the shortcut rows keep theirs, solved rows are
@@ -1047,7 +1082,7 @@ class Planner:
                 U_r = U[rows]
                 s_r, v_r, a_r = self._states(U_r, x0)
                 s[rows], v[rows], a[rows] = s_r, v_r, a_r
-                viol[rows] = self._violation(s_r, v_r, a_r, pr, rows)
+                viol[rows] = self._violation(s_r, v_r, a_r, pr, rows, open_below)
                 lon_terms[:, rows] = self._lon_cost(U_r, v_r, s_r, pr.s_target[rows])
             if first_round:
                 rows = np.concatenate([sc_rows, rows])
@@ -1188,6 +1223,8 @@ class _Cycle:
     """(R, C) row into ``pred`` of each applying relevant role (see :meth:`Planner._safety`)."""
     role_mask: BoolArray
     """(R, C, N) knots at which each role applies to each candidate."""
+    open_below: bool = False
+    """Every ``follow_lower`` and ``ttc_lower`` entry is ``-inf`` (no relevant follower)."""
 
 
 def _safe_solve(solver: QPSolver, q: FloatArray, l: FloatArray, u: FloatArray) -> QPSolution:
