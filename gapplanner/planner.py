@@ -131,6 +131,36 @@ class _Pair:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
+class _LatLayout:
+    """The constant structure of one set of lateral profiles (``P`` profiles, ``N`` knots);
+    see :meth:`Planner._lat_layout`. Arrays are read-only."""
+
+    keys: tuple[int | None, ...]
+    """Manoeuvre of each row solved from the measured state."""
+    targets: FloatArray
+    """Target offset of each of those rows [m]."""
+    src: IntArray
+    """(P,) the solved row each profile starts from."""
+    take: BoolArray
+    """(P, N) the jerk of knot k comes from that row (else from ``template``)."""
+    template: FloatArray
+    """(P, N) the lane changes from rest after the delay knot [m/s^3], zeros elsewhere."""
+    rest_ok: BoolArray
+    """(P,) the lane change from rest exists (True where there is none)."""
+    count: BoolArray
+    """(P,) the profile counts its row's solver calls (a shared hold counts once)."""
+    tgt: FloatArray
+    """(P,) target lane centre [m]."""
+    end_knot: IntArray
+    """(P,) knot at which the manoeuvre ends (N+1 for keep lane)."""
+    after_end: BoolArray
+    """(P, N+1) knot k is at or after the end knot."""
+    lanes_of: tuple[int, ...]
+    durations: tuple[float | None, ...]
+    delays: tuple[float | None, ...]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
 class _KeepLane:
     """The keep-lane profile of one lateral state, as :meth:`Planner._lateral_profiles` returns it
     (one profile: occupancy (1, n_lanes, N+1), validity (1,), lateral cost (1,))."""
@@ -294,6 +324,12 @@ class Planner:
             )
             for i, key in enumerate(rest_keys):
                 self._from_rest[key] = (u_rest[i], bool(ok_rest[i]))
+        # The profile layouts of every ego lane with each set of neighbour lanes.
+        self._lat_layouts: dict[tuple[int, tuple[int, ...]], _LatLayout] = {}
+        for j in range(self.road.n_lanes):
+            side = [lane for lane in (j - 1, j + 1) if 0 <= lane < self.road.n_lanes]
+            for subset in ((), *((lane,) for lane in side), tuple(side)):
+                self._lat_layouts.setdefault((j, subset), self._lat_layout(j, subset))
         # Keep lane at rest on a lane centre (lateral state zero, the common case while
         # following the own gap): the profile depends only on (lane, ego width), so it is
         # planned once here for the default ego width, by the same code as any other cycle.
@@ -542,19 +578,14 @@ class Planner:
         )
         return _KeepLane(profile, occ, ok, c_jerk + c_lane)
 
-    def _keep_lane_profile(self, x0: FloatArray, ego_lane: int, width: float) -> _KeepLane:
-        """Keep lane alone from the lateral state ``x0`` (d, d', d'') (3,) [m, m/s, m/s^2]."""
-        profiles, occ, ok, cost = self._plan_lateral(x0, ego_lane, (), width)
-        return _KeepLane(profiles[0], occ, ok, cost)
-
-    def _plan_lateral(
-        self, x0: FloatArray, ego_lane: int, lanes: Sequence[int], width: float
-    ) -> tuple[list[LateralProfile], BoolArray, BoolArray, FloatArray]:
-        """:meth:`_lateral_profiles` from the lateral state ``x0`` (3,) of an ego ``width`` [m] wide."""
-        cfg, road = self.config, self.road
-        n = self._n
+    def _lat_layout(self, ego_lane: int, lanes: tuple[int, ...]) -> _LatLayout:
+        """How the profiles of :meth:`_plan_lateral` are put together for an ego on ``ego_lane``
+        and lane changes to ``lanes``: keep lane (profile 0), then every (delay, duration) pair
+        to each lane. The rows solved from the measured state are keep lane, the immediate lane
+        changes and the holds; a delayed profile is its hold up to the delay knot, then the lane
+        change from rest (``self._from_rest``), then zeros."""
+        road, n = self.road, self._n
         centre = road.lane_center(ego_lane)
-        # Rows solved from the measured state: keep lane, immediate changes, holds.
         keys: list[int | None] = [None]
         targets = [centre]
         for lane in lanes:
@@ -566,20 +597,20 @@ class Planner:
         holds = self._holds if lanes else ()  # keep lane alone needs no hold
         keys.extend(holds)
         targets.extend([centre] * len(holds))
-        U_direct, solves_direct, valid_direct = self._lateral_jerks(x0, np.array(targets), keys)
         hold_row = {k: n_direct + i for i, k in enumerate(holds)}
-        hold_counted: set[int] = set()
-
         n_prof = 1 + len(lanes) * len(self._pairs)
-        U = np.zeros((n_prof, n))
+        src = np.zeros(n_prof, dtype=np.int64)
+        take = np.ones((n_prof, n), dtype=np.bool_)
+        template = np.zeros((n_prof, n))
+        rest_ok = np.ones(n_prof, dtype=np.bool_)
+        count = np.ones(n_prof, dtype=np.bool_)
         tgt = np.empty(n_prof)
         end_knot = _filled_int(n_prof, n + 1)
-        valid = np.zeros(n_prof, dtype=np.bool_)
-        n_solves = np.zeros(n_prof, dtype=np.int64)
+        tgt[0] = centre
         lanes_of = [ego_lane]
         durations: list[float | None] = [None]
         delays: list[float | None] = [None]
-        U[0], tgt[0], valid[0], n_solves[0] = U_direct[0], centre, valid_direct[0], solves_direct[0]
+        hold_counted: set[int] = set()
         i, r = 1, 1
         for lane in lanes:
             for pair in self._pairs:
@@ -589,26 +620,55 @@ class Planner:
                 durations.append(pair.duration)
                 delays.append(pair.delay)
                 if pair.k_delay == 0:
-                    U[i], valid[i], n_solves[i] = U_direct[r], valid_direct[r], solves_direct[r]
+                    src[i] = r
                     r += 1
                 else:
                     h = hold_row[pair.k_delay]
                     u_rest, ok_rest = self._from_rest[(ego_lane, lane, pair.k_duration)]
-                    U[i, : pair.k_delay] = U_direct[h, : pair.k_delay]
-                    U[i, pair.k_delay : end_knot[i]] = u_rest[: pair.k_duration]
-                    valid[i] = valid_direct[h] and ok_rest
-                    if h not in hold_counted:  # a hold shared by several profiles counts once
-                        hold_counted.add(h)
-                        n_solves[i] = solves_direct[h]
+                    src[i] = h
+                    take[i, pair.k_delay :] = False
+                    template[i, pair.k_delay : end_knot[i]] = u_rest[: pair.k_duration]
+                    rest_ok[i] = ok_rest
+                    count[i] = h not in hold_counted  # a hold shared by several profiles counts once
+                    hold_counted.add(h)
                 i += 1
+        after_end = np.arange(n + 1)[None, :] >= end_knot[:, None]
+        arrays = (src, take, template, rest_ok, count, tgt, end_knot, after_end)
+        for arr in arrays:
+            arr.setflags(write=False)
+        targets_arr = np.array(targets)
+        targets_arr.setflags(write=False)
+        return _LatLayout(tuple(keys), targets_arr, *arrays, tuple(lanes_of), tuple(durations), tuple(delays))
+
+    def _keep_lane_profile(self, x0: FloatArray, ego_lane: int, width: float) -> _KeepLane:
+        """Keep lane alone from the lateral state ``x0`` (d, d', d'') (3,) [m, m/s, m/s^2]."""
+        profiles, occ, ok, cost = self._plan_lateral(x0, ego_lane, (), width)
+        return _KeepLane(profiles[0], occ, ok, cost)
+
+    def _plan_lateral(
+        self, x0: FloatArray, ego_lane: int, lanes: Sequence[int], width: float
+    ) -> tuple[list[LateralProfile], BoolArray, BoolArray, FloatArray]:
+        """:meth:`_lateral_profiles` from the lateral state ``x0`` (3,) of an ego ``width`` [m] wide."""
+        cfg = self.config
+        n = self._n
+        lay = self._lat_layouts.get((ego_lane, tuple(lanes)))
+        if lay is None:
+            lay = self._lat_layout(ego_lane, tuple(lanes))
+        U_direct, solves_direct, valid_direct = self._lateral_jerks(x0, lay.targets, lay.keys)
+        # Assemble the profiles from the direct rows and the precomputed lane changes from rest.
+        U = np.where(lay.take, U_direct[lay.src], lay.template)
+        valid = valid_direct[lay.src] & lay.rest_ok
+        n_solves = np.where(lay.count, solves_direct[lay.src], 0)
+        tgt = lay.tgt
+        lanes_of, durations, delays = lay.lanes_of, lay.durations, lay.delays
+        n_prof = tgt.shape[0]
         K = n + 1
         DDA = (x0 @ self._lat_F_T)[None, :] + _rowwise(U, self._lat_M_T)
         D, DV, DA = DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
         tol = cfg.feasibility_tolerance
         ok = valid & (np.abs(DA[:, 1:]).max(axis=1) <= cfg.max_lat_accel + tol)
         if lanes or tol < 0.0:  # keep lane alone has no end knot (end_err would be 0)
-            after_end = np.arange(n + 1)[None, :] >= end_knot[:, None]
-            end_err = np.where(after_end, np.abs(D - tgt[:, None]), 0.0)
+            end_err = np.where(lay.after_end, np.abs(D - tgt[:, None]), 0.0)
             ok &= end_err.max(axis=1) <= tol
         w = cfg.weights
         c_jerk = w.lat_jerk * np.einsum("ij,ij->i", U, U)
