@@ -7,7 +7,8 @@ and QPs per cycle, how many candidates the unconstrained shortcut decided, and, 
 run, the same QPs solved naively: one CasADi ``Opti`` problem built and solved (IPOPT) per QP,
 lateral and longitudinal, on a few of the same scenes. The OSQP back-end is timed as well, and
 the default configuration without delayed lane changes (``lane_change_delays=(0.0,)``), and
-``plan_gap`` toward one chosen gap per scene (what the environment calls every step).
+``plan_gap`` toward one chosen gap per scene (what the environment calls every step), also
+per kind of gap (keep lane, keep lane at rest on the lane centre, lane change).
 
 Run on one core::
 

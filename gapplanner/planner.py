@@ -419,10 +419,12 @@ class Planner:
     def _plan_one(self, ego: EgoState, objects: Sequence[ObjectState], gap_id: GapId) -> GapPlan | None:
         """:meth:`plan_gap`: the work of one gap only, with the numbers of a full cycle.
 
-        Validation is the same; gaps are enumerated on the ego lane (the ego's own gap, whose
-        leader constrains every lane change while the ego is still in its lane) and on the gap's
-        lane only; lateral profiles are planned for that lane only and candidates built for that
-        gap only; no fallback. Every per-candidate number is computed row by row
+        Validation is the same; of the gaps only two records are built, the ego's own gap (whose
+        leader constrains every lane change while the ego is still in its lane) and the chosen
+        one (:func:`~gapplanner.gaps.own_and_chosen_gap`); lateral profiles are planned for that
+        gap's lane only (the own gap: keep lane alone, :meth:`_build_keep`) and candidates built
+        for that gap only; no fallback, no statistics. Every per-candidate number is computed row
+        by row
         (:func:`_rowwise`, element-wise operations, per-row reductions), and the branch and bound
         runs per gap, so the result equals ``plan(ego, objects, gap_id).plan_for(gap_id)``.
         """
