@@ -436,6 +436,9 @@ class Planner:
         gaps = (chosen,)
         keep = own is not None and chosen.id == own.id  # the ego's own gap: keep lane alone
         cycle = self._build_keep(scene, chosen) if keep else self._build(scene, gaps, own)
+        one = self._decide_one(cycle) if keep else None
+        if one is not None:
+            return one
         plans, _, _ = self._decide(cycle, with_stats=False)
         return plans[0]
 
@@ -1005,6 +1008,72 @@ class Planner:
             np.where(mask, ttc, np.inf).min(axis=(0, 2)),
             np.where(mask, thw, np.inf).min(axis=(0, 2)),
         )
+
+    def _decide_one(self, cyc: _Cycle) -> GapPlan | None:
+        """:meth:`_decide` of a cycle with one gap and one candidate (the own gap's keep lane,
+        :meth:`_build_keep`), without the batch bookkeeping: the same checks, solve and
+        numbers, in the same order. ``None`` when the candidate's cost bound is not finite
+        (the branch and bound's corner cases are left to :meth:`_decide`)."""
+        cfg, lon = self.config, self._lon
+        pr = cyc.problems
+        x0 = pr.x0
+        upper = pr.lead_upper
+        gap = cyc.gaps[0]
+        inf = np.inf
+        open_below = cyc.open_below
+        if not open_below or pr.s_target.shape[0] != 1:
+            return None
+        if not bool(cyc.prof_ok[0]):
+            return GapPlan(gap, False, None, None, inf, inf, None, "lateral", None)
+        a_lo = min(x0[2], -cfg.max_decel)
+        s_min = x0[0] + x0[1] * self._t1 + a_lo * self._half_t2
+        if bool((upper < s_min[None, :]).any()):
+            return GapPlan(gap, False, None, None, inf, inf, None, "infeasible", None)
+        p_base = np.array([x0[0], x0[1], x0[2], pr.v_des, 0.0])
+        u_base = lon.x_unc @ p_base
+        U = u_base[None, :] + pr.s_target[:, None] * lon.x_unc[:, 4][None, :]
+        s, v, a = self._states(U, x0)
+        viol = self._violation(s, v, a, pr, slice(None), True)
+        lon_terms = self._lon_cost(U, v, s, pr.s_target)
+        if not float(viol[0]) <= SHORTCUT_TOLERANCE:  # to the solver
+            bound = cyc.lat_cost[pr.profile_index] + lon_terms.sum(axis=0)
+            if not float(bound[0]) < inf:
+                return None
+            n = self._n
+            off = lon.B @ x0
+            lo_r = self._lon_lower - off
+            up_r = self._lon_upper - off
+            q_base = lon.G @ p_base
+            q_tgt = lon.G[:, 4]
+            up_r[2 * n : 3 * n] = upper[0] - off[2 * n : 3 * n]
+            lo_r[3 * n : 4 * n] = pr.follow_lower[0] - off[3 * n : 4 * n]
+            up_r[4 * n :] = pr.ttc_upper[0] - off[4 * n :]
+            lo_r[4 * n :] = pr.ttc_lower[0] - off[4 * n :]
+            sol = _safe_solve(self._lon_solver, q_base + pr.s_target[0] * q_tgt, lo_r, up_r)
+            if not (sol.solved and sol.x is not None):
+                reason = "infeasible" if sol.status in _INFEASIBLE_STATUS else "solver"
+                return GapPlan(gap, False, None, None, inf, inf, None, reason, None)
+            U[0] = sol.x
+            s, v, a = self._states(U, x0)
+            viol = self._violation(s, v, a, pr, slice(None), True)
+            lon_terms = self._lon_cost(U, v, s, pr.s_target)
+        rows = np.zeros(1, dtype=np.int64)
+        ttc_r, thw_r = self._safety(cyc, rows, s, v)
+        cost = cyc.lat_cost[pr.profile_index] + lon_terms.sum(axis=0)
+        vio, ttc, thw = float(viol[0]), float(ttc_r[0]), float(thw_r[0])
+        if vio > cfg.feasibility_tolerance:
+            reason = "constraint"
+        elif ttc < cfg.min_ttc:
+            reason = "ttc"
+        elif thw < cfg.min_thw:
+            reason = "thw"
+        elif not float(cost[0]) < inf:
+            reason = "infeasible"
+        else:
+            best = rows
+            verdict = rows.copy()  # _OK
+            return self._records(cyc, best, verdict, lon_terms, ttc_r, thw_r, U, s, v, a)[0]
+        return GapPlan(gap, False, None, None, inf, inf, None, reason, None)
 
     def _decide(
         self, cyc: _Cycle, *, with_stats: bool = True
