@@ -26,7 +26,6 @@ import json
 import math
 import multiprocessing as mp
 import os
-import tempfile
 import time
 import traceback
 import zlib
@@ -39,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from rlselect.agents import AGENT_KINDS, Agent, make_agent
+from rlselect.dataset import atomic_write
 
 # ----------------------------------------------------------------------------- records
 
@@ -209,19 +209,9 @@ class EvalPlan:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temporary file in the same directory, fsync, rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    """Write ``text`` to ``path`` atomically (:func:`rlselect.dataset.atomic_write`)."""
+    with atomic_write(path) as handle:
+        handle.write(text.encode("utf-8"))
 
 
 class UnitStore:
