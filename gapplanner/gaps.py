@@ -44,6 +44,23 @@ def _features(
     )
 
 
+def _gap(
+    scene: Scene,
+    config: PlannerConfig,
+    lane: int,
+    leader: ObjectState | None,
+    follower: ObjectState | None,
+    rear_s: float,
+    front_s: float,
+    previous_gap: GapId | None,
+) -> Gap:
+    """The gap of ``lane`` between ``follower`` and ``leader`` (bounds [m]) with its features."""
+    gap_id = GapId(lane, None if leader is None else leader.id, None if follower is None else follower.id)
+    speed = config.desired_speed if leader is None else leader.speed
+    features = _features(scene, gap_id, rear_s, front_s, speed, config, previous_gap)
+    return Gap(gap_id, lane, rear_s, front_s, speed, leader, follower, features)
+
+
 def enumerate_gaps(
     scene: Scene,
     road: Road,
@@ -79,22 +96,7 @@ def enumerate_gaps(
             rear_s, front_s = rears[k], fronts[k]
             if front_s - rear_s <= 0.0:
                 continue
-            gap_id = GapId(
-                lane, None if leader is None else leader.id, None if follower is None else follower.id
-            )
-            speed = config.desired_speed if leader is None else leader.speed
-            gaps.append(
-                Gap(
-                    gap_id,
-                    lane,
-                    rear_s,
-                    front_s,
-                    speed,
-                    leader,
-                    follower,
-                    _features(scene, gap_id, rear_s, front_s, speed, config, previous_gap),
-                )
-            )
+            gaps.append(_gap(scene, config, lane, leader, follower, rear_s, front_s, previous_gap))
     return tuple(gaps)
 
 
@@ -122,18 +124,7 @@ def own_and_chosen_gap(
     def make(lane: int, order: list[int], k: int, rear_s: float, front_s: float) -> Gap:
         follower = None if k == 0 else objects[order[k - 1]]
         leader = None if k == len(order) else objects[order[k]]
-        gid = GapId(lane, None if leader is None else leader.id, None if follower is None else follower.id)
-        speed = config.desired_speed if leader is None else leader.speed
-        return Gap(
-            gid,
-            lane,
-            rear_s,
-            front_s,
-            speed,
-            leader,
-            follower,
-            _features(scene, gid, rear_s, front_s, speed, config, gap_id),
-        )
+        return _gap(scene, config, lane, leader, follower, rear_s, front_s, gap_id)
 
     for lane in dict.fromkeys((ego_lane, gap_id.lane)):
         idx = np.flatnonzero(visible & scene.in_lane[:, lane])

@@ -9,8 +9,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -18,18 +20,22 @@ import numpy as np
 from rlselect.agents import AGENT_LABELS
 from rlselect.evaluate import Summary
 
-AGENT_COLORS: dict[str, str] = {
-    "random": "#8c8c8c",
-    "greedy": "#ff7f0e",
-    "sumo": "#9467bd",
-    "highlevel": "#1f77b4",
-    "options": "#d62728",
-}
+AGENT_COLORS: Mapping[str, str] = MappingProxyType(
+    {
+        "random": "#8c8c8c",
+        "greedy": "#ff7f0e",
+        "sumo": "#9467bd",
+        "highlevel": "#1f77b4",
+        "options": "#d62728",
+    }
+)
 CRITICAL_COLORS: tuple[str, ...] = ("#1f77b4", "#2ca02c", "#bcbd22", "#17becf")
-CRITICAL_LABELS: dict[str, str] = {
-    "critical_boxed_in": "boxed in (Fig. 7 cars)",
-    "critical_brake_to_merge": "brake to merge (Fig. 3 cars)",
-}
+CRITICAL_LABELS: Mapping[str, str] = MappingProxyType(
+    {
+        "critical_boxed_in": "boxed in (Fig. 7 cars)",
+        "critical_brake_to_merge": "brake to merge (Fig. 3 cars)",
+    }
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,6 +75,11 @@ def plot_speed_vs_density(summary: Summary, path: Path, title: str | None = None
     ax.set_title(title or "Average speed in the randomly generated scenarios")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="best")
+    return _save(plt, fig, path)
+
+
+def _save(plt: Any, fig: Any, path: Path) -> Path:
+    """Lay out ``fig``, write it as PNG at ``path`` (folders created) and close it."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -109,12 +120,7 @@ def plot_critical(summary: Summary, path: Path) -> Path:
         ax.set_title(("a) ", "b) ")[panel] + ("Average speed" if attr == "speed" else "Duration"))
         ax.grid(True, axis="y", alpha=0.3)
     axes[0].legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def write_plots(summary: Summary, out_dir: Path) -> PlotFiles:
