@@ -18,8 +18,9 @@ given at construction, with ``q``, ``l``, ``u`` changing per solve (``+-inf`` fo
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Protocol
 
 import numpy as np
@@ -57,16 +58,18 @@ class QPSolver(Protocol):
 SolverFactory = Callable[[FloatArray, FloatArray], QPSolver]
 """Builds a solver from the constant ``(H, A)``."""
 
-_DAQP_STATUS = {
-    1: "solved",
-    2: "soft_optimal",
-    -1: "infeasible",
-    -2: "cycling",
-    -3: "unbounded",
-    -4: "iteration_limit",
-    -5: "nonconvex",
-    -6: "initial_overdetermined",
-}
+_DAQP_STATUS: Mapping[int, str] = MappingProxyType(
+    {
+        1: "solved",
+        2: "soft_optimal",
+        -1: "infeasible",
+        -2: "cycling",
+        -3: "unbounded",
+        -4: "iteration_limit",
+        -5: "nonconvex",
+        -6: "initial_overdetermined",
+    }
+)
 
 
 class DaqpSolver:
@@ -113,16 +116,18 @@ class OsqpSolver:
 
     name = "osqp"
 
-    SETTINGS: dict[str, float | int | bool] = {  # noqa: RUF012 - read-only class constant
-        "eps_abs": 1e-7,
-        "eps_rel": 1e-7,
-        "eps_prim_inf": 1e-6,
-        "eps_dual_inf": 1e-6,
-        "polishing": True,
-        "warm_starting": True,
-        "max_iter": 20000,
-        "verbose": False,
-    }
+    SETTINGS: Mapping[str, float | int | bool] = MappingProxyType(
+        {
+            "eps_abs": 1e-7,
+            "eps_rel": 1e-7,
+            "eps_prim_inf": 1e-6,
+            "eps_dual_inf": 1e-6,
+            "polishing": True,
+            "warm_starting": True,
+            "max_iter": 20000,
+            "verbose": False,
+        }
+    )
 
     def __init__(self, H: FloatArray, A: FloatArray) -> None:
         import osqp
