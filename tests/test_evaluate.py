@@ -200,3 +200,26 @@ def test_reduced_sumo_evaluation_cli_writes_csv_json_png(tmp_path: Path) -> None
     assert len(rows) == 1 + 6
     assert main(argv) == 0  # resumed: nothing left to run
     assert json.loads((out / "summary.json").read_text())["episodes"] == 6
+
+
+def test_claim_checks_report_a_violated_ordering_and_a_second_solver() -> None:
+    """The checks are not tautological: swap greedy and options, let random solve too, crash once."""
+    plan = _plan()
+    recs = []
+    for u in plan.units():
+        r = fake_runner(u, plan, {})
+        speed = {"greedy": 26.0, "options": 23.0}.get(r.agent, r.avg_speed)
+        solved = r.kind == "critical" and r.agent in ("options", "random")
+        collisions = 1 if r.agent == "options" and r.scenario == "eval_n10_0" else 0
+        recs.append(
+            EpisodeRecord(
+                **{**r.to_json(), "avg_speed": speed, "solved": solved, "collisions": collisions}  # type: ignore[arg-type]
+            )
+        )
+    checks = {c: h for c, h, _ in claim_checks(aggregate(recs))}
+    assert checks, "no claims were checked"
+    failing = [c for c, h in checks.items() if h is False]
+    assert any("ordering" in c for c in failing), checks
+    assert any("every density" in c for c in failing), checks
+    assert any("only the options agent" in c for c in failing), checks
+    assert any("collides" in c for c in failing), checks
