@@ -57,6 +57,11 @@ class PlannerConfig:
     """Safety check: minimum time-to-collision against relevant vehicles [s]."""
     min_thw: float = 0.5
     """Safety check: minimum time headway against relevant vehicles [s]."""
+    clearance_lon: float = 1.0
+    """Collision check: longitudinal margin added to the bodies of the ego and every other
+    vehicle it could reach (not only the relevant ones) [m]."""
+    clearance_lat: float = 0.2
+    """Collision check: lateral margin added to the bodies [m]."""
     sensor_range: float = 80.0
     """Objects and gaps are considered within this distance ahead and behind [m]."""
     lane_occupancy_margin: float = 0.1
@@ -92,6 +97,8 @@ class PlannerConfig:
             "time_headway",
             "min_ttc",
             "min_thw",
+            "clearance_lon",
+            "clearance_lat",
             "lane_occupancy_margin",
             "feasibility_tolerance",
         ):

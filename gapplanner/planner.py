@@ -58,7 +58,7 @@ from gapplanner.records import (
     Trajectory,
 )
 from gapplanner.road import Road, StraightRoad
-from gapplanner.safety import ttc_thw
+from gapplanner.safety import body_conflicts, ttc_thw
 from gapplanner.solvers import QPSolution, QPSolver, SolverFactory, solver_factory
 from gapplanner.validation import Scene, validate_inputs
 
@@ -73,8 +73,8 @@ SHORTCUT_TOLERANCE = 1e-9
 """An unconstrained minimiser counts as the constrained optimum if no row is violated by more."""
 
 # Verdict codes of a candidate; a gap reports the largest code among its candidates.
-_OK, _LATERAL, _INFEASIBLE, _SOLVER, _CONSTRAINT, _THW, _TTC = range(7)
-_REASONS = ("", "lateral", "infeasible", "solver", "constraint", "thw", "ttc")
+_OK, _LATERAL, _INFEASIBLE, _SOLVER, _CONSTRAINT, _THW, _TTC, _COLLISION = range(8)
+_REASONS = ("", "lateral", "infeasible", "solver", "constraint", "thw", "ttc", "collision")
 _INFEASIBLE_STATUS = frozenset({"infeasible", "primal infeasible"})
 
 
@@ -380,6 +380,34 @@ class Planner:
         if not isinstance(gap_id, GapId):
             raise PlannerInputError("gap_id", "must be a GapId")
         return _without_traceback(self._plan_one, ego, objects, gap_id)
+
+    def conflicts(
+        self, ego: EgoState, objects: Sequence[ObjectState], trajectory: Trajectory, elapsed: float = 0.0
+    ) -> tuple[str, ...]:
+        """Ids of the objects whose clearance box ``trajectory`` (planned ``elapsed`` [s] ago)
+        enters under constant-velocity prediction, in input order: the planner's collision check
+        (:meth:`_obstacles`, :func:`gapplanner.safety.body_conflicts`) applied to a given path.
+
+        For a trajectory still being followed after its gap could not be replanned (e.g. a
+        vehicle cut in and split the gap): an empty result means it stays clear of the current
+        objects. Only its knots from ``elapsed`` on are checked.
+
+        Raises:
+            PlannerInputError: bad input, naming the field.
+        """
+        if not isinstance(trajectory, Trajectory):
+            raise PlannerInputError("trajectory", "must be a Trajectory")
+        if not (math.isfinite(elapsed) and 0.0 <= elapsed <= float(trajectory.t[-1])):
+            raise PlannerInputError("elapsed", f"must lie in [0, {float(trajectory.t[-1])}], got {elapsed!r}")
+        scene = validate_inputs(ego, objects, self.road, self.config.lane_occupancy_margin)
+        keep = trajectory.t >= trajectory.t[0] + elapsed - 1e-9
+        t = trajectory.t[keep] - trajectory.t[keep][0]
+        obs = self._obstacles(scene, t)
+        hit = [
+            bool(self._collides(scene, obs.take(j), trajectory.s[keep][None], trajectory.d[keep][None])[0])
+            for j in range(obs.index.shape[0])
+        ]
+        return tuple(scene.ids[int(i)] for i, h in zip(obs.index, hit, strict=True) if h)
 
     def longitudinal_problems(
         self, ego: EgoState, objects: Sequence[ObjectState]
@@ -709,6 +737,50 @@ class Planner:
         )
         return np.asarray(overlap > self.config.lane_occupancy_margin)
 
+    def _obstacles(self, scene: Scene, t: FloatArray) -> _Obstacles:
+        """The vehicles the collision check covers, predicted at times ``t`` (K,) [s] from now.
+
+        Every object is covered except (a) a follower: its centre is behind the ego's and its
+        body overlaps the ego's laterally now (its distance is its own responsibility, as in
+        :meth:`_build`), (b) one already inside the clearance box now (nothing the ego plans
+        can change that; the leader rows deal with a vehicle ahead) and (c) one that cannot come
+        near the ego's reachable positions within ``t`` (speed in [0, max_speed], acceleration
+        within the limits).
+        """
+        cfg = self.config
+        ego = scene.ego
+        if not scene.objects:
+            return _Obstacles.none(t.shape[0])
+        half_l = 0.5 * (scene.length + ego.length) + cfg.clearance_lon
+        half_w = 0.5 * (scene.width + ego.width) + cfg.clearance_lat
+        lat_now = np.abs(scene.d - ego.d)
+        lon_now = np.abs(scene.s - ego.s)
+        follower = (scene.s < ego.s) & (lat_now < 0.5 * (scene.width + ego.width))
+        inside = (lon_now < half_l) & (lat_now < half_w)
+        pred = predict_constant_velocity(scene.s, scene.speed, t)
+        s_lo = ego.s + np.maximum(ego.speed * t - 0.5 * cfg.max_decel * t * t, 0.0)
+        s_hi = ego.s + np.minimum(ego.speed * t + 0.5 * cfg.max_accel * t * t, cfg.max_speed * t)
+        reach = half_l[:, None]
+        near = ((pred > s_lo[None, :] - reach) & (pred < s_hi[None, :] + reach)).any(axis=1)
+        idx = np.flatnonzero(near & ~follower & ~inside)
+        return _Obstacles(idx, pred[idx], scene.d[idx], scene.length[idx], scene.width[idx])
+
+    def _collides(self, scene: Scene, obs: _Obstacles, s: FloatArray, d: FloatArray) -> BoolArray:
+        """(C,) paths with centres ``s``, offsets ``d`` (C, K) that enter an obstacle's box."""
+        cfg = self.config
+        return body_conflicts(
+            s,
+            d,
+            scene.ego.length,
+            scene.ego.width,
+            obs.pred,
+            obs.d,
+            obs.length,
+            obs.width,
+            cfg.clearance_lon,
+            cfg.clearance_lat,
+        )
+
     # ---- step 3: candidates
 
     @staticmethod
@@ -781,6 +853,8 @@ class Planner:
             fol_idx=sentinel,
             role_idx=lead_idx[None] if n_obj else np.zeros((0, 1), dtype=np.int64),
             role_mask=np.ones((n_obj, 1, n), dtype=np.bool_),
+            obstacles=self._obstacles(scene, self._t1),
+            prof_d=profiles[0].d[None, 1:],
             open_below=True,
         )
 
@@ -944,6 +1018,8 @@ class Planner:
             fol_idx=fol_idx,
             role_idx=role_idx,
             role_mask=role_mask,
+            obstacles=self._obstacles(scene, self._t1),
+            prof_d=np.stack([prof.d[1:] for prof in profiles]),
         )
 
     # ---- step 4: decide
@@ -1069,6 +1145,8 @@ class Planner:
             reason = "thw"
         elif not float(cost[0]) < inf:
             reason = "infeasible"
+        elif cyc.obstacles.index.shape[0] and self._collides(cyc.scene, cyc.obstacles, s, cyc.prof_d)[0]:
+            reason = "collision"
         else:
             best = rows
             verdict = rows.copy()  # _OK
@@ -1142,6 +1220,9 @@ class Planner:
                 _CONSTRAINT,
                 np.where(ttc_r < cfg.min_ttc, _TTC, np.where(thw_r < cfg.min_thw, _THW, _OK)),
             )
+            if cyc.obstacles.index.shape[0]:
+                hit = self._collides(cyc.scene, cyc.obstacles, s[rows], cyc.prof_d[pr.profile_index[rows]])
+                code = np.where((code == _OK) & hit, _COLLISION, code)
             verdict[rows] = code
             for r, c_ok, cst in zip(rows.tolist(), (code == _OK).tolist(), cost.tolist(), strict=True):
                 gi = pr.gap_index[r]
@@ -1326,6 +1407,33 @@ class Planner:
         return tuple(plans)
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class _Obstacles:
+    """The vehicles of one collision check (see :meth:`Planner._obstacles`)."""
+
+    index: IntArray
+    """(m,) their rows in the scene."""
+    pred: FloatArray
+    """(m, K) predicted centres at the check's times [m]."""
+    d: FloatArray
+    """(m,) lateral offsets [m]."""
+    length: FloatArray
+    """(m,) [m]."""
+    width: FloatArray
+    """(m,) [m]."""
+
+    @staticmethod
+    def none(k: int) -> _Obstacles:
+        """No obstacle, for ``k`` check times."""
+        empty = np.zeros(0)
+        return _Obstacles(np.zeros(0, dtype=np.int64), np.zeros((0, k)), empty, empty, empty)
+
+    def take(self, j: int) -> _Obstacles:
+        """Only obstacle ``j``."""
+        sl = slice(j, j + 1)
+        return _Obstacles(self.index[sl], self.pred[sl], self.d[sl], self.length[sl], self.width[sl])
+
+
 @dataclass(slots=True, eq=False)
 class _Cycle:
     """Everything one cycle derives from its input (internal; not frozen, which makes its
@@ -1354,6 +1462,10 @@ class _Cycle:
     """(R, C) row into ``pred`` of each applying relevant role (see :meth:`Planner._safety`)."""
     role_mask: BoolArray
     """(R, C, N) knots at which each role applies to each candidate."""
+    obstacles: _Obstacles
+    """The vehicles of the collision check, predicted on knots 1..N."""
+    prof_d: FloatArray
+    """(P, N) lateral offset of each profile on knots 1..N [m]."""
     open_below: bool = False
     """Every ``follow_lower`` and ``ttc_lower`` entry is ``-inf`` (no relevant follower)."""
 

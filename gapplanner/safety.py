@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gapplanner.records import FloatArray
+from gapplanner.road import BoolArray, FloatArray
 
 
 def ttc_thw(
@@ -55,3 +55,43 @@ def ttc_thw(
 def masked_min(values: FloatArray, mask: FloatArray, axis: int = -1) -> FloatArray:
     """Minimum of ``values`` over ``axis`` where ``mask`` is true; ``inf`` where nothing is."""
     return np.min(np.where(mask, values, np.inf), axis=axis)
+
+
+def body_conflicts(
+    ego_s: FloatArray,
+    ego_d: FloatArray,
+    ego_length: float,
+    ego_width: float,
+    obj_s: FloatArray,
+    obj_d: FloatArray,
+    obj_length: FloatArray,
+    obj_width: FloatArray,
+    clearance_lon: float,
+    clearance_lat: float,
+) -> BoolArray:
+    """Which planned ego paths come within the clearance box of a predicted object, shape (C,).
+
+    The collision check of the planner (paper, "Trajectory Planning": "the collision checking
+    module"): path c conflicts with object j at knot k when both
+    ``|s_c,k - s_j,k| < (L_ego + L_j) / 2 + clearance_lon`` and
+    ``|d_c,k - d_j| < (W_ego + W_j) / 2 + clearance_lat``.
+
+    Args:
+        ego_s, ego_d: ego centre positions and lateral offsets, shape (C, K) [m].
+        ego_length, ego_width: ego body [m].
+        obj_s: predicted object centres, shape (m, K) [m].
+        obj_d: object lateral offsets (held constant), shape (m,) [m].
+        obj_length, obj_width: object bodies, shape (m,) [m].
+        clearance_lon, clearance_lat: margins added to the bodies [m].
+    """
+    if obj_s.shape[0] == 0:
+        return np.zeros(ego_s.shape[0], dtype=np.bool_)
+    lon = (
+        np.abs(obj_s[None, :, :] - ego_s[:, None, :])
+        < (0.5 * (obj_length + ego_length) + clearance_lon)[None, :, None]
+    )
+    lat = (
+        np.abs(obj_d[None, :, None] - ego_d[:, None, :])
+        < (0.5 * (obj_width + ego_width) + clearance_lat)[None, :, None]
+    )
+    return np.asarray((lon & lat).any(axis=(1, 2)))

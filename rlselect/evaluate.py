@@ -105,6 +105,9 @@ class EpisodeRecord:
     """Critical scenarios: the ego reached the scenario's goal (see docs/experiment.md)."""
     wall_s: float
     """Wall time of the episode [s]."""
+    safety_overrides: int = 0
+    """SUMO steps at which a followed trajectory was no longer clear and was replaced
+    (``sim.metrics.EpisodeMetrics.safety_overrides``)."""
 
     def to_json(self) -> dict[str, Any]:
         """JSON-safe dict (non-finite floats as strings ``inf``/``nan``)."""
@@ -531,6 +534,8 @@ class AgentTotals:
     speed_mean: float
     min_ttc: float
     min_thw: float
+    safety_overrides_total: int = 0
+    """Steps at which a stale trajectory was replaced (:attr:`EpisodeRecord.safety_overrides`)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -669,6 +674,7 @@ def aggregate(records: Iterable[EpisodeRecord]) -> Summary:
                 lane_changes_mean=_mean(r.lane_changes for r in rs),
                 fallbacks_total=sum(r.fallbacks for r in rs),
                 fallbacks_mean=_mean(r.fallbacks for r in rs),
+                safety_overrides_total=sum(r.safety_overrides for r in rs),
                 speed_mean=_mean(r.avg_speed for r in rs),
                 min_ttc=min((r.min_ttc for r in rs), default=float("inf")),
                 min_thw=min((r.min_thw for r in rs), default=float("inf")),
@@ -918,6 +924,7 @@ def record_from_metrics(
         decisions=int(metrics["decisions"]),
         solved=solved,
         wall_s=wall_s,
+        safety_overrides=int(metrics.get("safety_overrides", 0)),
     )
 
 

@@ -409,13 +409,27 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         return True
 
     def _replan(self, opt: _Option) -> GapPlan | None:
-        """Replan ``opt``'s gap; adopt the trajectory when reachable."""
+        """Replan ``opt``'s gap; adopt the trajectory when reachable.
+
+        When the gap cannot be replanned (it vanished, e.g. split by a vehicle cutting in, or
+        became unreachable) the last trajectory is kept only while it stays clear of every
+        vehicle ahead (:meth:`gapplanner.Planner.conflicts`); otherwise the ego takes its own
+        gap's plan, or the planner's fallback when that is unreachable too, until the option's
+        next 1-s check (counted in ``metrics.safety_overrides``).
+        """
         assert opt.gap is not None
         plan = self._plan_gap(opt.gap)
         if plan is not None and plan.reachable and plan.trajectory is not None:
             opt.trajectory, opt.age, opt.lost = plan.trajectory, 0.0, False
-        else:
-            opt.lost = True
+            return plan
+        opt.lost = True
+        age = min(opt.age, float(opt.trajectory.t[-1]))
+        if self._call_planner(lambda e, o, tr: self.planner.conflicts(e, o, tr, age), opt.trajectory):
+            result = self._plan(self._previous_gap)
+            own = self._current_gap(result)
+            safe = own.trajectory if own is not None and own.reachable else None
+            opt.trajectory, opt.age = (safe if safe is not None else result.fallback), 0.0
+            self.metrics.safety_overrides += 1
         return plan
 
     def _interval(self, opt: _Option | None, first_fresh: bool) -> tuple[float, bool]:

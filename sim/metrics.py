@@ -42,6 +42,9 @@ class EpisodeMetrics:
     """Minimum time headway against vehicles in the ego's path [s] (inf if none)."""
     planner_fallbacks: int
     """SUMO steps the ego drove on the planner's fallback (no reachable gap)."""
+    safety_overrides: int
+    """Steps at which a followed trajectory whose gap could not be replanned was no longer
+    clear of the vehicles ahead and was replaced (own gap's plan or fallback)."""
     decisions: int
     """Times the agent was asked (env steps)."""
     invalid_actions: int
@@ -80,6 +83,7 @@ class MetricsRecorder:
         self.min_ttc = math.inf
         self.min_thw = math.inf
         self.fallbacks = 0
+        self.safety_overrides = 0
         self.decisions = 0
         self.invalid_actions = 0
         self.truncated_proposals = 0
@@ -117,6 +121,7 @@ class MetricsRecorder:
             min_ttc=self.min_ttc,
             min_thw=self.min_thw,
             planner_fallbacks=self.fallbacks,
+            safety_overrides=self.safety_overrides,
             decisions=self.decisions,
             invalid_actions=self.invalid_actions,
             truncated_proposals=self.truncated_proposals,
