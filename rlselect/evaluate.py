@@ -1011,6 +1011,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--n-values", type=int, nargs="+", default=list(d.n_values))
     parser.add_argument("--scenarios-per-n", type=int, default=d.scenarios_per_n)
+    parser.add_argument(
+        "--suite-seed",
+        type=int,
+        default=d.suite_seed,
+        help=f"seed base of the random suite (default {d.suite_seed}: the test suite; e.g. 200000 for a "
+        "validation suite with disjoint seeds)",
+    )
     parser.add_argument("--critical", nargs="*", default=list(d.critical), help="critical scenarios")
     parser.add_argument("--random-runs", type=int, default=d.random_runs)
     parser.add_argument("--episode-seconds", type=float, default=d.episode_seconds)
@@ -1030,6 +1037,7 @@ def run(args: argparse.Namespace) -> int:
         agents=tuple(args.agents),
         n_values=tuple(args.n_values),
         scenarios_per_n=args.scenarios_per_n,
+        suite_seed=args.suite_seed,
         critical=tuple(args.critical),
         random_runs=args.random_runs,
         checkpoints=tuple(sorted((a, tuple(p)) for a, p in ckpts.items())),
