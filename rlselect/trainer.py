@@ -248,6 +248,12 @@ class Trainer:
         a_dim = data.obs.action_mask.shape[1]
         if config.network.mode == "highlevel" and a_dim != config.network.n_highlevel_actions:
             raise ValueError(f"Trainer: high-level data has an action mask of width {a_dim}")
+        g_dim = data.obs.gaps.shape[-1]
+        if config.network.mode == "options" and g_dim != config.network.gap_dim:
+            raise ValueError(
+                f"Trainer: the data has {g_dim} features per gap, NetworkConfig.gap_dim is "
+                f"{config.network.gap_dim}"
+            )
 
     # ------------------------------------------------------------------ one step
 
@@ -474,8 +480,14 @@ def run(args: argparse.Namespace) -> int:
     from rlselect.dataset import DatasetError, load_tensors, read_metadata
 
     mode = args.mode or str(read_metadata(Path(args.data)).get("mode", "options"))
+    try:
+        data = load_tensors(Path(args.data), verify=not args.no_verify, mode=mode, gamma=args.gamma)
+    except DatasetError as exc:
+        print(f"train: error: {exc}")
+        return 2
     network = NetworkConfig(
         mode=mode,
+        gap_dim=int(data.obs.gaps.shape[-1]),  # 5 (paper) or 6 (HighwayConfig.gap_speed_feature)
         phi_hidden=args.phi[0],
         phi_out=args.phi[1],
         rho_hidden=args.rho[0],
@@ -497,11 +509,6 @@ def run(args: argparse.Namespace) -> int:
         num_threads=args.threads,
         network=network,
     )
-    try:
-        data = load_tensors(Path(args.data), verify=not args.no_verify, mode=mode, gamma=args.gamma)
-    except DatasetError as exc:
-        print(f"train: error: {exc}")
-        return 2
     trainer = Trainer(config, data, out_dir=Path(args.out))
     last = trainer.checkpoint_dir / "last.pt" if trainer.checkpoint_dir else None
     if last is not None and last.exists() and not args.resume:

@@ -325,6 +325,10 @@ class HighwayConfig:
     """Rows of the ``vehicles`` observation (nearest first; further ones are dropped)."""
     max_gaps: int = 16
     """Rows of the ``gaps`` observation = size of the options action space."""
+    gap_speed_feature: bool = False
+    """Extension, not in the paper: append a sixth gap feature, the proposal's planned mean
+    speed relative to the ego, ``(mean(trajectory.speed) - v_ego) / v_des`` (the number the
+    greedy baseline ranks by). Off by default: the paper's five features."""
     reach_lateral_tolerance: float = 0.4
     """A gap is reached when the ego is this close to its lane centre (and inside it) [m]."""
     invalid_action: Literal["raise", "keep"] = "raise"

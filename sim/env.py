@@ -134,12 +134,14 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         n_actions = {"options": c.max_gaps, "high_level": 3, "sumo": 1}[c.mode]
         self.action_space = spaces.Discrete(n_actions)
         f32 = np.float32
+        self.gap_dim = 6 if c.gap_speed_feature else 5
+        """Features per gap row of the observation (5: the paper's; 6 with the speed feature)."""
         self.observation_space = spaces.Dict(
             {
                 "ego": spaces.Box(-np.inf, np.inf, (3,), f32),
                 "vehicles": spaces.Box(-np.inf, np.inf, (c.max_vehicles, 3), f32),
                 "vehicles_mask": spaces.Box(0, 1, (c.max_vehicles,), np.int8),
-                "gaps": spaces.Box(-np.inf, np.inf, (c.max_gaps, 5), f32),
+                "gaps": spaces.Box(-np.inf, np.inf, (c.max_gaps, self.gap_dim), f32),
                 "action_mask": spaces.Box(0, 1, (n_actions,), np.int8),
             }
         )
@@ -563,9 +565,11 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
             o_lane = o.lane if o.lane is not None else self.road.lane_of(lateral_offset(o, self.road))
             veh[i] = ((o.s - ego.s) / sr, (o.speed - ego.speed) / c.desired_speed, float(o_lane - lane))
             vmask[i] = 1
-        gaps = np.zeros((c.max_gaps, 5), dtype=np.float32)
+        gaps = np.zeros((c.max_gaps, self.gap_dim), dtype=np.float32)
         for i, g in enumerate(self._proposals[: c.max_gaps]):
-            gaps[i] = g.gap.features.as_array()
+            gaps[i, :5] = g.gap.features.as_array()
+            if c.gap_speed_feature and g.trajectory is not None:
+                gaps[i, 5] = (float(np.mean(g.trajectory.speed)) - ego.speed) / c.desired_speed
         return {
             "ego": ego_feat,
             "vehicles": veh,
