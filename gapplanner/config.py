@@ -62,6 +62,9 @@ class PlannerConfig:
     vehicle it could reach (not only the relevant ones) [m]."""
     clearance_lat: float = 0.2
     """Collision check: lateral margin added to the bodies [m]."""
+    lateral_prediction_horizon: float = 1.5
+    """Collision check: objects' lateral offsets move with their ``lat_speed`` for this long,
+    then stay (a lane change ends; the longitudinal prediction stays constant velocity) [s]."""
     sensor_range: float = 80.0
     """Objects and gaps are considered within this distance ahead and behind [m]."""
     lane_occupancy_margin: float = 0.1
@@ -99,6 +102,7 @@ class PlannerConfig:
             "min_thw",
             "clearance_lon",
             "clearance_lat",
+            "lateral_prediction_horizon",
             "lane_occupancy_margin",
             "feasibility_tolerance",
         ):

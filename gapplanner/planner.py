@@ -738,7 +738,9 @@ class Planner:
         return np.asarray(overlap > self.config.lane_occupancy_margin)
 
     def _obstacles(self, scene: Scene, t: FloatArray) -> _Obstacles:
-        """The vehicles the collision check covers, predicted at times ``t`` (K,) [s] from now.
+        """The vehicles the collision check covers, predicted at times ``t`` (K,) [s] from now:
+        longitudinally at constant velocity, laterally with their ``lat_speed`` for at most
+        ``lateral_prediction_horizon`` (clipped to the road).
 
         Every object is covered except (a) a follower: its centre is behind the ego's and its
         body overlaps the ego's laterally now (its distance is its own responsibility, as in
@@ -758,12 +760,19 @@ class Planner:
         follower = (scene.s < ego.s) & (lat_now < 0.5 * (scene.width + ego.width))
         inside = (lon_now < half_l) & (lat_now < half_w)
         pred = predict_constant_velocity(scene.s, scene.speed, t)
+        lat_speed = np.array([o.lat_speed for o in scene.objects], dtype=np.float64)
+        if not np.isfinite(lat_speed).all():
+            i = int(np.flatnonzero(~np.isfinite(lat_speed))[0])
+            raise PlannerInputError(f"objects[{i}].lat_speed", "must be finite")
+        t_lat = np.minimum(t, cfg.lateral_prediction_horizon)
+        road_width = self.road.n_lanes * self.road.lane_width
+        d_pred = np.clip(scene.d[:, None] + lat_speed[:, None] * t_lat[None, :], 0.0, road_width)
         s_lo = ego.s + np.maximum(ego.speed * t - 0.5 * cfg.max_decel * t * t, 0.0)
         s_hi = ego.s + np.minimum(ego.speed * t + 0.5 * cfg.max_accel * t * t, cfg.max_speed * t)
         reach = half_l[:, None]
         near = ((pred > s_lo[None, :] - reach) & (pred < s_hi[None, :] + reach)).any(axis=1)
         idx = np.flatnonzero(near & ~follower & ~inside)
-        return _Obstacles(idx, pred[idx], scene.d[idx], scene.length[idx], scene.width[idx])
+        return _Obstacles(idx, pred[idx], d_pred[idx], scene.length[idx], scene.width[idx])
 
     def _collides(self, scene: Scene, obs: _Obstacles, s: FloatArray, d: FloatArray) -> BoolArray:
         """(C,) paths with centres ``s``, offsets ``d`` (C, K) that enter an obstacle's box."""
@@ -1416,7 +1425,7 @@ class _Obstacles:
     pred: FloatArray
     """(m, K) predicted centres at the check's times [m]."""
     d: FloatArray
-    """(m,) lateral offsets [m]."""
+    """(m, K) predicted lateral offsets [m]."""
     length: FloatArray
     """(m,) [m]."""
     width: FloatArray
@@ -1426,7 +1435,7 @@ class _Obstacles:
     def none(k: int) -> _Obstacles:
         """No obstacle, for ``k`` check times."""
         empty = np.zeros(0)
-        return _Obstacles(np.zeros(0, dtype=np.int64), np.zeros((0, k)), empty, empty, empty)
+        return _Obstacles(np.zeros(0, dtype=np.int64), np.zeros((0, k)), np.zeros((0, k)), empty, empty)
 
     def take(self, j: int) -> _Obstacles:
         """Only obstacle ``j``."""

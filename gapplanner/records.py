@@ -59,6 +59,9 @@ class ObjectState:
     """Lateral offset of the centre [m]; ``None`` if only ``lane`` is known."""
     lane: int | None = None
     """Lane index; derived from ``d`` when ``None``."""
+    lat_speed: float = 0.0
+    """Lateral speed [m/s], positive to the left; the collision check extrapolates ``d`` with
+    it for ``PlannerConfig.lateral_prediction_horizon`` (a car cutting in)."""
 
 
 @dataclass(frozen=True, slots=True)

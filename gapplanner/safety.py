@@ -80,7 +80,7 @@ def body_conflicts(
         ego_s, ego_d: ego centre positions and lateral offsets, shape (C, K) [m].
         ego_length, ego_width: ego body [m].
         obj_s: predicted object centres, shape (m, K) [m].
-        obj_d: object lateral offsets (held constant), shape (m,) [m].
+        obj_d: predicted object lateral offsets, shape (m, K) [m].
         obj_length, obj_width: object bodies, shape (m,) [m].
         clearance_lon, clearance_lat: margins added to the bodies [m].
     """
@@ -91,7 +91,7 @@ def body_conflicts(
         < (0.5 * (obj_length + ego_length) + clearance_lon)[None, :, None]
     )
     lat = (
-        np.abs(obj_d[None, :, None] - ego_d[:, None, :])
+        np.abs(obj_d[None, :, :] - ego_d[:, None, :])
         < (0.5 * (obj_width + ego_width) + clearance_lat)[None, :, None]
     )
     return np.asarray((lon & lat).any(axis=(1, 2)))

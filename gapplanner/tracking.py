@@ -151,6 +151,7 @@ class Track:
             length=self.length,
             width=self.width,
             d=float(self.mean[2]),
+            lat_speed=float(self.mean[3]),
         )
 
 
@@ -443,4 +444,5 @@ class KalmanTracker:
             length=tr.length,
             width=tr.width,
             d=float(x[2]),
+            lat_speed=float(x[3]),
         )

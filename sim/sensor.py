@@ -186,7 +186,14 @@ def separate(
         o
         if new_s[k] == o.s
         else ObjectState(
-            id=o.id, s=float(new_s[k]), speed=o.speed, length=o.length, width=o.width, d=o.d, lane=o.lane
+            id=o.id,
+            s=float(new_s[k]),
+            speed=o.speed,
+            length=o.length,
+            width=o.width,
+            d=o.d,
+            lane=o.lane,
+            lat_speed=o.lat_speed,
         )
         for k, o in enumerate(objects)
     )

@@ -87,6 +87,8 @@ class HighwayWorld:
         self.time = 0.0
         self._ego = EgoState(s=0.0, d=0.0, speed=0.0)
         self._objects: tuple[ObjectState, ...] = ()
+        self._prev_d: dict[str, float] = {}
+        """Lateral offsets of the last read, for the objects' lateral speeds [m]."""
         self._ctx_range = config.sensor.range + 20.0
         self._dt = config.step_length
 
@@ -135,6 +137,7 @@ class HighwayWorld:
         """
         ego, vehicles = materialize(scenario, self.config)
         self.scenario, self.ego_mode = scenario, ego_mode
+        self._prev_d = {}
         self.initial_ego, self.initial_vehicles = ego, vehicles
         rt = self.runtime
         rt.start(self.sumo_args(scenario.seed), scenario.name, scenario.seed)
@@ -215,6 +218,7 @@ class HighwayWorld:
             for p in self.initial_vehicles
             if abs(p.s - ego.s) <= self._ctx_range
         )
+        self._prev_d = {o.id: float(o.d) for o in self._objects if o.d is not None}
 
     def _read(self) -> None:
         rt = self.runtime
@@ -239,9 +243,17 @@ class HighwayWorld:
             if vid == EGO_ID:
                 ego_vals = (s, d, speed)
                 continue
-            objects.append(ObjectState(id=vid, s=s, speed=max(speed, 0.0), length=length, width=width, d=d))
+            # Lateral speed from the last read (0 for a vehicle seen for the first time).
+            prev = self._prev_d.get(vid)
+            lat_speed = 0.0 if prev is None else (d - prev) / self._dt
+            objects.append(
+                ObjectState(
+                    id=vid, s=s, speed=max(speed, 0.0), length=length, width=width, d=d, lat_speed=lat_speed
+                )
+            )
         assert ego_vals is not None
         self._objects = tuple(objects)
+        self._prev_d = {o.id: float(o.d) for o in objects if o.d is not None}
         s, d, speed = ego_vals
         e = self._ego
         if self.ego_mode == "planner":

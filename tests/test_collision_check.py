@@ -24,7 +24,7 @@ def _box_hit(ds: float, dd: float) -> bool:
             5.0,
             1.8,
             np.array([[ds]]),
-            np.array([dd]),
+            np.array([[dd]]),
             one + 4.0,
             one + 2.0,
             1.0,
@@ -135,3 +135,18 @@ def test_conflicts_checks_only_the_knots_still_ahead() -> None:
         PLANNER.conflicts(ego, [], traj, elapsed=-0.1)
     with pytest.raises(PlannerInputError, match="trajectory"):
         PLANNER.conflicts(ego, [], "not a trajectory")  # type: ignore[arg-type]
+
+
+def test_conflicts_extrapolate_a_car_drifting_toward_the_ego() -> None:
+    """eval_n40_4 (options models 0 and 2): a slower car in the next lane cut in with about
+    -1 m/s of lateral speed; held at its current offset it looked clear until it was too late."""
+    ego, traj = _accelerating_keep_lane()
+    left = ROAD.lane_center(2)
+    drifting = ObjectState("v36", s=14.0, speed=17.0, d=left - 0.3, lat_speed=-1.0)
+    steady = ObjectState("v36", s=14.0, speed=17.0, d=left - 0.3)
+    assert PLANNER.conflicts(ego, [drifting], traj) == ("v36",)
+    assert PLANNER.conflicts(ego, [steady], traj) == ()
+    short = Planner(PlannerConfig(lateral_prediction_horizon=0.0), ROAD)
+    assert short.conflicts(ego, [drifting], traj) == ()
+    with pytest.raises(PlannerInputError, match=r"objects\[0\]\.lat_speed"):
+        PLANNER.conflicts(ego, [ObjectState("x", s=30.0, speed=20.0, d=1.6, lat_speed=float("nan"))], traj)
