@@ -29,6 +29,8 @@ AGENT_COLORS: Mapping[str, str] = MappingProxyType(
         "options": "#d62728",
     }
 )
+EXTRA_AGENT_COLORS: tuple[str, ...] = ("#2ca02c", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
+"""Colours of agents not in :data:`AGENT_COLORS` (e.g. a variant), in order of appearance."""
 CRITICAL_COLORS: tuple[str, ...] = ("#1f77b4", "#2ca02c", "#bcbd22", "#17becf")
 CRITICAL_LABELS: Mapping[str, str] = MappingProxyType(
     {
@@ -59,6 +61,7 @@ def plot_speed_vs_density(summary: Summary, path: Path, title: str | None = None
     """Average speed vs number of vehicles with std bands; written as PNG to ``path``."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    extra = iter(EXTRA_AGENT_COLORS * (1 + len(summary.agents()) // len(EXTRA_AGENT_COLORS)))
     for agent in summary.agents():
         rows = sorted((r for r in summary.speed if r.agent == agent), key=lambda r: r.n_vehicles)
         if not rows:
@@ -66,7 +69,7 @@ def plot_speed_vs_density(summary: Summary, path: Path, title: str | None = None
         n = np.array([r.n_vehicles for r in rows], dtype=float)
         mu = np.array([r.speed_mean for r in rows])
         sd = np.array([r.speed_std_models for r in rows])
-        color = AGENT_COLORS.get(agent)
+        color = AGENT_COLORS.get(agent) or next(extra)
         ax.plot(n, mu, marker="o", ms=3.5, lw=1.6, color=color, label=AGENT_LABELS.get(agent, agent))
         if np.any(sd > 0):
             ax.fill_between(n, mu - sd, mu + sd, color=color, alpha=0.2, lw=0)
