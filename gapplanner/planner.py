@@ -403,11 +403,9 @@ class Planner:
         keep = trajectory.t >= trajectory.t[0] + elapsed - 1e-9
         t = trajectory.t[keep] - trajectory.t[keep][0]
         obs = self._obstacles(scene, t)
-        hit = [
-            bool(self._collides(scene, obs.take(j), trajectory.s[keep][None], trajectory.d[keep][None])[0])
-            for j in range(obs.index.shape[0])
-        ]
-        return tuple(scene.ids[int(i)] for i, h in zip(obs.index, hit, strict=True) if h)
+        path_s, path_d = trajectory.s[keep][None], trajectory.d[keep][None]
+        hit = self._collides(scene, obs, path_s, path_d, per_object=True)[0]
+        return tuple(scene.ids[int(i)] for i in obs.index[hit])
 
     def longitudinal_problems(
         self, ego: EgoState, objects: Sequence[ObjectState]
@@ -774,10 +772,13 @@ class Planner:
         idx = np.flatnonzero(near & ~follower & ~inside)
         return _Obstacles(idx, pred[idx], d_pred[idx], scene.length[idx], scene.width[idx])
 
-    def _collides(self, scene: Scene, obs: _Obstacles, s: FloatArray, d: FloatArray) -> BoolArray:
-        """(C,) paths with centres ``s``, offsets ``d`` (C, K) that enter an obstacle's box."""
+    def _collides(
+        self, scene: Scene, obs: _Obstacles, s: FloatArray, d: FloatArray, per_object: bool = False
+    ) -> BoolArray:
+        """Paths with centres ``s``, offsets ``d`` (C, K) that enter an obstacle's box: (C,), or
+        (C, m) per obstacle with ``per_object``."""
         cfg = self.config
-        return body_conflicts(
+        hit = body_conflicts(
             s,
             d,
             scene.ego.length,
@@ -789,6 +790,7 @@ class Planner:
             cfg.clearance_lon,
             cfg.clearance_lat,
         )
+        return hit if per_object else np.asarray(hit.any(axis=1))
 
     # ---- step 3: candidates
 
@@ -1436,11 +1438,6 @@ class _Obstacles:
         """No obstacle, for ``k`` check times."""
         empty = np.zeros(0)
         return _Obstacles(np.zeros(0, dtype=np.int64), np.zeros((0, k)), np.zeros((0, k)), empty, empty)
-
-    def take(self, j: int) -> _Obstacles:
-        """Only obstacle ``j``."""
-        sl = slice(j, j + 1)
-        return _Obstacles(self.index[sl], self.pred[sl], self.d[sl], self.length[sl], self.width[sl])
 
 
 @dataclass(slots=True, eq=False)

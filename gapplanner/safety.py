@@ -69,7 +69,7 @@ def body_conflicts(
     clearance_lon: float,
     clearance_lat: float,
 ) -> BoolArray:
-    """Which planned ego paths come within the clearance box of a predicted object, shape (C,).
+    """Which planned ego path comes within the clearance box of which predicted object, (C, m).
 
     The collision check of the planner (paper, "Trajectory Planning": "the collision checking
     module"): path c conflicts with object j at knot k when both
@@ -85,7 +85,7 @@ def body_conflicts(
         clearance_lon, clearance_lat: margins added to the bodies [m].
     """
     if obj_s.shape[0] == 0:
-        return np.zeros(ego_s.shape[0], dtype=np.bool_)
+        return np.zeros((ego_s.shape[0], 0), dtype=np.bool_)
     lon = (
         np.abs(obj_s[None, :, :] - ego_s[:, None, :])
         < (0.5 * (obj_length + ego_length) + clearance_lon)[None, :, None]
@@ -94,4 +94,4 @@ def body_conflicts(
         np.abs(obj_d[None, :, :] - ego_d[:, None, :])
         < (0.5 * (obj_width + ego_width) + clearance_lat)[None, :, None]
     )
-    return np.asarray((lon & lat).any(axis=(1, 2)))
+    return np.asarray((lon & lat).any(axis=2))

@@ -29,7 +29,7 @@ def _box_hit(ds: float, dd: float) -> bool:
             one + 2.0,
             1.0,
             0.2,
-        )[0]
+        )[0, 0]
     )
 
 
@@ -43,7 +43,7 @@ def test_body_conflicts_with_no_object_is_all_false() -> None:
     out = body_conflicts(
         np.zeros((3, 4)), np.zeros((3, 4)), 5.0, 1.8, np.zeros((0, 4)), *([np.zeros(0)] * 3), 1.0, 0.2
     )
-    assert out.shape == (3,) and not out.any()
+    assert out.shape == (3, 0) and not out.any()
 
 
 def test_lane_change_across_a_vehicle_straddling_beside_the_ego_is_rejected() -> None:
