@@ -414,8 +414,8 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         """Replan ``opt``'s gap; adopt the trajectory when reachable.
 
         When the gap cannot be replanned (it vanished, e.g. split by a vehicle cutting in, or
-        became unreachable) the last trajectory is kept only while it stays clear of every
-        vehicle ahead (:meth:`gapplanner.Planner.conflicts`); otherwise the ego takes its own
+        became unreachable) the last trajectory is kept only while the planner's collision check
+        finds it clear (:meth:`gapplanner.Planner.conflicts`); otherwise the ego takes its own
         gap's plan, or the planner's fallback when that is unreachable too, until the option's
         next 1-s check (counted in ``metrics.safety_overrides``).
         """
