@@ -190,7 +190,8 @@ class TrainJob:
     stage: TrainStage
 
 
-def _train_config(job: TrainJob) -> Any:
+def _train_config(job: TrainJob, gap_dim: int) -> Any:
+    """The job's :class:`TrainConfig`; ``gap_dim``: features per gap of its data."""
     from rlselect.network import NetworkConfig
     from rlselect.trainer import TrainConfig
 
@@ -206,6 +207,7 @@ def _train_config(job: TrainJob) -> Any:
         checkpoint_every=max(1, min(s.checkpoint_every, s.steps)),
         network=NetworkConfig(
             mode=job.mode,
+            gap_dim=gap_dim,
             phi_hidden=s.phi_hidden,
             phi_out=s.phi_out,
             rho_hidden=s.rho_hidden,
@@ -237,7 +239,7 @@ def train_job(job: TrainJob) -> dict[str, Any]:
     out = Path(job.out)
     t0 = time.perf_counter()
     data = load_tensors(Path(job.data), mode=job.mode, gamma=job.stage.gamma)
-    trainer = Trainer(_train_config(job), data, out_dir=out)
+    trainer = Trainer(_train_config(job, int(data.obs.gaps.shape[-1])), data, out_dir=out)
     trainer.resume()
     result = trainer.train(progress=False)
     return {

@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,7 +62,7 @@ def plot_speed_vs_density(summary: Summary, path: Path, title: str | None = None
     """Average speed vs number of vehicles with std bands; written as PNG to ``path``."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    extra = iter(EXTRA_AGENT_COLORS * (1 + len(summary.agents()) // len(EXTRA_AGENT_COLORS)))
+    extra = itertools.cycle(EXTRA_AGENT_COLORS)
     for agent in summary.agents():
         rows = sorted((r for r in summary.speed if r.agent == agent), key=lambda r: r.n_vehicles)
         if not rows:

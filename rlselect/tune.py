@@ -119,10 +119,12 @@ def suggest(trial: Any) -> dict[str, Any]:
     }
 
 
-def train_config_for(params: dict[str, Any], cfg: TuneConfig, seed: int) -> TrainConfig:
-    """The :class:`TrainConfig` of one trial's hyper-parameters."""
+def train_config_for(params: dict[str, Any], cfg: TuneConfig, seed: int, gap_dim: int = 5) -> TrainConfig:
+    """The :class:`TrainConfig` of one trial's hyper-parameters; ``gap_dim``: features per gap of
+    the data (5, or 6 with ``HighwayConfig.gap_speed_feature``)."""
     network = NetworkConfig(
         mode=cfg.mode,
+        gap_dim=gap_dim,
         phi_hidden=int(params["phi_hidden"]),
         phi_out=int(params["phi_out"]),
         rho_hidden=int(params["rho_hidden"]),
@@ -203,7 +205,7 @@ def make_objective(cfg: TuneConfig, data: TransitionTensors) -> Callable[[Any], 
     def objective(trial: optuna.Trial) -> float:
         params = suggest(trial)
         seed = cfg.seed * 100_003 + trial.number
-        tcfg = train_config_for(params, cfg, seed)
+        tcfg = train_config_for(params, cfg, seed, int(train_data.obs.gaps.shape[-1]))
         trial_dir = Path(cfg.out_dir) / f"trial_{trial.number:04d}"
         trainer = Trainer(tcfg, train_data, out_dir=trial_dir)
         value = -math.inf

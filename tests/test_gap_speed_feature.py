@@ -20,6 +20,7 @@ def test_speed_feature_is_the_planned_mean_speed_relative_to_the_ego() -> None:
         for step in range(3):
             obs, info = env.reset(seed=3) if step == 0 else env.step(0)[::4]
             assert obs["gaps"].shape == (cfg.max_gaps, 6)
+            assert info["proposals"], "the scene must offer gaps, else nothing is checked"
             ego_speed = float(obs["ego"][0]) * cfg.desired_speed
             for i, plan in enumerate(info["proposals"]):
                 expected = (np.mean(plan.trajectory.speed) - ego_speed) / cfg.desired_speed
@@ -48,3 +49,24 @@ def test_trainer_names_a_gap_feature_mismatch() -> None:
     with pytest.raises(ValueError, match="6 features per gap"):
         Trainer(TrainConfig(steps=1, network=NetworkConfig(gap_dim=5)), six)
     Trainer(TrainConfig(steps=1, network=NetworkConfig(gap_dim=6)), six).train(progress=False)
+
+
+def test_pipeline_and_tune_size_the_network_from_the_data() -> None:
+    """Data collected with the speed feature (6 per gap) trains through every entry point."""
+    from rlselect.pipeline import TrainJob, TrainStage, _train_config
+    from rlselect.tune import TuneConfig, train_config_for
+
+    job = TrainJob(mode="options", seed=0, data="", out="", stage=TrainStage())
+    assert _train_config(job, 6).network.gap_dim == 6
+    params = {
+        "lr": 1e-4,
+        "tau": 1e-3,
+        "phi_hidden": 20,
+        "phi_out": 80,
+        "rho_hidden": 80,
+        "rho_out": 20,
+        "fc": 100,
+    }
+    cfg = TuneConfig(dataset="", out_dir="")
+    assert train_config_for(params, cfg, 0, gap_dim=6).network.gap_dim == 6
+    assert train_config_for(params, cfg, 0).network.gap_dim == 5
