@@ -6,6 +6,11 @@ representation. The options network's Q-head scores each proposed gap from
 ``concat(rho, ego, gap)`` -- all gaps of a batch in one broadcast pass; the high-level
 network's head maps ``concat(rho, ego)`` to the three actions (keep, left, right).
 Masked actions get ``-inf`` so they never win a max / argmax.
+
+``NetworkConfig.dueling`` (an extension, off by default; ``docs/learner.md``) splits the
+options network's q into a state value and a per-gap advantage centred over the proposals
+(Wang et al. 2016, "Dueling network architectures"):
+``q(s, g) = V(s) + A(s, g) - mean_{g' proposed in s} A(s, g')``.
 """
 
 from __future__ import annotations
@@ -55,6 +60,8 @@ class NetworkConfig:
     head_hidden: tuple[int, ...] = (100, 100)
     """FC1 / FC2 of the Q-head."""
     n_highlevel_actions: int = 3
+    dueling: bool = False
+    """Options network only: q = V(s) + A(s, g) - mean of A over the proposed gaps (extension)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -65,6 +72,8 @@ class NetworkConfig:
         )
         if any(int(s) <= 0 for s in sizes):
             raise ValueError(f"NetworkConfig: every size must be positive, got {self}")
+        if self.dueling and self.mode != "options":
+            raise ValueError("NetworkConfig.dueling: only the options network has a dueling variant")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON / checkpoint friendly form."""
@@ -118,6 +127,10 @@ class GapQNetwork(nn.Module):
         self.encoder = DeepSetEncoder(config)
         width = config.rho_out + config.ego_dim + config.gap_dim
         self.head = mlp((width, *config.head_hidden, 1), final_relu=False)
+        self.value: nn.Sequential | None = None
+        """Dueling only: V(s) from ``concat(rho, ego)``, same hidden sizes as the head."""
+        if config.dueling:
+            self.value = mlp((config.rho_out + config.ego_dim, *config.head_hidden, 1), final_relu=False)
 
     def state_features(self, obs: ObsTensors) -> torch.Tensor:
         """``concat(rho(sum phi(vehicles)), ego)``, (B, rho_out + ego_dim)."""
@@ -129,14 +142,28 @@ class GapQNetwork(nn.Module):
         n_gaps = obs.gaps.shape[1]
         pairs = torch.cat((state.unsqueeze(1).expand(-1, n_gaps, -1), obs.gaps), dim=-1)
         q_valid = self.head(pairs[obs.action_mask]).squeeze(-1)  # (n_proposed,)
+        if self.value is not None:
+            return self._dueling(state, obs.action_mask, q_valid)
         q = torch.full(obs.action_mask.shape, float("-inf"), dtype=q_valid.dtype)
         return q.masked_scatter(obs.action_mask, q_valid)
 
-    def q_of(self, obs: ObsTensors, actions: torch.Tensor) -> torch.Tensor:
-        """q of one gap per row, (B,), for ``actions`` (B,) int64; runs the head B times only.
+    def _dueling(self, state: torch.Tensor, mask: torch.Tensor, adv_valid: torch.Tensor) -> torch.Tensor:
+        """``V(s) + A(s, g) - mean_proposed A``, (B, G), -inf where not proposed."""
+        assert self.value is not None
+        adv = torch.zeros(mask.shape, dtype=adv_valid.dtype).masked_scatter(mask, adv_valid)
+        count = mask.sum(dim=-1, keepdim=True).clamp(min=1)
+        centred = adv - adv.sum(dim=-1, keepdim=True) / count  # (B, G)
+        q = self.value(state) + centred
+        return q.masked_fill(~mask, float("-inf"))
 
-        Equals ``forward(obs).gather(1, actions[:, None])[:, 0]`` where the action is proposed.
+    def q_of(self, obs: ObsTensors, actions: torch.Tensor) -> torch.Tensor:
+        """q of one gap per row, (B,), for ``actions`` (B,) int64 (proposed gaps).
+
+        Equals ``forward(obs).gather(1, actions[:, None])[:, 0]``; without dueling it runs the
+        head B times only (the dueling mean needs every proposal).
         """
+        if self.value is not None:
+            return self.forward(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
         state = self.state_features(obs)
         rows = torch.arange(obs.gaps.shape[0])
         q: torch.Tensor = self.head(torch.cat((state, obs.gaps[rows, actions]), dim=-1))

@@ -8,7 +8,10 @@ For a mini-batch of transitions ``(s, a, r, s', k, terminal)``::
     theta' <- tau * theta + (1 - tau) * theta'                   (soft update every step)
 
 ``done`` is ``terminal`` or "s' proposes no action at all" (then there is no max to bootstrap
-from; such a transition is treated as the end of the episode). The whole dataset lives in
+from). A non-terminal transition whose s' proposes nothing is a time-limit cut in the middle of
+an option (the ego mid-manoeuvre, nothing reachable): its future is unknown, not zero, so by
+default such *dead-end truncations* are left out of the mini-batches
+(``TrainConfig.drop_dead_end_truncations``; ``docs/learner.md``). The whole dataset lives in
 memory as tensors; mini-batch indices come from a seeded ``torch.Generator``, so a run is
 reproducible and a resumed run continues bit-exactly (optimizer, target network and every
 RNG state are checkpointed).
@@ -74,6 +77,9 @@ class TrainConfig:
     """Steps between checkpoints (one is always written at the end)."""
     num_threads: int | None = 1
     """torch intra-op threads (None: leave torch's default). 1 is fastest for these tiny layers."""
+    drop_dead_end_truncations: bool = True
+    """Leave out non-terminal transitions whose s' proposes no action: y = r would value their
+    (unknown) future at 0, an error of ~1/(1-gamma) that dominates an MSE loss."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
     def __post_init__(self) -> None:
@@ -158,6 +164,23 @@ def double_q_targets(
         discount = torch.pow(torch.full_like(batch.duration, gamma), batch.duration)
         future = torch.where(bootstrap, discount * q_next_target, torch.zeros_like(batch.reward))
         return batch.reward + future
+
+
+def dead_end_truncations(data: TransitionTensors) -> torch.Tensor:
+    """Mask (N,) of non-terminal transitions whose s' proposes no action (nothing to bootstrap)."""
+    return ~data.terminal & ~data.next_obs.action_mask.any(dim=-1)
+
+
+def usable_indices(data: TransitionTensors, drop_dead_ends: bool = True) -> torch.Tensor:
+    """Indices (U,) of the transitions to train on: all, or all but the dead-end truncations.
+
+    Raises ``ValueError`` when nothing is left.
+    """
+    keep = ~dead_end_truncations(data) if drop_dead_ends else torch.ones(data.size, dtype=torch.bool)
+    index = torch.nonzero(keep).squeeze(1)
+    if index.numel() == 0:
+        raise ValueError("Trainer: every transition is a dead-end truncation, nothing to train on")
+    return index
 
 
 def _rng_state(sampler: torch.Generator) -> dict[str, Any]:
@@ -245,6 +268,8 @@ class Trainer:
         self._online_tensors: list[torch.Tensor] = list(self._online_params)
         self._target_tensors: list[torch.Tensor] = list(self.target.parameters())
         self._fingerprint = data_fingerprint(data)
+        self.sample_index = usable_indices(data, config.drop_dead_end_truncations)
+        """Indices (U,) the mini-batches are drawn from."""
         a_dim = data.obs.action_mask.shape[1]
         if config.network.mode == "highlevel" and a_dim != config.network.n_highlevel_actions:
             raise ValueError(f"Trainer: high-level data has an action mask of width {a_dim}")
@@ -258,11 +283,14 @@ class Trainer:
     # ------------------------------------------------------------------ one step
 
     def sample(self) -> TransitionTensors:
-        """A mini-batch of ``batch_size`` transitions drawn uniformly with replacement."""
-        idx = torch.randint(
-            0, self.data.size, (self.config.batch_size,), generator=self.sampler, dtype=torch.int64
+        """A mini-batch of ``batch_size`` transitions drawn uniformly with replacement.
+
+        Drawn among :attr:`sample_index`; when nothing is left out this is every transition.
+        """
+        pick = torch.randint(
+            0, self.sample_index.numel(), (self.config.batch_size,), generator=self.sampler, dtype=torch.int64
         )
-        return self.data.index(idx)
+        return self.data.index(self.sample_index[pick])
 
     def train_step(self, batch: TransitionTensors) -> StepStats:
         """One gradient step on ``batch`` plus the soft target update."""
@@ -425,7 +453,13 @@ class Trainer:
         if ckpt is not None and self.out_dir is not None:
             atomic_write_json(
                 self.out_dir / "result.json",
-                {"step": self.step, "wall_s": wall, "steps_per_s": done / wall if wall else 0.0},
+                {
+                    "step": self.step,
+                    "wall_s": wall,
+                    "steps_per_s": done / wall if wall else 0.0,
+                    "transitions": self.data.size,
+                    "trained_on": int(self.sample_index.numel()),
+                },
             )
         return TrainResult(
             step=self.step,
@@ -469,6 +503,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar=("HIDDEN", "OUT"))  # fmt: skip
     parser.add_argument("--rho", type=int, nargs=2, default=[d.network.rho_hidden, d.network.rho_out],
                         metavar=("HIDDEN", "OUT"))  # fmt: skip
+    parser.add_argument("--dueling", action="store_true",
+                        help="options network: q = V(s) + A(s, g) - mean A (extension)")  # fmt: skip
+    parser.add_argument("--keep-dead-end-truncations", action="store_true",
+                        help="also train on time-limit cuts whose s' proposes nothing (y = r)")  # fmt: skip
     parser.add_argument("--resume", action="store_true",
                         help="continue from OUT/checkpoints/last.pt if it exists")  # fmt: skip
     parser.add_argument("--no-verify", action="store_true", help="skip the chunk checksums")
@@ -493,6 +531,7 @@ def run(args: argparse.Namespace) -> int:
         rho_hidden=args.rho[0],
         rho_out=args.rho[1],
         head_hidden=tuple(args.fc),
+        dueling=bool(args.dueling),
     )
     config = TrainConfig(
         steps=args.steps,
@@ -507,6 +546,7 @@ def run(args: argparse.Namespace) -> int:
         log_every=args.log_every,
         checkpoint_every=args.checkpoint_every,
         num_threads=args.threads,
+        drop_dead_end_truncations=not args.keep_dead_end_truncations,
         network=network,
     )
     trainer = Trainer(config, data, out_dir=Path(args.out))

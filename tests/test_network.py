@@ -119,3 +119,33 @@ def test_no_vehicles_and_batch_independence() -> None:
     assert torch.isfinite(net(empty)[empty.action_mask]).all()
     single = ObsTensors(*(t[3:4] for t in obs))
     torch.testing.assert_close(net(single)[0], net(obs)[3], rtol=1e-5, atol=1e-6)
+
+
+def _dueling(seed: int = 0) -> GapQNetwork:
+    torch.manual_seed(seed)
+    net = build_network(NetworkConfig(dueling=True))
+    assert isinstance(net, GapQNetwork) and net.value is not None
+    return net
+
+
+def test_dueling_q_centres_the_advantage_on_the_proposals() -> None:
+    """mean over the proposed gaps of q is V(s); with one proposal q equals V(s)."""
+    net, obs = _dueling(), _obs(n=32, seed=5)
+    q = net(obs)
+    assert torch.isneginf(q[~obs.action_mask]).all()
+    v = net.value(net.state_features(obs)).squeeze(-1)  # type: ignore[misc]
+    mean_q = torch.where(obs.action_mask, q, 0.0).sum(-1) / obs.action_mask.sum(-1)
+    torch.testing.assert_close(mean_q, v, rtol=1e-5, atol=1e-5)
+    one = obs._replace(action_mask=torch.zeros_like(obs.action_mask).index_fill(1, torch.tensor([2]), True))
+    torch.testing.assert_close(net(one)[:, 2], v, rtol=1e-5, atol=1e-5)
+
+
+def test_dueling_keeps_the_set_properties_and_q_of() -> None:
+    net, obs = _dueling(1), _obs(n=16, seed=6)
+    perm = torch.randperm(obs.gaps.shape[1], generator=torch.Generator().manual_seed(4))
+    shuffled = obs._replace(gaps=obs.gaps[:, perm], action_mask=obs.action_mask[:, perm])
+    torch.testing.assert_close(net(shuffled), net(obs)[:, perm], rtol=1e-5, atol=1e-5)
+    actions, _ = greedy_actions(net(obs))
+    torch.testing.assert_close(net.q_of(obs, actions), net(obs).gather(1, actions[:, None]).squeeze(1))
+    with pytest.raises(ValueError, match="dueling"):
+        NetworkConfig(mode="highlevel", dueling=True)

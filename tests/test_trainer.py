@@ -16,6 +16,7 @@ from rlselect.trainer import (
     CheckpointError,
     TrainConfig,
     Trainer,
+    dead_end_truncations,
     double_q_targets,
     load_checkpoint,
     with_mode,
@@ -145,6 +146,34 @@ def test_terminal_and_no_next_action_do_not_bootstrap() -> None:
     assert torch.isfinite(y).all()
     torch.testing.assert_close(y[:2], batch.reward[:2])
     assert not torch.allclose(y[2:], batch.reward[2:])
+
+
+def _with_dead_ends(batch: TransitionTensors, rows: list[int]) -> TransitionTensors:
+    mask = batch.next_obs.action_mask.clone()
+    mask[rows] = False
+    return batch._replace(next_obs=batch.next_obs._replace(action_mask=mask))
+
+
+def test_dead_end_truncations_are_left_out_of_the_minibatches() -> None:
+    """A time-limit cut whose s' proposes nothing has no target: it is never sampled."""
+    batch = _batch(40)._replace(terminal=torch.zeros(40, dtype=torch.bool))
+    batch = _with_dead_ends(batch, [3, 7, 8])
+    batch.terminal[8] = True  # a collision: terminal, a real target y = r, kept
+    assert dead_end_truncations(batch).nonzero().squeeze(1).tolist() == [3, 7]
+    trainer = Trainer(TrainConfig(batch_size=512), batch)
+    assert trainer.sample_index.numel() == 38
+    assert not torch.isin(trainer.sample_index, torch.tensor([3, 7])).any()
+    for _ in range(5):  # 2 560 draws: a dead end (2 of 40) would show up ~128 times
+        sampled = trainer.sample()
+        assert bool(sampled.next_obs.action_mask.any(dim=-1).logical_or(sampled.terminal).all())
+    keep_all = Trainer(TrainConfig(drop_dead_end_truncations=False), batch)
+    assert keep_all.sample_index.tolist() == list(range(40))
+
+
+def test_only_dead_end_truncations_is_a_clear_error() -> None:
+    batch = _batch(4)._replace(terminal=torch.zeros(4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="dead-end truncation"):
+        Trainer(TrainConfig(), _with_dead_ends(batch, [0, 1, 2, 3]))
 
 
 def _run(tmp: Path | None, steps: int, total: int | None = None) -> Trainer:
