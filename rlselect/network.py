@@ -11,6 +11,13 @@ Masked actions get ``-inf`` so they never win a max / argmax.
 options network's q into a state value and a per-gap advantage centred over the proposals
 (Wang et al. 2016, "Dueling network architectures"):
 ``q(s, g) = V(s) + A(s, g) - mean_{g' proposed in s} A(s, g')``.
+
+``NetworkConfig.planner_prior`` (an extension, off by default) adds a fixed, model-based
+prior to every gap's q: the reward of driving the gap's planned trajectory for ``w`` decision
+intervals, ``Phi(s, g) = w * min(1, v_g / v_des)`` with ``v_g`` the planned mean speed (the
+sixth gap feature, ``sim.HighwayConfig.gap_speed_feature``). The network then learns the
+residual ``Q - Phi``; the Bellman targets and the optimum are unchanged, only the starting
+point and the function class move (a known offset, as in potential-based advice).
 """
 
 from __future__ import annotations
@@ -26,9 +33,14 @@ from torch import nn
 from rlselect.batch import ObsTensors
 
 MODES: tuple[str, ...] = ("options", "highlevel")
+PLANNED_SPEED_COLUMN = 5
+"""Gap feature column of the planned mean speed, ``(v_g - v_ego) / v_des`` (sim's 6th feature)."""
+EGO_SPEED_COLUMN = 0
+"""Ego feature column of the speed, ``v_ego / v_des``."""
 
 __all__ = [
     "MODES",
+    "PLANNED_SPEED_COLUMN",
     "DeepSetEncoder",
     "GapQNetwork",
     "HighLevelQNetwork",
@@ -62,6 +74,9 @@ class NetworkConfig:
     n_highlevel_actions: int = 3
     dueling: bool = False
     """Options network only: q = V(s) + A(s, g) - mean of A over the proposed gaps (extension)."""
+    planner_prior: float = 0.0
+    """Options network only: weight w [decision intervals] of the prior w * min(1, v_g / v_des)
+    added to q (extension; needs gap_dim >= 6, the planned-speed feature). 0: off (paper)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -74,6 +89,14 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig: every size must be positive, got {self}")
         if self.dueling and self.mode != "options":
             raise ValueError("NetworkConfig.dueling: only the options network has a dueling variant")
+        if self.planner_prior < 0:
+            raise ValueError(f"NetworkConfig.planner_prior: must be >= 0, got {self.planner_prior}")
+        if self.planner_prior > 0 and (self.mode != "options" or self.gap_dim <= PLANNED_SPEED_COLUMN):
+            raise ValueError(
+                "NetworkConfig.planner_prior: needs the options network with the planned-speed gap "
+                f"feature (gap_dim >= {PLANNED_SPEED_COLUMN + 1}), got mode {self.mode!r}, "
+                f"gap_dim {self.gap_dim}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON / checkpoint friendly form."""
@@ -143,9 +166,20 @@ class GapQNetwork(nn.Module):
         pairs = torch.cat((state.unsqueeze(1).expand(-1, n_gaps, -1), obs.gaps), dim=-1)
         q_valid = self.head(pairs[obs.action_mask]).squeeze(-1)  # (n_proposed,)
         if self.value is not None:
-            return self._dueling(state, obs.action_mask, q_valid)
+            q = self._dueling(state, obs.action_mask, q_valid)
+            return q + self.prior(obs) if self.config.planner_prior > 0 else q
+        if self.config.planner_prior > 0:
+            q_valid = q_valid + self.prior(obs)[obs.action_mask]
         q = torch.full(obs.action_mask.shape, float("-inf"), dtype=q_valid.dtype)
         return q.masked_scatter(obs.action_mask, q_valid)
+
+    def prior(self, obs: ObsTensors) -> torch.Tensor:
+        """The planner prior ``w * min(1, v_g / v_des)`` of every gap, (B, G); 0 when off."""
+        w = self.config.planner_prior
+        if w <= 0:
+            return torch.zeros(obs.action_mask.shape, dtype=obs.gaps.dtype)
+        speed = obs.gaps[..., PLANNED_SPEED_COLUMN] + obs.ego[:, EGO_SPEED_COLUMN : EGO_SPEED_COLUMN + 1]
+        return w * speed.clamp(max=1.0)
 
     def _dueling(self, state: torch.Tensor, mask: torch.Tensor, adv_valid: torch.Tensor) -> torch.Tensor:
         """``V(s) + A(s, g) - mean_proposed A``, (B, G), -inf where not proposed."""
@@ -166,8 +200,10 @@ class GapQNetwork(nn.Module):
             return self.forward(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
         state = self.state_features(obs)
         rows = torch.arange(obs.gaps.shape[0])
-        q: torch.Tensor = self.head(torch.cat((state, obs.gaps[rows, actions]), dim=-1))
-        return q.squeeze(-1)
+        q: torch.Tensor = self.head(torch.cat((state, obs.gaps[rows, actions]), dim=-1)).squeeze(-1)
+        if self.config.planner_prior > 0:
+            q = q + self.prior(obs)[rows, actions]
+        return q
 
 
 class HighLevelQNetwork(nn.Module):

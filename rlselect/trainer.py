@@ -505,6 +505,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar=("HIDDEN", "OUT"))  # fmt: skip
     parser.add_argument("--dueling", action="store_true",
                         help="options network: q = V(s) + A(s, g) - mean A (extension)")  # fmt: skip
+    parser.add_argument("--planner-prior", type=float, default=d.network.planner_prior, metavar="W",
+                        help="add W * min(1, v_g / v_des) to q (needs the speed feature)")  # fmt: skip
     parser.add_argument("--keep-dead-end-truncations", action="store_true",
                         help="also train on time-limit cuts whose s' proposes nothing (y = r)")  # fmt: skip
     parser.add_argument("--resume", action="store_true",
@@ -532,6 +534,7 @@ def run(args: argparse.Namespace) -> int:
         rho_out=args.rho[1],
         head_hidden=tuple(args.fc),
         dueling=bool(args.dueling),
+        planner_prior=float(args.planner_prior),
     )
     config = TrainConfig(
         steps=args.steps,

@@ -149,3 +149,37 @@ def test_dueling_keeps_the_set_properties_and_q_of() -> None:
     torch.testing.assert_close(net.q_of(obs, actions), net(obs).gather(1, actions[:, None]).squeeze(1))
     with pytest.raises(ValueError, match="dueling"):
         NetworkConfig(mode="highlevel", dueling=True)
+
+
+def _obs_with_planned_speed(n: int = 16, seed: int = 7) -> ObsTensors:
+    obs = _obs(n=n, seed=seed)
+    gen = torch.Generator().manual_seed(seed)
+    planned = torch.rand((*obs.gaps.shape[:2], 1), generator=gen) * 0.6 - 0.3  # (v_g - v_ego) / v_des
+    return obs._replace(gaps=torch.cat((obs.gaps, planned), dim=-1))
+
+
+@pytest.mark.parametrize("dueling", [False, True])
+def test_planner_prior_adds_the_reward_of_the_planned_speed(dueling: bool) -> None:
+    """q - q_without_prior = w * min(1, v_g / v_des) on every proposed gap; q_of agrees."""
+    obs = _obs_with_planned_speed()
+    torch.manual_seed(0)
+    with_prior = build_network(NetworkConfig(gap_dim=6, planner_prior=6.0, dueling=dueling))
+    torch.manual_seed(0)
+    without = build_network(NetworkConfig(gap_dim=6, dueling=dueling))
+    speed_ratio = obs.gaps[..., 5] + obs.ego[:, :1]  # v_g / v_des
+    expected = 6.0 * speed_ratio.clamp(max=1.0)
+    m = obs.action_mask
+    torch.testing.assert_close((with_prior(obs) - without(obs))[m], expected[m], rtol=1e-5, atol=1e-5)
+    actions, _ = greedy_actions(with_prior(obs))
+    torch.testing.assert_close(
+        with_prior.q_of(obs, actions), with_prior(obs).gather(1, actions[:, None]).squeeze(1)
+    )
+
+
+def test_planner_prior_needs_the_planned_speed_feature() -> None:
+    with pytest.raises(ValueError, match="planned-speed"):
+        NetworkConfig(planner_prior=6.0)  # gap_dim 5: the paper's features only
+    with pytest.raises(ValueError, match="planned-speed"):
+        NetworkConfig(mode="highlevel", gap_dim=6, planner_prior=1.0)
+    with pytest.raises(ValueError, match=">= 0"):
+        NetworkConfig(gap_dim=6, planner_prior=-1.0)
