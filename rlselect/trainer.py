@@ -525,33 +525,37 @@ def run(args: argparse.Namespace) -> int:
     except DatasetError as exc:
         print(f"train: error: {exc}")
         return 2
-    network = NetworkConfig(
-        mode=mode,
-        gap_dim=int(data.obs.gaps.shape[-1]),  # 5 (paper) or 6 (HighwayConfig.gap_speed_feature)
-        phi_hidden=args.phi[0],
-        phi_out=args.phi[1],
-        rho_hidden=args.rho[0],
-        rho_out=args.rho[1],
-        head_hidden=tuple(args.fc),
-        dueling=bool(args.dueling),
-        planner_prior=float(args.planner_prior),
-    )
-    config = TrainConfig(
-        steps=args.steps,
-        batch_size=args.batch_size,
-        gamma=args.gamma,
-        lr=args.lr,
-        tau=args.tau,
-        loss=args.loss,
-        huber_delta=args.huber_delta,
-        grad_clip=args.grad_clip,
-        seed=args.seed,
-        log_every=args.log_every,
-        checkpoint_every=args.checkpoint_every,
-        num_threads=args.threads,
-        drop_dead_end_truncations=not args.keep_dead_end_truncations,
-        network=network,
-    )
+    try:
+        network = NetworkConfig(
+            mode=mode,
+            gap_dim=int(data.obs.gaps.shape[-1]),  # 5 (paper) or 6 (HighwayConfig.gap_speed_feature)
+            phi_hidden=args.phi[0],
+            phi_out=args.phi[1],
+            rho_hidden=args.rho[0],
+            rho_out=args.rho[1],
+            head_hidden=tuple(args.fc),
+            dueling=bool(args.dueling),
+            planner_prior=float(args.planner_prior),
+        )
+        config = TrainConfig(
+            steps=args.steps,
+            batch_size=args.batch_size,
+            gamma=args.gamma,
+            lr=args.lr,
+            tau=args.tau,
+            loss=args.loss,
+            huber_delta=args.huber_delta,
+            grad_clip=args.grad_clip,
+            seed=args.seed,
+            log_every=args.log_every,
+            checkpoint_every=args.checkpoint_every,
+            num_threads=args.threads,
+            drop_dead_end_truncations=not args.keep_dead_end_truncations,
+            network=network,
+        )
+    except ValueError as exc:  # a bad size or an extension the data cannot feed
+        print(f"train: error: {exc}")
+        return 2
     trainer = Trainer(config, data, out_dir=Path(args.out))
     last = trainer.checkpoint_dir / "last.pt" if trainer.checkpoint_dir else None
     if last is not None and last.exists() and not args.resume:

@@ -48,6 +48,26 @@ def test_collect_and_train_from_the_command_line(tmp_path: Path) -> None:
     assert out["step"] == 60 and out["resumed"]
 
 
+def test_train_extension_flags_reach_the_config(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    proc = _cli("collect", "--out", str(data), "--transitions", "30", "--workers", "1",
+                "--mode", "options", "--env-factory", "fake_highway_env:make_env")  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    run = tmp_path / "duel"
+    proc = _cli("train", "--data", str(data), "--out", str(run), "--steps", "20", "--dueling",
+                "--keep-dead-end-truncations", "--loss", "huber", "--huber-delta", "0.5")  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    config = json.loads((run / "config.json").read_text())
+    assert config["network"]["dueling"] is True
+    assert config["drop_dead_end_truncations"] is False
+    assert (config["loss"], config["huber_delta"]) == ("huber", 0.5)
+    # the prior needs the planned-speed feature, which this dataset does not have
+    proc = _cli("train", "--data", str(data), "--out", str(tmp_path / "prior"), "--steps", "5",
+                "--planner-prior", "6")  # fmt: skip
+    assert proc.returncode == 2
+    assert "train: error: NetworkConfig.planner_prior" in proc.stdout and "Traceback" not in proc.stderr
+
+
 def test_registry_plugs_in_new_commands(capsys: pytest.CaptureFixture[str]) -> None:
     assert [c.name for c in COMMANDS][:2] == ["collect", "train"]
     extra = (*COMMANDS, Command("hello", "cli_plugin_double", "a plugged-in command"))
