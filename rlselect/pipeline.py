@@ -68,6 +68,11 @@ class TrainStage:
     gamma: float = 0.99
     lr: float = 1e-4
     tau: float = 1e-4
+    highlevel_tau: float | None = None
+    """tau of the high-level agent (None: ``tau``); session 3 chose 1e-3 / 1e-4 on validation."""
+    loss: str = "mse"
+    """"mse" or "huber" (``rlselect.trainer.LOSSES``); the paper names none."""
+    huber_delta: float = 1.0
     phi_hidden: int = 20
     phi_out: int = 80
     rho_hidden: int = 80
@@ -201,7 +206,9 @@ def _train_config(job: TrainJob, gap_dim: int) -> Any:
         batch_size=s.batch_size,
         gamma=s.gamma,
         lr=s.lr,
-        tau=s.tau,
+        tau=s.highlevel_tau if job.mode == "highlevel" and s.highlevel_tau is not None else s.tau,
+        loss=s.loss,
+        huber_delta=s.huber_delta,
         seed=job.seed,
         log_every=max(1, min(100, s.steps)),
         checkpoint_every=max(1, min(s.checkpoint_every, s.steps)),

@@ -35,6 +35,17 @@ def test_shipped_configs_parse() -> None:
         assert len(cfg.evaluate.critical) == 2
 
 
+def test_local_config_trains_each_agent_with_its_tau_and_the_huber_loss() -> None:
+    from rlselect.pipeline import TrainJob, _train_config
+
+    stage = load_config(CONFIG_DIR / "local.json").train
+    options = _train_config(TrainJob("options", 0, "d", "o", stage), 5)
+    highlevel = _train_config(TrainJob("highlevel", 0, "d", "o", stage), 5)
+    assert (options.tau, highlevel.tau) == (1e-3, 1e-4)
+    assert options.loss == highlevel.loss == "huber"
+    assert options.drop_dead_end_truncations and highlevel.drop_dead_end_truncations
+
+
 def test_unknown_config_keys_are_named() -> None:
     with pytest.raises(ValueError, match="trainn"):
         config_from_dict({"trainn": {}})
