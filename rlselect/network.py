@@ -167,11 +167,12 @@ class GapQNetwork(nn.Module):
         q_valid = self.head(pairs[obs.action_mask]).squeeze(-1)  # (n_proposed,)
         if self.value is not None:
             q = self._dueling(state, obs.action_mask, q_valid)
-            return q + self.prior(obs) if self.config.planner_prior > 0 else q
+        else:
+            q = torch.full(obs.action_mask.shape, float("-inf"), dtype=q_valid.dtype)
+            q = q.masked_scatter(obs.action_mask, q_valid)
         if self.config.planner_prior > 0:
-            q_valid = q_valid + self.prior(obs)[obs.action_mask]
-        q = torch.full(obs.action_mask.shape, float("-inf"), dtype=q_valid.dtype)
-        return q.masked_scatter(obs.action_mask, q_valid)
+            q = q + self.prior(obs)  # -inf stays -inf where not proposed
+        return q
 
     def prior(self, obs: ObsTensors) -> torch.Tensor:
         """The planner prior ``w * min(1, v_g / v_des)`` of every gap, (B, G); 0 when off."""
