@@ -758,13 +758,9 @@ class Planner:
         follower = (scene.s < ego.s) & (lat_now < 0.5 * (scene.width + ego.width))
         inside = (lon_now < half_l) & (lat_now < half_w)
         pred = predict_constant_velocity(scene.s, scene.speed, t)
-        lat_speed = np.array([o.lat_speed for o in scene.objects], dtype=np.float64)
-        if not np.isfinite(lat_speed).all():
-            i = int(np.flatnonzero(~np.isfinite(lat_speed))[0])
-            raise PlannerInputError(f"objects[{i}].lat_speed", "must be finite")
         t_lat = np.minimum(t, cfg.lateral_prediction_horizon)
         road_width = self.road.n_lanes * self.road.lane_width
-        d_pred = np.clip(scene.d[:, None] + lat_speed[:, None] * t_lat[None, :], 0.0, road_width)
+        d_pred = np.clip(scene.d[:, None] + scene.lat_speed[:, None] * t_lat[None, :], 0.0, road_width)
         s_lo = ego.s + np.maximum(ego.speed * t - 0.5 * cfg.max_decel * t * t, 0.0)
         s_hi = ego.s + np.minimum(ego.speed * t + 0.5 * cfg.max_accel * t * t, cfg.max_speed * t)
         reach = half_l[:, None]

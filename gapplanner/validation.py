@@ -20,8 +20,8 @@ from gapplanner.road import Road, lane_of_many, overlap_matrix
 
 _EGO_FIELDS = ("s", "d", "speed", "accel", "lat_speed", "lat_accel", "length", "width")
 _OBJECT_FIELDS = ("s", "speed", "length", "width")
-_OBJECT_GETTER = operator.attrgetter(*_OBJECT_FIELDS, "d", "lane", "id")
-"""One object's (s, speed, length, width, d, lane, id)."""
+_OBJECT_GETTER = operator.attrgetter(*_OBJECT_FIELDS, "d", "lane", "id", "lat_speed")
+"""One object's (s, speed, length, width, d, lane, id, lat_speed)."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -43,6 +43,8 @@ class Scene:
     """Lengths, shape (n,) [m]."""
     width: FloatArray
     """Widths, shape (n,) [m]."""
+    lat_speed: FloatArray
+    """Lateral speeds, shape (n,) [m/s], positive to the left."""
     lane: NDArray[np.int64]
     """Primary lane of each object, shape (n,)."""
     in_lane: NDArray[np.bool_]
@@ -198,7 +200,7 @@ def validate_inputs(
         for i, obj in enumerate(objs):
             if not isinstance(obj, ObjectState):
                 raise PlannerInputError(f"objects[{i}]", f"must be an ObjectState, got {type(obj).__name__}")
-    columns = list(zip(*map(_OBJECT_GETTER, objs), strict=True)) if n else [()] * 7
+    columns = list(zip(*map(_OBJECT_GETTER, objs), strict=True)) if n else [()] * 8
     try:
         # (4, n + 1): the fields of _OBJECT_FIELDS, the (validated) ego as the last body.
         full = np.array(
@@ -233,6 +235,7 @@ def validate_inputs(
                 )
             seen[oid] = i
     lane, d = _object_lanes(objs, columns[5], columns[4], road)
+    lat_speed = _lateral_speeds(columns[7])
 
     # Overlaps, ego included as the last body.
     d_all = np.append(d, ego.d)
@@ -255,9 +258,23 @@ def validate_inputs(
         speed=speed,
         length=length,
         width=width,
+        lat_speed=lat_speed,
         lane=lane,
         in_lane=in_lane,
     )
+
+
+def _lateral_speeds(values: Sequence[object]) -> FloatArray:
+    """The objects' ``lat_speed`` as an array (n,) [m/s]; names the first non-finite one."""
+    try:
+        lat_speed = np.array(values, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        i = next(i for i, v in enumerate(values) if not isinstance(v, int | float))
+        raise PlannerInputError(f"objects[{i}].lat_speed", "must be a number") from exc
+    if not np.isfinite(lat_speed).all():
+        i = int(np.flatnonzero(~np.isfinite(lat_speed))[0])
+        raise PlannerInputError(f"objects[{i}].lat_speed", "must be finite")
+    return lat_speed
 
 
 def objects_from_arrays(

@@ -17,6 +17,7 @@ An object given only by its lane (``d is None``) is taken at that lane's centre 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
@@ -183,17 +184,5 @@ def separate(
         fixed_l.append(length[i])
         fixed_w.append(width[i])
     return tuple(
-        o
-        if new_s[k] == o.s
-        else ObjectState(
-            id=o.id,
-            s=float(new_s[k]),
-            speed=o.speed,
-            length=o.length,
-            width=o.width,
-            d=o.d,
-            lane=o.lane,
-            lat_speed=o.lat_speed,
-        )
-        for k, o in enumerate(objects)
+        o if new_s[k] == o.s else dataclasses.replace(o, s=float(new_s[k])) for k, o in enumerate(objects)
     )

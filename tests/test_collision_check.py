@@ -150,3 +150,13 @@ def test_conflicts_extrapolate_a_car_drifting_toward_the_ego() -> None:
     assert short.conflicts(ego, [drifting], traj) == ()
     with pytest.raises(PlannerInputError, match=r"objects\[0\]\.lat_speed"):
         PLANNER.conflicts(ego, [ObjectState("x", s=30.0, speed=20.0, d=1.6, lat_speed=float("nan"))], traj)
+
+
+def test_lateral_speed_is_validated_with_the_other_object_fields() -> None:
+    """plan() rejects a bad lat_speed up front, naming the object, like any other field."""
+    ego, _ = _accelerating_keep_lane()
+    good = ObjectState("a", s=40.0, speed=20.0, d=1.6)
+    with pytest.raises(PlannerInputError, match=r"objects\[1\]\.lat_speed.*finite"):
+        PLANNER.plan(ego, [good, ObjectState("b", s=-40.0, speed=20.0, d=1.6, lat_speed=float("inf"))])
+    with pytest.raises(PlannerInputError, match=r"objects\[0\]\.lat_speed.*number"):
+        PLANNER.plan(ego, [ObjectState("b", s=-40.0, speed=20.0, d=1.6, lat_speed="fast")])  # type: ignore[arg-type]
