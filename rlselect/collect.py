@@ -14,7 +14,9 @@ manifest, after each committed chunk. So
   are done first.
 
 Behaviour policies: the options agent's data uses :class:`RandomOptionPolicy` (uniform over
-the proposed gaps at every decision); the high-level agent's data uses
+the proposed gaps at every decision; the paper's policy) or, with ``greedy_fraction`` > 0,
+:class:`MixedGreedyOptionPolicy` (an extension: each decision follows the greedy agent with
+that probability, else the uniform draw); the high-level agent's data uses
 :class:`PersistentRandomPolicy`, which keeps the previous action with probability
 ``persistence`` (if it is still possible) and otherwise draws uniformly among the possible
 actions, so that complete 3 s lane changes appear in the data.
@@ -108,6 +110,9 @@ class CollectConfig:
     """Surrounding vehicles per episode, uniform in ``[min_vehicles, max_vehicles]``."""
     persistence: float = 0.8
     """High-level policy: probability of keeping the previous action when it is possible."""
+    greedy_fraction: float = 0.0
+    """Options policy: probability that a decision takes the greedy agent's gap instead of a
+    uniform draw (0: the paper's random policy; an extension, ``docs/learner.md``)."""
     max_episode_transitions: int | None = None
     """Cut an episode after this many decisions (its last transition is marked truncated)."""
     max_attempts: int = 3
@@ -129,6 +134,8 @@ class CollectConfig:
             "mode": mode in COLLECT_MODES,
             "min_vehicles": 0 <= self.min_vehicles <= self.max_vehicles,
             "persistence": 0.0 <= self.persistence <= 1.0,
+            "greedy_fraction": 0.0 <= self.greedy_fraction <= 1.0
+            and (self.greedy_fraction == 0.0 or mode == "options"),
             "max_episode_transitions": self.max_episode_transitions is None
             or self.max_episode_transitions > 0,
             "max_attempts": self.max_attempts > 0,
@@ -210,6 +217,18 @@ def _valid_actions(obs: Mapping[str, Any]) -> NDArrayInt:
     return np.flatnonzero(np.asarray(obs["action_mask"]) != 0)
 
 
+class BehaviourPolicy(Protocol):
+    """A data-collection policy: observation and the environment's ``info`` in, action out."""
+
+    def reset(self) -> None:
+        """Start of an episode."""
+        ...
+
+    def __call__(self, obs: Mapping[str, Any], info: Mapping[str, Any] | None = None) -> int:
+        """An action with ``obs["action_mask"][action] == 1`` (0 if nothing is proposed)."""
+        ...
+
+
 class RandomOptionPolicy:
     """Uniform over the proposed actions (0 if nothing is proposed)."""
 
@@ -219,9 +238,38 @@ class RandomOptionPolicy:
     def reset(self) -> None:
         """Start of an episode (no state)."""
 
-    def __call__(self, obs: Mapping[str, Any]) -> int:
+    def __call__(self, obs: Mapping[str, Any], info: Mapping[str, Any] | None = None) -> int:
         valid = _valid_actions(obs)
         return int(self.rng.choice(valid)) if valid.size else 0
+
+
+class MixedGreedyOptionPolicy:
+    """With probability ``greedy_fraction`` the greedy agent's gap (the fastest planned
+    trajectory, :class:`rlselect.agents.GreedyAgent`), otherwise uniform over the proposals.
+
+    Needs ``info["proposals"]`` (the options environment's info). One uniform draw decides
+    each step, and the uniform branch draws from the same stream as :class:`RandomOptionPolicy`.
+    """
+
+    def __init__(self, rng: np.random.Generator, greedy_fraction: float) -> None:
+        from rlselect.agents import GreedyAgent
+
+        self.rng = rng
+        self.greedy_fraction = float(greedy_fraction)
+        self._greedy = GreedyAgent()
+
+    def reset(self) -> None:
+        """Start of an episode (no state)."""
+
+    def __call__(self, obs: Mapping[str, Any], info: Mapping[str, Any] | None = None) -> int:
+        valid = _valid_actions(obs)
+        if not valid.size:
+            return 0
+        if self.rng.random() < self.greedy_fraction:
+            if info is None:
+                raise CollectError("MixedGreedyOptionPolicy needs the environment's info (proposals)")
+            return self._greedy.act(obs, info)
+        return int(self.rng.choice(valid))
 
 
 class PersistentRandomPolicy:
@@ -237,7 +285,7 @@ class PersistentRandomPolicy:
         """Forget the previous action."""
         self.previous = None
 
-    def __call__(self, obs: Mapping[str, Any]) -> int:
+    def __call__(self, obs: Mapping[str, Any], info: Mapping[str, Any] | None = None) -> int:
         valid = _valid_actions(obs)
         keep = self.rng.random() < self.persistence
         if self.previous is not None and keep and self.previous in valid:
@@ -246,11 +294,13 @@ class PersistentRandomPolicy:
         return self.previous
 
 
-def make_policy(config: CollectConfig, seed: int) -> RandomOptionPolicy | PersistentRandomPolicy:
+def make_policy(config: CollectConfig, seed: int) -> BehaviourPolicy:
     """The behaviour policy of ``config.mode`` with its own stream from the episode seed."""
     rng = np.random.default_rng([seed, 1])
     if config.mode == "highlevel":
         return PersistentRandomPolicy(rng, config.persistence)
+    if config.greedy_fraction > 0.0:
+        return MixedGreedyOptionPolicy(rng, config.greedy_fraction)
     return RandomOptionPolicy(rng)
 
 
@@ -381,11 +431,11 @@ def run_episode(
 
     policy = make_policy(config, task.seed)
     policy.reset()
-    obs, _ = env.reset(seed=task.seed, options=reset_options(task))
+    obs, info = env.reset(seed=task.seed, options=reset_options(task))
     obs = _copy_obs(obs)
     buffer = EpisodeBuffer()
     while True:
-        action = policy(obs)
+        action = policy(obs, info)
         next_obs, reward, terminated, truncated, info = env.step(action)
         next_obs = _copy_obs(next_obs)
         capped = (
@@ -516,8 +566,10 @@ def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
             raise
         manifest = Manifest()
     if metadata:
-        old = metadata.get("collect", {})
         new = config.identity()
+        # A setting added after a dataset was created counts as its default there.
+        defaults = CollectConfig(out=config.out, transitions=1).identity()
+        old = {**defaults, **metadata.get("collect", {})}
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
         if diff:
             raise CollectError(
@@ -779,6 +831,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-vehicles", type=int, default=0)
     parser.add_argument("--max-vehicles", type=int, default=70)
     parser.add_argument("--persistence", type=float, default=0.8, help="high-level: P(keep previous action)")
+    parser.add_argument("--greedy-fraction", type=float, default=0.0,
+                        help="options: P(a decision takes the greedy gap), else uniform (default 0: the paper)")  # fmt: skip
     parser.add_argument("--max-episode-transitions", type=int, default=None)
     parser.add_argument("--max-attempts", type=int, default=3)
     parser.add_argument("--stall-timeout", type=float, default=300.0,
@@ -806,6 +860,7 @@ def run(args: argparse.Namespace) -> int:
         min_vehicles=args.min_vehicles,
         max_vehicles=args.max_vehicles,
         persistence=args.persistence,
+        greedy_fraction=args.greedy_fraction,
         max_episode_transitions=args.max_episode_transitions,
         max_attempts=args.max_attempts,
         stall_timeout_s=args.stall_timeout,
@@ -829,7 +884,9 @@ __all__ = [
     "CollectResult",
     "EnvFactory",
     "EnvLike",
+    "BehaviourPolicy",
     "EpisodeTask",
+    "MixedGreedyOptionPolicy",
     "PersistentRandomPolicy",
     "RandomOptionPolicy",
     "add_arguments",
