@@ -832,7 +832,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-vehicles", type=int, default=70)
     parser.add_argument("--persistence", type=float, default=0.8, help="high-level: P(keep previous action)")
     parser.add_argument("--greedy-fraction", type=float, default=0.0,
-                        help="options: P(a decision takes the greedy gap), else uniform (default 0: the paper)")  # fmt: skip
+                        help="options: P(greedy gap) per decision, else uniform (0: the paper)")  # fmt: skip
     parser.add_argument("--max-episode-transitions", type=int, default=None)
     parser.add_argument("--max-attempts", type=int, default=3)
     parser.add_argument("--stall-timeout", type=float, default=300.0,
@@ -879,12 +879,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 __all__ = [
+    "BehaviourPolicy",
     "CollectConfig",
     "CollectError",
     "CollectResult",
     "EnvFactory",
     "EnvLike",
-    "BehaviourPolicy",
     "EpisodeTask",
     "MixedGreedyOptionPolicy",
     "PersistentRandomPolicy",

@@ -40,7 +40,7 @@ import math
 import os
 import tempfile
 import zipfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -766,18 +766,79 @@ def check_discount(root: Path, gamma: float) -> None:
         )
 
 
+class DatasetMismatchError(DatasetError):
+    """Datasets that cannot be trained on together (other mode or other feature widths)."""
+
+
+def _pad_columns(a: NDArray[Any], width: int) -> NDArray[Any]:
+    """``a`` (N, K, ...) zero-padded along axis 1 to ``width``."""
+    if a.shape[1] == width:
+        return a
+    pad = [(0, 0)] * a.ndim
+    pad[1] = (0, width - a.shape[1])
+    return np.pad(a, pad)
+
+
+def concatenate_transitions(parts: Sequence[TransitionArrays]) -> TransitionArrays:
+    """Several datasets as one, rows in order.
+
+    The vehicle and gap padding is widened to the widest part with zeros (masked out, so no
+    q-value changes). Raises :class:`DatasetMismatchError` if the feature widths differ (e.g. a
+    5- and a 6-feature gap set) or the action masks cannot be aligned.
+    """
+    if not parts:
+        raise DatasetMismatchError("no datasets to concatenate")
+    if len(parts) == 1:
+        return parts[0]
+
+    def join(field: str) -> ObsArrays:
+        obs = [getattr(p, field) for p in parts]
+        out: dict[str, NDArray[Any]] = {}
+        for name in ObsArrays._fields:
+            arrays = [getattr(o, name) for o in obs]
+            tails = {a.shape[2:] for a in arrays}
+            if len(tails) > 1:
+                raise DatasetMismatchError(f"{field}.{name}: feature shapes differ, {sorted(tails)}")
+            width = max(a.shape[1] for a in arrays) if arrays[0].ndim > 1 else 0
+            out[name] = np.concatenate([_pad_columns(a, width) if width else a for a in arrays])
+        return ObsArrays(**out)
+
+    widths = {p.obs.action_mask.shape[1] == p.obs.gaps.shape[1] for p in parts}
+    if len(widths) > 1:
+        raise DatasetMismatchError("an options and a high-level dataset cannot be concatenated")
+    return TransitionArrays(
+        obs=join("obs"),
+        action=np.concatenate([p.action for p in parts]),
+        reward=np.concatenate([p.reward for p in parts]),
+        next_obs=join("next_obs"),
+        duration=np.concatenate([p.duration for p in parts]),
+        terminal=np.concatenate([p.terminal for p in parts]),
+    )
+
+
 def load_tensors(
-    root: Path,
+    root: Path | Sequence[Path],
     verify: bool = True,
     trim: bool = True,
     mode: str | None = None,
     gamma: float | None = None,
 ) -> TransitionTensors:
     """:func:`load_transitions` followed by :func:`to_tensors`; with ``gamma`` given, first
-    :func:`check_discount`."""
-    if gamma is not None:
-        check_discount(root, gamma)
-    return to_tensors(load_transitions(root, verify=verify, trim=trim, mode=mode))
+    :func:`check_discount`.
+
+    ``root`` may be several dataset directories of one mode: they are loaded in order and
+    joined with :func:`concatenate_transitions`.
+    """
+    roots = [Path(root)] if isinstance(root, str | Path) else [Path(r) for r in root]
+    modes = {str(read_metadata(r).get("mode", "options")) for r in roots}
+    if mode is None and len(modes) > 1:
+        raise DatasetMismatchError(f"datasets of different modes {sorted(modes)}: {[str(r) for r in roots]}")
+    parts = []
+    for r in roots:
+        if gamma is not None:
+            check_discount(r, gamma)
+        parts.append(load_transitions(r, verify=verify, trim=trim, mode=mode))
+    return to_tensors(concatenate_transitions(parts))
 
 
 def __getattr__(name: str) -> Any:

@@ -481,7 +481,8 @@ def with_mode(config: TrainConfig, mode: str) -> TrainConfig:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``python -m rlselect train``."""
     d = TrainConfig()
-    parser.add_argument("--data", required=True, help="dataset directory (from `collect`)")
+    parser.add_argument("--data", required=True, nargs="+",
+                        help="dataset directory (from `collect`); several of one mode join")  # fmt: skip
     parser.add_argument("--out", required=True, help="run directory (logs, checkpoints)")
     parser.add_argument("--mode", choices=["options", "highlevel"], default=None,
                         help="network variant (default: the dataset's mode)")  # fmt: skip
@@ -519,9 +520,13 @@ def run(args: argparse.Namespace) -> int:
     """Run ``train`` from parsed arguments; prints a JSON summary."""
     from rlselect.dataset import DatasetError, load_tensors, read_metadata
 
-    mode = args.mode or str(read_metadata(Path(args.data)).get("mode", "options"))
+    roots = [Path(d) for d in args.data]
     try:
-        data = load_tensors(Path(args.data), verify=not args.no_verify, mode=mode, gamma=args.gamma)
+        modes = {str(read_metadata(r).get("mode", "options")) for r in roots}
+        if args.mode is None and len(modes) > 1:
+            raise DatasetError(f"--data mixes dataset modes {sorted(modes)}; pass --mode or one mode")
+        mode = args.mode or modes.pop()
+        data = load_tensors(roots, verify=not args.no_verify, mode=mode, gamma=args.gamma)
     except DatasetError as exc:
         print(f"train: error: {exc}")
         return 2

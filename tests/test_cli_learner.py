@@ -98,3 +98,19 @@ def test_verify_names_a_corrupted_chunk(tmp_path: Path, capsys: pytest.CaptureFi
     assert main(["verify", str(root)]) == 1
     report = json.loads(capsys.readouterr().out)
     assert report["error"] == "CorruptChunkError" and report["chunk"] == victim and not report["ok"]
+
+
+def test_train_joins_several_datasets_of_one_mode(tmp_path: Path) -> None:
+    sizes = {}
+    for name, mode, seed in (("a", "options", "0"), ("b", "options", "1"), ("hl", "highlevel", "0")):
+        proc = _cli("collect", "--out", str(tmp_path / name), "--transitions", "20", "--workers", "1",
+                    "--mode", mode, "--seed", seed, "--env-factory", "fake_highway_env:make_env")  # fmt: skip
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        sizes[name] = json.loads(proc.stdout.strip().splitlines()[-1])["transitions"]
+    run = tmp_path / "run"
+    both = (str(tmp_path / "a"), str(tmp_path / "b"))
+    proc = _cli("train", "--data", *both, "--out", str(run), "--steps", "10")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert json.loads((run / "result.json").read_text())["transitions"] == sizes["a"] + sizes["b"]
+    proc = _cli("train", "--data", str(tmp_path / "a"), str(tmp_path / "hl"), "--out", str(tmp_path / "x"))
+    assert proc.returncode == 2 and "mixes dataset modes" in proc.stdout and "Traceback" not in proc.stderr

@@ -16,6 +16,7 @@ import pytest
 from rlselect.collect import (
     CollectConfig,
     CollectError,
+    MixedGreedyOptionPolicy,
     PersistentRandomPolicy,
     RandomOptionPolicy,
     apply_overrides,
@@ -150,6 +151,52 @@ def test_policies_only_choose_proposed_actions() -> None:
     uniform = PersistentRandomPolicy(np.random.default_rng(1), persistence=0.0)
     seq = [uniform({"action_mask": full}) for _ in range(300)]
     assert sum(a != b for a, b in itertools.pairwise(seq)) > 0.5 * len(seq)
+
+
+def _greedy_scene() -> tuple[dict[str, np.ndarray], dict[str, Any], int]:
+    """Four gaps, gap 2 masked out; gap 3 has the fastest planned trajectory."""
+    from types import SimpleNamespace
+
+    speeds = (20.0, 22.0, 40.0, 27.0)
+    plans = [SimpleNamespace(reachable=True, trajectory=SimpleNamespace(speed=np.full(5, v))) for v in speeds]
+    gaps = np.zeros((4, 5), np.float32)
+    gaps[:, 4] = 1.0  # no gap is the previous one
+    obs = {"action_mask": np.array([1, 1, 0, 1], np.int8), "gaps": gaps}
+    return obs, {"proposals": plans}, 3
+
+
+def test_mixed_greedy_policy_mixes_the_greedy_gap_with_uniform_draws() -> None:
+    obs, info, fastest = _greedy_scene()
+    always = MixedGreedyOptionPolicy(np.random.default_rng(0), greedy_fraction=1.0)
+    assert {always(obs, info) for _ in range(50)} == {fastest}
+    never = MixedGreedyOptionPolicy(np.random.default_rng(5), greedy_fraction=0.0)
+    assert {never(obs, info) for _ in range(300)} == {0, 1, 3}  # masked-in only, all drawn
+    half = MixedGreedyOptionPolicy(np.random.default_rng(2), greedy_fraction=0.5)
+    picks = np.array([half(obs, info) for _ in range(3000)])
+    # P(fastest) = 0.5 + 0.5 / 3 with three proposals
+    assert abs(np.mean(picks == fastest) - (0.5 + 0.5 / 3)) < 0.04 and 2 not in picks
+    assert half({"action_mask": np.zeros(4, np.int8), "gaps": obs["gaps"]}, info) == 0
+    greedy_only = MixedGreedyOptionPolicy(np.random.default_rng(0), greedy_fraction=1.0)
+    with pytest.raises(CollectError, match="info"):
+        greedy_only(obs, None)
+
+
+def test_greedy_fraction_is_validated_and_older_datasets_resume(tmp_path: Path) -> None:
+    import json
+
+    with pytest.raises(CollectError, match="greedy_fraction"):
+        CollectConfig(out="x", transitions=1, greedy_fraction=1.5)
+    with pytest.raises(CollectError, match="greedy_fraction"):
+        CollectConfig(out="x", transitions=1, mode="highlevel", greedy_fraction=0.5)
+    root = tmp_path / "ds"
+    collect(_config(root, 10), progress=False)
+    meta_path = root / "metadata.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["collect"]["greedy_fraction"]  # as written before the setting existed
+    meta_path.write_text(json.dumps(meta))
+    assert collect(_config(root, 25), progress=False).transitions >= 25
+    with pytest.raises(CollectError, match="greedy_fraction"):
+        collect(_config(root, 40, greedy_fraction=0.5), progress=False)
 
 
 def test_config_validation_and_overrides() -> None:

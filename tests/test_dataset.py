@@ -269,3 +269,37 @@ def test_manifest_segments_round_trip_and_are_checked(tmp_path: Path) -> None:
     after[1].write_text(after[1].read_text().replace('"count": 2', '"count": 5', 1))
     with pytest.raises(ManifestError, match="sha256"):
         read_manifest(tmp_path)
+
+
+def test_several_datasets_are_joined_with_the_widest_padding(tmp_path: Path) -> None:
+    from rlselect.dataset import DatasetMismatchError, concatenate_transitions
+
+    _dataset(tmp_path / "a", lengths=(5, 3))
+    manifest = Manifest()  # a second dataset that uses more vehicles and gaps
+    for i, n in enumerate((4, 6)):
+        rng_seed = 200 + i
+        arrays = _episode(rng_seed, n, max_veh=V, max_gaps=G)
+        record = write_chunk(tmp_path / "b", i, rng_seed, arrays)
+        manifest = commit_chunk(manifest, record, chunk_schema(arrays))
+        write_manifest(tmp_path / "b", manifest)
+    write_metadata(tmp_path / "b", {"mode": "options"})
+    a, b = load_transitions(tmp_path / "a"), load_transitions(tmp_path / "b")
+    assert a.obs.gaps.shape[1] < b.obs.gaps.shape[1]  # trimmed to different widths
+    joined = concatenate_transitions([a, b])
+    assert joined.size == a.size + b.size
+    assert joined.obs.gaps.shape[1:] == b.obs.gaps.shape[1:]
+    assert joined.obs.action_mask.shape == joined.obs.gaps.shape[:2]
+    k = a.obs.gaps.shape[1]
+    np.testing.assert_array_equal(joined.obs.gaps[: a.size, :k], a.obs.gaps)
+    assert not joined.obs.action_mask[: a.size, k:].any()  # padding stays masked out
+    assert not joined.next_obs.vehicles_mask[: a.size, a.next_obs.vehicles.shape[1] :].any()
+    np.testing.assert_array_equal(joined.action[a.size :], b.action)
+    np.testing.assert_array_equal(joined.obs.vehicles[a.size :], b.obs.vehicles)
+    tensors = load_tensors([tmp_path / "a", tmp_path / "b"])
+    assert tensors.size == joined.size and tensors.obs.gaps.shape == joined.obs.gaps.shape
+    wider = a._replace(obs=a.obs._replace(gaps=np.zeros((*a.obs.gaps.shape[:2], 6), np.float32)))
+    with pytest.raises(DatasetMismatchError, match="gaps"):
+        concatenate_transitions([wider, b])
+    write_metadata(tmp_path / "b", {"mode": "highlevel"})
+    with pytest.raises(DatasetMismatchError, match="modes"):
+        load_tensors([tmp_path / "a", tmp_path / "b"])
