@@ -1,0 +1,179 @@
+"""Decision rules over an ensemble of trained options models, on the validation suite.
+
+A diagnostic of session 4 (``docs/results.md``, "Session 4"), not part of the packages: does
+the options agent lose to greedy because one model's q is noisy (an ensemble would fix it) or
+because every model shares the same bias (it would not)? Each rule sees the q of every model
+(shape (M, A)) and the greedy agent's choice:
+
+=================  ============================================================================
+rule               action
+=================  ============================================================================
+``greedy``         the greedy agent's gap (reference)
+``m<k>``           argmax-q of model k alone (the evaluated options agent)
+``mean``           argmax of the mean q over the models
+``anchor:<c>``     greedy's gap g unless some gap a has mean_k A_k - c * std_k A_k > 0,
+                   A_k = q_k(a) - q_k(g) (deviate only when the ensemble is confident)
+``unanimous:<m>``  greedy's gap unless every model prefers a over g by more than m
+``margin:<m>``     greedy's gap unless the mean advantage over g exceeds m
+=================  ============================================================================
+
+Usage (repo root, the project's venv)::
+
+    python experiments/selection_rules.py run --models runs/s3/final/options_huber \
+        --out runs/s4/rules.jsonl --rules greedy mean anchor:1 unanimous:0
+    python experiments/selection_rules.py summary runs/s4/rules.jsonl
+
+``run`` appends one JSON line per episode (so an interrupted run keeps what it did and a
+rerun only adds); ``summary`` prints the mean speed per density and the critical scenarios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+from collections import defaultdict
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rlselect.agent import GapAgent
+from rlselect.agents import GreedyAgent, masked_argmax, valid_actions
+from rlselect.evaluate import EvalPlan, ScenarioRef, make_env, run_episode, sim_scenario
+
+
+def choose(rule: str, q: NDArray[np.float64], mask: NDArray[Any], greedy: int) -> int:
+    """The action of ``rule`` given every model's q (M, A), the action mask (A,) and greedy's gap."""
+    valid = np.flatnonzero(np.asarray(mask) > 0)
+    if valid.size == 0:
+        return 0
+    name, _, arg = rule.partition(":")
+    c = float(arg) if arg else 0.0
+    if name == "greedy":
+        return greedy
+    if name.startswith("m") and name[1:].isdigit():
+        return masked_argmax(q[int(name[1:])], mask)
+    if name == "mean":
+        return int(valid[np.argmax(q[:, valid].mean(axis=0))])
+    advantage = q[:, valid] - q[:, [greedy]]  # (M, k) of every proposal over greedy's gap
+    if name == "anchor":
+        score = advantage.mean(axis=0) - c * advantage.std(axis=0)
+    elif name == "unanimous":
+        score = advantage.min(axis=0) - c
+    elif name == "margin":
+        score = advantage.mean(axis=0) - c
+    else:
+        raise ValueError(f"unknown rule {rule!r}")
+    best = int(np.argmax(score))
+    return int(valid[best]) if score[best] > 0 else greedy
+
+
+class EnsembleRuleAgent:
+    """An evaluation agent (rlselect.agents.Agent protocol) applying one rule to an ensemble."""
+
+    def __init__(self, checkpoints: Sequence[Path], rule: str) -> None:
+        self.models = [GapAgent.from_checkpoint(p) for p in checkpoints]
+        self.greedy = GreedyAgent()
+        self.rule = rule
+
+    def reset(self) -> None:
+        """Stateless."""
+
+    def act(self, obs: Mapping[str, NDArray[Any]], info: Mapping[str, Any]) -> int:
+        """The rule's action among the proposals (0 when nothing is proposed)."""
+        if valid_actions(obs).size == 0:
+            return 0
+        q = np.stack([m.q_values(obs) for m in self.models]).astype(np.float64)
+        return choose(self.rule, q, np.asarray(obs["action_mask"]), self.greedy.act(obs, info))
+
+
+def validation_plan(env_overrides: tuple[tuple[str, Any], ...] = ()) -> EvalPlan:
+    """The validation suite of sessions 3-4: seed 200000, 6 scenarios per n, both critical."""
+    return EvalPlan(suite_seed=200_000, scenarios_per_n=6, env_overrides=env_overrides)
+
+
+def _episode(job: tuple[list[str], str, ScenarioRef, bool]) -> dict[str, Any]:
+    checkpoints, rule, ref, speed_feature = job
+    plan = validation_plan((("gap_speed_feature", True),) if speed_feature else ())
+    env = make_env("options", plan)
+    try:
+        agent = EnsembleRuleAgent([Path(p) for p in checkpoints], rule)
+        metrics, _ = run_episode(env, agent, sim_scenario(ref))
+    finally:
+        env.close()
+    return {
+        "rule": rule,
+        "scenario": ref.name,
+        "kind": ref.kind,
+        "n": ref.n_vehicles,
+        "avg_speed": float(metrics["average_speed"]),
+        "lane_changes": int(metrics["lane_changes"]),
+        "collisions": int(metrics["collisions"]),
+    }
+
+
+def run(models: Path, out: Path, rules: Sequence[str], workers: int, speed_feature: bool) -> None:
+    """Every (rule, validation scenario) episode not yet in ``out``, appended as it finishes."""
+    checkpoints = sorted(str(p) for p in models.glob("seed_*/checkpoints/last.pt"))
+    if not checkpoints:
+        raise SystemExit(f"no seed_*/checkpoints/last.pt under {models}")
+    done = {(r["rule"], r["scenario"]) for r in _read([out])} if out.exists() else set()
+    scenarios = validation_plan().scenarios()
+    jobs = [(checkpoints, rule, ref, speed_feature) for rule in rules for ref in scenarios]
+    jobs = [j for j in jobs if (j[1], j[2].name) not in done]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with multiprocessing.get_context("spawn").Pool(workers) as pool, out.open("a") as sink:
+        for record in pool.imap_unordered(_episode, jobs):
+            sink.write(json.dumps(record) + "\n")
+            sink.flush()
+
+
+def _read(paths: Sequence[Path]) -> list[dict[str, Any]]:
+    return [json.loads(line) for p in paths for line in p.read_text().splitlines() if line.strip()]
+
+
+def summary(paths: Sequence[Path]) -> str:
+    """Per rule: mean speed over the densities, per density, lane changes, critical speeds [m/s]."""
+    speeds: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    changes: dict[str, list[int]] = defaultdict(list)
+    critical: dict[str, list[str]] = defaultdict(list)
+    for r in _read(paths):
+        if r["kind"] == "critical":
+            critical[r["rule"]].append(f"{r['scenario']}={r['avg_speed']:.1f}")
+        else:
+            speeds[r["rule"]][r["n"]].append(r["avg_speed"])
+            changes[r["rule"]].append(r["lane_changes"])
+    lines = []
+    for rule, by_n in speeds.items():
+        means = [float(np.mean(by_n[n])) for n in sorted(by_n)]
+        lines.append(
+            f"{rule:14s} {np.mean(means):6.2f} | {' '.join(f'{m:5.2f}' for m in means)} | "
+            f"lc {np.mean(changes[rule]):.1f} | {' '.join(sorted(critical[rule]))}"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    """CLI: ``run`` or ``summary``."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p_run = sub.add_parser("run")
+    p_run.add_argument("--models", type=Path, required=True, help="directory with seed_*/checkpoints/last.pt")
+    p_run.add_argument("--out", type=Path, required=True, help="JSON-lines file (appended)")
+    p_run.add_argument("--rules", nargs="+", required=True)
+    p_run.add_argument("--workers", type=int, default=2)
+    p_run.add_argument("--speed-feature", action="store_true", help="models use the 6th gap feature")
+    p_sum = sub.add_parser("summary")
+    p_sum.add_argument("files", type=Path, nargs="+")
+    args = parser.parse_args()
+    if args.command == "run":
+        run(args.models, args.out, args.rules, args.workers, args.speed_feature)
+    else:
+        print(summary(args.files))
+
+
+if __name__ == "__main__":
+    main()
