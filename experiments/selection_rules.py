@@ -23,8 +23,10 @@ Usage (repo root, the project's venv)::
         --out runs/s4/rules.jsonl --rules greedy mean anchor:1 unanimous:0
     python experiments/selection_rules.py summary runs/s4/rules.jsonl
 
-``run`` appends one JSON line per episode (so an interrupted run keeps what it did and a
-rerun only adds); ``summary`` prints the mean speed per density and the critical scenarios.
+``--weights target`` acts with each checkpoint's target network (the soft, Polyak-averaged
+copy of the online weights) instead of the online network. ``run`` appends one JSON line per
+episode (so an interrupted run keeps what it did and a rerun only adds); ``summary`` prints
+the mean speed per density and the critical scenarios.
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ from numpy.typing import NDArray
 from rlselect.agent import GapAgent
 from rlselect.agents import GreedyAgent, masked_argmax, valid_actions
 from rlselect.evaluate import EvalPlan, ScenarioRef, make_env, run_episode, sim_scenario
+from rlselect.network import build_network
+from rlselect.trainer import TrainConfig, load_checkpoint
 
 
 def choose(rule: str, q: NDArray[np.float64], mask: NDArray[Any], greedy: int) -> int:
@@ -71,11 +75,22 @@ def choose(rule: str, q: NDArray[np.float64], mask: NDArray[Any], greedy: int) -
     return int(valid[best]) if score[best] > 0 else greedy
 
 
+def load_agent(checkpoint: Path, weights: str = "model") -> GapAgent:
+    """The checkpoint's online network (``model``) or its target network (``target``)."""
+    if weights not in ("model", "target"):
+        raise ValueError(f"weights must be 'model' or 'target', got {weights!r}")
+    ckpt = load_checkpoint(checkpoint)
+    network = build_network(TrainConfig.from_dict(ckpt["config"]).network)
+    network.load_state_dict(ckpt[weights])
+    return GapAgent(network)
+
+
 class EnsembleRuleAgent:
     """An evaluation agent (rlselect.agents.Agent protocol) applying one rule to an ensemble."""
 
-    def __init__(self, checkpoints: Sequence[Path], rule: str) -> None:
-        self.models = [GapAgent.from_checkpoint(p) for p in checkpoints]
+    def __init__(self, checkpoints: Sequence[Path], rule: str, weights: str = "model") -> None:
+        """``weights``: ``model`` (the online network, as evaluated) or ``target`` (its soft copy)."""
+        self.models = [load_agent(p, weights) for p in checkpoints]
         self.greedy = GreedyAgent()
         self.rule = rule
 
@@ -95,17 +110,17 @@ def validation_plan(env_overrides: tuple[tuple[str, Any], ...] = ()) -> EvalPlan
     return EvalPlan(suite_seed=200_000, scenarios_per_n=6, env_overrides=env_overrides)
 
 
-def _episode(job: tuple[list[str], str, ScenarioRef, bool]) -> dict[str, Any]:
-    checkpoints, rule, ref, speed_feature = job
+def _episode(job: tuple[list[str], str, ScenarioRef, bool, str]) -> dict[str, Any]:
+    checkpoints, rule, ref, speed_feature, weights = job
     plan = validation_plan((("gap_speed_feature", True),) if speed_feature else ())
     env = make_env("options", plan)
     try:
-        agent = EnsembleRuleAgent([Path(p) for p in checkpoints], rule)
+        agent = EnsembleRuleAgent([Path(p) for p in checkpoints], rule, weights)
         metrics, _ = run_episode(env, agent, sim_scenario(ref))
     finally:
         env.close()
     return {
-        "rule": rule,
+        "rule": rule if weights == "model" else f"{rule}@{weights}",
         "scenario": ref.name,
         "kind": ref.kind,
         "n": ref.n_vehicles,
@@ -115,15 +130,18 @@ def _episode(job: tuple[list[str], str, ScenarioRef, bool]) -> dict[str, Any]:
     }
 
 
-def run(models: Path, out: Path, rules: Sequence[str], workers: int, speed_feature: bool) -> None:
+def run(
+    models: Path, out: Path, rules: Sequence[str], workers: int, speed_feature: bool, weights: str = "model"
+) -> None:
     """Every (rule, validation scenario) episode not yet in ``out``, appended as it finishes."""
     checkpoints = sorted(str(p) for p in models.glob("seed_*/checkpoints/last.pt"))
     if not checkpoints:
         raise SystemExit(f"no seed_*/checkpoints/last.pt under {models}")
+    suffix = "" if weights == "model" else f"@{weights}"
     done = {(r["rule"], r["scenario"]) for r in _read([out])} if out.exists() else set()
     scenarios = validation_plan().scenarios()
-    jobs = [(checkpoints, rule, ref, speed_feature) for rule in rules for ref in scenarios]
-    jobs = [j for j in jobs if (j[1], j[2].name) not in done]
+    jobs = [(checkpoints, rule, ref, speed_feature, weights) for rule in rules for ref in scenarios]
+    jobs = [j for j in jobs if (j[1] + suffix, j[2].name) not in done]
     out.parent.mkdir(parents=True, exist_ok=True)
     with multiprocessing.get_context("spawn").Pool(workers) as pool, out.open("a") as sink:
         for record in pool.imap_unordered(_episode, jobs):
@@ -166,11 +184,13 @@ def main() -> None:
     p_run.add_argument("--rules", nargs="+", required=True)
     p_run.add_argument("--workers", type=int, default=2)
     p_run.add_argument("--speed-feature", action="store_true", help="models use the 6th gap feature")
+    p_run.add_argument("--weights", choices=("model", "target"), default="model",
+                       help="act with the online network (evaluated) or the target network")  # fmt: skip
     p_sum = sub.add_parser("summary")
     p_sum.add_argument("files", type=Path, nargs="+")
     args = parser.parse_args()
     if args.command == "run":
-        run(args.models, args.out, args.rules, args.workers, args.speed_feature)
+        run(args.models, args.out, args.rules, args.workers, args.speed_feature, args.weights)
     else:
         print(summary(args.files))
 
