@@ -35,9 +35,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from gapplanner.records import GAP_FEATURE_NAMES
 from rlselect.batch import TransitionTensors
 from rlselect.dataset import atomic_write, atomic_write_json
 from rlselect.network import NetworkConfig, QNetwork, build_network
+
+ASSOCIATION_COLUMN = GAP_FEATURE_NAMES.index("association")
+"""Gap feature column of the association flag (1: not the previously chosen gap)."""
 
 LOSSES: tuple[str, ...] = ("mse", "huber")
 CHECKPOINT_FORMAT = "aql-map-checkpoint-v1"
@@ -80,6 +84,10 @@ class TrainConfig:
     drop_dead_end_truncations: bool = True
     """Leave out non-terminal transitions whose s' proposes no action: y = r would value their
     (unknown) future at 0, an error of ~1/(1-gamma) that dominates an MSE loss."""
+    change_penalty_shift: float = 0.0
+    """Options only, an extension: added to the reward of every transition whose chosen gap has
+    the association flag 1 (a change of gap), i.e. the data's action-change penalty p_ac
+    becomes p_ac + shift (``train --change-penalty``). 0 keeps the data's rewards."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
     def __post_init__(self) -> None:
@@ -95,6 +103,8 @@ class TrainConfig:
             "log_every": self.log_every > 0,
             "checkpoint_every": self.checkpoint_every > 0,
             "num_threads": self.num_threads is None or self.num_threads > 0,
+            "change_penalty_shift": math.isfinite(self.change_penalty_shift)
+            and (self.change_penalty_shift == 0.0 or self.network.mode == "options"),
         }
         for name, ok in checks.items():
             if not ok:
@@ -169,6 +179,18 @@ def double_q_targets(
 def dead_end_truncations(data: TransitionTensors) -> torch.Tensor:
     """Mask (N,) of non-terminal transitions whose s' proposes no action (nothing to bootstrap)."""
     return ~data.terminal & ~data.next_obs.action_mask.any(dim=-1)
+
+
+def shift_change_penalty(data: TransitionTensors, shift: float) -> TransitionTensors:
+    """``data`` with ``shift`` added to the reward of every gap change (chosen gap's association
+    flag 1): retargets the action-change penalty p_ac of the paper's reward (Sec. "Reward
+    function") without collecting again. The first decision of an episode has no previous gap;
+    all its proposals carry the flag, so the shift moves their q alike and no ranking."""
+    if shift == 0.0:
+        return data
+    rows = torch.arange(data.size)
+    changed = data.obs.gaps[rows, data.action, ASSOCIATION_COLUMN] > 0.5  # (N,)
+    return data._replace(reward=data.reward + shift * changed.to(data.reward.dtype))
 
 
 def usable_indices(data: TransitionTensors, drop_dead_ends: bool = True) -> torch.Tensor:
@@ -268,6 +290,7 @@ class Trainer:
         self._online_tensors: list[torch.Tensor] = list(self._online_params)
         self._target_tensors: list[torch.Tensor] = list(self.target.parameters())
         self._fingerprint = data_fingerprint(data)
+        self.data = shift_change_penalty(data, config.change_penalty_shift)
         self.sample_index = usable_indices(data, config.drop_dead_end_truncations)
         """Indices (U,) the mini-batches are drawn from."""
         a_dim = data.obs.action_mask.shape[1]
@@ -508,12 +531,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="options network: q = V(s) + A(s, g) - mean A (extension)")  # fmt: skip
     parser.add_argument("--planner-prior", type=float, default=d.network.planner_prior, metavar="W",
                         help="add W * min(1, v_g / v_des) to q (needs the speed feature)")  # fmt: skip
+    parser.add_argument("--change-penalty", type=float, default=None, metavar="P",
+                        help="options: train with action-change penalty P (extension)")  # fmt: skip
     parser.add_argument("--keep-dead-end-truncations", action="store_true",
                         help="also train on time-limit cuts whose s' proposes nothing (y = r)")  # fmt: skip
     parser.add_argument("--resume", action="store_true",
                         help="continue from OUT/checkpoints/last.pt if it exists")  # fmt: skip
     parser.add_argument("--no-verify", action="store_true", help="skip the chunk checksums")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def data_change_penalty(roots: list[Path]) -> float:
+    """The action-change penalty p_ac the datasets were collected with (``metadata.json``).
+
+    Raises :class:`rlselect.dataset.DatasetError` if it is not recorded or the datasets differ.
+    """
+    from rlselect.dataset import DatasetError, read_metadata
+
+    values = {read_metadata(r).get("env", {}).get("change_penalty") for r in roots}
+    if None in values or len(values) != 1:
+        raise DatasetError(f"--change-penalty needs one recorded env.change_penalty, the data has {values}")
+    return float(values.pop())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -527,6 +565,7 @@ def run(args: argparse.Namespace) -> int:
             raise DatasetError(f"--data mixes dataset modes {sorted(modes)}; pass --mode or one mode")
         mode = args.mode or modes.pop()
         data = load_tensors(roots, verify=not args.no_verify, mode=mode, gamma=args.gamma)
+        shift = 0.0 if args.change_penalty is None else args.change_penalty - data_change_penalty(roots)
     except DatasetError as exc:
         print(f"train: error: {exc}")
         return 2
@@ -556,6 +595,7 @@ def run(args: argparse.Namespace) -> int:
             checkpoint_every=args.checkpoint_every,
             num_threads=args.threads,
             drop_dead_end_truncations=not args.keep_dead_end_truncations,
+            change_penalty_shift=shift,
             network=network,
         )
     except ValueError as exc:  # a bad size or an extension the data cannot feed

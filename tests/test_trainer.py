@@ -19,6 +19,7 @@ from rlselect.trainer import (
     dead_end_truncations,
     double_q_targets,
     load_checkpoint,
+    shift_change_penalty,
     with_mode,
 )
 
@@ -170,6 +171,21 @@ def test_dead_end_truncations_are_left_out_of_the_minibatches() -> None:
     assert keep_all.sample_index.tolist() == list(range(40))
 
 
+def test_change_penalty_shift_moves_only_the_rewards_of_gap_changes() -> None:
+    batch = _batch(50)
+    rows = torch.arange(batch.size)
+    batch.obs.gaps[rows, batch.action, 4] = (rows % 2).float()  # odd rows change gap
+    shifted = shift_change_penalty(batch, -0.2)
+    torch.testing.assert_close(shifted.reward - batch.reward, -0.2 * (rows % 2).float())
+    assert shift_change_penalty(batch, 0.0) is batch
+    trainer = Trainer(TrainConfig(change_penalty_shift=-0.2), batch)
+    torch.testing.assert_close(trainer.data.reward, shifted.reward)
+    with pytest.raises(ValueError, match="change_penalty_shift"):
+        TrainConfig(change_penalty_shift=-0.2, network=NetworkConfig(mode="highlevel"))
+    with pytest.raises(ValueError, match="change_penalty_shift"):
+        TrainConfig(change_penalty_shift=float("nan"))
+
+
 def test_only_dead_end_truncations_is_a_clear_error() -> None:
     batch = _batch(4)._replace(terminal=torch.zeros(4, dtype=torch.bool))
     with pytest.raises(ValueError, match="dead-end truncation"):
@@ -254,3 +270,15 @@ def test_agents_pick_masked_in_actions(tmp_path: Path) -> None:
         obs["action_mask"] = obs["action_mask"] * 0
         with pytest.raises(NoProposalError):
             agent.act(obs)
+
+
+def test_data_change_penalty_reads_one_recorded_value(tmp_path: Path) -> None:
+    from rlselect.dataset import DatasetError, write_metadata
+    from rlselect.trainer import data_change_penalty
+
+    for name, p in (("a", -0.01), ("b", -0.01), ("c", -0.05)):
+        (tmp_path / name).mkdir()
+        write_metadata(tmp_path / name, {"mode": "options", "env": {"change_penalty": p}})
+    assert data_change_penalty([tmp_path / "a", tmp_path / "b"]) == -0.01
+    with pytest.raises(DatasetError, match="change_penalty"):
+        data_change_penalty([tmp_path / "a", tmp_path / "c"])
