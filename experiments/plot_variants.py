@@ -1,0 +1,79 @@
+"""Plot validation speed per variant from ``selection_rules.py run`` files (session 4 figure).
+
+Each ``--variant LABEL|FILE|RULE[,RULE...]`` is one row of the figure: one dot per rule (a
+model, or an ensemble rule) at its mean speed over the densities, and a bar at their mean.
+``--reference`` draws a vertical line, e.g. greedy's speed on the same suite::
+
+    python experiments/plot_variants.py --out docs/figures/s4_validation_variants.png \
+        --reference "greedy|runs/s4/rules_s3models.jsonl|greedy" \
+        --variant "paper protocol|runs/s4/rules_s3models.jsonl|m0,m1,m2,m3,m4" ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+
+def density_mean(path: Path, rule: str) -> float:
+    """Mean over the densities of the per-density mean speed of ``rule`` in ``path`` [m/s]."""
+    by_n: dict[int, list[float]] = defaultdict(list)
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        if r["rule"] == rule and r["kind"] != "critical":
+            by_n[r["n"]].append(r["avg_speed"])
+    if not by_n:
+        raise SystemExit(f"no random-suite episodes of rule {rule!r} in {path}")
+    return float(np.mean([np.mean(v) for v in by_n.values()]))
+
+
+def parse(spec: str) -> tuple[str, Path, list[str]]:
+    """``LABEL|FILE|RULE[,RULE...]`` -> (label, file, rules)."""
+    parts = spec.split("|")
+    if len(parts) != 3 or not all(parts):
+        raise SystemExit(f"bad spec {spec!r}: expected LABEL|FILE|RULE[,RULE...]")
+    return parts[0], Path(parts[1]), parts[2].split(",")
+
+
+def main() -> None:
+    """CLI."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--variant", action="append", required=True, help="LABEL|FILE|RULE[,RULE...]")
+    parser.add_argument("--reference", action="append", default=[], help="LABEL|FILE|RULE")
+    parser.add_argument("--title", default="Validation suite: mean speed over the densities")
+    args = parser.parse_args()
+    variants = [parse(s) for s in args.variant]
+    fig, ax = plt.subplots(figsize=(8.5, 0.45 * len(variants) + 1.4))
+    for row, (_label, file, rules) in enumerate(variants):
+        speeds = [density_mean(file, r) for r in rules]
+        ax.barh(row, np.mean(speeds), color="tab:blue", alpha=0.3)
+        ax.plot(speeds, [row] * len(speeds), "o", color="tab:blue", ms=4)
+        ax.text(max(speeds) + 0.03, row, f"{np.mean(speeds):.2f}", va="center", fontsize=8)
+    for spec in args.reference:
+        label, file, rules = parse(spec)
+        value = density_mean(file, rules[0])
+        ax.axvline(value, color="tab:red", ls="--", lw=1)
+        ax.text(value, len(variants) - 0.4, f" {label} {value:.2f}", color="tab:red", fontsize=8)
+    ax.set_yticks(range(len(variants)), [v[0] for v in variants], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(23.0, 24.8)
+    ax.set_xlabel("mean speed over n = 10..80 [m/s]  (dots: models or rules, bar: mean)")
+    ax.set_title(args.title, fontsize=10)
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=120)
+    print(args.out)
+
+
+if __name__ == "__main__":
+    main()
