@@ -1,6 +1,6 @@
 #!/bin/bash
-# session 4 figure: docs/figures/s4_validation_variants.png (run from the repo root)
-R=runs/s4
+# session 4 figure: docs/figures/s4_validation_variants.png from the committed episode records (run from the repo root)
+R=docs/data/s4
 .venv/bin/python experiments/plot_variants.py --out docs/figures/s4_validation_variants.png \
  --reference "greedy|$R/rules_s3models.jsonl|greedy" \
  --variant "paper protocol (s3 models, 145K random)|$R/rules_s3models.jsonl|m0,m1,m2,m3,m4" \
