@@ -247,8 +247,9 @@ class MixedGreedyOptionPolicy:
     """With probability ``greedy_fraction`` the greedy agent's gap (the fastest planned
     trajectory, :class:`rlselect.agents.GreedyAgent`), otherwise uniform over the proposals.
 
-    Needs ``info["proposals"]`` (the options environment's info). One uniform draw decides
-    each step, and the uniform branch draws from the same stream as :class:`RandomOptionPolicy`.
+    Needs ``info["proposals"]`` (the options environment's info). Each decision first draws
+    u ~ U(0, 1) from the episode's policy stream, so the episode stays reproducible from its
+    seed; u < ``greedy_fraction`` takes the greedy gap.
     """
 
     def __init__(self, rng: np.random.Generator, greedy_fraction: float) -> None:
