@@ -12,23 +12,18 @@ model, or an ensemble rule) at its mean speed over the densities, and a bar at t
 from __future__ import annotations
 
 import argparse
-import json
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+from selection_rules import read_records, speed_by_density  # the sibling script
 
 
 def density_mean(path: Path, rule: str) -> float:
     """Mean over the densities of the per-density mean speed of ``rule`` in ``path`` [m/s]."""
-    by_n: dict[int, list[float]] = defaultdict(list)
-    for line in path.read_text().splitlines():
-        r = json.loads(line)
-        if r["rule"] == rule and r["kind"] != "critical":
-            by_n[r["n"]].append(r["avg_speed"])
-    if not by_n:
+    speeds = speed_by_density(read_records([path]), rule)
+    if not speeds:
         raise SystemExit(f"no random-suite episodes of rule {rule!r} in {path}")
-    return float(np.mean([np.mean(v) for v in by_n.values()]))
+    return float(np.mean(speeds))
 
 
 def parse(spec: str) -> tuple[str, Path, list[str]]:

@@ -138,7 +138,7 @@ def run(
     if not checkpoints:
         raise SystemExit(f"no seed_*/checkpoints/last.pt under {models}")
     suffix = "" if weights == "model" else f"@{weights}"
-    done = {(r["rule"], r["scenario"]) for r in _read([out])} if out.exists() else set()
+    done = {(r["rule"], r["scenario"]) for r in read_records([out])} if out.exists() else set()
     scenarios = validation_plan().scenarios()
     jobs = [(checkpoints, rule, ref, speed_feature, weights) for rule in rules for ref in scenarios]
     jobs = [j for j in jobs if (j[1] + suffix, j[2].name) not in done]
@@ -149,24 +149,33 @@ def run(
             sink.flush()
 
 
-def _read(paths: Sequence[Path]) -> list[dict[str, Any]]:
+def read_records(paths: Sequence[Path]) -> list[dict[str, Any]]:
+    """Every episode record of the JSON-lines files ``paths``."""
     return [json.loads(line) for p in paths for line in p.read_text().splitlines() if line.strip()]
+
+
+def speed_by_density(records: Sequence[Mapping[str, Any]], rule: str) -> list[float]:
+    """Mean speed [m/s] of ``rule`` per density n of the random suite, ascending n."""
+    by_n: dict[int, list[float]] = defaultdict(list)
+    for r in records:
+        if r["rule"] == rule and r["kind"] != "critical":
+            by_n[r["n"]].append(r["avg_speed"])
+    return [float(np.mean(by_n[n])) for n in sorted(by_n)]
 
 
 def summary(paths: Sequence[Path]) -> str:
     """Per rule: mean speed over the densities, per density, lane changes, critical speeds [m/s]."""
-    speeds: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    records = read_records(paths)
     changes: dict[str, list[int]] = defaultdict(list)
     critical: dict[str, list[str]] = defaultdict(list)
-    for r in _read(paths):
+    for r in records:
         if r["kind"] == "critical":
             critical[r["rule"]].append(f"{r['scenario']}={r['avg_speed']:.1f}")
         else:
-            speeds[r["rule"]][r["n"]].append(r["avg_speed"])
             changes[r["rule"]].append(r["lane_changes"])
     lines = []
-    for rule, by_n in speeds.items():
-        means = [float(np.mean(by_n[n])) for n in sorted(by_n)]
+    for rule in changes:
+        means = speed_by_density(records, rule)
         lines.append(
             f"{rule:14s} {np.mean(means):6.2f} | {' '.join(f'{m:5.2f}' for m in means)} | "
             f"lc {np.mean(changes[rule]):.1f} | {' '.join(sorted(critical[rule]))}"

@@ -26,7 +26,7 @@ import json
 import math
 import random
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -541,7 +541,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def data_change_penalty(roots: list[Path]) -> float:
+def data_change_penalty(roots: Sequence[Path]) -> float:
     """The action-change penalty p_ac the datasets were collected with (``metadata.json``).
 
     Raises :class:`rlselect.dataset.DatasetError` if it is not recorded or the datasets differ.
@@ -560,11 +560,8 @@ def run(args: argparse.Namespace) -> int:
 
     roots = [Path(d) for d in args.data]
     try:
-        modes = {str(read_metadata(r).get("mode", "options")) for r in roots}
-        if args.mode is None and len(modes) > 1:
-            raise DatasetError(f"--data mixes dataset modes {sorted(modes)}; pass --mode or one mode")
-        mode = args.mode or modes.pop()
-        data = load_tensors(roots, verify=not args.no_verify, mode=mode, gamma=args.gamma)
+        data = load_tensors(roots, verify=not args.no_verify, mode=args.mode, gamma=args.gamma)
+        mode = args.mode or str(read_metadata(roots[0]).get("mode", "options"))  # one mode, checked
         shift = 0.0 if args.change_penalty is None else args.change_penalty - data_change_penalty(roots)
     except DatasetError as exc:
         print(f"train: error: {exc}")

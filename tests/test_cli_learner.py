@@ -116,4 +116,4 @@ def test_train_joins_several_datasets_of_one_mode(tmp_path: Path) -> None:
     proc = _cli("train", "--data", *both, "--out", str(tmp_path / "p"), "--change-penalty", "-0.1")
     assert proc.returncode == 2 and "env.change_penalty" in proc.stdout
     proc = _cli("train", "--data", str(tmp_path / "a"), str(tmp_path / "hl"), "--out", str(tmp_path / "x"))
-    assert proc.returncode == 2 and "mixes dataset modes" in proc.stdout and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and "different modes" in proc.stdout and "Traceback" not in proc.stderr
