@@ -12,4 +12,5 @@ R=docs/data/s4
  --variant "mixed greedy/random data (145K)|$R/rules_mix50.jsonl|m0,m1,m2" \
  --variant "random + mixed data (290K)|$R/rules_rand_mix50.jsonl|m0,m1,m2" \
  --variant "change penalty -0.1|$R/rules_pen.jsonl|m0,m1" \
- --variant "change penalty -0.3|$R/rules_pen0.3.jsonl|m0,m1"
+ --variant "change penalty -0.3|$R/rules_pen0.3.jsonl|m0,m1" \
+ --variant "dueling head|$R/rules_duel.jsonl|m0,m1"
