@@ -272,7 +272,8 @@ class Trainer:
         if data.size == 0:
             raise ValueError("Trainer: the dataset is empty")
         self.config = config
-        self.data = data
+        self.data = shift_change_penalty(data, config.change_penalty_shift)
+        """The training rows: ``data`` with the retargeted change penalty (if any)."""
         self.out_dir = None if out_dir is None else Path(out_dir)
         self.step = 0
         if config.num_threads is not None:
@@ -289,8 +290,7 @@ class Trainer:
         self._online_params = list(self.online.parameters())
         self._online_tensors: list[torch.Tensor] = list(self._online_params)
         self._target_tensors: list[torch.Tensor] = list(self.target.parameters())
-        self._fingerprint = data_fingerprint(data)
-        self.data = shift_change_penalty(data, config.change_penalty_shift)
+        self._fingerprint = data_fingerprint(data)  # of the stored data, before the shift
         self.sample_index = usable_indices(data, config.drop_dead_end_truncations)
         """Indices (U,) the mini-batches are drawn from."""
         a_dim = data.obs.action_mask.shape[1]
