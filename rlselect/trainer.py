@@ -14,7 +14,8 @@ default such *dead-end truncations* are left out of the mini-batches
 (``TrainConfig.drop_dead_end_truncations``; ``docs/learner.md``). The whole dataset lives in
 memory as tensors; mini-batch indices come from a seeded ``torch.Generator``, so a run is
 reproducible and a resumed run continues bit-exactly (optimizer, target network and every
-RNG state are checkpointed).
+RNG state are checkpointed). The targets live in :mod:`rlselect.targets`, which also has the
+greedy-evaluation alternative (``TrainConfig.target_policy="greedy"``, an extension).
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ from tqdm import tqdm
 from gapplanner.records import GAP_FEATURE_NAMES
 from rlselect.batch import TransitionTensors
 from rlselect.dataset import atomic_write, atomic_write_json
-from rlselect.network import NetworkConfig, QNetwork, build_network
+from rlselect.network import PLANNED_SPEED_COLUMN, NetworkConfig, QNetwork, build_network
+from rlselect.targets import TARGET_POLICIES, bellman_targets
 
 ASSOCIATION_COLUMN = GAP_FEATURE_NAMES.index("association")
 """Gap feature column of the association flag (1: not the previously chosen gap)."""
@@ -88,6 +90,10 @@ class TrainConfig:
     """Options only, an extension: added to the reward of every transition whose chosen gap has
     the association flag 1 (a change of gap), i.e. the data's action-change penalty p_ac
     becomes p_ac + shift (``train --change-penalty``). 0 keeps the data's rewards."""
+    target_policy: str = "max"
+    """Whose value s' is bootstrapped with: "max" (the paper, double-Q) or "greedy" (an extension:
+    fitted evaluation of the greedy agent, needs the planned-speed gap feature;
+    :mod:`rlselect.targets`)."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
     def __post_init__(self) -> None:
@@ -105,6 +111,12 @@ class TrainConfig:
             "num_threads": self.num_threads is None or self.num_threads > 0,
             "change_penalty_shift": math.isfinite(self.change_penalty_shift)
             and (self.change_penalty_shift == 0.0 or self.network.mode == "options"),
+            "target_policy": self.target_policy == "max"
+            or (
+                self.target_policy in TARGET_POLICIES
+                and self.network.mode == "options"
+                and self.network.gap_dim > PLANNED_SPEED_COLUMN
+            ),
         }
         for name, ok in checks.items():
             if not ok:
@@ -153,27 +165,6 @@ class TrainResult:
 
 class CheckpointError(RuntimeError):
     """A checkpoint does not fit the run it should resume."""
-
-
-def double_q_targets(
-    online: QNetwork,
-    target: QNetwork,
-    batch: TransitionTensors,
-    gamma: float,
-) -> torch.Tensor:
-    """Double-Q targets y (B,): the online net picks a* in s', the target net evaluates it.
-
-    ``y = r + gamma**k * Q'(s', a*)`` unless ``terminal`` or s' proposes no action (then y = r).
-    """
-    with torch.no_grad():
-        q_next_online = online(batch.next_obs)  # (B, A), masked -inf
-        a_star = q_next_online.argmax(dim=-1, keepdim=True)  # (B, 1)
-        q_next_target = target.q_of(batch.next_obs, a_star.squeeze(1))  # (B,)
-        has_next = batch.next_obs.action_mask.any(dim=-1)
-        bootstrap = has_next & ~batch.terminal
-        discount = torch.pow(torch.full_like(batch.duration, gamma), batch.duration)
-        future = torch.where(bootstrap, discount * q_next_target, torch.zeros_like(batch.reward))
-        return batch.reward + future
 
 
 def dead_end_truncations(data: TransitionTensors) -> torch.Tensor:
@@ -315,10 +306,15 @@ class Trainer:
         )
         return self.data.index(self.sample_index[pick])
 
+    def targets(self, batch: TransitionTensors) -> torch.Tensor:
+        """Bellman targets y (B,) of ``batch`` under ``config.target_policy`` (no gradient)."""
+        cfg = self.config
+        return bellman_targets(cfg.target_policy, self.online, self.target, batch, cfg.gamma)
+
     def train_step(self, batch: TransitionTensors) -> StepStats:
         """One gradient step on ``batch`` plus the soft target update."""
         cfg = self.config
-        y = double_q_targets(self.online, self.target, batch, cfg.gamma)
+        y = self.targets(batch)
         q = self.online.q_of(batch.obs, batch.action)  # (B,)
         if cfg.loss == "mse":
             loss = torch.nn.functional.mse_loss(q, y)
@@ -533,6 +529,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="add W * min(1, v_g / v_des) to q (needs the speed feature)")  # fmt: skip
     parser.add_argument("--change-penalty", type=float, default=None, metavar="P",
                         help="options: train with action-change penalty P (extension)")  # fmt: skip
+    parser.add_argument("--target-policy", choices=TARGET_POLICIES, default=d.target_policy,
+                        help="bootstrap with max q (paper) or evaluate the greedy agent (extension, "
+                        "needs the speed feature)")  # fmt: skip
     parser.add_argument("--keep-dead-end-truncations", action="store_true",
                         help="also train on time-limit cuts whose s' proposes nothing (y = r)")  # fmt: skip
     parser.add_argument("--resume", action="store_true",
@@ -593,6 +592,7 @@ def run(args: argparse.Namespace) -> int:
             num_threads=args.threads,
             drop_dead_end_truncations=not args.keep_dead_end_truncations,
             change_penalty_shift=shift,
+            target_policy=args.target_policy,
             network=network,
         )
     except ValueError as exc:  # a bad size or an extension the data cannot feed

@@ -35,7 +35,7 @@ import torch
 
 from rlselect.dataset import TransitionTensors, load_tensors
 from rlselect.network import NetworkConfig
-from rlselect.trainer import TrainConfig, Trainer, double_q_targets
+from rlselect.trainer import TrainConfig, Trainer
 
 LR_CHOICES: tuple[float, ...] = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
 """Table I: learning rate and tau in [1e-1, 1e-2, ..., 1e-6]."""
@@ -157,14 +157,14 @@ def split_validation(
 
 
 def bellman_error(trainer: Trainer, data: TransitionTensors, batch: int = 4096) -> float:
-    """Mean squared double-Q Bellman error of ``trainer``'s networks on ``data``."""
+    """Mean squared Bellman error (the trainer's targets) of ``trainer``'s networks on ``data``."""
     total, count = 0.0, 0
     trainer.online.eval()
     with torch.no_grad():
         for start in range(0, data.size, batch):
             idx = torch.arange(start, min(start + batch, data.size))
             b = data.index(idx)
-            y = double_q_targets(trainer.online, trainer.target, b, trainer.config.gamma)
+            y = trainer.targets(b)
             q = trainer.online(b.obs).gather(1, b.action.unsqueeze(1)).squeeze(1)
             err = (q - y) ** 2
             total += float(err.sum())

@@ -12,12 +12,12 @@ from rlselect.agent import GapAgent, HighLevelAgent, NoProposalError, OptionsAge
 from rlselect.batch import ObsTensors, TransitionTensors
 from rlselect.network import NetworkConfig
 from rlselect.synthetic import random_transitions
+from rlselect.targets import double_q_targets
 from rlselect.trainer import (
     CheckpointError,
     TrainConfig,
     Trainer,
     dead_end_truncations,
-    double_q_targets,
     load_checkpoint,
     shift_change_penalty,
     with_mode,
