@@ -4,7 +4,8 @@ It follows the observation contract of docs/architecture.md with small paddings,
 SUMO, and can crash on purpose: ``kill_episode_seed`` + ``kill_flag`` make the process
 SIGKILL itself mid-episode once (the flag file records that it happened), ``hang_episode_seed``
 + ``hang_flag`` make it hang once, ``raise_episode_seed`` raises an exception mid-episode every
-time, ``fail_init`` makes the constructor raise, ``step_sleep_s`` slows steps down.
+time, ``fail_init`` makes the constructor raise, ``step_sleep_s`` slows steps down,
+``gap_speed_feature`` adds the sixth gap feature.
 """
 
 from __future__ import annotations
@@ -45,8 +46,9 @@ class FakeHighwayEnv:
         vmask = np.zeros(MAX_VEHICLES, np.int8)
         vmask[:n_veh] = 1
         n_gaps = int(rng.integers(1, MAX_GAPS + 1))
-        gaps = np.zeros((MAX_GAPS, 5), np.float32)
-        gaps[:n_gaps] = rng.uniform(-1, 1, (n_gaps, 5))
+        width = 6 if self.overrides.get("gap_speed_feature") else 5  # sim's optional planned speed
+        gaps = np.zeros((MAX_GAPS, width), np.float32)
+        gaps[:n_gaps] = rng.uniform(-1, 1, (n_gaps, width))
         if self.mode == "highlevel":
             amask = np.array([1, rng.integers(0, 2), rng.integers(0, 2)], np.int8)
         else:

@@ -66,6 +66,22 @@ def test_train_extension_flags_reach_the_config(tmp_path: Path) -> None:
                 "--planner-prior", "6")  # fmt: skip
     assert proc.returncode == 2
     assert "train: error: NetworkConfig.planner_prior" in proc.stdout and "Traceback" not in proc.stderr
+    # so does evaluating the greedy agent
+    proc = _cli("train", "--data", str(data), "--out", str(tmp_path / "g5"), "--steps", "5",
+                "--target-policy", "greedy")  # fmt: skip
+    assert proc.returncode == 2
+    assert "train: error: TrainConfig.target_policy" in proc.stdout and "Traceback" not in proc.stderr
+
+
+def test_train_evaluates_the_greedy_agent_on_speed_feature_data(tmp_path: Path) -> None:
+    data, run = tmp_path / "data", tmp_path / "run"
+    proc = _cli("collect", "--out", str(data), "--transitions", "30", "--workers", "1", "--mode", "options",
+                "--env-factory", "fake_highway_env:make_env", "--env", "gap_speed_feature=true")  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    proc = _cli("train", "--data", str(data), "--out", str(run), "--steps", "20", "--target-policy", "greedy")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    config = json.loads((run / "config.json").read_text())
+    assert config["target_policy"] == "greedy" and config["network"]["gap_dim"] == 6
 
 
 def test_registry_plugs_in_new_commands(capsys: pytest.CaptureFixture[str]) -> None:
