@@ -15,6 +15,8 @@ rule               action
                    A_k = q_k(a) - q_k(g) (deviate only when the ensemble is confident)
 ``unanimous:<m>``  greedy's gap unless every model prefers a over g by more than m
 ``margin:<m>``     greedy's gap unless the mean advantage over g exceeds m
+``lanes:<rule>``   ``<rule>`` among at most one gap per lane: the one greedy would take in that
+                   lane (session 5: fewer candidates, less of the argmax's winner's curse)
 =================  ============================================================================
 
 Usage (repo root, the project's venv)::
@@ -43,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rlselect.agent import GapAgent
+from gapplanner.records import GAP_FEATURE_NAMES
 from rlselect.agents import GreedyAgent, masked_argmax, valid_actions
 from rlselect.evaluate import EvalPlan, ScenarioRef, make_env, run_episode, sim_scenario
 from rlselect.network import build_network
@@ -102,7 +105,22 @@ class EnsembleRuleAgent:
         if valid_actions(obs).size == 0:
             return 0
         q = np.stack([m.q_values(obs) for m in self.models]).astype(np.float64)
-        return choose(self.rule, q, np.asarray(obs["action_mask"]), self.greedy.act(obs, info))
+        greedy = self.greedy.act(obs, info)
+        mask = np.asarray(obs["action_mask"])
+        rule = self.rule
+        if rule.startswith("lanes:"):
+            rule, mask = rule.removeprefix("lanes:"), self.lane_candidates(obs, info)
+        return choose(rule, q, mask, greedy)
+
+    def lane_candidates(self, obs: Mapping[str, NDArray[Any]], info: Mapping[str, Any]) -> NDArray[np.int8]:
+        """Action mask (A,) of greedy's gap within each lane (one candidate per lane)."""
+        mask = np.asarray(obs["action_mask"]) > 0
+        lanes = np.round(np.asarray(obs["gaps"])[:, GAP_FEATURE_NAMES.index("rel_lane")])
+        out = np.zeros(mask.shape, dtype=np.int8)
+        for lane in np.unique(lanes[mask]):
+            in_lane = {**obs, "action_mask": (mask & (lanes == lane)).astype(np.int8)}
+            out[self.greedy.act(in_lane, info)] = 1
+        return out
 
 
 def validation_plan(env_overrides: tuple[tuple[str, Any], ...] = ()) -> EvalPlan:

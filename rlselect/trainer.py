@@ -90,6 +90,11 @@ class TrainConfig:
     """Options only, an extension: added to the reward of every transition whose chosen gap has
     the association flag 1 (a change of gap), i.e. the data's action-change penalty p_ac
     becomes p_ac + shift (``train --change-penalty``). 0 keeps the data's rewards."""
+    data_gamma: float | None = None
+    """Options only, an extension: the discount the environment applied *inside* the options
+    (``env.gamma`` of the data). When it differs from ``gamma``, every option's reward is
+    re-discounted to ``gamma`` (:func:`rediscount_options`, ``train --rediscount``). None: the
+    data's discount is ``gamma`` (checked when loading)."""
     target_policy: str = "max"
     """Whose value s' is bootstrapped with: "max" (the paper, double-Q) or "greedy" (an extension:
     fitted evaluation of the greedy agent, needs the planned-speed gap feature;
@@ -111,6 +116,8 @@ class TrainConfig:
             "num_threads": self.num_threads is None or self.num_threads > 0,
             "change_penalty_shift": math.isfinite(self.change_penalty_shift)
             and (self.change_penalty_shift == 0.0 or self.network.mode == "options"),
+            "data_gamma": self.data_gamma is None
+            or (0.0 <= self.data_gamma <= 1.0 and self.network.mode == "options"),
             "target_policy": self.target_policy == "max"
             or (
                 self.target_policy in TARGET_POLICIES
@@ -182,6 +189,30 @@ def shift_change_penalty(data: TransitionTensors, shift: float) -> TransitionTen
     rows = torch.arange(data.size)
     changed = data.obs.gaps[rows, data.action, ASSOCIATION_COLUMN] > 0.5  # (N,)
     return data._replace(reward=data.reward + shift * changed.to(data.reward.dtype))
+
+
+def option_discount_sum(duration: torch.Tensor, gamma: float) -> torch.Tensor:
+    """``S_k = sum_{i<k} gamma^i`` per option of k intervals, same shape as ``duration``."""
+    if gamma == 1.0:
+        return duration.clone()
+    return (1.0 - torch.pow(torch.full_like(duration, gamma), duration)) / (1.0 - gamma)
+
+
+def rediscount_options(data: TransitionTensors, from_gamma: float, to_gamma: float) -> TransitionTensors:
+    """``data`` with each option's reward ``R = sum_{i<k} from^i r_i`` re-discounted to ``to_gamma``.
+
+    The per-interval rewards r_i are not stored, so ``R' = R * S_k(to) / S_k(from)``
+    (:func:`option_discount_sum`): exact for one-interval options (most of them) and for equal
+    r_i; otherwise an approximation whose error is ``sum_i (to^i - from^i * S_k(to) / S_k(from))
+    * (r_i - mean r)``, small since the speed changes little within an option. The
+    action-change penalty, paid in the first interval only, is rescaled with the rest (an
+    error of |p_ac| * (1 - S_k(to) / S_k(from)) < 0.01).
+    """
+    if from_gamma == to_gamma:
+        return data
+    k = data.duration.to(torch.float64)  # float64: a one-interval option keeps its reward exactly
+    scale = option_discount_sum(k, to_gamma) / option_discount_sum(k, from_gamma)
+    return data._replace(reward=data.reward * scale.to(data.reward.dtype))
 
 
 def usable_indices(data: TransitionTensors, drop_dead_ends: bool = True) -> torch.Tensor:
@@ -263,8 +294,10 @@ class Trainer:
         if data.size == 0:
             raise ValueError("Trainer: the dataset is empty")
         self.config = config
-        self.data = shift_change_penalty(data, config.change_penalty_shift)
-        """The training rows: ``data`` with the retargeted change penalty (if any)."""
+        shifted = shift_change_penalty(data, config.change_penalty_shift)
+        from_gamma = config.gamma if config.data_gamma is None else config.data_gamma
+        self.data = rediscount_options(shifted, from_gamma, config.gamma)
+        """The training rows: ``data`` with the retargeted change penalty and discount (if any)."""
         self.out_dir = None if out_dir is None else Path(out_dir)
         self.step = 0
         if config.num_threads is not None:
@@ -529,6 +562,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="add W * min(1, v_g / v_des) to q (needs the speed feature)")  # fmt: skip
     parser.add_argument("--change-penalty", type=float, default=None, metavar="P",
                         help="options: train with action-change penalty P (extension)")  # fmt: skip
+    parser.add_argument("--rediscount", action="store_true",
+                        help="options: re-discount the option rewards to --gamma (extension)")  # fmt: skip
     parser.add_argument("--target-policy", choices=TARGET_POLICIES, default=d.target_policy,
                         help="bootstrap with max q (paper) or evaluate the greedy agent (extension, "
                         "needs the speed feature)")  # fmt: skip
@@ -540,17 +575,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def data_change_penalty(roots: Sequence[Path]) -> float:
-    """The action-change penalty p_ac the datasets were collected with (``metadata.json``).
+def recorded_env_setting(roots: Sequence[Path], key: str, flag: str) -> float:
+    """The environment setting ``env.<key>`` the datasets were collected with (``metadata.json``).
 
-    Raises :class:`rlselect.dataset.DatasetError` if it is not recorded or the datasets differ.
+    Raises :class:`rlselect.dataset.DatasetError`, naming the CLI ``flag`` that needs it, if it
+    is not recorded or the datasets differ.
     """
     from rlselect.dataset import DatasetError, read_metadata
 
-    values = {read_metadata(r).get("env", {}).get("change_penalty") for r in roots}
+    values = {read_metadata(r).get("env", {}).get(key) for r in roots}
     if None in values or len(values) != 1:
-        raise DatasetError(f"--change-penalty needs one recorded env.change_penalty, the data has {values}")
+        raise DatasetError(f"{flag} needs one recorded env.{key}, the data has {values}")
     return float(values.pop())
+
+
+def data_change_penalty(roots: Sequence[Path]) -> float:
+    """The action-change penalty p_ac the datasets were collected with."""
+    return recorded_env_setting(roots, "change_penalty", "--change-penalty")
+
+
+def data_discount(roots: Sequence[Path]) -> float:
+    """The discount ``env.gamma`` inside the datasets' options."""
+    return recorded_env_setting(roots, "gamma", "--rediscount")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -559,9 +605,11 @@ def run(args: argparse.Namespace) -> int:
 
     roots = [Path(d) for d in args.data]
     try:
-        data = load_tensors(roots, verify=not args.no_verify, mode=args.mode, gamma=args.gamma)
+        check_gamma = None if args.rediscount else args.gamma
+        data = load_tensors(roots, verify=not args.no_verify, mode=args.mode, gamma=check_gamma)
         mode = args.mode or str(read_metadata(roots[0]).get("mode", "options"))  # one mode, checked
         shift = 0.0 if args.change_penalty is None else args.change_penalty - data_change_penalty(roots)
+        data_gamma = data_discount(roots) if args.rediscount else None
     except DatasetError as exc:
         print(f"train: error: {exc}")
         return 2
@@ -592,6 +640,7 @@ def run(args: argparse.Namespace) -> int:
             num_threads=args.threads,
             drop_dead_end_truncations=not args.keep_dead_end_truncations,
             change_penalty_shift=shift,
+            data_gamma=data_gamma,
             target_policy=args.target_policy,
             network=network,
         )

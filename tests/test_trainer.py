@@ -282,3 +282,41 @@ def test_data_change_penalty_reads_one_recorded_value(tmp_path: Path) -> None:
     assert data_change_penalty([tmp_path / "a", tmp_path / "b"]) == -0.01
     with pytest.raises(DatasetError, match="change_penalty"):
         data_change_penalty([tmp_path / "a", tmp_path / "c"])
+
+
+def test_recorded_discount_is_read_once_for_all_datasets(tmp_path: Path) -> None:
+    from rlselect.dataset import DatasetError, write_metadata
+    from rlselect.trainer import data_discount
+
+    for name, g in (("a", 0.99), ("b", 0.99), ("c", 0.9)):
+        (tmp_path / name).mkdir()
+        write_metadata(tmp_path / name, {"mode": "options", "env": {"gamma": g}})
+    assert data_discount([tmp_path / "a", tmp_path / "b"]) == 0.99
+    with pytest.raises(DatasetError, match=r"--rediscount needs one recorded env\.gamma"):
+        data_discount([tmp_path / "a", tmp_path / "c"])
+
+
+def test_rediscount_is_exact_for_equal_interval_rewards() -> None:
+    from rlselect.trainer import option_discount_sum, rediscount_options
+
+    k = torch.tensor([1.0, 2.0, 4.0, 7.0])
+    r = torch.tensor([0.8, 0.5, 0.9, 0.7])  # the same reward in every interval of the option
+    stored = r * torch.tensor([sum(0.99**i for i in range(int(n))) for n in k])
+    data = _batch(4)._replace(reward=stored, duration=k)
+    out = rediscount_options(data, 0.99, 0.9)
+    expected = r * torch.tensor([sum(0.9**i for i in range(int(n))) for n in k])
+    torch.testing.assert_close(out.reward, expected)
+    assert out.reward[0] == data.reward[0]  # a one-interval option keeps its reward
+    torch.testing.assert_close(option_discount_sum(k, 1.0), k)
+    assert rediscount_options(data, 0.99, 0.99) is data
+
+
+def test_trainer_trains_on_rediscounted_rewards() -> None:
+    from rlselect.trainer import rediscount_options
+
+    data = _batch(32)
+    trainer = Trainer(TrainConfig(gamma=0.9, data_gamma=0.99), data)
+    torch.testing.assert_close(trainer.data.reward, rediscount_options(data, 0.99, 0.9).reward)
+    assert torch.equal(Trainer(TrainConfig(gamma=0.9), data).data.reward, data.reward)
+    with pytest.raises(ValueError, match="data_gamma"):
+        TrainConfig(data_gamma=0.99, network=NetworkConfig(mode="highlevel"))
