@@ -91,10 +91,11 @@ class TrainConfig:
     the association flag 1 (a change of gap), i.e. the data's action-change penalty p_ac
     becomes p_ac + shift (``train --change-penalty``). 0 keeps the data's rewards."""
     data_gamma: float | None = None
-    """Options only, an extension: the discount the environment applied *inside* the options
-    (``env.gamma`` of the data). When it differs from ``gamma``, every option's reward is
-    re-discounted to ``gamma`` (:func:`rediscount_options`, ``train --rediscount``). None: the
-    data's discount is ``gamma`` (checked when loading)."""
+    """An extension: the discount the environment applied *inside* the options (``env.gamma``
+    of the data). When it differs from ``gamma``, every option's reward is re-discounted to
+    ``gamma`` (:func:`rediscount_options`, ``train --rediscount``); high-level steps last one
+    interval, so their rewards stay as they are. None: the data's discount is ``gamma``
+    (checked when loading)."""
     target_policy: str = "max"
     """Whose value s' is bootstrapped with: "max" (the paper, double-Q) or "greedy" (an extension:
     fitted evaluation of the greedy agent, needs the planned-speed gap feature;
@@ -116,8 +117,7 @@ class TrainConfig:
             "num_threads": self.num_threads is None or self.num_threads > 0,
             "change_penalty_shift": math.isfinite(self.change_penalty_shift)
             and (self.change_penalty_shift == 0.0 or self.network.mode == "options"),
-            "data_gamma": self.data_gamma is None
-            or (0.0 <= self.data_gamma <= 1.0 and self.network.mode == "options"),
+            "data_gamma": self.data_gamma is None or 0.0 <= self.data_gamma <= 1.0,
             "target_policy": self.target_policy == "max"
             or (
                 self.target_policy in TARGET_POLICIES
@@ -563,7 +563,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--change-penalty", type=float, default=None, metavar="P",
                         help="options: train with action-change penalty P (extension)")  # fmt: skip
     parser.add_argument("--rediscount", action="store_true",
-                        help="options: re-discount the option rewards to --gamma (extension)")  # fmt: skip
+                        help="re-discount the option rewards to --gamma (extension)")  # fmt: skip
     parser.add_argument("--target-policy", choices=TARGET_POLICIES, default=d.target_policy,
                         help="bootstrap with max q (paper) or evaluate the greedy agent (extension, "
                         "needs the speed feature)")  # fmt: skip

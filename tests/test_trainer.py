@@ -319,4 +319,7 @@ def test_trainer_trains_on_rediscounted_rewards() -> None:
     torch.testing.assert_close(trainer.data.reward, rediscount_options(data, 0.99, 0.9).reward)
     assert torch.equal(Trainer(TrainConfig(gamma=0.9), data).data.reward, data.reward)
     with pytest.raises(ValueError, match="data_gamma"):
-        TrainConfig(data_gamma=0.99, network=NetworkConfig(mode="highlevel"))
+        TrainConfig(data_gamma=1.5)
+    hl = random_transitions(16, max_vehicles=3, mode="highlevel", seed=3)._replace(duration=torch.ones(16))
+    hl_trainer = Trainer(TrainConfig(gamma=0.9, data_gamma=0.99, network=NetworkConfig(mode="highlevel")), hl)
+    assert torch.equal(hl_trainer.data.reward, hl.reward)  # one-interval steps: nothing to re-discount
