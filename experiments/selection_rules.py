@@ -25,6 +25,10 @@ Usage (repo root, the project's venv)::
         --out runs/s4/rules.jsonl --rules greedy mean anchor:1 unanimous:0
     python experiments/selection_rules.py summary runs/s4/rules.jsonl
 
+``--anchor-models DIR`` (session 5) makes the anchor of ``anchor:``, ``unanimous:`` and ``margin:``
+the argmax of the mean q of another ensemble (e.g. models trained with another discount) in
+place of greedy's gap; the records name the rule ``<rule>|anchor=<DIR name>``.
+
 ``--weights target`` acts with each checkpoint's target network (the soft, Polyak-averaged
 copy of the online weights) instead of the online network. ``run`` appends one JSON line per
 episode (so an interrupted run keeps what it did and a rerun only adds); ``summary`` prints
@@ -38,14 +42,15 @@ import json
 import multiprocessing
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from rlselect.agent import GapAgent
 from gapplanner.records import GAP_FEATURE_NAMES
+from rlselect.agent import GapAgent
 from rlselect.agents import GreedyAgent, masked_argmax, valid_actions
 from rlselect.evaluate import EvalPlan, ScenarioRef, make_env, run_episode, sim_scenario
 from rlselect.network import build_network
@@ -91,9 +96,17 @@ def load_agent(checkpoint: Path, weights: str = "model") -> GapAgent:
 class EnsembleRuleAgent:
     """An evaluation agent (rlselect.agents.Agent protocol) applying one rule to an ensemble."""
 
-    def __init__(self, checkpoints: Sequence[Path], rule: str, weights: str = "model") -> None:
-        """``weights``: ``model`` (the online network, as evaluated) or ``target`` (its soft copy)."""
+    def __init__(
+        self,
+        checkpoints: Sequence[Path],
+        rule: str,
+        weights: str = "model",
+        anchor_checkpoints: Sequence[Path] = (),
+    ) -> None:
+        """``weights``: ``model`` (the online network, as evaluated) or ``target`` (its soft copy).
+        ``anchor_checkpoints``: an ensemble whose mean-q argmax replaces greedy's gap as the anchor."""
         self.models = [load_agent(p, weights) for p in checkpoints]
+        self.anchor_models = [load_agent(p) for p in anchor_checkpoints]
         self.greedy = GreedyAgent()
         self.rule = rule
 
@@ -105,12 +118,16 @@ class EnsembleRuleAgent:
         if valid_actions(obs).size == 0:
             return 0
         q = np.stack([m.q_values(obs) for m in self.models]).astype(np.float64)
-        greedy = self.greedy.act(obs, info)
         mask = np.asarray(obs["action_mask"])
+        if self.anchor_models:
+            q_anchor = np.stack([m.q_values(obs) for m in self.anchor_models]).astype(np.float64)
+            anchor = choose("mean", q_anchor, mask, 0)
+        else:
+            anchor = self.greedy.act(obs, info)
         rule = self.rule
         if rule.startswith("lanes:"):
             rule, mask = rule.removeprefix("lanes:"), self.lane_candidates(obs, info)
-        return choose(rule, q, mask, greedy)
+        return choose(rule, q, mask, anchor)
 
     def lane_candidates(self, obs: Mapping[str, NDArray[Any]], info: Mapping[str, Any]) -> NDArray[np.int8]:
         """Action mask (A,) of greedy's gap within each lane (one candidate per lane)."""
@@ -128,17 +145,37 @@ def validation_plan(env_overrides: tuple[tuple[str, Any], ...] = ()) -> EvalPlan
     return EvalPlan(suite_seed=200_000, scenarios_per_n=6, env_overrides=env_overrides)
 
 
-def _episode(job: tuple[list[str], str, ScenarioRef, bool, str]) -> dict[str, Any]:
-    checkpoints, rule, ref, speed_feature, weights = job
-    plan = validation_plan((("gap_speed_feature", True),) if speed_feature else ())
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One validation episode of one rule."""
+
+    checkpoints: tuple[str, ...]
+    rule: str
+    scenario: ScenarioRef
+    speed_feature: bool
+    weights: str = "model"
+    anchor_checkpoints: tuple[str, ...] = ()
+    anchor_name: str = ""
+
+    @property
+    def label(self) -> str:
+        """The rule's name in the records."""
+        label = self.rule if self.weights == "model" else f"{self.rule}@{self.weights}"
+        return f"{label}|anchor={self.anchor_name}" if self.anchor_checkpoints else label
+
+
+def _episode(job: EpisodeJob) -> dict[str, Any]:
+    plan = validation_plan((("gap_speed_feature", True),) if job.speed_feature else ())
     env = make_env("options", plan)
     try:
-        agent = EnsembleRuleAgent([Path(p) for p in checkpoints], rule, weights)
-        metrics, _ = run_episode(env, agent, sim_scenario(ref))
+        anchors = [Path(p) for p in job.anchor_checkpoints]
+        agent = EnsembleRuleAgent([Path(p) for p in job.checkpoints], job.rule, job.weights, anchors)
+        metrics, _ = run_episode(env, agent, sim_scenario(job.scenario))
     finally:
         env.close()
+    ref = job.scenario
     return {
-        "rule": rule if weights == "model" else f"{rule}@{weights}",
+        "rule": job.label,
         "scenario": ref.name,
         "kind": ref.kind,
         "n": ref.n_vehicles,
@@ -148,18 +185,34 @@ def _episode(job: tuple[list[str], str, ScenarioRef, bool, str]) -> dict[str, An
     }
 
 
+def _checkpoints(models: Path) -> tuple[str, ...]:
+    found = tuple(sorted(str(p) for p in models.glob("seed_*/checkpoints/last.pt")))
+    if not found:
+        raise SystemExit(f"no seed_*/checkpoints/last.pt under {models}")
+    return found
+
+
 def run(
-    models: Path, out: Path, rules: Sequence[str], workers: int, speed_feature: bool, weights: str = "model"
+    models: Path,
+    out: Path,
+    rules: Sequence[str],
+    workers: int,
+    speed_feature: bool,
+    weights: str = "model",
+    anchor_models: Path | None = None,
 ) -> None:
     """Every (rule, validation scenario) episode not yet in ``out``, appended as it finishes."""
-    checkpoints = sorted(str(p) for p in models.glob("seed_*/checkpoints/last.pt"))
-    if not checkpoints:
-        raise SystemExit(f"no seed_*/checkpoints/last.pt under {models}")
-    suffix = "" if weights == "model" else f"@{weights}"
+    checkpoints = _checkpoints(models)
+    anchors = () if anchor_models is None else _checkpoints(anchor_models)
+    anchor_name = "" if anchor_models is None else anchor_models.name
     done = {(r["rule"], r["scenario"]) for r in read_records([out])} if out.exists() else set()
     scenarios = validation_plan().scenarios()
-    jobs = [(checkpoints, rule, ref, speed_feature, weights) for rule in rules for ref in scenarios]
-    jobs = [j for j in jobs if (j[1] + suffix, j[2].name) not in done]
+    jobs = [
+        EpisodeJob(checkpoints, rule, ref, speed_feature, weights, anchors, anchor_name)
+        for rule in rules
+        for ref in scenarios
+    ]
+    jobs = [j for j in jobs if (j.label, j.scenario.name) not in done]
     out.parent.mkdir(parents=True, exist_ok=True)
     with multiprocessing.get_context("spawn").Pool(workers) as pool, out.open("a") as sink:
         for record in pool.imap_unordered(_episode, jobs):
@@ -213,11 +266,14 @@ def main() -> None:
     p_run.add_argument("--speed-feature", action="store_true", help="models use the 6th gap feature")
     p_run.add_argument("--weights", choices=("model", "target"), default="model",
                        help="act with the online network (evaluated) or the target network")  # fmt: skip
+    p_run.add_argument("--anchor-models", type=Path, default=None,
+                       help="anchor the rules on this ensemble's mean-q gap instead of greedy's")  # fmt: skip
     p_sum = sub.add_parser("summary")
     p_sum.add_argument("files", type=Path, nargs="+")
     args = parser.parse_args()
     if args.command == "run":
-        run(args.models, args.out, args.rules, args.workers, args.speed_feature, args.weights)
+        run(args.models, args.out, args.rules, args.workers, args.speed_feature, args.weights,
+            args.anchor_models)  # fmt: skip
     else:
         print(summary(args.files))
 
