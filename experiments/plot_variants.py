@@ -27,8 +27,8 @@ def density_mean(path: Path, rule: str) -> float:
 
 
 def parse(spec: str) -> tuple[str, Path, list[str]]:
-    """``LABEL|FILE|RULE[,RULE...]`` -> (label, file, rules)."""
-    parts = spec.split("|")
+    """``LABEL|FILE|RULE[,RULE...]`` -> (label, file, rules); a rule may contain ``|``."""
+    parts = spec.split("|", 2)
     if len(parts) != 3 or not all(parts):
         raise SystemExit(f"bad spec {spec!r}: expected LABEL|FILE|RULE[,RULE...]")
     return parts[0], Path(parts[1]), parts[2].split(",")
@@ -49,8 +49,10 @@ def main() -> None:
     args = parser.parse_args()
     variants = [parse(s) for s in args.variant]
     fig, ax = plt.subplots(figsize=(8.5, 0.45 * len(variants) + 1.4))
+    lowest = np.inf
     for row, (_label, file, rules) in enumerate(variants):
         speeds = [density_mean(file, r) for r in rules]
+        lowest = min(lowest, *speeds)
         ax.barh(row, np.mean(speeds), color="tab:blue", alpha=0.3)
         ax.plot(speeds, [row] * len(speeds), "o", color="tab:blue", ms=4)
         ax.text(max(speeds) + 0.03, row, f"{np.mean(speeds):.2f}", va="center", fontsize=8)
@@ -61,7 +63,7 @@ def main() -> None:
         ax.text(value, len(variants) - 0.4, f" {label} {value:.2f}", color="tab:red", fontsize=8)
     ax.set_yticks(range(len(variants)), [v[0] for v in variants], fontsize=8)
     ax.invert_yaxis()
-    ax.set_xlim(23.0, 24.8)
+    ax.set_xlim(min(23.0, np.floor(lowest * 4 - 0.5) / 4), 24.8)  # every dot inside, 23 at the least
     ax.set_xlabel("mean speed over n = 10..80 [m/s]  (dots: models or rules, bar: mean)")
     ax.set_title(args.title, fontsize=10)
     fig.tight_layout()
