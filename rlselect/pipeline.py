@@ -142,6 +142,14 @@ def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
             raise ValueError(f"evaluate.agents: unknown agent {a!r}")
     if cfg.train.models < 1 or cfg.collect.transitions < 1 or cfg.workers < 1:
         raise ValueError("train.models, collect.transitions and workers must be >= 1")
+    from sim.config import HighwayConfig
+
+    env_gamma = float(cfg.collect.env.get("gamma", HighwayConfig().gamma))
+    if env_gamma != cfg.train.gamma:
+        raise ValueError(
+            f"train.gamma = {cfg.train.gamma} but the options are collected with collect.env.gamma = "
+            f"{env_gamma}: the environment discounts the rewards inside an option with it, set both"
+        )
     return cfg
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -44,6 +45,20 @@ def test_local_config_trains_each_agent_with_its_tau_and_the_huber_loss() -> Non
     assert (options.tau, highlevel.tau) == (1e-3, 1e-4)
     assert options.loss == highlevel.loss == "huber"
     assert options.drop_dead_end_truncations and highlevel.drop_dead_end_truncations
+
+
+def test_discount_variant_collects_and_trains_with_one_gamma() -> None:
+    cfg = load_config(CONFIG_DIR / "local-gamma095.json")
+    local = load_config(CONFIG_DIR / "local.json")
+    assert cfg.train.gamma == cfg.collect.env["gamma"] == 0.95
+    assert cfg.evaluate == local.evaluate and cfg.train == replace(local.train, gamma=0.95)
+
+
+def test_a_train_gamma_other_than_the_collections_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"train.gamma = 0.95 .* collect.env.gamma = 0.99"):
+        config_from_dict({**TINY, "train": {**TINY["train"], "gamma": 0.95}})
+    both = {**TINY, "train": {**TINY["train"], "gamma": 0.95}, "collect": {**TINY["collect"], "env": {"gamma": 0.95}}}
+    assert config_from_dict(both).train.gamma == 0.95
 
 
 def test_unknown_config_keys_are_named() -> None:
