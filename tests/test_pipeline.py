@@ -57,7 +57,8 @@ def test_discount_variant_collects_and_trains_with_one_gamma() -> None:
 def test_a_train_gamma_other_than_the_collections_is_refused() -> None:
     with pytest.raises(ValueError, match=r"train.gamma = 0.95 .* collect.env.gamma = 0.99"):
         config_from_dict({**TINY, "train": {**TINY["train"], "gamma": 0.95}})
-    both = {**TINY, "train": {**TINY["train"], "gamma": 0.95}, "collect": {**TINY["collect"], "env": {"gamma": 0.95}}}
+    collect = {**TINY["collect"], "env": {"gamma": 0.95}}
+    both = {**TINY, "train": {**TINY["train"], "gamma": 0.95}, "collect": collect}
     assert config_from_dict(both).train.gamma == 0.95
 
 
