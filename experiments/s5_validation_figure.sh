@@ -12,4 +12,6 @@ R=docs/data/s5
  --variant "gamma 0.95|$R/rules_gamma095.jsonl|m0,m1,m2,m3,m4" \
  --variant "gamma 0.95 ensemble: argmax mean q|$R/rules_gamma095.jsonl|mean" \
  --variant "gamma 0.95 + planned-speed gap feature|$R/rules_gamma095_speed.jsonl|m0,m1" \
+ --variant "gamma 0.95 ensemble: greedy unless unanimous|$R/rules_gamma095.jsonl|unanimous:0" \
+ --variant "gamma 0.9|$R/rules_gamma090.jsonl|m0,m1" \
  --variant "gamma 0.99 models override gamma 0.95 if unanimous|$R/rules_horizon.jsonl|unanimous:0|anchor=gamma095"
