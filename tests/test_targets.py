@@ -129,9 +129,9 @@ def test_target_policy_is_validated() -> None:
         TrainConfig(target_policy="greedy")  # 5 gap features: greedy's choice is unknown
     with pytest.raises(ValueError, match="target_policy"):
         TrainConfig(target_policy="softmax", network=NetworkConfig(gap_dim=6))
+    data = random_transitions(2, max_vehicles=1, max_gaps=2, seed=0)
+    trainer = Trainer(TrainConfig(), data)
     with pytest.raises(ValueError, match="unknown target policy"):
-        data = random_transitions(2, max_vehicles=1, max_gaps=2, seed=0)
-        trainer = Trainer(TrainConfig(), data)
         bellman_targets("softmax", trainer.online, trainer.target, data, 0.9)
 
 
