@@ -42,6 +42,9 @@ from gapplanner.records import GAP_FEATURE_NAMES, GapPlan
 Obs = Mapping[str, NDArray[Any]]
 """One (unbatched) observation dictionary."""
 
+GREEDY_TIE_TOLERANCE_MPS = 0.05
+"""Default tie tolerance of :class:`GreedyAgent` [m/s]."""
+
 _ASSOC = GAP_FEATURE_NAMES.index("association")
 _REL_LANE = GAP_FEATURE_NAMES.index("rel_lane")
 
@@ -157,7 +160,7 @@ def trajectory_speed_score(plan: GapPlan) -> float:
 class GreedyAgent:
     """The proposed gap whose best trajectory has the highest mean speed (module docstring)."""
 
-    def __init__(self, tie_tolerance: float = 0.05) -> None:
+    def __init__(self, tie_tolerance: float = GREEDY_TIE_TOLERANCE_MPS) -> None:
         """``tie_tolerance``: mean speeds closer than this to the best are ties [m/s]."""
         if tie_tolerance < 0:
             raise ValueError("tie_tolerance must be >= 0")

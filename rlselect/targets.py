@@ -28,14 +28,19 @@ from __future__ import annotations
 import torch
 
 from gapplanner.records import GAP_FEATURE_NAMES
+from rlselect.agents import GREEDY_TIE_TOLERANCE_MPS
 from rlselect.batch import ObsTensors, TransitionTensors
 from rlselect.network import PLANNED_SPEED_COLUMN, QNetwork
 
 TARGET_POLICIES: tuple[str, ...] = ("max", "greedy")
 """Values of ``TrainConfig.target_policy``."""
 
-GREEDY_TIE_TOLERANCE = 0.05 / 30.0
-"""The greedy agent's tie tolerance (0.05 m/s) in planned-speed feature units (/ v_des = 30 m/s)."""
+FEATURE_SPEED_SCALE = 30.0
+"""Speed [m/s] that the planned-speed feature is divided by: ``sim.HighwayConfig.desired_speed``
+(its default; ``rlselect`` reads no sim config here, a test checks that they agree)."""
+
+GREEDY_TIE_TOLERANCE = GREEDY_TIE_TOLERANCE_MPS / FEATURE_SPEED_SCALE
+"""The greedy agent's tie tolerance in planned-speed feature units."""
 
 _ASSOCIATION = GAP_FEATURE_NAMES.index("association")
 _REL_LANE = GAP_FEATURE_NAMES.index("rel_lane")

@@ -12,11 +12,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from rlselect.agents import GreedyAgent
+from rlselect.agents import GREEDY_TIE_TOLERANCE_MPS, GreedyAgent
 from rlselect.batch import ObsTensors, TransitionTensors
 from rlselect.network import PLANNED_SPEED_COLUMN, NetworkConfig
 from rlselect.synthetic import random_transitions
 from rlselect.targets import (
+    FEATURE_SPEED_SCALE,
     GREEDY_TIE_TOLERANCE,
     bellman_targets,
     double_q_targets,
@@ -24,8 +25,9 @@ from rlselect.targets import (
     greedy_policy_targets,
 )
 from rlselect.trainer import TrainConfig, Trainer
+from sim.config import HighwayConfig
 
-V_DES = 30.0  # [m/s], the environment's desired speed (feature scale of the planned speed)
+V_DES = HighwayConfig().desired_speed  # [m/s], the feature scale of the planned speed
 G = 5
 
 
@@ -71,7 +73,9 @@ def test_greedy_actions_match_the_greedy_agent(scenes: list[list[tuple[int, bool
 
 
 def test_greedy_actions_tie_tolerance_is_the_agents() -> None:
-    assert pytest.approx(0.05) == GREEDY_TIE_TOLERANCE * V_DES
+    assert FEATURE_SPEED_SCALE == V_DES  # the scale the environment divides the feature by
+    assert pytest.approx(GREEDY_TIE_TOLERANCE_MPS) == GREEDY_TIE_TOLERANCE * V_DES
+    assert GreedyAgent().tie_tolerance == GREEDY_TIE_TOLERANCE_MPS
     gaps = torch.zeros(1, 3, 6)
     gaps[0, :, 4] = 1.0  # no previous gap among them
     gaps[0, :, 2] = torch.tensor([1.0, 0.0, -1.0])
