@@ -113,6 +113,11 @@ class CollectConfig:
     greedy_fraction: float = 0.0
     """Options policy: probability that a decision takes the greedy agent's gap instead of a
     uniform draw (0: the paper's random policy; an extension, ``docs/learner.md``)."""
+    branch_actions: int = 0
+    """Counterfactual branches: at every decision after time 0, also try up to this many other
+    proposed actions (drawn uniformly without replacement) from a snapshot of the simulation
+    and store their transitions before the behaviour policy's own (0: off, the paper's data;
+    an extension, ``docs/learner.md``). Needs an environment with ``snapshot``/``restore``."""
     max_episode_transitions: int | None = None
     """Cut an episode after this many decisions (its last transition is marked truncated)."""
     max_attempts: int = 3
@@ -136,6 +141,7 @@ class CollectConfig:
             "persistence": 0.0 <= self.persistence <= 1.0,
             "greedy_fraction": 0.0 <= self.greedy_fraction <= 1.0
             and (self.greedy_fraction == 0.0 or mode == "options"),
+            "branch_actions": self.branch_actions >= 0,
             "max_episode_transitions": self.max_episode_transitions is None
             or self.max_episode_transitions > 0,
             "max_attempts": self.max_attempts > 0,
@@ -416,6 +422,49 @@ def _copy_obs(obs: Mapping[str, Any]) -> dict[str, Any]:
     return {k: np.array(v, copy=True) for k, v in obs.items()}
 
 
+class BranchingEnv(Protocol):
+    """An environment that can save a decision state and go back to it
+    (:class:`sim.env.HighwayEnv`)."""
+
+    @property
+    def can_snapshot(self) -> bool:
+        """Whether a snapshot can be taken now."""
+        ...
+
+    def snapshot(self) -> Any:
+        """Save the current decision state."""
+        ...
+
+    def restore(self, snapshot: Any) -> Any:
+        """Go back to ``snapshot``; returns its observation."""
+        ...
+
+
+def branching_env(env: EnvLike) -> BranchingEnv:
+    """The snapshot-capable environment under ``env`` (its ``unwrapped``, else itself).
+
+    Raises:
+        CollectError: it has no ``snapshot``/``restore``.
+    """
+    inner: Any = getattr(env, "unwrapped", env)
+    if not all(hasattr(inner, name) for name in ("can_snapshot", "snapshot", "restore")):
+        raise CollectError(
+            f"branch_actions > 0 needs an environment with can_snapshot/snapshot/restore; "
+            f"{type(inner).__name__} has none"
+        )
+    branching: BranchingEnv = inner
+    return branching
+
+
+def branch_choices(obs: Mapping[str, Any], action: int, limit: int, rng: np.random.Generator) -> list[int]:
+    """Up to ``limit`` proposed actions other than ``action``, uniformly without replacement
+    (in increasing order)."""
+    others = [int(a) for a in _valid_actions(obs) if int(a) != int(action)]
+    if len(others) <= limit:
+        return others
+    return sorted(int(a) for a in rng.choice(others, size=limit, replace=False))
+
+
 def run_episode(
     env: EnvLike,
     task: EpisodeTask,
@@ -432,16 +481,25 @@ def run_episode(
 
     policy = make_policy(config, task.seed)
     policy.reset()
+    brancher = branching_env(env) if config.branch_actions > 0 else None
+    branch_rng = np.random.default_rng([task.seed, 2])
     obs, info = env.reset(seed=task.seed, options=reset_options(task))
     obs = _copy_obs(obs)
     buffer = EpisodeBuffer()
+    decisions = 0
     while True:
         action = policy(obs, info)
+        decisions += 1
+        capped = config.max_episode_transitions is not None and decisions >= config.max_episode_transitions
+        if brancher is not None and brancher.can_snapshot:
+            snapshot = brancher.snapshot()
+            for other in branch_choices(obs, action, config.branch_actions, branch_rng):
+                b_obs, b_reward, b_term, b_trunc, b_info = env.step(other)
+                buffer.add(obs, other, float(b_reward), _copy_obs(b_obs), float(b_info.get("duration", 1.0)),
+                           bool(b_term), bool(b_trunc) or capped)  # fmt: skip
+                brancher.restore(snapshot)
         next_obs, reward, terminated, truncated, info = env.step(action)
         next_obs = _copy_obs(next_obs)
-        capped = (
-            config.max_episode_transitions is not None and len(buffer) + 1 >= config.max_episode_transitions
-        )
         duration = float(info.get("duration", 1.0))
         buffer.add(obs, action, float(reward), next_obs, duration, bool(terminated),
                    bool(truncated) or capped)  # fmt: skip
@@ -834,6 +892,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--persistence", type=float, default=0.8, help="high-level: P(keep previous action)")
     parser.add_argument("--greedy-fraction", type=float, default=0.0,
                         help="options: P(greedy gap) per decision, else uniform (0: the paper)")  # fmt: skip
+    parser.add_argument("--branch-actions", type=int, default=0,
+                        help="also try up to K other proposals per decision (default 0)")  # fmt: skip
     parser.add_argument("--max-episode-transitions", type=int, default=None)
     parser.add_argument("--max-attempts", type=int, default=3)
     parser.add_argument("--stall-timeout", type=float, default=300.0,
@@ -862,6 +922,7 @@ def run(args: argparse.Namespace) -> int:
         max_vehicles=args.max_vehicles,
         persistence=args.persistence,
         greedy_fraction=args.greedy_fraction,
+        branch_actions=args.branch_actions,
         max_episode_transitions=args.max_episode_transitions,
         max_attempts=args.max_attempts,
         stall_timeout_s=args.stall_timeout,
@@ -881,6 +942,7 @@ def run(args: argparse.Namespace) -> int:
 
 __all__ = [
     "BehaviourPolicy",
+    "BranchingEnv",
     "CollectConfig",
     "CollectError",
     "CollectResult",
@@ -891,6 +953,8 @@ __all__ = [
     "PersistentRandomPolicy",
     "RandomOptionPolicy",
     "add_arguments",
+    "branch_choices",
+    "branching_env",
     "collect",
     "episode_task",
     "make_policy",

@@ -46,8 +46,10 @@ for the first choice of an episode).
 from __future__ import annotations
 
 import contextlib
+import copy
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any, SupportsFloat, TypeVar
 
 import gymnasium as gym
@@ -66,15 +68,54 @@ from gapplanner import (
     Trajectory,
 )
 from sim.config import HighwayConfig
-from sim.errors import HighwayConfigError, InvalidActionError, PlanningError
+from sim.errors import HighwayConfigError, InvalidActionError, PlanningError, SnapshotError
 from sim.metrics import MetricsRecorder
 from sim.scenarios import Scenario
 from sim.sensor import Sensor, lateral_offset, separate
-from sim.world import HighwayWorld
+from sim.world import HighwayWorld, WorldState
 
 Obs = dict[str, NDArray[Any]]
 KEEP, LEFT, RIGHT = 0, 1, 2
 _T = TypeVar("_T")
+
+
+_SNAPSHOT_FIELDS = (
+    "_objects",
+    "_result",
+    "_check_result",
+    "_proposals",
+    "_targets",
+    "_mask",
+    "_previous_gap",
+    "_previous_action",
+    "_lane_change",
+    "_episode_limit",
+    "_goal_s",
+    "_done",
+    "scenario",
+    "_np_random",
+)
+"""The environment's own per-episode fields that a snapshot copies."""
+
+
+@dataclass(frozen=True, slots=True)
+class EnvSnapshot:
+    """A decision state of a :class:`HighwayEnv`, to try several actions from it
+    (:meth:`HighwayEnv.snapshot`, :meth:`HighwayEnv.restore`)."""
+
+    world: WorldState
+    """SUMO's state and the world's ground truth."""
+    env_fields: Mapping[str, Any]
+    """Copies of the environment's decision state (proposals, mask, previous choice)."""
+    sensor_fields: Mapping[str, Any]
+    """Copies of the sensor's noise stream and tracks."""
+    metrics_fields: Mapping[str, Any]
+    """Copies of the episode metrics so far."""
+
+    @property
+    def time(self) -> float:
+        """Simulation time of the decision [s]."""
+        return self.world.time
 
 
 def is_overlap_error(exc: PlannerInputError) -> bool:
@@ -91,6 +132,11 @@ class _Option:
     trajectory: Trajectory
     age: float = 0.0
     lost: bool = False
+
+
+def _copied(obj: object, names: tuple[str, ...]) -> Mapping[str, Any]:
+    """Deep copies of ``obj``'s attributes ``names`` (read-only mapping)."""
+    return MappingProxyType({name: copy.deepcopy(getattr(obj, name)) for name in names})
 
 
 def interval_reward(speed: float, desired_speed: float, penalty: float) -> float:
@@ -248,6 +294,54 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
     def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order varies
         with contextlib.suppress(Exception):
             self.world.cleanup()
+
+    # ------------------------------------------------------------------ branching
+
+    @property
+    def can_snapshot(self) -> bool:
+        """Whether :meth:`snapshot` is possible now: an episode is running and SUMO has
+        stepped at least once (the decision at time 0 cannot be saved)."""
+        return not self._done and self.world.time > 0.0
+
+    def snapshot(self) -> EnvSnapshot:
+        """Save the current decision state, so that :meth:`restore` can go back to it and
+        another action be tried (counterfactual branches for training data).
+
+        An environment keeps one snapshot: taking a new one makes the previous one stale.
+
+        Raises:
+            SnapshotError: the episode is finished or still at time 0 (:attr:`can_snapshot`).
+        """
+        if self._done:
+            raise SnapshotError("snapshot() on a finished episode: call reset() first")
+        world = self.world.save_state()
+        return EnvSnapshot(
+            world=world,
+            env_fields=_copied(self, _SNAPSHOT_FIELDS),
+            sensor_fields=_copied(self.sensor, ("_rng", "_tracker")),
+            metrics_fields=_copied(self.metrics, tuple(k for k in vars(self.metrics) if k != "_road")),
+        )
+
+    def restore(self, snapshot: EnvSnapshot) -> Obs:
+        """Go back to ``snapshot`` (this episode's latest) and return its observation.
+
+        The surrounding traffic continues as a new random sample from the saved positions and
+        speeds (:meth:`sim.world.HighwayWorld.load_state`).
+
+        Raises:
+            SnapshotError: the snapshot is stale (a later snapshot or a reset came after it).
+        """
+        self.world.load_state(snapshot.world)
+        for target, fields in (
+            (self, snapshot.env_fields),
+            (self.sensor, snapshot.sensor_fields),
+            (self.metrics, snapshot.metrics_fields),
+        ):
+            for name, value in fields.items():
+                setattr(target, name, copy.deepcopy(value))
+        self._closed = False
+        self._trace = {"t": [], "s": [], "d": [], "speed": []}
+        return self._observation()
 
     # ------------------------------------------------------------------ decisions
 

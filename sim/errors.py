@@ -75,3 +75,8 @@ class InvalidActionError(ValueError):
         )
         self.action = action
         self.n_valid = n_valid
+
+
+class SnapshotError(RuntimeError):
+    """A simulation snapshot cannot be taken or restored (``HighwayEnv.snapshot`` /
+    ``restore``): the episode is finished, it is still at time 0, or the snapshot is stale."""

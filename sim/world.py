@@ -25,9 +25,13 @@ each vehicle's footprint; either ends the episode.
 
 from __future__ import annotations
 
+import copy
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Literal
 
 import libsumo
 import numpy as np
@@ -36,7 +40,7 @@ from libsumo import constants as tc
 from gapplanner.records import EgoState, ObjectState, Trajectory
 from gapplanner.road import StraightRoad
 from sim.config import EGO_IDM_TYPE_ID, EGO_TYPE_ID, STEADY_TYPE, HighwayConfig
-from sim.errors import EgoLostError
+from sim.errors import EgoLostError, SnapshotError
 from sim.network import EDGE_ID, ROUTE_ID, ensure_network, ensure_vtypes
 from sim.scenarios import Scenario, materialize
 from sim.sumo_runtime import SumoRuntime
@@ -50,6 +54,31 @@ EGO_LENGTH = 5.0
 """Ego length [m]."""
 EGO_WIDTH = 1.8
 """Ego width [m]."""
+STATE_PRECISION = 12
+"""Digits after the decimal point of SUMO's saved state (SUMO's default, 2, moves vehicles by
+up to 5 mm and changes their speeds when a state is loaded)."""
+_SAVED_FIELDS = (
+    "scenario",
+    "ego_mode",
+    "initial_ego",
+    "initial_vehicles",
+    "time",
+    "_ego",
+    "_objects",
+    "_prev_d",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class WorldState:
+    """A saved state of a :class:`HighwayWorld` (see :meth:`HighwayWorld.save_state`)."""
+
+    serial: int
+    """Number of the save within this world; only the latest one can be loaded."""
+    time: float
+    """Simulation time of the state [s]."""
+    fields: Mapping[str, Any]
+    """Copies of the world's Python-side fields (ego, ground truth, scenario)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,6 +119,7 @@ class HighwayWorld:
         self._prev_d: dict[str, float] = {}
         """Lateral offsets of the last read, for the objects' lateral speeds [m]."""
         self._ctx_range = config.sensor.range + 20.0
+        self._saves = 0
         self._dt = config.step_length
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -126,6 +156,10 @@ class HighwayWorld:
             "true",
             "--begin",
             "0",
+            "--save-state.rng",
+            "true",
+            "--save-state.precision",
+            str(STATE_PRECISION),
         ]
 
     def reset(self, scenario: Scenario, ego_mode: EgoMode = "planner") -> None:
@@ -137,6 +171,7 @@ class HighwayWorld:
         """
         ego, vehicles = materialize(scenario, self.config)
         self.scenario, self.ego_mode = scenario, ego_mode
+        self._saves += 1  # a state saved in an earlier episode is stale now
         self._prev_d = {}
         self.initial_ego, self.initial_vehicles = ego, vehicles
         rt = self.runtime
@@ -159,6 +194,57 @@ class HighwayWorld:
             rt.call(libsumo.vehicle.setSpeedMode, EGO_ID, 32)
             rt.call(libsumo.vehicle.setLaneChangeMode, EGO_ID, 0)
             rt.call(libsumo.vehicle.setSpeed, EGO_ID, ego.speed)
+        self._subscribe()
+        self.time = 0.0
+        d = self.road.lane_center(ego.lane)
+        self._ego = EgoState(s=ego.s, d=d, speed=ego.speed, length=EGO_LENGTH, width=EGO_WIDTH)
+        self._initial_read()
+
+    def save_state(self) -> WorldState:
+        """Save SUMO's state (vehicles, their random number generators) to this world's state
+        file and return it with a copy of the Python-side state; :meth:`load_state` goes back to
+        it. A world keeps one saved state: a new save replaces the previous one.
+
+        Raises:
+            SnapshotError: at time 0, before the first step (SUMO does not move vehicles
+                loaded from a state saved then in the step after the load).
+        """
+        if self.time <= 0.0:
+            raise SnapshotError("a world state can only be saved after the first simulation step")
+        self._saves += 1
+        self.runtime.call(libsumo.simulation.saveState, str(self._state_file()))
+        fields = {name: copy.deepcopy(getattr(self, name)) for name in _SAVED_FIELDS}
+        return WorldState(serial=self._saves, time=self.time, fields=MappingProxyType(fields))
+
+    def load_state(self, state: WorldState) -> None:
+        """Go back to ``state`` (the latest :meth:`save_state` of this episode).
+
+        SUMO keeps neither subscriptions nor the ego's speed and lane-change modes across a
+        load, so both are set again. The surrounding vehicles' own lane-change models restart
+        their internal memory (SUMO saves only part of it): a restored run is a fresh sample of
+        the traffic from the same positions and speeds, not a bit-exact replay.
+
+        Raises:
+            SnapshotError: ``state`` is not this world's latest save.
+        """
+        if state.serial != self._saves:
+            raise SnapshotError(
+                f"world state {state.serial} is stale: only the latest save ({self._saves}) can be loaded"
+            )
+        rt = self.runtime
+        rt.call(libsumo.simulation.loadState, str(self._state_file()))
+        for name, value in state.fields.items():
+            setattr(self, name, copy.deepcopy(value))
+        if self.ego_mode == "planner":
+            rt.call(libsumo.vehicle.setSpeedMode, EGO_ID, 32)
+            rt.call(libsumo.vehicle.setLaneChangeMode, EGO_ID, 0)
+        self._subscribe()
+
+    def _state_file(self) -> Path:
+        return self.runtime.scratch_file("state.xml")
+
+    def _subscribe(self) -> None:
+        rt = self.runtime
         rt.call(
             libsumo.vehicle.subscribeContext,
             EGO_ID,
@@ -167,10 +253,6 @@ class HighwayWorld:
             list(_VARS),
         )
         rt.call(libsumo.vehicle.subscribe, EGO_ID, list(_EGO_VARS))
-        self.time = 0.0
-        d = self.road.lane_center(ego.lane)
-        self._ego = EgoState(s=ego.s, d=d, speed=ego.speed, length=EGO_LENGTH, width=EGO_WIDTH)
-        self._initial_read()
 
     def close(self) -> None:
         """End the simulation (idempotent; the world can be reset again afterwards)."""
