@@ -492,12 +492,15 @@ def run_episode(
         decisions += 1
         capped = config.max_episode_transitions is not None and decisions >= config.max_episode_transitions
         if brancher is not None and brancher.can_snapshot:
+            # Every action of this decision, the behaviour action last, starts from the restored
+            # snapshot, so all of them meet the same sample of the traffic.
             snapshot = brancher.snapshot()
             for other in branch_choices(obs, action, config.branch_actions, branch_rng):
+                brancher.restore(snapshot)
                 b_obs, b_reward, b_term, b_trunc, b_info = env.step(other)
                 buffer.add(obs, other, float(b_reward), _copy_obs(b_obs), float(b_info.get("duration", 1.0)),
                            bool(b_term), bool(b_trunc) or capped)  # fmt: skip
-                brancher.restore(snapshot)
+            brancher.restore(snapshot)
         next_obs, reward, terminated, truncated, info = env.step(action)
         next_obs = _copy_obs(next_obs)
         duration = float(info.get("duration", 1.0))

@@ -299,9 +299,8 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
 
     @property
     def can_snapshot(self) -> bool:
-        """Whether :meth:`snapshot` is possible now: an episode is running and SUMO has
-        stepped at least once (the decision at time 0 cannot be saved)."""
-        return not self._done and self.world.time > 0.0
+        """Whether :meth:`snapshot` is possible now (an episode is running)."""
+        return not self._done
 
     def snapshot(self) -> EnvSnapshot:
         """Save the current decision state, so that :meth:`restore` can go back to it and
@@ -310,7 +309,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         An environment keeps one snapshot: taking a new one makes the previous one stale.
 
         Raises:
-            SnapshotError: the episode is finished or still at time 0 (:attr:`can_snapshot`).
+            SnapshotError: the episode is finished (:attr:`can_snapshot`).
         """
         if self._done:
             raise SnapshotError("snapshot() on a finished episode: call reset() first")
@@ -325,8 +324,9 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
     def restore(self, snapshot: EnvSnapshot) -> Obs:
         """Go back to ``snapshot`` (this episode's latest) and return its observation.
 
-        The surrounding traffic continues as a new random sample from the saved positions and
-        speeds (:meth:`sim.world.HighwayWorld.load_state`).
+        The surrounding traffic continues as a new random sample from the saved lanes,
+        positions and speeds, the same sample at every restore of one snapshot
+        (:meth:`sim.world.HighwayWorld.load_state`).
 
         Raises:
             SnapshotError: the snapshot is stale (a later snapshot or a reset came after it).

@@ -79,4 +79,4 @@ class InvalidActionError(ValueError):
 
 class SnapshotError(RuntimeError):
     """A simulation snapshot cannot be taken or restored (``HighwayEnv.snapshot`` /
-    ``restore``): the episode is finished, it is still at time 0, or the snapshot is stale."""
+    ``restore``): the episode is finished, or the snapshot is stale."""

@@ -136,10 +136,6 @@ class SumoRuntime:
         """A :class:`SumoError` for the current scenario and seed (to be raised by the caller)."""
         return SumoError(self._scenario, self._seed, message)
 
-    def scratch_file(self, name: str) -> Path:
-        """Path of a file named ``name`` in this runtime's temporary directory."""
-        return self._log_dir / name
-
     def close(self) -> None:
         """End the simulation (idempotent)."""
         if self._running:

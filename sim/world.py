@@ -27,9 +27,8 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Literal
 
@@ -54,9 +53,6 @@ EGO_LENGTH = 5.0
 """Ego length [m]."""
 EGO_WIDTH = 1.8
 """Ego width [m]."""
-STATE_PRECISION = 12
-"""Digits after the decimal point of SUMO's saved state (SUMO's default, 2, moves vehicles by
-up to 5 mm and changes their speeds when a state is loaded)."""
 _SAVED_FIELDS = (
     "scenario",
     "ego_mode",
@@ -77,6 +73,8 @@ class WorldState:
     """Number of the save within this world; only the latest one can be loaded."""
     time: float
     """Simulation time of the state [s]."""
+    vehicles: tuple[VehiclePlacement, ...]
+    """Every surrounding vehicle in SUMO."""
     fields: Mapping[str, Any]
     """Copies of the world's Python-side fields (ego, ground truth, scenario)."""
 
@@ -124,8 +122,8 @@ class HighwayWorld:
 
     # -- lifecycle ---------------------------------------------------------------------------
 
-    def sumo_args(self, seed: int) -> list[str]:
-        """SUMO options of an episode with ``seed``."""
+    def sumo_args(self, seed: int, begin: float = 0.0) -> list[str]:
+        """SUMO options of an episode with ``seed``, starting at time ``begin`` [s]."""
         c = self.config
         return [
             "-n",
@@ -155,11 +153,7 @@ class HighwayWorld:
             "--duration-log.disable",
             "true",
             "--begin",
-            "0",
-            "--save-state.rng",
-            "true",
-            "--save-state.precision",
-            str(STATE_PRECISION),
+            f"{begin:g}",
         ]
 
     def reset(self, scenario: Scenario, ego_mode: EgoMode = "planner") -> None:
@@ -174,11 +168,75 @@ class HighwayWorld:
         self._saves += 1  # a state saved in an earlier episode is stale now
         self._prev_d = {}
         self.initial_ego, self.initial_vehicles = ego, vehicles
+        self._start_sumo(vehicles, ego, 0.0)
+        self.time = 0.0
+        d = self.road.lane_center(ego.lane)
+        self._ego = EgoState(s=ego.s, d=d, speed=ego.speed, length=EGO_LENGTH, width=EGO_WIDTH)
+        self._initial_read()
+
+    def save_state(self) -> WorldState:
+        """The current state: every vehicle in SUMO (lane, position, speed, desired speed, type)
+        and a copy of the world's Python-side fields; :meth:`load_state` goes back to it.
+
+        A world keeps one saved state: a new save (or a reset) makes the previous one stale.
+        """
+        self._saves += 1
         rt = self.runtime
-        rt.start(self.sumo_args(scenario.seed), scenario.name, scenario.seed)
+        vehicles = []
+        for vid in rt.call(libsumo.vehicle.getIDList):
+            if vid == EGO_ID:
+                continue
+            length = float(rt.call(libsumo.vehicle.getLength, vid))
+            vehicles.append(
+                VehiclePlacement(
+                    id=vid,
+                    lane=int(rt.call(libsumo.vehicle.getLaneIndex, vid)),
+                    s=float(rt.call(libsumo.vehicle.getLanePosition, vid)) - 0.5 * length,
+                    speed=float(rt.call(libsumo.vehicle.getSpeed, vid)),
+                    desired_speed=float(rt.call(libsumo.vehicle.getMaxSpeed, vid)),
+                    type_id=str(rt.call(libsumo.vehicle.getTypeID, vid)).split("@", 1)[0],
+                    length=length,
+                )
+            )
+        fields = {name: copy.deepcopy(getattr(self, name)) for name in _SAVED_FIELDS}
+        return WorldState(
+            serial=self._saves, time=self.time, vehicles=tuple(vehicles), fields=MappingProxyType(fields)
+        )
+
+    def load_state(self, state: WorldState) -> None:
+        """Go back to ``state`` (the latest :meth:`save_state` of this episode).
+
+        SUMO is reloaded with ``--begin`` at the state's time and the vehicles are inserted as
+        at a reset (:meth:`reset`), each at the centre line of the lane its centre was in. The
+        vehicles' lane-change and car-following models restart without memory and SUMO's
+        random numbers restart from the episode seed, so a restored run is a fresh sample of
+        the traffic from the same lanes, positions and speeds, not a replay; every restore of
+        the same state draws the same sample. (SUMO's own ``saveState``/``loadState`` was
+        tried first: with the sublane model it leaves vehicles stuck after a lane change and
+        crashes SUMO, docs/decisions.md.)
+
+        Raises:
+            SnapshotError: ``state`` is not this world's latest save.
+        """
+        if state.serial != self._saves:
+            raise SnapshotError(
+                f"world state {state.serial} is stale: only the latest save ({self._saves}) can be loaded"
+            )
+        assert self.scenario is not None
+        for name, value in state.fields.items():
+            setattr(self, name, copy.deepcopy(value))
+        ego = self._ego
+        lane = max(0, self.road.lane_of(ego.d))
+        self._start_sumo(state.vehicles, EgoPlacement(lane=lane, s=ego.s, speed=ego.speed), state.time)
+
+    def _start_sumo(self, vehicles: Sequence[VehiclePlacement], ego: EgoPlacement, begin: float) -> None:
+        """(Re)load SUMO at time ``begin`` [s] with ``vehicles`` and the ego; subscribe."""
+        assert self.scenario is not None
+        rt = self.runtime
+        rt.start(self.sumo_args(self.scenario.seed, begin), self.scenario.name, self.scenario.seed)
         insert_vehicles(rt, self.network, vehicles)
         front = ego.s + 0.5 * EGO_LENGTH
-        vtype = EGO_TYPE_ID if ego_mode == "planner" else EGO_IDM_TYPE_ID
+        vtype = EGO_TYPE_ID if self.ego_mode == "planner" else EGO_IDM_TYPE_ID
         rt.call(
             libsumo.vehicle.add,
             EGO_ID,
@@ -190,61 +248,10 @@ class HighwayWorld:
             f"{ego.speed:.3f}",
         )
         rt.call(libsumo.vehicle.moveTo, EGO_ID, self.network.lane_id(ego.lane), front)
-        if ego_mode == "planner":
-            rt.call(libsumo.vehicle.setSpeedMode, EGO_ID, 32)
-            rt.call(libsumo.vehicle.setLaneChangeMode, EGO_ID, 0)
-            rt.call(libsumo.vehicle.setSpeed, EGO_ID, ego.speed)
-        self._subscribe()
-        self.time = 0.0
-        d = self.road.lane_center(ego.lane)
-        self._ego = EgoState(s=ego.s, d=d, speed=ego.speed, length=EGO_LENGTH, width=EGO_WIDTH)
-        self._initial_read()
-
-    def save_state(self) -> WorldState:
-        """Save SUMO's state (vehicles, their random number generators) to this world's state
-        file and return it with a copy of the Python-side state; :meth:`load_state` goes back to
-        it. A world keeps one saved state: a new save replaces the previous one.
-
-        Raises:
-            SnapshotError: at time 0, before the first step (SUMO does not move vehicles
-                loaded from a state saved then in the step after the load).
-        """
-        if self.time <= 0.0:
-            raise SnapshotError("a world state can only be saved after the first simulation step")
-        self._saves += 1
-        self.runtime.call(libsumo.simulation.saveState, str(self._state_file()))
-        fields = {name: copy.deepcopy(getattr(self, name)) for name in _SAVED_FIELDS}
-        return WorldState(serial=self._saves, time=self.time, fields=MappingProxyType(fields))
-
-    def load_state(self, state: WorldState) -> None:
-        """Go back to ``state`` (the latest :meth:`save_state` of this episode).
-
-        SUMO keeps neither subscriptions nor the ego's speed and lane-change modes across a
-        load, so both are set again. The surrounding vehicles' own lane-change models restart
-        their internal memory (SUMO saves only part of it): a restored run is a fresh sample of
-        the traffic from the same positions and speeds, not a bit-exact replay.
-
-        Raises:
-            SnapshotError: ``state`` is not this world's latest save.
-        """
-        if state.serial != self._saves:
-            raise SnapshotError(
-                f"world state {state.serial} is stale: only the latest save ({self._saves}) can be loaded"
-            )
-        rt = self.runtime
-        rt.call(libsumo.simulation.loadState, str(self._state_file()))
-        for name, value in state.fields.items():
-            setattr(self, name, copy.deepcopy(value))
         if self.ego_mode == "planner":
             rt.call(libsumo.vehicle.setSpeedMode, EGO_ID, 32)
             rt.call(libsumo.vehicle.setLaneChangeMode, EGO_ID, 0)
-        self._subscribe()
-
-    def _state_file(self) -> Path:
-        return self.runtime.scratch_file("state.xml")
-
-    def _subscribe(self) -> None:
-        rt = self.runtime
+            rt.call(libsumo.vehicle.setSpeed, EGO_ID, ego.speed)
         rt.call(
             libsumo.vehicle.subscribeContext,
             EGO_ID,
