@@ -491,11 +491,12 @@ def run_episode(
         action = policy(obs, info)
         decisions += 1
         capped = config.max_episode_transitions is not None and decisions >= config.max_episode_transitions
-        if brancher is not None and brancher.can_snapshot:
+        others = [] if brancher is None else branch_choices(obs, action, config.branch_actions, branch_rng)
+        if brancher is not None and others and brancher.can_snapshot:
             # Every action of this decision, the behaviour action last, starts from the restored
             # snapshot, so all of them meet the same sample of the traffic.
             snapshot = brancher.snapshot()
-            for other in branch_choices(obs, action, config.branch_actions, branch_rng):
+            for other in others:
                 brancher.restore(snapshot)
                 b_obs, b_reward, b_term, b_trunc, b_info = env.step(other)
                 buffer.add(obs, other, float(b_reward), _copy_obs(b_obs), float(b_info.get("duration", 1.0)),

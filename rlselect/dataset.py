@@ -6,7 +6,9 @@ Layout of a dataset directory::
     DIR/metadata.json      config, seeds and package versions that produced the data
     DIR/chunks/ep_<index>.npz   one finished episode per chunk
 
-A chunk holds, for its ``T`` transitions (row ``i`` = decision ``i`` of the episode):
+A chunk holds, for its ``T`` transitions (row ``i`` = decision ``i`` of the episode; with
+branched collection, ``CollectConfig.branch_actions`` > 0, a decision's counterfactual rows
+come first, all with the same ``obs``, and its behaviour row last):
 
 =====================  ==================  =======  ============================================
 key                    shape               dtype    content

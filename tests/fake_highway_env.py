@@ -5,11 +5,13 @@ SUMO, and can crash on purpose: ``kill_episode_seed`` + ``kill_flag`` make the p
 SIGKILL itself mid-episode once (the flag file records that it happened), ``hang_episode_seed``
 + ``hang_flag`` make it hang once, ``raise_episode_seed`` raises an exception mid-episode every
 time, ``fail_init`` makes the constructor raise, ``step_sleep_s`` slows steps down,
-``gap_speed_feature`` adds the sixth gap feature.
+``gap_speed_feature`` adds the sixth gap feature. ``snapshot``/``restore`` save and restore the
+decision state (for branched collection), counted in ``restores``.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import time
@@ -37,6 +39,8 @@ class FakeHighwayEnv:
         self._t = 0
         self._length = 0
         self._n_vehicles = 0
+        self._done = True
+        self.restores = 0
 
     def _obs(self) -> dict[str, np.ndarray]:
         rng = self._rng
@@ -65,8 +69,22 @@ class FakeHighwayEnv:
         self._n_vehicles = int((options or {}).get("n_vehicles", 3))
         self._length = int(self._rng.integers(3, 9))
         self._t = 0
+        self._done = False
         self._last = self._obs()
         return self._last, {}
+
+    @property
+    def can_snapshot(self) -> bool:
+        return not self._done
+
+    def snapshot(self) -> dict[str, Any]:
+        return copy.deepcopy({"rng": self._rng, "t": self._t, "last": self._last, "done": self._done})
+
+    def restore(self, snapshot: dict[str, Any]) -> dict[str, np.ndarray]:
+        saved = copy.deepcopy(snapshot)
+        self._rng, self._t, self._last, self._done = saved["rng"], saved["t"], saved["last"], saved["done"]
+        self.restores += 1
+        return self._last
 
     def step(self, action: int) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         if not self._last["action_mask"][action]:
@@ -92,6 +110,7 @@ class FakeHighwayEnv:
         terminated = self._t >= self._length and self._seed % 2 == 0
         truncated = self._t >= self._length and not terminated
         info = {"duration": int(self._rng.integers(1, 4))}
+        self._done = terminated or truncated
         return obs, float(self._rng.uniform(0, 1)), terminated, truncated, info
 
     def close(self) -> None:

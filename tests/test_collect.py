@@ -12,14 +12,19 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from rlselect.collect import (
     CollectConfig,
     CollectError,
+    EpisodeTask,
     MixedGreedyOptionPolicy,
     PersistentRandomPolicy,
     RandomOptionPolicy,
     apply_overrides,
+    branch_choices,
+    branching_env,
     collect,
     episode_task,
     run_episode,
@@ -220,6 +225,62 @@ def test_config_validation_and_overrides() -> None:
         apply_overrides(Outer(), {"y": 1})
 
 
+@given(
+    mask=st.lists(st.booleans(), min_size=1, max_size=16).filter(any),
+    limit=st.integers(0, 16),
+    seed=st.integers(0, 2**16),
+)
+def test_branch_choices_are_other_proposed_actions_without_repeats(
+    mask: list[bool], limit: int, seed: int
+) -> None:
+    obs = {"action_mask": np.array(mask, np.int8)}
+    valid = [i for i, m in enumerate(mask) if m]
+    action = valid[seed % len(valid)]
+    chosen = branch_choices(obs, action, limit, np.random.default_rng(seed))
+    assert chosen == sorted(set(chosen))
+    assert action not in chosen and set(chosen) <= set(valid)
+    assert len(chosen) == min(limit, len(valid) - 1)
+
+
+def test_branched_episode_stores_every_tried_action_before_the_behaviour_one(tmp_path: Path) -> None:
+    from fake_highway_env import make_env
+
+    config = _config(tmp_path, 10, branch_actions=2)
+    env = make_env("options", {})
+    record, _ = run_episode(env, episode_task(config, 3), config, tmp_path)
+    arrays = read_chunk(tmp_path, record)
+    plain = _single_episode(_config(tmp_path / "plain", 10), 3, tmp_path / "plain_run")
+    # Rows sharing one observation are one decision: its branches, then the behaviour action.
+    groups = [
+        list(g)
+        for _, g in itertools.groupby(range(record.count), key=lambda i: arrays["obs/gaps"][i].tobytes())
+    ]
+    assert len(groups) == len(plain["action"]) and sum(map(len, groups)) == record.count
+    for rows, behaviour in zip(groups, plain["action"], strict=True):
+        actions = [int(arrays["action"][i]) for i in rows]
+        n_valid = int(arrays["obs/action_mask"][rows[0]].sum())
+        assert len(rows) == min(3, n_valid) and len(set(actions)) == len(actions)
+        assert actions[-1] == behaviour  # the behaviour policy's stream is untouched
+        assert all(arrays["obs/action_mask"][rows[0]][a] for a in actions)
+    # Each branch starts from the restored snapshot: one restore per stored action of a
+    # decision with branches.
+    assert env.restores == sum(len(rows) for rows in groups if len(rows) > 1)
+    assert record.count > len(plain["action"])
+
+
+def test_branching_needs_an_env_with_snapshots(tmp_path: Path) -> None:
+    class NoSnapshots:
+        pass
+
+    with pytest.raises(CollectError, match="snapshot"):
+        branching_env(NoSnapshots())  # type: ignore[arg-type]
+    with pytest.raises(CollectError, match="branch_actions"):
+        CollectConfig(out="x", transitions=1, branch_actions=-1)
+    result = collect(_config(tmp_path / "ds", 30, branch_actions=3), progress=False)
+    assert result.transitions >= 30 and verify_dataset(tmp_path / "ds").total == result.transitions
+    assert read_metadata(tmp_path / "ds")["collect"]["branch_actions"] == 3
+
+
 @pytest.mark.sumo
 def test_real_sumo_collect_then_train(tmp_path: Path) -> None:
     pytest.importorskip("libsumo")
@@ -243,6 +304,31 @@ def test_real_sumo_collect_then_train(tmp_path: Path) -> None:
         TrainConfig(steps=20, log_every=10, checkpoint_every=20), data, out_dir=tmp_path / "run"
     )
     assert trainer.train(progress=False).checkpoint is not None
+
+
+@pytest.mark.sumo
+def test_real_sumo_branched_episode(tmp_path: Path) -> None:
+    libsumo = pytest.importorskip("libsumo")
+    from rlselect.collect import make_sumo_env
+
+    if libsumo.simulation.isLoaded():  # a test elsewhere left its simulation open
+        libsumo.close()
+    config = CollectConfig(out=str(tmp_path), transitions=1, branch_actions=15, max_episode_transitions=4,
+                           env_overrides={"episode_duration": 10.0})  # fmt: skip
+    env = make_sumo_env("options", config.env_overrides)
+    try:
+        record, _ = run_episode(env, EpisodeTask(index=0, seed=11, n_vehicles=40), config, tmp_path)
+    finally:
+        env.close()
+    arrays = read_chunk(tmp_path, record)
+    rows_by_obs = itertools.groupby(range(record.count), key=lambda i: arrays["obs/gaps"][i].tobytes())
+    groups = [list(rows) for _, rows in rows_by_obs]
+    assert len(groups) <= 4 and record.count > len(groups)
+    for rows in groups:  # every proposal of a decision was tried, each once
+        assert sorted(int(arrays["action"][i]) for i in rows) == list(
+            np.flatnonzero(arrays["obs/action_mask"][rows[0]])
+        )
+    assert (arrays["duration"] >= 1).all()
 
 
 def test_stalled_worker_is_killed_and_its_episode_redone(tmp_path: Path) -> None:

@@ -19,7 +19,7 @@ import sim
 from gapplanner import GapId, ObjectState
 from sim.config import STEADY_TYPE, HighwayConfig, SensorConfig
 from sim.env import KEEP, LEFT, RIGHT, HighwayEnv, interval_reward
-from sim.errors import InvalidActionError, PlanningError
+from sim.errors import InvalidActionError, PlanningError, SnapshotError
 from sim.scenarios import Scenario, critical_boxed_in, critical_brake_to_merge, random
 from sim.traffic import EgoPlacement, VehiclePlacement
 
@@ -117,6 +117,50 @@ def test_same_seed_gives_the_same_trajectory(make_env: Any) -> None:
     assert first == second and m1 == m2
     third, _ = _run(env, seed=22, scenario=random(40, 22))
     assert third != first
+
+
+def _same_obs(a: dict[str, NDArray[Any]], b: dict[str, NDArray[Any]]) -> bool:
+    return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_restored_snapshot_gives_back_the_decision_and_the_same_sample_each_time(make_env: Any) -> None:
+    env = make_env(episode_duration=20.0)
+    obs, _ = env.reset(seed=5, options={"scenario": random(50, 5)})
+    obs, *_ = env.step(int(np.flatnonzero(obs["action_mask"])[0]))
+    snap = env.snapshot()
+    assert snap.time == env.world.time > 0.0
+    metrics_at_snapshot = env.metrics.summary()
+    outcomes = []
+    for action in [*np.flatnonzero(obs["action_mask"]), int(np.flatnonzero(obs["action_mask"])[0])]:
+        restored = env.restore(snap)
+        assert _same_obs(restored, obs)
+        assert env.world.time == snap.time and env.metrics.summary() == metrics_at_snapshot
+        outcomes.append((int(action), *env.step(int(action))))
+    first, repeat = outcomes[0], outcomes[-1]
+    assert first[0] == repeat[0] and _same_obs(first[1], repeat[1]) and first[2:4] == repeat[2:4]
+    assert all(o[5]["duration"] >= 1 for o in outcomes)
+    # After a restore the episode continues to its end as usual.
+    env.restore(snap)
+    done = False
+    while not done:
+        obs, _, terminated, truncated, _ = env.step(int(np.flatnonzero(obs["action_mask"])[0]))
+        done = terminated or truncated
+    with pytest.raises(SnapshotError, match="finished"):
+        env.snapshot()
+
+
+def test_stale_snapshots_are_refused(make_env: Any) -> None:
+    env = make_env(episode_duration=10.0)
+    obs, _ = env.reset(seed=6, options={"scenario": random(20, 6)})
+    old = env.snapshot()  # the decision at time 0 can be saved too
+    env.step(int(np.flatnonzero(obs["action_mask"])[0]))
+    env.snapshot()
+    with pytest.raises(SnapshotError, match="stale"):
+        env.restore(old)
+    newest = env.snapshot()
+    env.reset(seed=7, options={"scenario": random(20, 7)})
+    with pytest.raises(SnapshotError, match="stale"):
+        env.restore(newest)
 
 
 @pytest.mark.parametrize("n", [0, 10, 80])
