@@ -50,10 +50,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gapplanner.records import GAP_FEATURE_NAMES
-from rlselect.agent import GapAgent
 from rlselect.agents import GreedyAgent, masked_argmax, valid_actions
 from rlselect.evaluate import EvalPlan, ScenarioRef, make_env, run_episode, sim_scenario
 from rlselect.network import build_network
+from rlselect.trained_agent import GapAgent
 from rlselect.trainer import TrainConfig, load_checkpoint
 
 

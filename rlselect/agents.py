@@ -241,12 +241,12 @@ class QAgent:
 
 
 def load_learned_agent(checkpoint: str | Path, name: str = "options") -> QAgent:
-    """A :class:`QAgent` around ``rlselect.agent.GapAgent.from_checkpoint(checkpoint)``.
+    """A :class:`QAgent` around ``rlselect.trained_agent.GapAgent.from_checkpoint(checkpoint)``.
 
     The same loader serves the options network (q of shape (max_gaps,)) and the high-level
     variant (q of shape (3,)); the checkpoint says which it holds.
     """
-    from rlselect.agent import GapAgent
+    from rlselect.trained_agent import GapAgent
 
     gap_agent = GapAgent.from_checkpoint(Path(checkpoint))
     return QAgent(gap_agent.q_values, name=name)

@@ -8,11 +8,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from rlselect.agent import GapAgent, HighLevelAgent, NoProposalError, OptionsAgent
 from rlselect.batch import ObsTensors, TransitionTensors
 from rlselect.network import NetworkConfig
 from rlselect.synthetic import random_transitions
 from rlselect.targets import double_q_targets
+from rlselect.trained_agent import GapAgent, HighLevelAgent, NoProposalError, OptionsAgent
 from rlselect.trainer import (
     CheckpointError,
     TrainConfig,
