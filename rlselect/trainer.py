@@ -13,8 +13,9 @@ an option (the ego mid-manoeuvre, nothing reachable): its future is unknown, not
 default such *dead-end truncations* are left out of the mini-batches
 (``TrainConfig.drop_dead_end_truncations``; ``docs/learner.md``). The whole dataset lives in
 memory as tensors; mini-batch indices come from a seeded ``torch.Generator``, so a run is
-reproducible and a resumed run continues bit-exactly (optimizer, target network and every
-RNG state are checkpointed). The targets live in :mod:`rlselect.targets`, which also has the
+reproducible and a resumed run continues bit-exactly (optimizer, target network and the
+sampler's state are checkpointed). The initial weights come from the seed inside
+``torch.random.fork_rng``: a Trainer leaves the caller's global random states alone. The targets live in :mod:`rlselect.targets`, which also has the
 greedy-evaluation alternative (``TrainConfig.target_policy="greedy"``, an extension).
 """
 
@@ -25,14 +26,12 @@ import csv
 import hashlib
 import json
 import math
-import random
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -228,42 +227,14 @@ def usable_indices(data: TransitionTensors, drop_dead_ends: bool = True) -> torc
 
 
 def _rng_state(sampler: torch.Generator) -> dict[str, Any]:
-    """Every RNG state as tensors / lists / ints (loadable with ``weights_only=True``)."""
-    np_state: tuple[Any, ...] = tuple(np.random.get_state())  # noqa: NPY002 (global state)
-    py_state = random.getstate()
-    return {
-        "torch": torch.get_rng_state(),
-        "sampler": sampler.get_state(),
-        "numpy": {
-            "name": str(np_state[0]),
-            "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
-            "pos": int(np_state[2]),
-            "has_gauss": int(np_state[3]),
-            "cached_gaussian": float(np_state[4]),
-        },
-        "python": {
-            "version": int(py_state[0]),
-            "state": [int(v) for v in py_state[1]],
-            "gauss": py_state[2],
-        },
-    }
+    """The mini-batch sampler's state (the only random stream training draws from)."""
+    return {"sampler": sampler.get_state()}
 
 
 def _set_rng_state(state: Mapping[str, Any], sampler: torch.Generator) -> None:
-    torch.set_rng_state(state["torch"])
+    """Restore the sampler (checkpoints written before it was the only stream also hold the
+    global torch / numpy / python states; they are ignored)."""
     sampler.set_state(state["sampler"])
-    np_s = state["numpy"]
-    np.random.set_state(  # noqa: NPY002
-        (
-            np_s["name"],
-            np_s["keys"].numpy().astype(np.uint32),
-            np_s["pos"],
-            np_s["has_gauss"],
-            np_s["cached_gaussian"],
-        )
-    )
-    py = state["python"]
-    random.setstate((py["version"], tuple(py["state"]), py["gauss"]))
 
 
 def data_fingerprint(data: TransitionTensors) -> str:
@@ -302,12 +273,12 @@ class Trainer:
         self.step = 0
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
-        random.seed(config.seed)
-        np.random.seed(config.seed % 2**32)  # noqa: NPY002 (seed the global state too)
-        torch.manual_seed(config.seed)
+        # The initial weights come from the seed without touching the caller's global RNGs.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed)
+            self.online: QNetwork = build_network(config.network)
+            self.target: QNetwork = build_network(config.network)
         self.sampler = torch.Generator().manual_seed(config.seed)
-        self.online: QNetwork = build_network(config.network)
-        self.target: QNetwork = build_network(config.network)
         self.target.load_state_dict(self.online.state_dict())
         self.target.requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, fused=True)

@@ -230,7 +230,7 @@ def test_checkpoint_loads_with_weights_only_and_refuses_other_data(tmp_path: Pat
     ckpt = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     assert ckpt["step"] == 30
     torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=True)
-    assert set(ckpt["rng"]) == {"torch", "sampler", "numpy", "python"}
+    assert set(ckpt["rng"]) == {"sampler"}
     other = Trainer(trainer.config, random_transitions(300, max_vehicles=5, max_gaps=4, seed=4))
     with pytest.raises(CheckpointError, match="other data"):
         other.load_state(ckpt)
@@ -323,3 +323,28 @@ def test_trainer_trains_on_rediscounted_rewards() -> None:
     hl = random_transitions(16, max_vehicles=3, mode="highlevel", seed=3)._replace(duration=torch.ones(16))
     hl_trainer = Trainer(TrainConfig(gamma=0.9, data_gamma=0.99, network=NetworkConfig(mode="highlevel")), hl)
     assert torch.equal(hl_trainer.data.reward, hl.reward)  # one-interval steps: nothing to re-discount
+
+
+def test_trainer_leaves_the_global_random_state_alone() -> None:
+    import random
+
+    import numpy as np
+
+    random.seed(1)
+    np.random.seed(1)  # noqa: NPY002 - the global state is what is checked
+    torch.manual_seed(1)
+    before = (random.random(), np.random.random(), torch.rand(1).item())  # noqa: NPY002
+    random.seed(1)
+    np.random.seed(1)  # noqa: NPY002
+    torch.manual_seed(1)
+    data = random_transitions(200, max_vehicles=5, max_gaps=4, seed=2)
+    first = Trainer(TrainConfig(steps=5, seed=3), data)
+    first.train(progress=False)
+    after = (random.random(), np.random.random(), torch.rand(1).item())  # noqa: NPY002
+    assert after == before
+    # ... and the seed alone still fixes the initial weights.
+    second = Trainer(TrainConfig(steps=5, seed=3), data)
+    third = Trainer(TrainConfig(steps=5, seed=4), data)
+    w2, w3 = (next(t.online.parameters()) for t in (second, third))
+    assert not torch.equal(w2, w3)
+    assert torch.equal(w2, next(Trainer(TrainConfig(seed=3), data).online.parameters()))
