@@ -15,7 +15,8 @@ default such *dead-end truncations* are left out of the mini-batches
 memory as tensors; mini-batch indices come from a seeded ``torch.Generator``, so a run is
 reproducible and a resumed run continues bit-exactly (optimizer, target network and the
 sampler's state are checkpointed). The initial weights come from the seed inside
-``torch.random.fork_rng``: a Trainer leaves the caller's global random states alone. The targets live in :mod:`rlselect.targets`, which also has the
+``torch.random.fork_rng``: a Trainer leaves the caller's global random states alone. The
+targets live in :mod:`rlselect.targets`, which also has the
 greedy-evaluation alternative (``TrainConfig.target_policy="greedy"``, an extension).
 """
 
