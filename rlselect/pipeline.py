@@ -53,6 +53,10 @@ class CollectStage:
     """High-level policy: probability of repeating the previous action."""
     seed: int = 1
     """Run seed of the options dataset; the high-level dataset uses seed + 1."""
+    branch_actions: int = 0
+    """Options dataset: other proposals tried per decision from a snapshot (0: the paper's
+    data; ``rlselect.collect.CollectConfig.branch_actions``). The high-level data is never
+    branched."""
     env: Mapping[str, Any] = field(default_factory=dict)
     """sim.HighwayConfig overrides during collection (dotted keys)."""
 
@@ -184,6 +188,7 @@ def collect_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str,
                     min_vehicles=c.min_vehicles,
                     max_vehicles=c.max_vehicles,
                     persistence=c.persistence,
+                    branch_actions=c.branch_actions if mode == "options" else 0,
                     env_overrides=dict(c.env),
                 ),
                 progress=progress,

@@ -54,6 +54,27 @@ def test_discount_variant_collects_and_trains_with_one_gamma() -> None:
     assert cfg.evaluate == local.evaluate and cfg.train == replace(local.train, gamma=0.95)
 
 
+def test_branch_variant_branches_only_the_options_data(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import rlselect.collect as collect_module
+    from rlselect.pipeline import collect_stage
+
+    cfg = load_config(CONFIG_DIR / "local-branch.json")
+    local = load_config(CONFIG_DIR / "local.json")
+    assert cfg.collect == replace(local.collect, branch_actions=15)
+    assert cfg.train == local.train and cfg.evaluate == local.evaluate
+    seen: dict[str, int] = {}
+
+    def fake_collect(config: collect_module.CollectConfig, progress: bool = True) -> None:
+        seen[config.mode] = config.branch_actions
+
+    monkeypatch.setattr(collect_module, "collect", fake_collect)
+    monkeypatch.setattr("rlselect.dataset.read_manifest", lambda root: type("M", (), {"total": 0})())
+    collect_stage(cfg, tmp_path, progress=False)
+    assert seen == {"options": 15, "highlevel": 0}
+
+
 def test_a_train_gamma_other_than_the_collections_is_refused() -> None:
     with pytest.raises(ValueError, match=r"train.gamma = 0.95 .* collect.env.gamma = 0.99"):
         config_from_dict({**TINY, "train": {**TINY["train"], "gamma": 0.95}})
