@@ -114,10 +114,10 @@ class CollectConfig:
     """Options policy: probability that a decision takes the greedy agent's gap instead of a
     uniform draw (0: the paper's random policy; an extension, ``docs/learner.md``)."""
     branch_actions: int = 0
-    """Counterfactual branches: at every decision after time 0, also try up to this many other
-    proposed actions (drawn uniformly without replacement) from a snapshot of the simulation
-    and store their transitions before the behaviour policy's own (0: off, the paper's data;
-    an extension, ``docs/learner.md``). Needs an environment with ``snapshot``/``restore``."""
+    """Counterfactual branches: at every decision, also try up to this many other proposed
+    actions (drawn uniformly without replacement) from a snapshot of the simulation and store
+    their transitions before the behaviour policy's own (0: off, the paper's data; an
+    extension, ``docs/learner.md``). Needs an environment with ``snapshot``/``restore``."""
     max_episode_transitions: int | None = None
     """Cut an episode after this many decisions (its last transition is marked truncated)."""
     max_attempts: int = 3

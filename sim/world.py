@@ -153,7 +153,7 @@ class HighwayWorld:
             "--duration-log.disable",
             "true",
             "--begin",
-            f"{begin:g}",
+            f"{begin:.3f}",
         ]
 
     def reset(self, scenario: Scenario, ego_mode: EgoMode = "planner") -> None:
@@ -222,7 +222,6 @@ class HighwayWorld:
             raise SnapshotError(
                 f"world state {state.serial} is stale: only the latest save ({self._saves}) can be loaded"
             )
-        assert self.scenario is not None
         for name, value in state.fields.items():
             setattr(self, name, copy.deepcopy(value))
         ego = self._ego
