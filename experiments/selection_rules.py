@@ -19,6 +19,9 @@ rule               action
                    lane (session 5: fewer candidates, less of the argmax's winner's curse)
 =================  ============================================================================
 
+``--models A B ...`` joins the models of several directories into one ensemble (session 7:
+models trained on different datasets, whose errors are less alike than those of seeds on one).
+
 Usage (repo root, the project's venv)::
 
     python experiments/selection_rules.py run --models runs/s3/final/options_huber \
@@ -185,15 +188,20 @@ def _episode(job: EpisodeJob) -> dict[str, Any]:
     }
 
 
-def _checkpoints(models: Path) -> tuple[str, ...]:
-    found = tuple(sorted(str(p) for p in models.glob("seed_*/checkpoints/last.pt")))
-    if not found:
-        raise SystemExit(f"no seed_*/checkpoints/last.pt under {models}")
-    return found
+def _checkpoints(models: Path | Sequence[Path]) -> tuple[str, ...]:
+    """Every ``seed_*/checkpoints/last.pt`` under ``models`` (one directory or several, in order)."""
+    dirs = [models] if isinstance(models, Path) else list(models)
+    found: list[str] = []
+    for d in dirs:
+        here = sorted(str(p) for p in d.glob("seed_*/checkpoints/last.pt"))
+        if not here:
+            raise SystemExit(f"no seed_*/checkpoints/last.pt under {d}")
+        found += here
+    return tuple(found)
 
 
 def run(
-    models: Path,
+    models: Sequence[Path],
     out: Path,
     rules: Sequence[str],
     workers: int,
@@ -259,7 +267,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p_run = sub.add_parser("run")
-    p_run.add_argument("--models", type=Path, required=True, help="directory with seed_*/checkpoints/last.pt")
+    p_run.add_argument("--models", type=Path, nargs="+", required=True,
+                       help="dirs with seed_*/checkpoints/last.pt (several: one joint ensemble)")  # fmt: skip
     p_run.add_argument("--out", type=Path, required=True, help="JSON-lines file (appended)")
     p_run.add_argument("--rules", nargs="+", required=True)
     p_run.add_argument("--workers", type=int, default=2)
