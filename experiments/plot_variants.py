@@ -7,11 +7,17 @@ model, or an ensemble rule) at its mean speed over the densities, and a bar at t
     python experiments/plot_variants.py --out docs/figures/s4_validation_variants.png \
         --reference "greedy|runs/s4/rules_s3models.jsonl|greedy" \
         --variant "paper protocol|runs/s4/rules_s3models.jsonl|m0,m1,m2,m3,m4" ...
+
+A figure of ``docs/`` is redrawn from its spec, a JSON file with the same three parts
+(``{"out": ..., "reference": [...], "variants": [...]}``) under ``experiments/figures/``::
+
+    python experiments/plot_variants.py --spec experiments/figures/s6_validation.json
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -42,11 +48,19 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--variant", action="append", required=True, help="LABEL|FILE|RULE[,RULE...]")
+    parser.add_argument("--spec", type=Path, help="JSON file with out, reference and variants")
+    parser.add_argument("--out", type=Path)
+    parser.add_argument("--variant", action="append", default=[], help="LABEL|FILE|RULE[,RULE...]")
     parser.add_argument("--reference", action="append", default=[], help="LABEL|FILE|RULE")
     parser.add_argument("--title", default="Validation suite: mean speed over the densities")
     args = parser.parse_args()
+    if args.spec is not None:
+        spec = json.loads(args.spec.read_text())
+        args.out = args.out or Path(spec["out"])
+        args.variant += spec["variants"]
+        args.reference += spec.get("reference", [])
+    if args.out is None or not args.variant:
+        parser.error("give --spec, or --out and at least one --variant")
     variants = [parse(s) for s in args.variant]
     fig, ax = plt.subplots(figsize=(8.5, 0.45 * len(variants) + 1.4))
     lowest = np.inf
