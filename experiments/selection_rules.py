@@ -188,7 +188,7 @@ def _episode(job: EpisodeJob) -> dict[str, Any]:
     }
 
 
-def _checkpoints(models: Path | Sequence[Path]) -> tuple[str, ...]:
+def checkpoints_under(models: Path | Sequence[Path]) -> tuple[str, ...]:
     """Every ``seed_*/checkpoints/last.pt`` under ``models`` (one directory or several, in order)."""
     dirs = [models] if isinstance(models, Path) else list(models)
     found: list[str] = []
@@ -210,8 +210,8 @@ def run(
     anchor_models: Path | None = None,
 ) -> None:
     """Every (rule, validation scenario) episode not yet in ``out``, appended as it finishes."""
-    checkpoints = _checkpoints(models)
-    anchors = () if anchor_models is None else _checkpoints(anchor_models)
+    checkpoints = checkpoints_under(models)
+    anchors = () if anchor_models is None else checkpoints_under(anchor_models)
     anchor_name = "" if anchor_models is None else anchor_models.name
     done = {(r["rule"], r["scenario"]) for r in read_records([out])} if out.exists() else set()
     scenarios = validation_plan().scenarios()
