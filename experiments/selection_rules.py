@@ -32,7 +32,9 @@ Usage (repo root, the project's venv)::
 the argmax of the mean q of another ensemble (e.g. models trained with another discount) in
 place of greedy's gap; the records name the rule ``<rule>|anchor=<DIR name>``.
 
-``--weights target`` acts with each checkpoint's target network (the soft, Polyak-averaged
+``--suite test`` runs the rules on the evaluation's test suite (seed 100000, 10 scenarios per
+n, both critical; session 7) instead of the validation suite; keep its records in their own
+file. ``--weights target`` acts with each checkpoint's target network (the soft, Polyak-averaged
 copy of the online weights) instead of the online network. ``run`` appends one JSON line per
 episode (so an interrupted run keeps what it did and a rerun only adds); ``summary`` prints
 the mean speed per density and the critical scenarios.
@@ -148,6 +150,15 @@ def validation_plan(env_overrides: tuple[tuple[str, Any], ...] = ()) -> EvalPlan
     return EvalPlan(suite_seed=200_000, scenarios_per_n=6, env_overrides=env_overrides)
 
 
+def suite_plan(suite: str, env_overrides: tuple[tuple[str, Any], ...] = ()) -> EvalPlan:
+    """``validation`` (above) or ``test``: the evaluation's suite, seed 100000, 10 per n."""
+    if suite == "validation":
+        return validation_plan(env_overrides)
+    if suite == "test":
+        return EvalPlan(env_overrides=env_overrides)
+    raise ValueError(f"suite must be 'validation' or 'test', got {suite!r}")
+
+
 @dataclass(frozen=True)
 class EpisodeJob:
     """One validation episode of one rule."""
@@ -159,6 +170,7 @@ class EpisodeJob:
     weights: str = "model"
     anchor_checkpoints: tuple[str, ...] = ()
     anchor_name: str = ""
+    suite: str = "validation"
 
     @property
     def label(self) -> str:
@@ -168,7 +180,7 @@ class EpisodeJob:
 
 
 def _episode(job: EpisodeJob) -> dict[str, Any]:
-    plan = validation_plan((("gap_speed_feature", True),) if job.speed_feature else ())
+    plan = suite_plan(job.suite, (("gap_speed_feature", True),) if job.speed_feature else ())
     env = make_env("options", plan)
     try:
         anchors = [Path(p) for p in job.anchor_checkpoints]
@@ -208,15 +220,16 @@ def run(
     speed_feature: bool,
     weights: str = "model",
     anchor_models: Path | None = None,
+    suite: str = "validation",
 ) -> None:
     """Every (rule, validation scenario) episode not yet in ``out``, appended as it finishes."""
     checkpoints = checkpoints_under(models)
     anchors = () if anchor_models is None else checkpoints_under(anchor_models)
     anchor_name = "" if anchor_models is None else anchor_models.name
     done = {(r["rule"], r["scenario"]) for r in read_records([out])} if out.exists() else set()
-    scenarios = validation_plan().scenarios()
+    scenarios = suite_plan(suite).scenarios()
     jobs = [
-        EpisodeJob(checkpoints, rule, ref, speed_feature, weights, anchors, anchor_name)
+        EpisodeJob(checkpoints, rule, ref, speed_feature, weights, anchors, anchor_name, suite)
         for rule in rules
         for ref in scenarios
     ]
@@ -277,12 +290,14 @@ def main() -> None:
                        help="act with the online network (evaluated) or the target network")  # fmt: skip
     p_run.add_argument("--anchor-models", type=Path, default=None,
                        help="anchor the rules on this ensemble's mean-q gap instead of greedy's")  # fmt: skip
+    p_run.add_argument("--suite", choices=("validation", "test"), default="validation",
+                       help="the validation suite (default) or the evaluation's test suite")  # fmt: skip
     p_sum = sub.add_parser("summary")
     p_sum.add_argument("files", type=Path, nargs="+")
     args = parser.parse_args()
     if args.command == "run":
         run(args.models, args.out, args.rules, args.workers, args.speed_feature, args.weights,
-            args.anchor_models)  # fmt: skip
+            args.anchor_models, args.suite)  # fmt: skip
     else:
         print(summary(args.files))
 

@@ -57,6 +57,10 @@ class CollectStage:
     """Options dataset: other proposals tried per decision from a snapshot (0: the paper's
     data; ``rlselect.collect.CollectConfig.branch_actions``). The high-level data is never
     branched."""
+    greedy_fraction: float = 0.0
+    """Options dataset: probability that a decision takes the greedy agent's gap (0: the paper's
+    random policy; ``rlselect.collect.CollectConfig.greedy_fraction``). The high-level data
+    keeps its own policy."""
     env: Mapping[str, Any] = field(default_factory=dict)
     """sim.HighwayConfig overrides during collection (dotted keys)."""
 
@@ -189,6 +193,7 @@ def collect_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str,
                     max_vehicles=c.max_vehicles,
                     persistence=c.persistence,
                     branch_actions=c.branch_actions if mode == "options" else 0,
+                    greedy_fraction=c.greedy_fraction if mode == "options" else 0.0,
                     env_overrides=dict(c.env),
                 ),
                 progress=progress,

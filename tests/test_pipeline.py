@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -54,25 +55,33 @@ def test_discount_variant_collects_and_trains_with_one_gamma() -> None:
     assert cfg.evaluate == local.evaluate and cfg.train == replace(local.train, gamma=0.95)
 
 
-def test_branch_variant_branches_only_the_options_data(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+@pytest.mark.parametrize(
+    ("name", "changes"),
+    [
+        ("local-branch.json", {"branch_actions": 15}),
+        ("local-gbranch.json", {"branch_actions": 15, "greedy_fraction": 0.8}),
+    ],
+)
+def test_branch_variants_change_only_the_options_data(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, name: str, changes: dict[str, Any]
 ) -> None:
     import rlselect.collect as collect_module
     from rlselect.pipeline import collect_stage
 
-    cfg = load_config(CONFIG_DIR / "local-branch.json")
+    cfg = load_config(CONFIG_DIR / name)
     local = load_config(CONFIG_DIR / "local.json")
-    assert cfg.collect == replace(local.collect, branch_actions=15)
+    assert cfg.collect == replace(local.collect, **changes)
     assert cfg.train == local.train and cfg.evaluate == local.evaluate
-    seen: dict[str, int] = {}
+    seen: dict[str, tuple[int, float]] = {}
 
     def fake_collect(config: collect_module.CollectConfig, progress: bool = True) -> None:
-        seen[config.mode] = config.branch_actions
+        seen[config.mode] = (config.branch_actions, config.greedy_fraction)
 
     monkeypatch.setattr(collect_module, "collect", fake_collect)
     monkeypatch.setattr("rlselect.dataset.read_manifest", lambda root: type("M", (), {"total": 0})())
     collect_stage(cfg, tmp_path, progress=False)
-    assert seen == {"options": 15, "highlevel": 0}
+    options = (changes["branch_actions"], changes.get("greedy_fraction", 0.0))
+    assert seen == {"options": options, "highlevel": (0, 0.0)}
 
 
 def test_a_train_gamma_other_than_the_collections_is_refused() -> None:
