@@ -161,7 +161,7 @@ def suite_plan(suite: str, env_overrides: tuple[tuple[str, Any], ...] = ()) -> E
 
 @dataclass(frozen=True)
 class EpisodeJob:
-    """One validation episode of one rule."""
+    """One episode of one rule on one scenario of the validation (or test) suite."""
 
     checkpoints: tuple[str, ...]
     rule: str
@@ -222,7 +222,7 @@ def run(
     anchor_models: Path | None = None,
     suite: str = "validation",
 ) -> None:
-    """Every (rule, validation scenario) episode not yet in ``out``, appended as it finishes."""
+    """Every (rule, scenario of ``suite``) episode not yet in ``out``, appended as it finishes."""
     checkpoints = checkpoints_under(models)
     anchors = () if anchor_models is None else checkpoints_under(anchor_models)
     anchor_name = "" if anchor_models is None else anchor_models.name
