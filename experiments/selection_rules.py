@@ -98,6 +98,11 @@ def load_agent(checkpoint: Path, weights: str = "model") -> GapAgent:
     return GapAgent(network)
 
 
+def ensemble_q(models: Sequence[GapAgent], obs: Mapping[str, NDArray[Any]]) -> NDArray[np.float64]:
+    """Every model's q of every action, (M, A); masked-out actions are -inf."""
+    return np.stack([m.q_values(obs) for m in models]).astype(np.float64)
+
+
 class EnsembleRuleAgent:
     """An evaluation agent (rlselect.agents.Agent protocol) applying one rule to an ensemble."""
 
@@ -122,17 +127,23 @@ class EnsembleRuleAgent:
         """The rule's action among the proposals (0 when nothing is proposed)."""
         if valid_actions(obs).size == 0:
             return 0
-        q = np.stack([m.q_values(obs) for m in self.models]).astype(np.float64)
+        return self.decide(obs, info)[0]
+
+    def decide(
+        self, obs: Mapping[str, NDArray[Any]], info: Mapping[str, Any]
+    ) -> tuple[int, NDArray[np.float64], int]:
+        """(the rule's action, every model's q (M, A), the anchor gap) for an ``obs`` that
+        proposes at least one gap."""
+        q = ensemble_q(self.models, obs)
         mask = np.asarray(obs["action_mask"])
         if self.anchor_models:
-            q_anchor = np.stack([m.q_values(obs) for m in self.anchor_models]).astype(np.float64)
-            anchor = choose("mean", q_anchor, mask, 0)
+            anchor = choose("mean", ensemble_q(self.anchor_models, obs), mask, 0)
         else:
             anchor = self.greedy.act(obs, info)
         rule = self.rule
         if rule.startswith("lanes:"):
             rule, mask = rule.removeprefix("lanes:"), self.lane_candidates(obs, info)
-        return choose(rule, q, mask, anchor)
+        return choose(rule, q, mask, anchor), q, anchor
 
     def lane_candidates(self, obs: Mapping[str, NDArray[Any]], info: Mapping[str, Any]) -> NDArray[np.int8]:
         """Action mask (A,) of greedy's gap within each lane (one candidate per lane)."""

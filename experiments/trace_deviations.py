@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from selection_rules import EnsembleRuleAgent, checkpoints_under, validation_plan  # the sibling script
 
 from gapplanner.records import GAP_FEATURE_NAMES
+from rlselect.agents import valid_actions
 from rlselect.evaluate import make_env, run_episode, sim_scenario
 
 
@@ -33,8 +34,9 @@ class DeviationTracer(EnsembleRuleAgent):
         super().__init__(checkpoints, rule)
         self.sink, self.scenario = sink, scenario
 
+    @staticmethod
     def gap_record(
-        self, obs: Mapping[str, NDArray[Any]], q: NDArray[np.float64], i: int, anchor: int, score: float
+        obs: Mapping[str, NDArray[Any]], q: NDArray[np.float64], i: int, anchor: int, score: float
     ) -> dict[str, Any]:
         """Features, planned speed [m/s], mean q and least advantage over ``anchor`` of gap ``i``."""
         features = np.asarray(obs["gaps"])[i]
@@ -47,14 +49,12 @@ class DeviationTracer(EnsembleRuleAgent):
         }
 
     def act(self, obs: Mapping[str, NDArray[Any]], info: Mapping[str, Any]) -> int:
-        """The rule's action; a record when it is not greedy's."""
-        action = super().act(obs, info)
-        if not np.asarray(obs["action_mask"]).any():
-            return action
-        greedy = self.greedy.act(obs, info)
+        """The rule's action; a record when it is not greedy's (the anchor: no anchor models)."""
+        if valid_actions(obs).size == 0:
+            return 0
+        action, q, greedy = self.decide(obs, info)
         if action != greedy:
             scores = self.greedy.scores(obs, info)
-            q = np.stack([m.q_values(obs) for m in self.models]).astype(np.float64)
             record = {
                 "scenario": self.scenario,
                 "rule": self.rule,
