@@ -23,6 +23,7 @@ point and the function class move (a known offset, as in potential-based advice)
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -77,6 +78,10 @@ class NetworkConfig:
     planner_prior: float = 0.0
     """Options network only: weight w [decision intervals] of the prior w * min(1, v_g / v_des)
     added to q (extension; needs gap_dim >= 6, the planned-speed feature). 0: off (paper)."""
+    value_offset: float = 0.0
+    """Constant [reward units] added to every q of both networks (an extension): the layers learn
+    ``q - value_offset``, so they need not grow to the value scale ~ mean reward / (1 - gamma)
+    first (``rlselect.trainer.data_value_offset``). 0: off (paper)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -89,6 +94,8 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig: every size must be positive, got {self}")
         if self.dueling and self.mode != "options":
             raise ValueError("NetworkConfig.dueling: only the options network has a dueling variant")
+        if not math.isfinite(self.value_offset):
+            raise ValueError(f"NetworkConfig.value_offset: must be finite, got {self.value_offset}")
         if self.planner_prior < 0:
             raise ValueError(f"NetworkConfig.planner_prior: must be >= 0, got {self.planner_prior}")
         if self.planner_prior > 0 and (self.mode != "options" or self.gap_dim <= PLANNED_SPEED_COLUMN):
@@ -172,7 +179,7 @@ class GapQNetwork(nn.Module):
             q = q.masked_scatter(obs.action_mask, q_valid)
         if self.config.planner_prior > 0:
             q = q + self.prior(obs)  # -inf stays -inf where not proposed
-        return q
+        return q + self.config.value_offset
 
     def prior(self, obs: ObsTensors) -> torch.Tensor:
         """The planner prior ``w * min(1, v_g / v_des)`` of every gap, (B, G); 0 when off."""
@@ -204,7 +211,7 @@ class GapQNetwork(nn.Module):
         q: torch.Tensor = self.head(torch.cat((state, obs.gaps[rows, actions]), dim=-1)).squeeze(-1)
         if self.config.planner_prior > 0:
             q = q + self.prior(obs)[rows, actions]
-        return q
+        return q + self.config.value_offset
 
 
 class HighLevelQNetwork(nn.Module):
@@ -220,7 +227,7 @@ class HighLevelQNetwork(nn.Module):
     def _raw(self, obs: ObsTensors) -> torch.Tensor:
         dyn = self.encoder(obs.vehicles, obs.vehicles_mask)
         q: torch.Tensor = self.head(torch.cat((dyn, obs.ego), dim=-1))
-        return q
+        return q + self.config.value_offset
 
     def forward(self, obs: ObsTensors) -> torch.Tensor:
         """q of (keep, left, right), (B, 3); masked actions -inf."""

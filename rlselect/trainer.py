@@ -198,6 +198,23 @@ def option_discount_sum(duration: torch.Tensor, gamma: float) -> torch.Tensor:
     return (1.0 - torch.pow(torch.full_like(duration, gamma), duration)) / (1.0 - gamma)
 
 
+def data_value_offset(data: TransitionTensors, data_gamma: float, gamma: float) -> float:
+    """The value scale of ``data`` under discount ``gamma``: ``mean r / (1 - gamma)`` [reward].
+
+    ``mean r`` is the reward per decision interval, ``sum R / sum S_k(data_gamma)`` over the
+    transitions (each option's stored reward R is discounted with ``data_gamma`` inside,
+    :func:`option_discount_sum`). It is the value of a state whose future earns the data's mean
+    reward forever: a starting point for ``NetworkConfig.value_offset``, not a target.
+    """
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"data_value_offset: needs gamma < 1, got {gamma}")
+    if data.size == 0:
+        raise ValueError("data_value_offset: the dataset is empty")
+    k = data.duration.to(torch.float64)
+    per_interval = data.reward.to(torch.float64).sum() / option_discount_sum(k, data_gamma).sum()
+    return float(per_interval) / (1.0 - gamma)
+
+
 def rediscount_options(data: TransitionTensors, from_gamma: float, to_gamma: float) -> TransitionTensors:
     """``data`` with each option's reward ``R = sum_{i<k} from^i r_i`` re-discounted to ``to_gamma``.
 
@@ -532,6 +549,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="options network: q = V(s) + A(s, g) - mean A (extension)")  # fmt: skip
     parser.add_argument("--planner-prior", type=float, default=d.network.planner_prior, metavar="W",
                         help="add W * min(1, v_g / v_des) to q (needs the speed feature)")  # fmt: skip
+    parser.add_argument("--value-offset", default="0", metavar="V",
+                        help="add V to every q, or 'auto': mean reward / (1 - gamma) of the data "
+                        "(extension; 0 = paper)")  # fmt: skip
     parser.add_argument("--change-penalty", type=float, default=None, metavar="P",
                         help="options: train with action-change penalty P (extension)")  # fmt: skip
     parser.add_argument("--rediscount", action="store_true",
@@ -571,6 +591,19 @@ def data_discount(roots: Sequence[Path]) -> float:
     return recorded_env_setting(roots, "gamma", "--rediscount")
 
 
+def parse_value_offset(text: str, data: TransitionTensors, data_gamma: float, gamma: float) -> float:
+    """``--value-offset``: a number, or "auto" (:func:`data_value_offset`); ``ValueError`` otherwise."""
+    if text == "auto":
+        return data_value_offset(data, data_gamma, gamma)
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"--value-offset: expected a number or 'auto', got {text!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"--value-offset: must be finite, got {text!r}")
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``train`` from parsed arguments; prints a JSON summary."""
     from rlselect.dataset import DatasetError, load_tensors, read_metadata
@@ -582,7 +615,8 @@ def run(args: argparse.Namespace) -> int:
         mode = args.mode or str(read_metadata(roots[0]).get("mode", "options"))  # one mode, checked
         shift = 0.0 if args.change_penalty is None else args.change_penalty - data_change_penalty(roots)
         data_gamma = data_discount(roots) if args.rediscount else None
-    except DatasetError as exc:
+        offset = parse_value_offset(args.value_offset, data, data_gamma or args.gamma, args.gamma)
+    except (DatasetError, ValueError) as exc:
         print(f"train: error: {exc}")
         return 2
     try:
@@ -596,6 +630,7 @@ def run(args: argparse.Namespace) -> int:
             head_hidden=tuple(args.fc),
             dueling=bool(args.dueling),
             planner_prior=float(args.planner_prior),
+            value_offset=offset,
         )
         config = TrainConfig(
             steps=args.steps,
