@@ -61,6 +61,14 @@ def test_train_extension_flags_reach_the_config(tmp_path: Path) -> None:
     assert config["network"]["dueling"] is True
     assert config["drop_dead_end_truncations"] is False
     assert (config["loss"], config["huber_delta"]) == ("huber", 0.5)
+    run = tmp_path / "offset"
+    proc = _cli("train", "--data", str(data), "--out", str(run), "--steps", "5", "--value-offset", "auto")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert json.loads((run / "config.json").read_text())["network"]["value_offset"] > 0
+    proc = _cli("train", "--data", str(data), "--out", str(tmp_path / "o2"), "--steps", "5",
+                "--value-offset", "high")  # fmt: skip
+    assert proc.returncode == 2
+    assert "train: error: --value-offset" in proc.stdout and "Traceback" not in proc.stderr
     # the prior needs the planned-speed feature, which this dataset does not have
     proc = _cli("train", "--data", str(data), "--out", str(tmp_path / "prior"), "--steps", "5",
                 "--planner-prior", "6")  # fmt: skip

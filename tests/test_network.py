@@ -183,3 +183,21 @@ def test_planner_prior_needs_the_planned_speed_feature() -> None:
         NetworkConfig(mode="highlevel", gap_dim=6, planner_prior=1.0)
     with pytest.raises(ValueError, match=">= 0"):
         NetworkConfig(gap_dim=6, planner_prior=-1.0)
+
+
+@pytest.mark.parametrize("mode", ["options", "highlevel"])
+def test_value_offset_shifts_every_proposed_q_by_a_constant(mode: str) -> None:
+    """q = layers + value_offset in forward and q_of; masked actions stay -inf."""
+    obs = _obs(mode=mode)
+    torch.manual_seed(0)
+    shifted = build_network(NetworkConfig(mode=mode, value_offset=80.0))
+    torch.manual_seed(0)
+    plain = build_network(NetworkConfig(mode=mode))
+    m = obs.action_mask
+    torch.testing.assert_close((shifted(obs) - plain(obs))[m], torch.full((int(m.sum()),), 80.0))
+    assert torch.isneginf(shifted(obs)[~m]).all()
+    actions, _ = greedy_actions(shifted(obs))
+    assert torch.equal(actions, greedy_actions(plain(obs))[0])  # a constant moves no argmax
+    torch.testing.assert_close(shifted.q_of(obs, actions), plain.q_of(obs, actions) + 80.0)
+    with pytest.raises(ValueError, match="value_offset"):
+        NetworkConfig(mode=mode, value_offset=float("nan"))

@@ -348,3 +348,19 @@ def test_trainer_leaves_the_global_random_state_alone() -> None:
     w2, w3 = (next(t.online.parameters()) for t in (second, third))
     assert not torch.equal(w2, w3)
     assert torch.equal(w2, next(Trainer(TrainConfig(seed=3), data).online.parameters()))
+
+
+def test_data_value_offset_is_the_mean_interval_reward_over_one_minus_gamma() -> None:
+    from rlselect.trainer import data_value_offset, option_discount_sum, parse_value_offset
+
+    k = torch.tensor([1.0, 3.0, 5.0, 2.0])
+    data = _batch(4)._replace(reward=0.8 * option_discount_sum(k, 0.99), duration=k)  # 0.8 per interval
+    assert data_value_offset(data, 0.99, 0.99) == pytest.approx(80.0)
+    assert data_value_offset(data, 0.99, 0.95) == pytest.approx(16.0)  # the scale under another gamma
+    assert parse_value_offset("auto", data, 0.99, 0.99) == pytest.approx(80.0)
+    assert parse_value_offset("12.5", data, 0.99, 0.99) == 12.5
+    for bad in ("high", "inf"):
+        with pytest.raises(ValueError, match="--value-offset"):
+            parse_value_offset(bad, data, 0.99, 0.99)
+    with pytest.raises(ValueError, match="gamma < 1"):
+        data_value_offset(data, 0.99, 1.0)
