@@ -55,6 +55,13 @@ def test_discount_variant_collects_and_trains_with_one_gamma() -> None:
     assert cfg.evaluate == local.evaluate and cfg.train == replace(local.train, gamma=0.95)
 
 
+def test_paper_data_variant_changes_only_the_amount_of_data() -> None:
+    cfg = load_config(CONFIG_DIR / "local-500k.json")
+    local = load_config(CONFIG_DIR / "local.json")
+    assert cfg.collect == replace(local.collect, transitions=500_000)
+    assert cfg.train == local.train and cfg.evaluate == local.evaluate
+
+
 @pytest.mark.parametrize(
     ("name", "changes"),
     [
