@@ -615,7 +615,9 @@ def run(args: argparse.Namespace) -> int:
         mode = args.mode or str(read_metadata(roots[0]).get("mode", "options"))  # one mode, checked
         shift = 0.0 if args.change_penalty is None else args.change_penalty - data_change_penalty(roots)
         data_gamma = data_discount(roots) if args.rediscount else None
-        offset = parse_value_offset(args.value_offset, data, data_gamma or args.gamma, args.gamma)
+        offset = parse_value_offset(
+            args.value_offset, data, args.gamma if data_gamma is None else data_gamma, args.gamma
+        )
     except (DatasetError, ValueError) as exc:
         print(f"train: error: {exc}")
         return 2
