@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
 import time
@@ -89,6 +90,13 @@ class TrainStage:
     """FC1 / FC2 width of the Q-head."""
     seed: int = 0
     checkpoint_every: int = 5_000
+    options_target_policy: str = "max"
+    """Bootstrap of the options agent: "max" (the paper) or "greedy" (evaluate the greedy agent,
+    an extension that needs ``gap_speed_feature`` in ``collect.env`` and ``evaluate.env``;
+    ``rlselect.targets``). The high-level agent always uses "max"."""
+    options_value_offset: float | str = 0.0
+    """Constant added to the options agent's q, or "auto": its data's mean reward per interval
+    over 1 - gamma (``rlselect.trainer.data_value_offset``); 0: the paper."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,7 +166,30 @@ def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
             f"train.gamma = {cfg.train.gamma} but the options are collected with collect.env.gamma = "
             f"{env_gamma}: the environment discounts the rewards inside an option with it, set both"
         )
+    _check_options_training(cfg)
     return cfg
+
+
+def _check_options_training(cfg: ExperimentConfig) -> None:
+    """``ValueError`` for an options target policy or value offset the run cannot use."""
+    s = cfg.train
+    if s.options_target_policy not in ("max", "greedy"):
+        raise ValueError(
+            f"train.options_target_policy: expected 'max' or 'greedy', got {s.options_target_policy!r}"
+        )
+    if s.options_target_policy == "greedy":
+        for stage, env in (("collect", cfg.collect.env), ("evaluate", cfg.evaluate.env)):
+            if env.get("gap_speed_feature") is not True:
+                raise ValueError(
+                    "train.options_target_policy = 'greedy' reads greedy's gap from the planned-speed "
+                    f"feature: set {stage}.env.gap_speed_feature = true"
+                )
+    offset = s.options_value_offset
+    if isinstance(offset, str):
+        if offset != "auto":
+            raise ValueError(f"train.options_value_offset: expected a number or 'auto', got {offset!r}")
+    elif isinstance(offset, bool) or not isinstance(offset, int | float) or not math.isfinite(offset):
+        raise ValueError(f"train.options_value_offset: expected a finite number or 'auto', got {offset!r}")
 
 
 def load_config(path: str | Path) -> ExperimentConfig:
@@ -213,12 +244,14 @@ class TrainJob:
     stage: TrainStage
 
 
-def _train_config(job: TrainJob, gap_dim: int) -> Any:
-    """The job's :class:`TrainConfig`; ``gap_dim``: features per gap of its data."""
+def _train_config(job: TrainJob, gap_dim: int, value_offset: float = 0.0) -> Any:
+    """The job's :class:`TrainConfig`; ``gap_dim``: features per gap of its data;
+    ``value_offset``: the network's constant (:func:`value_offset_of`)."""
     from rlselect.network import NetworkConfig
     from rlselect.trainer import TrainConfig
 
     s = job.stage
+    options = job.mode == "options"
     return TrainConfig(
         steps=s.steps,
         batch_size=s.batch_size,
@@ -230,6 +263,7 @@ def _train_config(job: TrainJob, gap_dim: int) -> Any:
         seed=job.seed,
         log_every=max(1, min(100, s.steps)),
         checkpoint_every=max(1, min(s.checkpoint_every, s.steps)),
+        target_policy=s.options_target_policy if options else "max",
         network=NetworkConfig(
             mode=job.mode,
             gap_dim=gap_dim,
@@ -238,8 +272,20 @@ def _train_config(job: TrainJob, gap_dim: int) -> Any:
             rho_hidden=s.rho_hidden,
             rho_out=s.rho_out,
             head_hidden=(s.fc, s.fc),
+            value_offset=value_offset,
         ),
     )
+
+
+def value_offset_of(job: TrainJob, data: Any) -> float:
+    """The q offset of ``job``'s network: ``options_value_offset`` for the options agent (``"auto"``
+    read from ``data``, a ``TransitionTensors``), 0 for the high-level agent."""
+    from rlselect.trainer import parse_value_offset
+
+    if job.mode != "options":
+        return 0.0
+    gamma = job.stage.gamma  # the collection's discount too (config_from_dict checks it)
+    return parse_value_offset(str(job.stage.options_value_offset), data, gamma, gamma)
 
 
 def model_done(run_dir: Path, steps: int) -> bool:
@@ -264,7 +310,8 @@ def train_job(job: TrainJob) -> dict[str, Any]:
     out = Path(job.out)
     t0 = time.perf_counter()
     data = load_tensors(Path(job.data), mode=job.mode, gamma=job.stage.gamma)
-    trainer = Trainer(_train_config(job, int(data.obs.gaps.shape[-1])), data, out_dir=out)
+    config = _train_config(job, int(data.obs.gaps.shape[-1]), value_offset_of(job, data))
+    trainer = Trainer(config, data, out_dir=out)
     trainer.resume()
     result = trainer.train(progress=False)
     return {

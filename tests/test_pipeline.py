@@ -91,6 +91,58 @@ def test_branch_variants_change_only_the_options_data(
     assert seen == {"options": options, "highlevel": (0, 0.0)}
 
 
+def test_greedy_target_variant_changes_only_the_options_training_and_the_feature() -> None:
+    from rlselect.pipeline import TrainJob, _train_config
+
+    cfg = load_config(CONFIG_DIR / "local-gtarget.json")
+    gbranch = load_config(CONFIG_DIR / "local-gbranch.json")
+    feature = {"gap_speed_feature": True}
+    assert cfg.collect == replace(gbranch.collect, env=feature)
+    assert cfg.evaluate == replace(gbranch.evaluate, env=feature)
+    assert cfg.train == replace(gbranch.train, options_target_policy="greedy", options_value_offset="auto")
+    options = _train_config(TrainJob("options", 0, "d", "o", cfg.train), 6, value_offset=81.0)
+    highlevel = _train_config(TrainJob("highlevel", 0, "d", "o", cfg.train), 6)
+    assert (options.target_policy, options.network.value_offset) == ("greedy", 81.0)
+    assert (highlevel.target_policy, highlevel.network.value_offset) == ("max", 0.0)
+
+
+def test_the_options_value_offset_is_read_from_the_data_for_the_options_agent_only() -> None:
+    from rlselect.pipeline import TrainJob, TrainStage, value_offset_of
+    from rlselect.synthetic import random_transitions
+    from rlselect.trainer import data_value_offset
+
+    data = random_transitions(64, seed=0)
+    auto = TrainStage(options_value_offset="auto")
+    expected = data_value_offset(data, auto.gamma, auto.gamma)
+    assert expected > 0
+    assert value_offset_of(TrainJob("options", 0, "d", "o", auto), data) == expected
+    assert value_offset_of(TrainJob("highlevel", 0, "d", "o", auto), data) == 0.0
+    fixed = TrainJob("options", 0, "d", "o", TrainStage(options_value_offset=12.5))
+    assert value_offset_of(fixed, data) == 12.5
+
+
+@pytest.mark.parametrize(
+    ("train", "message"),
+    [
+        ({"options_target_policy": "sarsa"}, r"options_target_policy: expected 'max' or 'greedy'"),
+        ({"options_target_policy": "greedy"}, r"set collect.env.gap_speed_feature = true"),
+        ({"options_value_offset": "big"}, r"options_value_offset: expected a number or 'auto'"),
+        ({"options_value_offset": float("inf")}, r"options_value_offset: expected a finite number"),
+        ({"options_value_offset": True}, r"options_value_offset: expected a finite number"),
+    ],
+)
+def test_bad_options_training_settings_are_named(train: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        config_from_dict({**TINY, "train": {**TINY["train"], **train}})
+
+
+def test_the_greedy_target_needs_the_feature_in_the_evaluation_too() -> None:
+    collect = {**TINY["collect"], "env": {"gap_speed_feature": True}}
+    train = {**TINY["train"], "options_target_policy": "greedy"}
+    with pytest.raises(ValueError, match=r"set evaluate.env.gap_speed_feature = true"):
+        config_from_dict({**TINY, "collect": collect, "train": train})
+
+
 def test_a_train_gamma_other_than_the_collections_is_refused() -> None:
     with pytest.raises(ValueError, match=r"train.gamma = 0.95 .* collect.env.gamma = 0.99"):
         config_from_dict({**TINY, "train": {**TINY["train"], "gamma": 0.95}})
