@@ -280,12 +280,15 @@ def _train_config(job: TrainJob, gap_dim: int, value_offset: float = 0.0) -> Any
 def value_offset_of(job: TrainJob, data: Any) -> float:
     """The q offset of ``job``'s network: ``options_value_offset`` for the options agent (``"auto"``
     read from ``data``, a ``TransitionTensors``), 0 for the high-level agent."""
-    from rlselect.trainer import parse_value_offset
+    from rlselect.trainer import data_value_offset
 
+    offset = job.stage.options_value_offset
     if job.mode != "options":
         return 0.0
-    gamma = job.stage.gamma  # the collection's discount too (config_from_dict checks it)
-    return parse_value_offset(str(job.stage.options_value_offset), data, gamma, gamma)
+    if offset == "auto":
+        gamma = job.stage.gamma  # the collection's discount too (config_from_dict checks it)
+        return data_value_offset(data, gamma, gamma)
+    return float(offset)  # a finite number (config_from_dict checks it)
 
 
 def model_done(run_dir: Path, steps: int) -> bool:
