@@ -27,23 +27,18 @@ import torch
 
 from rlselect.batch import ObsTensors
 from rlselect.dataset import load_tensors
-from rlselect.network import QNetwork, build_network
-from rlselect.trainer import TrainConfig, load_checkpoint
+from rlselect.network import QNetwork
+from rlselect.trained_agent import GapAgent
 
 
 def load_networks(models: Path) -> tuple[list[QNetwork], float]:
-    """The online networks of every ``seed_*/checkpoints/last.pt`` under ``models``, and their gamma."""
+    """The online networks of every ``seed_*/checkpoints/last.pt`` under ``models``, and their
+    common discount (each run's ``config.json``)."""
     paths = sorted(models.glob("seed_*/checkpoints/last.pt"))
     if not paths:
         raise SystemExit(f"no seed_*/checkpoints/last.pt under {models}")
-    networks, gammas = [], set()
-    for p in paths:
-        ckpt = load_checkpoint(p)
-        config = TrainConfig.from_dict(ckpt["config"])
-        net = build_network(config.network)
-        net.load_state_dict(ckpt["model"])
-        networks.append(net.eval())
-        gammas.add(config.gamma)
+    networks = [GapAgent.from_checkpoint(p).network for p in paths]
+    gammas = {float(json.loads((p.parents[1] / "config.json").read_text())["gamma"]) for p in paths}
     if len(gammas) != 1:
         raise SystemExit(f"models under {models} use different discounts {sorted(gammas)}")
     return networks, gammas.pop()

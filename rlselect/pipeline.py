@@ -172,10 +172,12 @@ def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
 
 def _check_options_training(cfg: ExperimentConfig) -> None:
     """``ValueError`` for an options target policy or value offset the run cannot use."""
+    from rlselect.targets import TARGET_POLICIES
+
     s = cfg.train
-    if s.options_target_policy not in ("max", "greedy"):
+    if s.options_target_policy not in TARGET_POLICIES:
         raise ValueError(
-            f"train.options_target_policy: expected 'max' or 'greedy', got {s.options_target_policy!r}"
+            f"train.options_target_policy: expected one of {TARGET_POLICIES}, got {s.options_target_policy!r}"
         )
     if s.options_target_policy == "greedy":
         for stage, env in (("collect", cfg.collect.env), ("evaluate", cfg.evaluate.env)):
@@ -282,9 +284,9 @@ def value_offset_of(job: TrainJob, data: Any) -> float:
     read from ``data``, a ``TransitionTensors``), 0 for the high-level agent."""
     from rlselect.trainer import data_value_offset
 
-    offset = job.stage.options_value_offset
     if job.mode != "options":
         return 0.0
+    offset = job.stage.options_value_offset
     if offset == "auto":
         gamma = job.stage.gamma  # the collection's discount too (config_from_dict checks it)
         return data_value_offset(data, gamma, gamma)

@@ -124,7 +124,7 @@ def test_the_options_value_offset_is_read_from_the_data_for_the_options_agent_on
 @pytest.mark.parametrize(
     ("train", "message"),
     [
-        ({"options_target_policy": "sarsa"}, r"options_target_policy: expected 'max' or 'greedy'"),
+        ({"options_target_policy": "sarsa"}, r"options_target_policy: expected one of \('max', 'greedy'\)"),
         ({"options_target_policy": "greedy"}, r"set collect.env.gap_speed_feature = true"),
         ({"options_value_offset": "big"}, r"options_value_offset: expected a number or 'auto'"),
         ({"options_value_offset": float("inf")}, r"options_value_offset: expected a finite number"),
