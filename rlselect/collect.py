@@ -118,6 +118,13 @@ class CollectConfig:
     actions (drawn uniformly without replacement) from a snapshot of the simulation and store
     their transitions before the behaviour policy's own (0: off, the paper's data; an
     extension, ``docs/learner.md``). Needs an environment with ``snapshot``/``restore``."""
+    rollout_horizon: float = 0.0
+    """Rollout labels: at every decision, try every proposed action from a snapshot, follow it
+    and then the greedy agent for this many seconds, and store each as a terminal transition
+    whose reward is that discounted return (:func:`rollout_returns`; the behaviour policy's
+    own transitions are not stored; a decision with fewer than two proposals, or whose
+    rollouts reach the episode's end, is skipped). 0: off [s]. An extension (session 10,
+    ``docs/learner.md``); options mode only, not with ``branch_actions``."""
     max_episode_transitions: int | None = None
     """Cut an episode after this many decisions (its last transition is marked truncated)."""
     max_attempts: int = 3
@@ -142,6 +149,8 @@ class CollectConfig:
             "greedy_fraction": 0.0 <= self.greedy_fraction <= 1.0
             and (self.greedy_fraction == 0.0 or mode == "options"),
             "branch_actions": self.branch_actions >= 0,
+            "rollout_horizon": self.rollout_horizon == 0.0
+            or (self.rollout_horizon > 0.0 and mode == "options" and self.branch_actions == 0),
             "max_episode_transitions": self.max_episode_transitions is None
             or self.max_episode_transitions > 0,
             "max_attempts": self.max_attempts > 0,
@@ -465,6 +474,106 @@ def branch_choices(obs: Mapping[str, Any], action: int, limit: int, rng: np.rand
     return sorted(int(a) for a in rng.choice(others, size=limit, replace=False))
 
 
+@dataclass(frozen=True, slots=True)
+class RolloutReturn:
+    """The outcome of one rollout of :func:`rollout_returns`."""
+
+    value: float
+    """Discounted return G [reward units]."""
+    seconds: float
+    """Simulated time the rollout covered [s] (``horizon`` or more, less if the episode ended)."""
+    episode_ended: bool
+    """The episode ended (terminated or truncated) within the rollout."""
+
+
+class ContinuationPolicy(Protocol):
+    """What drives a rollout after its first option (e.g. :class:`rlselect.agents.GreedyAgent`)."""
+
+    def act(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> int:
+        """The action at a decision."""
+        ...
+
+
+def rollout_returns(
+    env: EnvLike,
+    obs: Mapping[str, Any],
+    info: Mapping[str, Any],
+    actions: Sequence[int],
+    horizon: float,
+    continuation: ContinuationPolicy,
+    gamma: float | None = None,
+) -> dict[int, RolloutReturn]:
+    """Return of each of ``actions`` over ``horizon`` seconds, from a snapshot of the decision.
+
+    Each action's rollout restores the snapshot, steps the action, then lets ``continuation``
+    choose until ``horizon`` [s] of 1-s intervals have passed or the episode ends:
+    ``G(a) = sum_t gamma^t r_t`` over the rollout's intervals t = 0, 1, ... (the options
+    discounting of paper Eq. 5, carried across the options of the rollout). ``gamma``: the
+    environment's discount when ``None``. The environment is left restored at the decision
+    (``obs`` and ``info`` are that decision's observation and info). A restore restarts SUMO
+    from the saved state (:meth:`sim.env.HighwayEnv.restore`), so a rollout is one sample of
+    the traffic's future, not a replay. Returns ``{action: RolloutReturn}``.
+
+    Raises:
+        CollectError: the environment cannot snapshot (:func:`branching_env`) or ``horizon`` <= 0.
+    """
+    if not horizon > 0.0:
+        raise CollectError(f"rollout horizon must be > 0 s, got {horizon!r}")
+    brancher = branching_env(env)
+    if gamma is None:
+        gamma = _env_gamma(brancher)
+    snapshot = brancher.snapshot()
+    returns: dict[int, RolloutReturn] = {}
+    for action in actions:
+        brancher.restore(snapshot)
+        a = int(action)
+        total, elapsed, ended = 0.0, 0.0, False
+        while True:
+            step_obs, reward, terminated, truncated, step_info = env.step(a)
+            total += gamma**elapsed * float(reward)
+            elapsed += float(step_info.get("duration", 1.0))
+            ended = bool(terminated or truncated)
+            if ended or elapsed >= horizon - 1e-9:
+                break
+            a = continuation.act(step_obs, step_info)
+        returns[int(action)] = RolloutReturn(total, elapsed, ended)
+    brancher.restore(snapshot)
+    return returns
+
+
+def _env_gamma(env: Any) -> float:
+    """The discount of ``env.config`` (a config object or a mapping with ``gamma``)."""
+    config = getattr(env, "config", None)
+    gamma = config.get("gamma") if isinstance(config, Mapping) else getattr(config, "gamma", None)
+    if gamma is None:
+        raise CollectError(f"{type(env).__name__} has no config.gamma: pass the rollout's gamma")
+    return float(gamma)
+
+
+class _RolloutLabeller:
+    """Stores the rollout labels of a decision (``CollectConfig.rollout_horizon``)."""
+
+    def __init__(self, env: EnvLike, horizon: float) -> None:
+        from rlselect.agents import GreedyAgent
+
+        self.env, self.horizon = env, horizon
+        self.brancher = branching_env(env)
+        self.continuation = GreedyAgent()
+
+    def label(self, obs: Mapping[str, Any], info: Mapping[str, Any], buffer: EpisodeBuffer) -> None:
+        """One terminal transition per proposed action, reward = its rollout return; nothing
+        when fewer than two gaps are proposed (no choice to learn) or a rollout reached the
+        episode's end."""
+        actions = [int(a) for a in _valid_actions(obs)]
+        if len(actions) < 2 or not self.brancher.can_snapshot:
+            return
+        returns = rollout_returns(self.env, obs, info, actions, self.horizon, self.continuation)
+        if any(r.episode_ended for r in returns.values()):
+            return
+        for action, r in returns.items():
+            buffer.add(obs, action, r.value, obs, r.seconds, True, False)
+
+
 def run_episode(
     env: EnvLike,
     task: EpisodeTask,
@@ -483,6 +592,7 @@ def run_episode(
     policy.reset()
     brancher = branching_env(env) if config.branch_actions > 0 else None
     branch_rng = np.random.default_rng([task.seed, 2])
+    labeller = _RolloutLabeller(env, config.rollout_horizon) if config.rollout_horizon > 0 else None
     obs, info = env.reset(seed=task.seed, options=reset_options(task))
     obs = _copy_obs(obs)
     buffer = EpisodeBuffer()
@@ -491,6 +601,8 @@ def run_episode(
         action = policy(obs, info)
         decisions += 1
         capped = config.max_episode_transitions is not None and decisions >= config.max_episode_transitions
+        if labeller is not None:
+            labeller.label(obs, info, buffer)
         others = [] if brancher is None else branch_choices(obs, action, config.branch_actions, branch_rng)
         if brancher is not None and others and brancher.can_snapshot:
             # Every action of this decision, the behaviour action last, starts from the restored
@@ -505,8 +617,9 @@ def run_episode(
         next_obs, reward, terminated, truncated, info = env.step(action)
         next_obs = _copy_obs(next_obs)
         duration = float(info.get("duration", 1.0))
-        buffer.add(obs, action, float(reward), next_obs, duration, bool(terminated),
-                   bool(truncated) or capped)  # fmt: skip
+        if labeller is None:
+            buffer.add(obs, action, float(reward), next_obs, duration, bool(terminated),
+                       bool(truncated) or capped)  # fmt: skip
         if progress is not None:
             progress(len(buffer))
         if terminated or truncated or capped:
@@ -898,6 +1011,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="options: P(greedy gap) per decision, else uniform (0: the paper)")  # fmt: skip
     parser.add_argument("--branch-actions", type=int, default=0,
                         help="also try up to K other proposals per decision (default 0)")  # fmt: skip
+    parser.add_argument("--rollout-horizon", type=float, default=0.0, metavar="H",
+                        help="label every proposal with its H-s rollout return (default 0: off)")  # fmt: skip
     parser.add_argument("--max-episode-transitions", type=int, default=None)
     parser.add_argument("--max-attempts", type=int, default=3)
     parser.add_argument("--stall-timeout", type=float, default=300.0,
@@ -927,6 +1042,7 @@ def run(args: argparse.Namespace) -> int:
         persistence=args.persistence,
         greedy_fraction=args.greedy_fraction,
         branch_actions=args.branch_actions,
+        rollout_horizon=args.rollout_horizon,
         max_episode_transitions=args.max_episode_transitions,
         max_attempts=args.max_attempts,
         stall_timeout_s=args.stall_timeout,
@@ -956,6 +1072,7 @@ __all__ = [
     "MixedGreedyOptionPolicy",
     "PersistentRandomPolicy",
     "RandomOptionPolicy",
+    "RolloutReturn",
     "add_arguments",
     "branch_choices",
     "branching_env",
@@ -963,6 +1080,7 @@ __all__ = [
     "episode_task",
     "make_policy",
     "make_sumo_env",
+    "rollout_returns",
     "run",
     "run_episode",
     "worker_main",

@@ -538,6 +538,44 @@ class AgentTotals:
     """Steps at which a stale trajectory was replaced (:attr:`EpisodeRecord.safety_overrides`)."""
 
 
+PAIRED_REFERENCE = "options"
+"""The agent that :class:`PairedRow` compares every other agent with."""
+ALL_DENSITIES = -1
+"""``PairedRow.n_vehicles`` of the row that pools every density."""
+
+
+@dataclass(frozen=True, slots=True)
+class PairedRow:
+    """The options agent against one other agent at one density, paired by scenario.
+
+    Both agents drive the same scenarios, so the per-scenario difference removes what the
+    scenarios share (their traffic) but not what the agents' different decisions set off: in
+    this traffic a small change early in an episode can move its average speed by several m/s
+    (``docs/results.md``, "Session 10"), and the interval below is that spread's.
+    """
+
+    agent: str
+    """The agent compared with (the baseline)."""
+    n_vehicles: int
+    """Density, or :data:`ALL_DENSITIES` for every scenario of the random suite."""
+    diff_mean: float
+    """Mean over scenarios of (options' speed - the agent's speed), each the mean over the
+    models / runs of that agent on the scenario [m/s]."""
+    ci95: float
+    """Half-width of the 95 % Student-t confidence interval of ``diff_mean`` [m/s] (nan with
+    fewer than two scenarios)."""
+    scenarios: int
+    wins: int
+    """Scenarios where options is faster."""
+    losses: int
+    """Scenarios where the agent is faster."""
+
+    @property
+    def significant(self) -> bool:
+        """The interval excludes 0."""
+        return bool(math.isfinite(self.ci95) and abs(self.diff_mean) > self.ci95)
+
+
 @dataclass(frozen=True, slots=True)
 class Summary:
     """Aggregated evaluation results."""
@@ -545,6 +583,8 @@ class Summary:
     speed: tuple[SpeedRow, ...]
     critical: tuple[CriticalRow, ...]
     totals: tuple[AgentTotals, ...]
+    paired: tuple[PairedRow, ...] = ()
+    """Options against every other agent (:class:`PairedRow`); empty without options."""
 
     def agents(self) -> list[str]:
         """Agents present, in the canonical order of :data:`AGENT_KINDS`."""
@@ -566,6 +606,13 @@ class Summary:
                 return r
         return None
 
+    def paired_of(self, agent: str, n: int) -> PairedRow | None:
+        """The paired row of ``agent`` at density ``n`` (:data:`ALL_DENSITIES`: pooled)."""
+        for r in self.paired:
+            if r.agent == agent and r.n_vehicles == n:
+                return r
+        return None
+
     def to_json(self) -> dict[str, Any]:
         """JSON-safe dict."""
         return _json_safe(
@@ -573,6 +620,7 @@ class Summary:
                 "speed": [asdict(r) for r in self.speed],
                 "critical": [asdict(r) for r in self.critical],
                 "totals": [asdict(r) for r in self.totals],
+                "paired": [asdict(r) for r in self.paired],
             }
         )
 
@@ -583,6 +631,7 @@ class Summary:
             speed=tuple(SpeedRow(**_floats(r)) for r in data["speed"]),
             critical=tuple(CriticalRow(**_floats(r)) for r in data["critical"]),
             totals=tuple(AgentTotals(**_floats(r)) for r in data["totals"]),
+            paired=tuple(PairedRow(**_floats(r)) for r in data.get("paired", ())),
         )
 
 
@@ -610,6 +659,34 @@ def _mean(xs: Iterable[float]) -> float:
 def _std(xs: Iterable[float]) -> float:
     a = np.asarray(list(xs), dtype=np.float64)
     return float(a.std()) if a.size else float("nan")
+
+
+def paired_rows(records: Iterable[EpisodeRecord], reference: str = PAIRED_REFERENCE) -> list[PairedRow]:
+    """``reference`` against every other agent, per density and pooled (:class:`PairedRow`);
+    only scenarios of the random suite that both agents drove count."""
+    from scipy import stats
+
+    per_scenario: dict[tuple[str, str], list[float]] = defaultdict(list)
+    density: dict[str, int] = {}
+    for r in records:
+        if r.kind == "random":
+            per_scenario[(r.agent, r.scenario)].append(r.avg_speed)
+            density[r.scenario] = r.n_vehicles
+    speed = {key: _mean(v) for key, v in per_scenario.items()}
+    agents = sorted({a for a, _ in speed} - {reference})
+    rows: list[PairedRow] = []
+    for agent in agents:
+        shared = [s for s in sorted(density) if (reference, s) in speed and (agent, s) in speed]
+        diffs = {s: speed[(reference, s)] - speed[(agent, s)] for s in shared}
+        for n in [*sorted({density[s] for s in shared}), ALL_DENSITIES]:
+            d = np.array([v for s, v in diffs.items() if n in (ALL_DENSITIES, density[s])])
+            ci = float("nan")
+            if d.size >= 2:
+                ci = float(stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / math.sqrt(d.size))
+            rows.append(
+                PairedRow(agent, n, float(d.mean()), ci, int(d.size), int((d > 0).sum()), int((d < 0).sum()))
+            )
+    return rows
 
 
 def aggregate(records: Iterable[EpisodeRecord]) -> Summary:
@@ -685,10 +762,14 @@ def aggregate(records: Iterable[EpisodeRecord]) -> Summary:
     def akey(a: str) -> int:
         return order.get(a, len(order))
 
+    paired = paired_rows(recs) if any(r.agent == PAIRED_REFERENCE for r in recs) else []
     return Summary(
         speed=tuple(sorted(speed_rows, key=lambda r: (akey(r.agent), r.n_vehicles))),
         critical=tuple(sorted(crit_rows, key=lambda r: (akey(r.agent), r.scenario))),
         totals=tuple(sorted(totals, key=lambda r: akey(r.agent))),
+        paired=tuple(
+            sorted(paired, key=lambda r: (akey(r.agent), r.n_vehicles == ALL_DENSITIES, r.n_vehicles))
+        ),
     )
 
 
@@ -721,6 +802,8 @@ class ResultFiles:
     speed_csv: Path
     critical_csv: Path
     summary_json: Path
+    paired_csv: Path | None = None
+    """``paired.csv`` (:class:`PairedRow`), when the options agent was evaluated."""
 
 
 def write_results(
@@ -737,11 +820,14 @@ def write_results(
         speed_csv=out_dir / "speed_by_n.csv",
         critical_csv=out_dir / "critical.csv",
         summary_json=out_dir / "summary.json",
+        paired_csv=out_dir / "paired.csv" if summary.paired else None,
     )
     ordered = sorted(records, key=lambda r: (r.agent, r.model, r.kind, r.n_vehicles, r.scenario))
     _write_csv(files.episodes_csv, ordered)
     _write_csv(files.speed_csv, summary.speed)
     _write_csv(files.critical_csv, summary.critical)
+    if files.paired_csv is not None:
+        _write_csv(files.paired_csv, summary.paired)
     payload: dict[str, Any] = {"summary": summary.to_json(), "episodes": len(records)}
     if plan is not None:
         payload["plan"] = _json_safe(plan.to_json())

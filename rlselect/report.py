@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from rlselect.agents import AGENT_LABELS
-from rlselect.evaluate import Summary
+from rlselect.evaluate import ALL_DENSITIES, Summary
 
 PAPER_ORDER: tuple[str, ...] = ("random", "sumo", "greedy", "highlevel", "options")
 """The paper's ordering of average speeds, slowest first (high-level <= options)."""
@@ -109,6 +109,27 @@ def totals_table(summary: Summary) -> str:
     return "\n".join(lines) + "\n"
 
 
+def paired_table(summary: Summary) -> str:
+    """Markdown: options minus each agent per density, mean ± 95 % half-width [m/s]; wins/losses."""
+    ns = sorted({r.n_vehicles for r in summary.paired if r.n_vehicles != ALL_DENSITIES})
+    agents = [a for a in summary.agents() if any(r.agent == a for r in summary.paired)]
+    header = "| options minus | " + " | ".join(f"n={n}" for n in ns) + " | all | wins / losses |"
+    lines = [header, "|---|" + "---:|" * (len(ns) + 2)]
+    for a in agents:
+        cells = []
+        for n in [*ns, ALL_DENSITIES]:
+            r = summary.paired_of(a, n)
+            if r is None:
+                cells.append("-")
+                continue
+            text = f"{r.diff_mean:+.2f} ± {r.ci95:.2f}"
+            cells.append(f"**{text}**" if r.significant else text)
+        pooled = summary.paired_of(a, ALL_DENSITIES)
+        record = f"{pooled.wins} / {pooled.losses}" if pooled is not None else "-"
+        lines.append(f"| {_label(a)} | " + " | ".join(cells) + f" | {record} |")
+    return "\n".join(lines) + "\n"
+
+
 def claim_checks(summary: Summary) -> list[tuple[str, bool | None, str]]:
     """The paper's claims checked on ``summary``: (claim, holds? (None = not testable), detail)."""
     out: list[tuple[str, bool | None, str]] = []
@@ -142,6 +163,19 @@ def claim_checks(summary: Summary) -> list[tuple[str, bool | None, str]]:
                 if a != "options" and o is not None and r is not None and r.speed_mean > o.speed_mean:
                     bad.append(f"n={n}: {_label(a)} {r.speed_mean:.2f} > {o.speed_mean:.2f}")
         out.append(("options >= every baseline in every density", not bad, "; ".join(bad) or "holds"))
+    if summary.paired:
+        behind = [
+            f"n={r.n_vehicles}: {_label(r.agent)} {r.diff_mean:+.2f} ± {r.ci95:.2f}"
+            for r in summary.paired
+            if r.n_vehicles != ALL_DENSITIES and r.significant and r.diff_mean < 0
+        ]
+        out.append(
+            (
+                "no baseline is faster than options in any density beyond the paired 95 % interval",
+                not behind,
+                "; ".join(behind) or "holds",
+            )
+        )
     scen = sorted({r.scenario for r in summary.critical})
     if scen:
         solvers = {
@@ -191,6 +225,15 @@ def render_report(summary: Summary, context: ReportContext, base_dir: Path) -> s
         "density's scenarios; ± is the standard deviation over models/runs.\n"
     )
     parts.append(speed_table(summary))
+    if summary.paired:
+        parts.append("## The options agent against each baseline, paired by scenario [m/s]\n")
+        parts.append(
+            "Mean over the density's scenarios of options' speed minus the agent's (each the mean "
+            "over models / runs on that scenario), ± the half-width of its 95 % Student-t interval; "
+            "bold: the interval excludes 0. Wins / losses: scenarios of the whole suite where "
+            "options is faster / slower.\n"
+        )
+        parts.append(paired_table(summary))
     parts.append("## Critical scenarios\n")
     parts.append(critical_table(summary))
     parts.append("## Collisions, lane changes, planner fallbacks (random suite)\n")

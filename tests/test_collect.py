@@ -22,11 +22,13 @@ from rlselect.collect import (
     MixedGreedyOptionPolicy,
     PersistentRandomPolicy,
     RandomOptionPolicy,
+    RolloutReturn,
     apply_overrides,
     branch_choices,
     branching_env,
     collect,
     episode_task,
+    rollout_returns,
     run_episode,
 )
 from rlselect.dataset import load_transitions, read_chunk, read_manifest, read_metadata, verify_dataset
@@ -281,6 +283,65 @@ def test_branching_needs_an_env_with_snapshots(tmp_path: Path) -> None:
     assert read_metadata(tmp_path / "ds")["collect"]["branch_actions"] == 3
 
 
+class _FirstAction:
+    """Continuation policy of the rollout tests: the lowest proposed action."""
+
+    def act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> int:
+        return int(np.flatnonzero(obs["action_mask"])[0])
+
+
+def test_rollout_returns_are_discounted_sums_from_the_snapshot() -> None:
+    from fake_highway_env import make_env
+
+    env = make_env("options", {})
+    obs, info = env.reset(seed=4, options={"n_vehicles": 3})
+    actions = [int(a) for a in np.flatnonzero(obs["action_mask"])]
+    returns = rollout_returns(env, obs, info, actions, horizon=4.0, continuation=_FirstAction())
+    assert sorted(returns) == actions and env.restores == len(actions) + 1
+    np.testing.assert_array_equal(env._last["gaps"], obs["gaps"])  # left at the decision
+    # The same rollout by hand: restore, step, then the continuation, gamma^elapsed per step.
+    snapshot = env.snapshot()
+    for action, result in returns.items():
+        env.restore(snapshot)
+        total, elapsed, a, ended = 0.0, 0.0, action, False
+        while not ended and elapsed < 4.0:
+            step_obs, reward, terminated, truncated, step_info = env.step(a)
+            total += 0.9**elapsed * reward  # the fake env's config gamma
+            elapsed += step_info["duration"]
+            ended = terminated or truncated
+            a = _FirstAction().act(step_obs, step_info)
+        assert result == RolloutReturn(pytest.approx(total), elapsed, ended)
+        assert result.seconds >= 4.0 or result.episode_ended
+    with pytest.raises(CollectError, match="horizon"):
+        rollout_returns(env, obs, info, actions, horizon=0.0, continuation=_FirstAction())
+
+
+def test_rollout_labelled_episode_stores_one_terminal_label_per_proposal(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from fake_highway_env import make_env
+
+    # The fake env plans no gaps, so the greedy continuation takes the lowest proposal.
+    monkeypatch.setattr(
+        "rlselect.agents.GreedyAgent.act", lambda _self, obs, info: int(np.flatnonzero(obs["action_mask"])[0])
+    )
+    config = _config(tmp_path, 10, rollout_horizon=2.0)
+    record, _ = run_episode(make_env("options", {}), episode_task(config, 5), config, tmp_path)
+    arrays = read_chunk(tmp_path, record)
+    assert record.count > 0 and arrays["terminal"].all() and not arrays["truncated"].any()
+    groups = [
+        list(g)
+        for _, g in itertools.groupby(range(record.count), key=lambda i: arrays["obs/gaps"][i].tobytes())
+    ]
+    for rows in groups:  # every proposal of a labelled decision, once, in increasing order
+        proposed = np.flatnonzero(arrays["obs/action_mask"][rows[0]])
+        assert proposed.size >= 2 and [int(arrays["action"][i]) for i in rows] == list(proposed)
+    assert (arrays["duration"] >= 2.0).all()  # a stored label covers the whole horizon
+    for bad in ({"mode": "highlevel"}, {"branch_actions": 2}, {"rollout_horizon": -1.0}):
+        with pytest.raises(CollectError, match="rollout_horizon"):
+            CollectConfig(out="x", transitions=1, **{"rollout_horizon": 5.0, **bad})
+
+
 @pytest.mark.sumo
 def test_real_sumo_collect_then_train(tmp_path: Path) -> None:
     pytest.importorskip("libsumo")
@@ -328,6 +389,27 @@ def test_real_sumo_branched_episode(tmp_path: Path) -> None:
         assert sorted(int(arrays["action"][i]) for i in rows) == list(
             np.flatnonzero(arrays["obs/action_mask"][rows[0]])
         )
+
+
+@pytest.mark.sumo
+def test_real_sumo_rollout_labels(tmp_path: Path) -> None:
+    libsumo = pytest.importorskip("libsumo")
+    from rlselect.collect import make_sumo_env
+
+    if libsumo.simulation.isLoaded():
+        libsumo.close()
+    config = CollectConfig(out=str(tmp_path), transitions=1, rollout_horizon=3.0, max_episode_transitions=3,
+                           env_overrides={"episode_duration": 12.0})  # fmt: skip
+    env = make_sumo_env("options", config.env_overrides)
+    try:
+        record, _ = run_episode(env, EpisodeTask(index=0, seed=11, n_vehicles=40), config, tmp_path)
+    finally:
+        env.close()
+    arrays = read_chunk(tmp_path, record)
+    assert record.count >= 2 and arrays["terminal"].all()
+    # A 3-s return of rewards <= 1 (the penalty is <= 0) over >= 3 intervals.
+    assert (arrays["duration"] >= 3.0).all() and (arrays["reward"] <= arrays["duration"]).all()
+    assert (arrays["reward"] > 0.0).all()
     assert (arrays["duration"] >= 1).all()
 
 

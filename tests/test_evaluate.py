@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import zlib
 from pathlib import Path
@@ -11,12 +12,14 @@ from typing import Any
 import pytest
 
 from rlselect.evaluate import (
+    ALL_DENSITIES,
     EpisodeRecord,
     EvalPlan,
     EvalUnit,
     UnitStore,
     aggregate,
     load_summary,
+    paired_rows,
     run_evaluation,
     write_results,
 )
@@ -223,3 +226,36 @@ def test_claim_checks_report_a_violated_ordering_and_a_second_solver() -> None:
     assert any("every density" in c for c in failing), checks
     assert any("only the options agent" in c for c in failing), checks
     assert any("collides" in c for c in failing), checks
+    assert any("paired" in c for c in failing), checks
+
+
+def _episode(agent: str, model: int, scenario: str, n: int, speed: float) -> EpisodeRecord:
+    return EpisodeRecord(
+        agent=agent, model=model, scenario=scenario, kind="random", n_vehicles=n, seed=0, avg_speed=speed,
+        distance=speed * 60.0, duration=60.0, lane_changes=0, collisions=0, min_ttc=float("inf"),
+        min_thw=2.0, fallbacks=0, total_reward=0.0, decisions=60, solved=False, wall_s=0.0,
+    )  # fmt: skip
+
+
+def test_paired_rows_difference_scenario_means_with_a_student_t_interval() -> None:
+    # Options: two models; greedy: one run. Per-scenario options means: 21, 23, 20 (n=10), 30 (n=40).
+    options = {"a": (20.0, 22.0), "b": (23.0, 23.0), "c": (19.0, 21.0), "d": (30.0, 30.0)}
+    greedy = {"a": 22.0, "b": 22.0, "c": 20.0, "d": 29.0}
+    n_of = {"a": 10, "b": 10, "c": 10, "d": 40}
+    recs = [_episode("options", m, s, n_of[s], v) for s, vs in options.items() for m, v in enumerate(vs)]
+    recs += [_episode("greedy", 0, s, n_of[s], v) for s, v in greedy.items()]
+    recs.append(_episode("greedy", 0, "e", 10, 25.0))  # options never drove it: not paired
+    rows = {(r.agent, r.n_vehicles): r for r in paired_rows(recs)}
+    assert set(rows) == {("greedy", 10), ("greedy", 40), ("greedy", ALL_DENSITIES)}
+    low = rows[("greedy", 10)]  # diffs -1, +1, 0
+    assert (low.diff_mean, low.scenarios, low.wins, low.losses) == (pytest.approx(0.0), 3, 1, 1)
+    assert low.ci95 == pytest.approx(4.302653 * 1.0 / 3**0.5, rel=1e-5)  # t(0.975, 2) * sd / sqrt(3)
+    assert not low.significant
+    one = rows[("greedy", 40)]
+    assert one.diff_mean == pytest.approx(1.0) and one.scenarios == 1 and not one.significant  # nan interval
+    pooled = rows[("greedy", ALL_DENSITIES)]
+    assert pooled.scenarios == 4 and pooled.diff_mean == pytest.approx(0.25)
+    summary = aggregate(recs)
+    assert summary.paired_of("greedy", 10) == low
+    loaded = type(summary).from_json(json.loads(json.dumps(summary.to_json())))  # nan survives JSON
+    assert loaded.paired_of("greedy", 10) == low and math.isnan(loaded.paired[1].ci95)
