@@ -32,6 +32,9 @@ COMMANDS: tuple[Command, ...] = (
     Command(
         "evaluate", "rlselect.evaluate", "evaluate agents on the paper's scenarios (parallel, resumable)"
     ),
+    Command(
+        "report", "rlselect.report", "re-aggregate an evaluation directory's stored episodes: tables, figures"
+    ),
     Command("tune", "rlselect.tune", "Optuna + Hyperband search over Table I's hyper-parameter spaces"),
     Command("demo", "rlselect.pipeline", "small end-to-end pipeline: collect, train, evaluate, plot, report"),
     Command("reproduce", "rlselect.pipeline", "the paper-scale experiment from a JSON config (resumable)"),

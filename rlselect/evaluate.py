@@ -805,14 +805,20 @@ class ResultFiles:
     paired_csv: Path | None = None
     """``paired.csv`` (:class:`PairedRow`), when the options agent was evaluated."""
 
+    def paths(self) -> list[Path]:
+        """Every file written."""
+        found = [self.summary_json, self.speed_csv, self.critical_csv, self.episodes_csv]
+        return found + ([self.paired_csv] if self.paired_csv is not None else [])
+
 
 def write_results(
     records: Sequence[EpisodeRecord],
     out_dir: Path,
-    plan: EvalPlan | None = None,
+    plan: EvalPlan | Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> tuple[Summary, ResultFiles]:
-    """Aggregate ``records`` and write the CSV and JSON files into ``out_dir``."""
+    """Aggregate ``records`` and write the CSV and JSON files into ``out_dir``; ``plan``: the
+    plan, or its JSON form (as read back from an earlier ``summary.json``)."""
     out_dir = Path(out_dir)
     summary = aggregate(records)
     files = ResultFiles(
@@ -830,7 +836,7 @@ def write_results(
         _write_csv(files.paired_csv, summary.paired)
     payload: dict[str, Any] = {"summary": summary.to_json(), "episodes": len(records)}
     if plan is not None:
-        payload["plan"] = _json_safe(plan.to_json())
+        payload["plan"] = _json_safe(plan.to_json() if isinstance(plan, EvalPlan) else dict(plan))
     if extra:
         payload["extra"] = _json_safe(dict(extra))
     atomic_write_text(files.summary_json, json.dumps(payload, indent=1, default=str))
@@ -1138,23 +1144,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     report = run_evaluation(plan, out, workers=args.workers, progress=not args.no_progress)
     summary, files = write_results(report.records, out, plan)
-    written = [str(files.summary_json), str(files.speed_csv), str(files.critical_csv)]
+    written = [str(p) for p in files.paths()]
     if not args.no_plots:
-        from rlselect.plots import write_plots
-        from rlselect.report import ReportContext, write_report
+        from rlselect.report import write_figures_and_report
 
-        plots = write_plots(summary, out)
-        context = ReportContext(
-            figures=(
-                ("Average speed against the number of vehicles (band: std over models/runs)", plots.speed),
-                ("Average speed and duration in the critical scenarios", plots.critical),
-            ),
-        )
-        written += [
-            str(plots.speed),
-            str(plots.critical),
-            str(write_report(summary, out / "report.md", context)),
-        ]
+        written += [str(p) for p in write_figures_and_report(summary, out)]
     counts = {"episodes": len(report.records), "ran": report.ran, "failed": len(report.failed)}
     print(json.dumps({**counts, "wall_s": round(report.wall_s, 1), "files": written}))
     for key, err in report.failed:

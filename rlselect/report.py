@@ -9,11 +9,13 @@ models), followed by automatic checks of the paper's claims against the measured
 
 from __future__ import annotations
 
+import argparse
 import itertools
+import json
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -261,6 +263,50 @@ def write_report(summary: Summary, path: Path, context: ReportContext) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(render_report(summary, context, path.parent), encoding="utf-8")
     return path
+
+
+def write_figures_and_report(
+    summary: Summary, out_dir: Path, context: ReportContext | None = None
+) -> list[Path]:
+    """The evaluation's figures (``rlselect.plots``) and ``report.md`` in ``out_dir``; their paths.
+    ``context``: facts and notes of the report (its figures are these two)."""
+    from rlselect.plots import write_plots
+
+    plots = write_plots(summary, out_dir)
+    figures = (
+        ("Average speed against the number of vehicles (band: std over models/runs)", plots.speed),
+        ("Average speed and duration in the critical scenarios", plots.critical),
+    )
+    context = replace(context or ReportContext(), figures=figures)
+    return [plots.speed, plots.critical, write_report(summary, Path(out_dir) / "report.md", context)]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``python -m rlselect report``."""
+    parser.add_argument("out", help="evaluation directory (its units/ are read, its outputs rewritten)")
+    parser.add_argument("--title", default=None, help="report title (default: the report's own)")
+    parser.add_argument("--no-plots", action="store_true", help="CSV and JSON only")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Re-aggregate every stored episode of an evaluation directory (``OUT/units``, including
+    units copied in from other runs) into its CSV, JSON, figures and report; prints JSON."""
+    from rlselect.evaluate import load_records, write_results
+
+    out = Path(args.out)
+    records = load_records(out)
+    if not records:
+        print(f"report: error: no stored episodes under {out / 'units'}")
+        return 2
+    previous = out / "summary.json"
+    plan = json.loads(previous.read_text(encoding="utf-8")).get("plan") if previous.is_file() else None
+    summary, files = write_results(records, out, plan)
+    written = [str(p) for p in files.paths()]
+    if not args.no_plots:
+        context = ReportContext() if args.title is None else ReportContext(title=args.title)
+        written += [str(p) for p in write_figures_and_report(summary, out, context)]
+    print(json.dumps({"episodes": len(records), "files": written}))
+    return 0
 
 
 def facts_from(mapping: Mapping[str, Any]) -> tuple[tuple[str, str], ...]:

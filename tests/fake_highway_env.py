@@ -33,7 +33,7 @@ class FakeHighwayEnv:
             raise RuntimeError("fake simulator cannot start")
         self.mode = mode
         self.overrides = dict(overrides)
-        self.config = {"fake": True, "mode": mode, "gamma": 0.9, **self.overrides}
+        self.config = {"fake": True, "mode": mode, "gamma": 0.99, **self.overrides}
         self._rng = np.random.default_rng(0)
         self._seed = 0
         self._t = 0

@@ -306,7 +306,7 @@ def test_rollout_returns_are_discounted_sums_from_the_snapshot() -> None:
         total, elapsed, a, ended = 0.0, 0.0, action, False
         while not ended and elapsed < 4.0:
             step_obs, reward, terminated, truncated, step_info = env.step(a)
-            total += 0.9**elapsed * reward  # the fake env's config gamma
+            total += 0.99**elapsed * reward  # the fake env's config gamma
             elapsed += step_info["duration"]
             ended = terminated or truncated
             a = _FirstAction().act(step_obs, step_info)

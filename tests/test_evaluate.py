@@ -167,6 +167,23 @@ def test_reduced_evaluation_writes_csv_json_png_and_report(tmp_path: Path) -> No
     assert "](speed_vs_density.png)" in text and "| 40 |" in text
     checks = {c: h for c, h, _ in claim_checks(summary)}
     assert all(checks.values()), checks
+    assert files.paired_csv is not None and "options minus" in text
+
+
+def test_report_cli_reaggregates_stored_units(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from rlselect.cli import main
+
+    out = tmp_path / "eval"
+    plan = _plan()
+    run_evaluation(plan, out, workers=0, runner=fake_runner, progress=False)
+    assert main(["report", str(out), "--title", "Refreshed"]) == 0
+    written = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert written["episodes"] == len(plan.units())
+    report = (out / "report.md").read_text()
+    assert report.startswith("# Refreshed") and "paired by scenario" in report
+    assert (out / "paired.csv").read_text().startswith("agent,n_vehicles,diff_mean,ci95")
+    assert load_summary(out / "summary.json").paired_of("greedy", ALL_DENSITIES) is not None
+    assert main(["report", str(tmp_path / "empty")]) == 2
 
 
 def test_aggregate_counts_collisions_and_critical_solutions() -> None:
