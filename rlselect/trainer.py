@@ -559,6 +559,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--target-policy", choices=TARGET_POLICIES, default=d.target_policy,
                         help="bootstrap with max q (paper) or evaluate the greedy agent (extension, "
                         "needs the speed feature)")  # fmt: skip
+    parser.add_argument("--paper-gap-features", action="store_true",
+                        help="train on the paper's 5 gap features (drop a planned-speed column)")  # fmt: skip
     parser.add_argument("--keep-dead-end-truncations", action="store_true",
                         help="also train on time-limit cuts whose s' proposes nothing (y = r)")  # fmt: skip
     parser.add_argument("--resume", action="store_true",
@@ -604,6 +606,17 @@ def parse_value_offset(text: str, data: TransitionTensors, data_gamma: float, ga
     return value
 
 
+def paper_gap_features(data: TransitionTensors) -> TransitionTensors:
+    """``data`` with only the paper's 5 gap features (``gapplanner.GAP_FEATURE_NAMES``): the
+    planned-speed column of ``HighwayConfig.gap_speed_feature`` data, if any, dropped from
+    ``obs`` and ``next_obs``; evaluate such a model without the feature."""
+    n = len(GAP_FEATURE_NAMES)
+    return data._replace(
+        obs=data.obs._replace(gaps=data.obs.gaps[..., :n].contiguous()),
+        next_obs=data.next_obs._replace(gaps=data.next_obs.gaps[..., :n].contiguous()),
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``train`` from parsed arguments; prints a JSON summary."""
     from rlselect.dataset import DatasetError, load_tensors, read_metadata
@@ -612,6 +625,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         check_gamma = None if args.rediscount else args.gamma
         data = load_tensors(roots, verify=not args.no_verify, mode=args.mode, gamma=check_gamma)
+        if args.paper_gap_features:
+            data = paper_gap_features(data)
         mode = args.mode or str(read_metadata(roots[0]).get("mode", "options"))  # one mode, checked
         shift = 0.0 if args.change_penalty is None else args.change_penalty - data_change_penalty(roots)
         data_gamma = data_discount(roots) if args.rediscount else None

@@ -5,11 +5,12 @@ from __future__ import annotations
 import gymnasium
 import numpy as np
 import pytest
+import torch
 
 import sim  # noqa: F401  (registers sim/Highway-v0)
 from rlselect.network import NetworkConfig
 from rlselect.synthetic import random_transitions
-from rlselect.trainer import TrainConfig, Trainer
+from rlselect.trainer import TrainConfig, Trainer, paper_gap_features
 from sim.config import HighwayConfig
 
 
@@ -49,6 +50,20 @@ def test_trainer_names_a_gap_feature_mismatch() -> None:
     with pytest.raises(ValueError, match="6 features per gap"):
         Trainer(TrainConfig(steps=1, network=NetworkConfig(gap_dim=5)), six)
     Trainer(TrainConfig(steps=1, network=NetworkConfig(gap_dim=6)), six).train(progress=False)
+
+
+def test_paper_gap_features_drops_only_the_planned_speed_column() -> None:
+    data = random_transitions(20, max_vehicles=5, max_gaps=4, seed=2)
+    speed = data.obs.gaps.new_full((20, 4, 1), 7.0)
+    six = data._replace(
+        obs=data.obs._replace(gaps=torch.cat([data.obs.gaps, speed], -1)),
+        next_obs=data.next_obs._replace(gaps=torch.cat([data.next_obs.gaps, speed], -1)),
+    )
+    five = paper_gap_features(six)
+    assert tuple(five.obs.gaps.shape) == (20, 4, 5) == tuple(five.next_obs.gaps.shape)
+    np.testing.assert_array_equal(five.obs.gaps, data.obs.gaps)
+    np.testing.assert_array_equal(five.next_obs.gaps, data.next_obs.gaps)
+    assert paper_gap_features(data).obs.gaps.shape == data.obs.gaps.shape  # the paper's data: as is
 
 
 def test_pipeline_and_tune_size_the_network_from_the_data() -> None:
