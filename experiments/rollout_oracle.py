@@ -22,15 +22,13 @@ Records are the JSON lines of ``selection_rules.py`` (rule ``oracle:H``), append
 from __future__ import annotations
 
 import argparse
-import json
-import multiprocessing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from numpy.typing import NDArray
-from selection_rules import read_records, suite_plan  # the sibling script
+from selection_rules import append_episodes, episode_record, read_records, suite_plan  # the sibling script
 
 from rlselect.agents import GreedyAgent, valid_actions
 from rlselect.collect import branching_env, rollout_returns
@@ -88,16 +86,7 @@ def _episode(job: OracleJob) -> dict[str, Any]:
         metrics, _ = run_episode(env, agent, sim_scenario(job.scenario))
     finally:
         env.close()
-    ref = job.scenario
-    return {
-        "rule": job.label,
-        "scenario": ref.name,
-        "kind": ref.kind,
-        "n": ref.n_vehicles,
-        "avg_speed": float(metrics["average_speed"]),
-        "lane_changes": int(metrics["lane_changes"]),
-        "collisions": int(metrics["collisions"]),
-    }
+    return episode_record(job.label, job.scenario, metrics)
 
 
 def run(out: Path, horizon: float, tolerance: float, workers: int, suite: str, names: Sequence[str]) -> None:
@@ -107,12 +96,7 @@ def run(out: Path, horizon: float, tolerance: float, workers: int, suite: str, n
         jobs = [j for j in jobs if j.scenario.name in names]
     done = {(r["rule"], r["scenario"]) for r in read_records([out])} if out.exists() else set()
     jobs = [j for j in jobs if (j.label, j.scenario.name) not in done]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with multiprocessing.get_context("spawn").Pool(workers) as pool, out.open("a") as sink:
-        for record in pool.imap_unordered(_episode, jobs):
-            sink.write(json.dumps(record) + "\n")
-            sink.flush()
-            print(record, flush=True)
+    append_episodes(_episode, jobs, out, workers, echo=True)
 
 
 def main() -> None:

@@ -46,7 +46,7 @@ import argparse
 import json
 import multiprocessing
 from collections import defaultdict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -199,9 +199,13 @@ def _episode(job: EpisodeJob) -> dict[str, Any]:
         metrics, _ = run_episode(env, agent, sim_scenario(job.scenario))
     finally:
         env.close()
-    ref = job.scenario
+    return episode_record(job.label, job.scenario, metrics)
+
+
+def episode_record(rule: str, ref: ScenarioRef, metrics: Mapping[str, Any]) -> dict[str, Any]:
+    """The JSON line of one episode of ``rule`` on ``ref`` (sim's episode ``metrics``)."""
     return {
-        "rule": job.label,
+        "rule": rule,
         "scenario": ref.name,
         "kind": ref.kind,
         "n": ref.n_vehicles,
@@ -209,6 +213,20 @@ def _episode(job: EpisodeJob) -> dict[str, Any]:
         "lane_changes": int(metrics["lane_changes"]),
         "collisions": int(metrics["collisions"]),
     }
+
+
+def append_episodes(
+    episode: Callable[[Any], dict[str, Any]], jobs: Sequence[Any], out: Path, workers: int, echo: bool = False
+) -> None:
+    """Run ``episode(job)`` for every job in ``workers`` processes, appending each record to
+    ``out`` as it finishes (an interrupted run keeps what it did); ``echo`` prints them too."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with multiprocessing.get_context("spawn").Pool(workers) as pool, out.open("a") as sink:
+        for record in pool.imap_unordered(episode, jobs):
+            sink.write(json.dumps(record) + "\n")
+            sink.flush()
+            if echo:
+                print(record, flush=True)
 
 
 def checkpoints_under(models: Path | Sequence[Path]) -> tuple[str, ...]:
@@ -245,11 +263,7 @@ def run(
         for ref in scenarios
     ]
     jobs = [j for j in jobs if (j.label, j.scenario.name) not in done]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with multiprocessing.get_context("spawn").Pool(workers) as pool, out.open("a") as sink:
-        for record in pool.imap_unordered(_episode, jobs):
-            sink.write(json.dumps(record) + "\n")
-            sink.flush()
+    append_episodes(_episode, jobs, out, workers)
 
 
 def read_records(paths: Sequence[Path]) -> list[dict[str, Any]]:

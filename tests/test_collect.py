@@ -367,21 +367,27 @@ def test_real_sumo_collect_then_train(tmp_path: Path) -> None:
     assert trainer.train(progress=False).checkpoint is not None
 
 
-@pytest.mark.sumo
-def test_real_sumo_branched_episode(tmp_path: Path) -> None:
-    libsumo = pytest.importorskip("libsumo")
+def _real_sumo_episode(libsumo: Any, config: CollectConfig, tmp: Path) -> tuple[Any, dict[str, np.ndarray]]:
+    """One episode of ``config`` in a real SUMO (seed 11, 40 vehicles): its record and arrays."""
     from rlselect.collect import make_sumo_env
 
     if libsumo.simulation.isLoaded():  # a test elsewhere left its simulation open
         libsumo.close()
-    config = CollectConfig(out=str(tmp_path), transitions=1, branch_actions=15, max_episode_transitions=4,
-                           env_overrides={"episode_duration": 10.0})  # fmt: skip
     env = make_sumo_env("options", config.env_overrides)
     try:
-        record, _ = run_episode(env, EpisodeTask(index=0, seed=11, n_vehicles=40), config, tmp_path)
+        record, _ = run_episode(env, EpisodeTask(index=0, seed=11, n_vehicles=40), config, tmp)
     finally:
         env.close()
-    arrays = read_chunk(tmp_path, record)
+    return record, read_chunk(tmp, record)
+
+
+@pytest.mark.sumo
+def test_real_sumo_branched_episode(tmp_path: Path) -> None:
+    libsumo = pytest.importorskip("libsumo")
+
+    config = CollectConfig(out=str(tmp_path), transitions=1, branch_actions=15, max_episode_transitions=4,
+                           env_overrides={"episode_duration": 10.0})  # fmt: skip
+    record, arrays = _real_sumo_episode(libsumo, config, tmp_path)
     rows_by_obs = itertools.groupby(range(record.count), key=lambda i: arrays["obs/gaps"][i].tobytes())
     groups = [list(rows) for _, rows in rows_by_obs]
     assert len(groups) <= 4 and record.count > len(groups)
@@ -394,23 +400,14 @@ def test_real_sumo_branched_episode(tmp_path: Path) -> None:
 @pytest.mark.sumo
 def test_real_sumo_rollout_labels(tmp_path: Path) -> None:
     libsumo = pytest.importorskip("libsumo")
-    from rlselect.collect import make_sumo_env
 
-    if libsumo.simulation.isLoaded():
-        libsumo.close()
     config = CollectConfig(out=str(tmp_path), transitions=1, rollout_horizon=3.0, max_episode_transitions=3,
                            env_overrides={"episode_duration": 12.0})  # fmt: skip
-    env = make_sumo_env("options", config.env_overrides)
-    try:
-        record, _ = run_episode(env, EpisodeTask(index=0, seed=11, n_vehicles=40), config, tmp_path)
-    finally:
-        env.close()
-    arrays = read_chunk(tmp_path, record)
+    record, arrays = _real_sumo_episode(libsumo, config, tmp_path)
     assert record.count >= 2 and arrays["terminal"].all()
     # A 3-s return of rewards <= 1 (the penalty is <= 0) over >= 3 intervals.
     assert (arrays["duration"] >= 3.0).all() and (arrays["reward"] <= arrays["duration"]).all()
     assert (arrays["reward"] > 0.0).all()
-    assert (arrays["duration"] >= 1).all()
 
 
 def test_stalled_worker_is_killed_and_its_episode_redone(tmp_path: Path) -> None:
