@@ -6,7 +6,8 @@ it and then the greedy agent for ``horizon`` seconds (or to the episode's end), 
 gap with the highest discounted return; ties within ``tolerance`` go to greedy's gap.
 A restore restarts SUMO from the saved lanes, positions and speeds (``sim.world.HighwayWorld.
 load_state``), so the oracle's traffic is not the unrestored episode's: ``--horizon 0`` runs
-greedy with the same restore at every decision, the reference to compare the oracle with. That is
+greedy with the same restores (at every decision with a choice of gaps), the reference to
+compare the oracle with. That is
 one step of policy improvement over greedy with exact (simulated) values: the headroom that a
 learned options agent could at best reach by leaving greedy's gap. The same rollouts are the
 labels of ``collect --rollout-horizon`` (the rollout-labelled data of session 10).
@@ -53,11 +54,11 @@ class RolloutOracleAgent:
         """The gap with the best rollout return (the simulation is left at the decision)."""
         valid = valid_actions(obs)
         greedy = self.greedy.act(obs, info)
-        if self.horizon <= 0.0:  # greedy in the oracle's world: restored at every decision
+        if valid.size <= 1:  # no choice: no rollout, no restore
+            return greedy
+        if self.horizon <= 0.0:  # greedy in the oracle's world: restored where the oracle restores
             brancher = branching_env(self.env)
             brancher.restore(brancher.snapshot())
-            return greedy
-        if valid.size <= 1:
             return greedy
         returns = rollout_returns(self.env, obs, info, [int(a) for a in valid], self.horizon, self.greedy)
         best = max(returns, key=lambda a: returns[a].value)

@@ -663,7 +663,8 @@ def _std(xs: Iterable[float]) -> float:
 
 def paired_rows(records: Iterable[EpisodeRecord], reference: str = PAIRED_REFERENCE) -> list[PairedRow]:
     """``reference`` against every other agent, per density and pooled (:class:`PairedRow`);
-    only scenarios of the random suite that both agents drove count."""
+    only scenarios of the random suite that both agents drove count (an agent without such a
+    scenario gets no row)."""
     from scipy import stats
 
     per_scenario: dict[tuple[str, str], list[float]] = defaultdict(list)
@@ -677,6 +678,8 @@ def paired_rows(records: Iterable[EpisodeRecord], reference: str = PAIRED_REFERE
     rows: list[PairedRow] = []
     for agent in agents:
         shared = [s for s in sorted(density) if (reference, s) in speed and (agent, s) in speed]
+        if not shared:
+            continue
         diffs = {s: speed[(reference, s)] - speed[(agent, s)] for s in shared}
         for n in [*sorted({density[s] for s in shared}), ALL_DENSITIES]:
             d = np.array([v for s, v in diffs.items() if n in (ALL_DENSITIES, density[s])])

@@ -262,6 +262,7 @@ def test_paired_rows_difference_scenario_means_with_a_student_t_interval() -> No
     recs = [_episode("options", m, s, n_of[s], v) for s, vs in options.items() for m, v in enumerate(vs)]
     recs += [_episode("greedy", 0, s, n_of[s], v) for s, v in greedy.items()]
     recs.append(_episode("greedy", 0, "e", 10, 25.0))  # options never drove it: not paired
+    recs.append(_episode("sumo", 0, "f", 10, 22.0))  # no scenario shared with options: no row
     rows = {(r.agent, r.n_vehicles): r for r in paired_rows(recs)}
     assert set(rows) == {("greedy", 10), ("greedy", 40), ("greedy", ALL_DENSITIES)}
     low = rows[("greedy", 10)]  # diffs -1, +1, 0
