@@ -110,6 +110,11 @@ class CollectConfig:
     """Surrounding vehicles per episode, uniform in ``[min_vehicles, max_vehicles]``."""
     persistence: float = 0.8
     """High-level policy: probability of keeping the previous action when it is possible."""
+    steady_fraction: float = 0.0
+    """Probability that an episode's scene is a steady-traffic scene
+    (:func:`sim.scenarios.steady_traffic`: few slow vehicles that never change lanes, the kind
+    of the critical scenarios) instead of random traffic (0: the paper's data; an extension,
+    session 11, ``docs/learner.md``)."""
     greedy_fraction: float = 0.0
     """Options policy: probability that a decision takes the greedy agent's gap instead of a
     uniform draw (0: the paper's random policy; an extension, ``docs/learner.md``)."""
@@ -146,6 +151,7 @@ class CollectConfig:
             "mode": mode in COLLECT_MODES,
             "min_vehicles": 0 <= self.min_vehicles <= self.max_vehicles,
             "persistence": 0.0 <= self.persistence <= 1.0,
+            "steady_fraction": 0.0 <= self.steady_fraction <= 1.0,
             "greedy_fraction": 0.0 <= self.greedy_fraction <= 1.0
             and (self.greedy_fraction == 0.0 or mode == "options"),
             "branch_actions": self.branch_actions >= 0,
@@ -184,7 +190,9 @@ class EpisodeTask:
     seed: int
     """Scene and policy seed, derived from (run seed, index)."""
     n_vehicles: int
-    """Surrounding vehicles of the scene."""
+    """Surrounding vehicles of the scene (random traffic)."""
+    steady: bool = False
+    """The scene is :func:`sim.scenarios.steady_traffic` of ``seed`` (``n_vehicles`` unused)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -219,7 +227,9 @@ def episode_task(config: CollectConfig, index: int) -> EpisodeTask:
     seed = int(state[0]) & 0x7FFFFFFF  # < 2**31: a valid SUMO seed
     rng = np.random.default_rng(seed)
     n_vehicles = int(rng.integers(config.min_vehicles, config.max_vehicles + 1))
-    return EpisodeTask(index=index, seed=seed, n_vehicles=n_vehicles)
+    # Drawn after n_vehicles, and only when enabled: datasets without steady scenes keep their tasks.
+    steady = config.steady_fraction > 0.0 and bool(rng.random() < config.steady_fraction)
+    return EpisodeTask(index=index, seed=seed, n_vehicles=n_vehicles, steady=steady)
 
 
 # ----------------------------------------------------------------------------- policies
@@ -372,7 +382,8 @@ class ScenarioResetEnv:
     """Adapts ``sim/Highway-v0`` to collection's reset contract.
 
     ``reset(seed=s, options={"n_vehicles": n})`` becomes
-    ``reset(seed=s, options={"scenario": sim.scenarios.random(n, s)})``.
+    ``reset(seed=s, options={"scenario": sim.scenarios.random(n, s)})``, and
+    ``options={"steady": True}`` becomes ``sim.scenarios.steady_traffic(s)``.
     """
 
     def __init__(self, env: Any) -> None:
@@ -382,11 +393,15 @@ class ScenarioResetEnv:
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
-        """Start the random scene of ``seed`` with ``options["n_vehicles"]`` vehicles."""
+        """Start the random scene of ``seed`` with ``options["n_vehicles"]`` vehicles, or its
+        steady-traffic scene with ``options["steady"]``."""
         from sim import scenarios
 
         options = dict(options or {})
-        if "n_vehicles" in options and seed is not None:
+        if options.get("steady") and seed is not None:
+            n_lanes = int(self.unwrapped.config.n_lanes)
+            options = {"scenario": scenarios.steady_traffic(int(seed), n_lanes=n_lanes)}
+        elif "n_vehicles" in options and seed is not None:
             options = {"scenario": scenarios.random(int(options.pop("n_vehicles")), int(seed))}
         result: tuple[Any, dict[str, Any]] = self.env.reset(seed=seed, options=options)
         return result
@@ -420,8 +435,9 @@ def describe_env(env: Any) -> Any:
 
 
 def reset_options(task: EpisodeTask) -> dict[str, Any]:
-    """``env.reset`` options of an episode: the number of surrounding vehicles."""
-    return {"n_vehicles": task.n_vehicles}
+    """``env.reset`` options of an episode: the number of surrounding vehicles, or the
+    steady-traffic flag."""
+    return {"steady": True} if task.steady else {"n_vehicles": task.n_vehicles}
 
 
 # ----------------------------------------------------------------------------- one episode
@@ -762,6 +778,7 @@ def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
                     "run_seed": config.seed,
                     "episode_seed": "SeedSequence([run_seed, index]).generate_state(1)[0] & 0x7FFFFFFF",
                     "n_vehicles": "default_rng(episode_seed).integers(min_vehicles, max_vehicles+1)",
+                    "steady": "then default_rng(episode_seed).random() < steady_fraction (if > 0)",
                     "policy": "default_rng([episode_seed, 1])",
                 },
                 "versions": package_versions(),
@@ -1007,6 +1024,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-vehicles", type=int, default=0)
     parser.add_argument("--max-vehicles", type=int, default=70)
     parser.add_argument("--persistence", type=float, default=0.8, help="high-level: P(keep previous action)")
+    parser.add_argument("--steady-fraction", type=float, default=0.0,
+                        help="P(steady-traffic scene) per episode (default 0: none)")  # fmt: skip
     parser.add_argument("--greedy-fraction", type=float, default=0.0,
                         help="options: P(greedy gap) per decision, else uniform (0: the paper)")  # fmt: skip
     parser.add_argument("--branch-actions", type=int, default=0,
@@ -1040,6 +1059,7 @@ def run(args: argparse.Namespace) -> int:
         min_vehicles=args.min_vehicles,
         max_vehicles=args.max_vehicles,
         persistence=args.persistence,
+        steady_fraction=args.steady_fraction,
         greedy_fraction=args.greedy_fraction,
         branch_actions=args.branch_actions,
         rollout_horizon=args.rollout_horizon,

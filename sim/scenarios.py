@@ -146,6 +146,51 @@ def critical_brake_to_merge() -> Scenario:
     )
 
 
+STEADY_SPEED_RANGE: tuple[float, float] = (15.0, 25.0)
+"""Common speed of a steady-traffic scene, uniform in this range [m/s]."""
+STEADY_LEADER_RANGE: tuple[float, float] = (15.0, 40.0)
+"""Centre distance of the ego's leader in a steady-traffic scene, uniform [m]."""
+STEADY_SPAN: tuple[float, float] = (-120.0, 90.0)
+"""Centre offsets of the other steady vehicles relative to the ego, uniform [m]."""
+STEADY_OTHERS: tuple[int, int] = (1, 7)
+"""Number of steady vehicles besides the ego's leader, uniform in this closed range."""
+STEADY_SPACING = 13.0
+"""Least centre distance between two vehicles of one lane (5 m cars, 8 m clearance) [m]."""
+
+
+def steady_traffic(seed: int, n_lanes: int = 3) -> Scenario:
+    """A random scene of the critical scenarios' kind: few slow vehicles that never change lanes.
+
+    A training family (an extension, ``docs/learner.md``): the ego and 2-8 "steady" vehicles
+    drive one common speed from :data:`STEADY_SPEED_RANGE` (below the ego's desired 30 m/s),
+    the vehicles at their desired speed; the ego's lane is always blocked by a leader
+    :data:`STEADY_LEADER_RANGE` ahead, the others sit anywhere in :data:`STEADY_SPAN` in any
+    lane. Whether a drop-back, a change or staying pays differs from scene to scene. Everything
+    is drawn from ``seed``; the two critical scenarios are single points of this family and are
+    not produced by it on purpose (their layouts are hand-tuned, ``docs/environment.md``).
+    """
+    name = f"steady_s{seed}"
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(name, -1, f"seed must be an int >= 0, got {seed!r}")
+    if n_lanes < 2:
+        raise ScenarioError(name, seed, f"n_lanes must be >= 2, got {n_lanes!r}")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EAD]))
+    v = float(rng.uniform(*STEADY_SPEED_RANGE))
+    ego_lane = int(rng.integers(n_lanes))
+    leader_ds = float(rng.uniform(*STEADY_LEADER_RANGE))
+    occupied: list[tuple[int, float]] = [(ego_lane, 0.0), (ego_lane, leader_ds)]
+    for _ in range(int(rng.integers(STEADY_OTHERS[0], STEADY_OTHERS[1] + 1))):
+        for _attempt in range(50):
+            lane, ds = int(rng.integers(n_lanes)), float(rng.uniform(*STEADY_SPAN))
+            if all(lane != o_lane or abs(ds - o_ds) >= STEADY_SPACING for o_lane, o_ds in occupied):
+                occupied.append((lane, ds))
+                break
+    vehicles = tuple(_steady(f"V{i}", lane, ds, v) for i, (lane, ds) in enumerate(occupied[1:]))
+    return Scenario(
+        name=name, seed=seed, ego=EgoPlacement(lane=ego_lane, s=CRITICAL_EGO_S, speed=v), vehicles=vehicles
+    )
+
+
 def critical_scenarios() -> tuple[Scenario, ...]:
     """Both critical scenarios of the paper."""
     return (critical_boxed_in(), critical_brake_to_merge())

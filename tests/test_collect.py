@@ -28,6 +28,7 @@ from rlselect.collect import (
     branching_env,
     collect,
     episode_task,
+    reset_options,
     rollout_returns,
     run_episode,
 )
@@ -206,6 +207,22 @@ def test_greedy_fraction_is_validated_and_older_datasets_resume(tmp_path: Path) 
         collect(_config(root, 40, greedy_fraction=0.5), progress=False)
 
 
+def test_steady_fraction_draws_steady_scenes_and_leaves_other_datasets_unchanged() -> None:
+    def tasks(n: int, **kw: Any) -> list[EpisodeTask]:
+        return [episode_task(CollectConfig(out="x", transitions=1, seed=3, **kw), i) for i in range(n)]
+
+    plain, mixed = tasks(300), tasks(300, steady_fraction=0.25)
+    assert not any(t.steady for t in plain)
+    assert [(t.seed, t.n_vehicles) for t in mixed] == [(t.seed, t.n_vehicles) for t in plain]
+    assert 0.15 < np.mean([t.steady for t in mixed]) < 0.35
+    assert all(t.steady for t in tasks(20, steady_fraction=1.0))
+    steady = next(t for t in mixed if t.steady)
+    assert reset_options(steady) == {"steady": True}
+    assert reset_options(plain[0]) == {"n_vehicles": plain[0].n_vehicles}
+    with pytest.raises(CollectError, match="steady_fraction"):
+        CollectConfig(out="x", transitions=1, steady_fraction=-0.1)
+
+
 def test_config_validation_and_overrides() -> None:
     with pytest.raises(CollectError, match="mode"):
         CollectConfig(out="x", transitions=1, mode="fly")
@@ -367,15 +384,17 @@ def test_real_sumo_collect_then_train(tmp_path: Path) -> None:
     assert trainer.train(progress=False).checkpoint is not None
 
 
-def _real_sumo_episode(libsumo: Any, config: CollectConfig, tmp: Path) -> tuple[Any, dict[str, np.ndarray]]:
-    """One episode of ``config`` in a real SUMO (seed 11, 40 vehicles): its record and arrays."""
+def _real_sumo_episode(
+    libsumo: Any, config: CollectConfig, tmp: Path, task: EpisodeTask | None = None
+) -> tuple[Any, dict[str, np.ndarray]]:
+    """One episode of ``config`` in a real SUMO (default: seed 11, 40 vehicles): its record and arrays."""
     from rlselect.collect import make_sumo_env
 
     if libsumo.simulation.isLoaded():  # a test elsewhere left its simulation open
         libsumo.close()
     env = make_sumo_env("options", config.env_overrides)
     try:
-        record, _ = run_episode(env, EpisodeTask(index=0, seed=11, n_vehicles=40), config, tmp)
+        record, _ = run_episode(env, task or EpisodeTask(index=0, seed=11, n_vehicles=40), config, tmp)
     finally:
         env.close()
     return record, read_chunk(tmp, record)
@@ -408,6 +427,19 @@ def test_real_sumo_rollout_labels(tmp_path: Path) -> None:
     # A 3-s return of rewards <= 1 (the penalty is <= 0) over >= 3 intervals.
     assert (arrays["duration"] >= 3.0).all() and (arrays["reward"] <= arrays["duration"]).all()
     assert (arrays["reward"] > 0.0).all()
+
+
+@pytest.mark.sumo
+def test_real_sumo_rollout_labels_in_a_steady_scene(tmp_path: Path) -> None:
+    libsumo = pytest.importorskip("libsumo")
+
+    config = CollectConfig(out=str(tmp_path), transitions=1, rollout_horizon=3.0, max_episode_transitions=3,
+                           steady_fraction=1.0, env_overrides={"episode_duration": 12.0})  # fmt: skip
+    task = EpisodeTask(index=0, seed=5, n_vehicles=0, steady=True)
+    record, arrays = _real_sumo_episode(libsumo, config, tmp_path, task)
+    assert record.count >= 2 and arrays["terminal"].all() and (arrays["reward"] > 0.0).all()
+    # The scene's vehicles (2-8), not a random one's, are around the ego.
+    assert 2 <= int(arrays["obs/vehicles_mask"][0].sum()) <= 8
 
 
 def test_stalled_worker_is_killed_and_its_episode_redone(tmp_path: Path) -> None:
