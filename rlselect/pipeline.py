@@ -47,6 +47,9 @@ class CollectStage:
 
     transitions: int = 500_000
     """Target transitions per dataset (the paper: ~5e5)."""
+    options_transitions: int | None = None
+    """Target of the options dataset alone (None: ``transitions``); rollout labels cost
+    ``rollout_horizon`` seconds of simulation each, so such a dataset is smaller."""
     min_vehicles: int = 0
     max_vehicles: int = 70
     """Surrounding vehicles per episode, uniform in [min, max] (the paper: 0 to 70)."""
@@ -62,8 +65,21 @@ class CollectStage:
     """Options dataset: probability that a decision takes the greedy agent's gap (0: the paper's
     random policy; ``rlselect.collect.CollectConfig.greedy_fraction``). The high-level data
     keeps its own policy."""
+    rollout_horizon: float = 0.0
+    """Options dataset: label every proposal with its return over this many seconds of "the
+    gap, then greedy" (0: off, the paper's data; ``rlselect.collect.CollectConfig.
+    rollout_horizon``) [s]. The high-level data keeps its transitions."""
+    steady_fraction: float = 0.0
+    """Both datasets: probability of a steady-traffic scene per episode (0: the paper's random
+    traffic; ``rlselect.collect.CollectConfig.steady_fraction``)."""
     env: Mapping[str, Any] = field(default_factory=dict)
     """sim.HighwayConfig overrides during collection (dotted keys)."""
+
+    def target(self, mode: str) -> int:
+        """Target transitions of the ``mode`` dataset."""
+        if mode == "options" and self.options_transitions is not None:
+            return self.options_transitions
+        return self.transitions
 
 
 @dataclass(frozen=True, slots=True)
@@ -156,8 +172,18 @@ def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
     for a in cfg.evaluate.agents:
         if a not in AGENT_KINDS:
             raise ValueError(f"evaluate.agents: unknown agent {a!r}")
-    if cfg.train.models < 1 or cfg.collect.transitions < 1 or cfg.workers < 1:
-        raise ValueError("train.models, collect.transitions and workers must be >= 1")
+    if cfg.train.models < 1 or min(cfg.collect.target(m) for m in LEARNED) < 1 or cfg.workers < 1:
+        raise ValueError(
+            "train.models, collect.transitions, collect.options_transitions and workers must be >= 1"
+        )
+    if cfg.collect.rollout_horizon < 0 or (
+        cfg.collect.rollout_horizon > 0 and cfg.collect.branch_actions > 0
+    ):
+        raise ValueError(
+            "collect.rollout_horizon must be >= 0 and cannot be combined with collect.branch_actions"
+        )
+    if not 0.0 <= cfg.collect.steady_fraction <= 1.0:
+        raise ValueError(f"collect.steady_fraction must be in [0, 1], got {cfg.collect.steady_fraction!r}")
     from sim.config import HighwayConfig
 
     env_gamma = float(cfg.collect.env.get("gamma", HighwayConfig().gamma))
@@ -214,11 +240,11 @@ def collect_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str,
         done = 0
         if (root / "manifest.json").exists():
             done = read_manifest(root).total
-        if done < c.transitions:
+        if done < c.target(mode):
             collect(
                 CollectConfig(
                     out=str(root),
-                    transitions=c.transitions,
+                    transitions=c.target(mode),
                     workers=cfg.workers,
                     mode=mode,
                     seed=c.seed + i,
@@ -227,12 +253,33 @@ def collect_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str,
                     persistence=c.persistence,
                     branch_actions=c.branch_actions if mode == "options" else 0,
                     greedy_fraction=c.greedy_fraction if mode == "options" else 0.0,
+                    rollout_horizon=c.rollout_horizon if mode == "options" else 0.0,
+                    steady_fraction=c.steady_fraction,
                     env_overrides=dict(c.env),
                 ),
                 progress=progress,
             )
         sizes[mode] = read_manifest(root).total
     return sizes
+
+
+def _steady_text(c: CollectStage) -> str:
+    return f", {c.steady_fraction:.0%} steady-traffic scenes" if c.steady_fraction > 0 else ""
+
+
+def options_data_description(c: CollectStage) -> str:
+    """How the options dataset was collected, in words (for the report)."""
+    if c.greedy_fraction == 1.0:
+        policy = "greedy option policy"
+    elif c.greedy_fraction > 0:
+        policy = f"greedy gap with probability {c.greedy_fraction:g}, else a random proposal"
+    else:
+        policy = "random option policy"
+    if c.rollout_horizon > 0:
+        policy += f", every proposal labelled with its {c.rollout_horizon:g}-s rollout return"
+    elif c.branch_actions > 0:
+        policy += f", up to {c.branch_actions} other proposals branched per decision"
+    return policy + _steady_text(c)
 
 
 @dataclass(frozen=True, slots=True)
@@ -438,9 +485,9 @@ def run_pipeline(
     e = cfg.evaluate
     facts: dict[str, str] = {
         "configuration": config_path or cfg.name,
-        "options dataset": f"{sizes['options']} transitions (random option policy)",
+        "options dataset": f"{sizes['options']} transitions ({options_data_description(cfg.collect)})",
         "high-level dataset": f"{sizes['highlevel']} transitions (persistent pseudo-random policy, "
-        f"p_keep = {cfg.collect.persistence})",
+        f"p_keep = {cfg.collect.persistence}{_steady_text(cfg.collect)})",
         **_train_facts(out, checkpoints),
         "hyper-parameters": f"lr {cfg.train.lr:g}, tau {cfg.train.tau:g}, batch {cfg.train.batch_size}, "
         f"gamma {cfg.train.gamma}, phi {cfg.train.phi_hidden}/{cfg.train.phi_out}, "

@@ -204,12 +204,16 @@ def data_value_offset(data: TransitionTensors, data_gamma: float, gamma: float) 
     ``mean r`` is the reward per decision interval, ``sum R / sum S_k(data_gamma)`` over the
     transitions (each option's stored reward R is discounted with ``data_gamma`` inside,
     :func:`option_discount_sum`). It is the value of a state whose future earns the data's mean
-    reward forever: a starting point for ``NetworkConfig.value_offset``, not a target.
+    reward forever: a starting point for ``NetworkConfig.value_offset``, not a target. Data of
+    terminal transitions only (rollout labels, ``collect --rollout-horizon``) has no future:
+    its scale is the mean label, ``mean R``.
     """
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"data_value_offset: needs gamma < 1, got {gamma}")
     if data.size == 0:
         raise ValueError("data_value_offset: the dataset is empty")
+    if bool(data.terminal.all()):
+        return float(data.reward.to(torch.float64).mean())
     k = data.duration.to(torch.float64)
     per_interval = data.reward.to(torch.float64).sum() / option_discount_sum(k, data_gamma).sum()
     return float(per_interval) / (1.0 - gamma)

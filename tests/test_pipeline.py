@@ -91,6 +91,50 @@ def test_branch_variants_change_only_the_options_data(
     assert seen == {"options": options, "highlevel": (0, 0.0)}
 
 
+def test_rollout_labels_and_steady_scenes_reach_their_datasets(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import rlselect.collect as collect_module
+    from rlselect.pipeline import collect_stage, options_data_description
+
+    collect = {**TINY["collect"], "transitions": 500, "options_transitions": 120, "rollout_horizon": 20.0,
+               "greedy_fraction": 0.8, "steady_fraction": 0.25}  # fmt: skip
+    cfg = config_from_dict({**TINY, "collect": collect})
+    seen: dict[str, tuple[int, float, float, float]] = {}
+
+    def fake_collect(config: collect_module.CollectConfig, progress: bool = True) -> None:
+        seen[config.mode] = (
+            config.transitions,
+            config.rollout_horizon,
+            config.steady_fraction,
+            config.greedy_fraction,
+        )
+
+    monkeypatch.setattr(collect_module, "collect", fake_collect)
+    monkeypatch.setattr("rlselect.dataset.read_manifest", lambda root: type("M", (), {"total": 0})())
+    collect_stage(cfg, tmp_path, progress=False)
+    assert seen == {"options": (120, 20.0, 0.25, 0.8), "highlevel": (500, 0.0, 0.25, 0.0)}
+    assert options_data_description(cfg.collect) == (
+        "greedy gap with probability 0.8, else a random proposal, every proposal labelled with its "
+        "20-s rollout return, 25% steady-traffic scenes"
+    )
+    assert options_data_description(load_config(CONFIG_DIR / "local.json").collect) == "random option policy"
+
+
+@pytest.mark.parametrize(
+    ("collect", "message"),
+    [
+        ({"rollout_horizon": 20.0, "branch_actions": 4}, r"cannot be combined with collect.branch_actions"),
+        ({"rollout_horizon": -1.0}, r"rollout_horizon must be >= 0"),
+        ({"steady_fraction": 1.5}, r"steady_fraction must be in \[0, 1\]"),
+        ({"options_transitions": 0}, r"collect.options_transitions"),
+    ],
+)
+def test_bad_collection_settings_are_named(collect: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        config_from_dict({**TINY, "collect": {**TINY["collect"], **collect}})
+
+
 def test_greedy_target_variant_changes_only_the_options_training_and_the_feature() -> None:
     from rlselect.pipeline import TrainJob, _train_config
 

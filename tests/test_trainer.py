@@ -364,3 +364,5 @@ def test_data_value_offset_is_the_mean_interval_reward_over_one_minus_gamma() ->
             parse_value_offset(bad, data, 0.99, 0.99)
     with pytest.raises(ValueError, match="gamma < 1"):
         data_value_offset(data, 0.99, 1.0)
+    labels = data._replace(terminal=torch.ones(4, dtype=torch.bool))  # rollout labels: no future
+    assert data_value_offset(labels, 0.99, 0.99) == pytest.approx(float(labels.reward.mean()))
