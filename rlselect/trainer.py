@@ -554,8 +554,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner-prior", type=float, default=d.network.planner_prior, metavar="W",
                         help="add W * min(1, v_g / v_des) to q (needs the speed feature)")  # fmt: skip
     parser.add_argument("--value-offset", default="0", metavar="V",
-                        help="add V to every q, or 'auto': mean reward / (1 - gamma) of the data "
-                        "(extension; 0 = paper)")  # fmt: skip
+                        help="add V to every q, or 'auto': mean reward / (1 - gamma) of the data, "
+                        "the mean label of rollout labels (extension; 0 = paper)")  # fmt: skip
     parser.add_argument("--change-penalty", type=float, default=None, metavar="P",
                         help="options: train with action-change penalty P (extension)")  # fmt: skip
     parser.add_argument("--rediscount", action="store_true",
