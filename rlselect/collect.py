@@ -115,6 +115,8 @@ class CollectConfig:
     (:func:`sim.scenarios.steady_traffic`: few slow vehicles that never change lanes, the kind
     of the critical scenarios) instead of random traffic (0: the paper's data; an extension,
     session 11, ``docs/learner.md``)."""
+    steady_boxed: bool = False
+    """Steady scenes in the "boxed" layout: a blocker next to the ego in every other lane."""
     greedy_fraction: float = 0.0
     """Options policy: probability that a decision takes the greedy agent's gap instead of a
     uniform draw (0: the paper's random policy; an extension, ``docs/learner.md``)."""
@@ -191,8 +193,9 @@ class EpisodeTask:
     """Scene and policy seed, derived from (run seed, index)."""
     n_vehicles: int
     """Surrounding vehicles of the scene (random traffic)."""
-    steady: bool = False
-    """The scene is :func:`sim.scenarios.steady_traffic` of ``seed`` (``n_vehicles`` unused)."""
+    scene: str = "random"
+    """"random" (``n_vehicles`` random vehicles), "steady" or "boxed"
+    (:func:`sim.scenarios.steady_traffic` of ``seed``, ``n_vehicles`` unused)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -229,7 +232,8 @@ def episode_task(config: CollectConfig, index: int) -> EpisodeTask:
     n_vehicles = int(rng.integers(config.min_vehicles, config.max_vehicles + 1))
     # Drawn after n_vehicles, and only when enabled: datasets without steady scenes keep their tasks.
     steady = config.steady_fraction > 0.0 and bool(rng.random() < config.steady_fraction)
-    return EpisodeTask(index=index, seed=seed, n_vehicles=n_vehicles, steady=steady)
+    scene = ("boxed" if config.steady_boxed else "steady") if steady else "random"
+    return EpisodeTask(index=index, seed=seed, n_vehicles=n_vehicles, scene=scene)
 
 
 # ----------------------------------------------------------------------------- policies
@@ -383,7 +387,7 @@ class ScenarioResetEnv:
 
     ``reset(seed=s, options={"n_vehicles": n})`` becomes
     ``reset(seed=s, options={"scenario": sim.scenarios.random(n, s)})``, and
-    ``options={"steady": True}`` becomes ``sim.scenarios.steady_traffic(s)``.
+    ``options={"scene": "steady" | "boxed"}`` becomes ``sim.scenarios.steady_traffic(s)``.
     """
 
     def __init__(self, env: Any) -> None:
@@ -394,13 +398,16 @@ class ScenarioResetEnv:
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
         """Start the random scene of ``seed`` with ``options["n_vehicles"]`` vehicles, or its
-        steady-traffic scene with ``options["steady"]``."""
+        steady-traffic scene with ``options["scene"]``."""
         from sim import scenarios
 
         options = dict(options or {})
-        if options.get("steady") and seed is not None:
+        scene = options.get("scene")
+        if scene in ("steady", "boxed") and seed is not None:
             n_lanes = int(self.unwrapped.config.n_lanes)
-            options = {"scenario": scenarios.steady_traffic(int(seed), n_lanes=n_lanes)}
+            options = {
+                "scenario": scenarios.steady_traffic(int(seed), n_lanes=n_lanes, boxed=scene == "boxed")
+            }
         elif "n_vehicles" in options and seed is not None:
             options = {"scenario": scenarios.random(int(options.pop("n_vehicles")), int(seed))}
         result: tuple[Any, dict[str, Any]] = self.env.reset(seed=seed, options=options)
@@ -436,8 +443,8 @@ def describe_env(env: Any) -> Any:
 
 def reset_options(task: EpisodeTask) -> dict[str, Any]:
     """``env.reset`` options of an episode: the number of surrounding vehicles, or the
-    steady-traffic flag."""
-    return {"steady": True} if task.steady else {"n_vehicles": task.n_vehicles}
+    steady-traffic scene."""
+    return {"n_vehicles": task.n_vehicles} if task.scene == "random" else {"scene": task.scene}
 
 
 # ----------------------------------------------------------------------------- one episode
@@ -778,7 +785,8 @@ def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
                     "run_seed": config.seed,
                     "episode_seed": "SeedSequence([run_seed, index]).generate_state(1)[0] & 0x7FFFFFFF",
                     "n_vehicles": "default_rng(episode_seed).integers(min_vehicles, max_vehicles+1)",
-                    "steady": "then default_rng(episode_seed).random() < steady_fraction (if > 0)",
+                    "scene": "steady (boxed) if default_rng(episode_seed).random() < steady_fraction, "
+                    "drawn after n_vehicles, only if steady_fraction > 0",
                     "policy": "default_rng([episode_seed, 1])",
                 },
                 "versions": package_versions(),
@@ -1026,6 +1034,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--persistence", type=float, default=0.8, help="high-level: P(keep previous action)")
     parser.add_argument("--steady-fraction", type=float, default=0.0,
                         help="P(steady-traffic scene) per episode (default 0: none)")  # fmt: skip
+    parser.add_argument("--steady-boxed", action="store_true", help="steady scenes in the boxed layout")
     parser.add_argument("--greedy-fraction", type=float, default=0.0,
                         help="options: P(greedy gap) per decision, else uniform (0: the paper)")  # fmt: skip
     parser.add_argument("--branch-actions", type=int, default=0,
@@ -1060,6 +1069,7 @@ def run(args: argparse.Namespace) -> int:
         max_vehicles=args.max_vehicles,
         persistence=args.persistence,
         steady_fraction=args.steady_fraction,
+        steady_boxed=args.steady_boxed,
         greedy_fraction=args.greedy_fraction,
         branch_actions=args.branch_actions,
         rollout_horizon=args.rollout_horizon,

@@ -72,6 +72,8 @@ class CollectStage:
     steady_fraction: float = 0.0
     """Both datasets: probability of a steady-traffic scene per episode (0: the paper's random
     traffic; ``rlselect.collect.CollectConfig.steady_fraction``)."""
+    steady_boxed: bool = False
+    """Steady scenes in the "boxed" layout (``rlselect.collect.CollectConfig.steady_boxed``)."""
     env: Mapping[str, Any] = field(default_factory=dict)
     """sim.HighwayConfig overrides during collection (dotted keys)."""
 
@@ -255,6 +257,7 @@ def collect_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str,
                     greedy_fraction=c.greedy_fraction if mode == "options" else 0.0,
                     rollout_horizon=c.rollout_horizon if mode == "options" else 0.0,
                     steady_fraction=c.steady_fraction,
+                    steady_boxed=c.steady_boxed,
                     env_overrides=dict(c.env),
                 ),
                 progress=progress,
@@ -264,7 +267,8 @@ def collect_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str,
 
 
 def _steady_text(c: CollectStage) -> str:
-    return f", {c.steady_fraction:.0%} steady-traffic scenes" if c.steady_fraction > 0 else ""
+    layout = " (boxed)" if c.steady_boxed else ""
+    return f", {c.steady_fraction:.0%} steady-traffic scenes{layout}" if c.steady_fraction > 0 else ""
 
 
 def options_data_description(c: CollectStage) -> str:

@@ -156,9 +156,11 @@ STEADY_OTHERS: tuple[int, int] = (1, 7)
 """Number of steady vehicles besides the ego's leader, uniform in this closed range."""
 STEADY_SPACING = 13.0
 """Least centre distance between two vehicles of one lane (5 m cars, 8 m clearance) [m]."""
+BOX_BLOCKER_RANGE: tuple[float, float] = (-10.0, 35.0)
+"""Boxed layout: centre offset of the blocker in the lane next to the ego, uniform [m]."""
 
 
-def steady_traffic(seed: int, n_lanes: int = 3) -> Scenario:
+def steady_traffic(seed: int, n_lanes: int = 3, boxed: bool = False) -> Scenario:
     """A random scene of the critical scenarios' kind: few slow vehicles that never change lanes.
 
     A training family (an extension, ``docs/learner.md``): the ego and 2-8 "steady" vehicles
@@ -168,17 +170,24 @@ def steady_traffic(seed: int, n_lanes: int = 3) -> Scenario:
     lane. Whether a drop-back, a change or staying pays differs from scene to scene. Everything
     is drawn from ``seed``; the two critical scenarios are single points of this family and are
     not produced by it on purpose (their layouts are hand-tuned, ``docs/environment.md``).
+
+    ``boxed`` (the "boxed" layout, its own random stream): the ego starts in an outer lane and
+    the lane next to it first gets a blocker :data:`BOX_BLOCKER_RANGE` from the ego, as in both
+    critical scenarios: the one way to a lane further away, which may be free, starts by dropping
+    back or by changing into a slow gap.
     """
-    name = f"steady_s{seed}"
+    name = f"{'boxed' if boxed else 'steady'}_s{seed}"
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ScenarioError(name, -1, f"seed must be an int >= 0, got {seed!r}")
     if n_lanes < 2:
         raise ScenarioError(name, seed, f"n_lanes must be >= 2, got {n_lanes!r}")
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EAD]))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xB0C5 if boxed else 0x5EAD]))
     v = float(rng.uniform(*STEADY_SPEED_RANGE))
-    ego_lane = int(rng.integers(n_lanes))
+    ego_lane = int(rng.choice([0, n_lanes - 1])) if boxed else int(rng.integers(n_lanes))
     leader_ds = float(rng.uniform(*STEADY_LEADER_RANGE))
     occupied: list[tuple[int, float]] = [(ego_lane, 0.0), (ego_lane, leader_ds)]
+    if boxed:
+        occupied.append((1 if ego_lane == 0 else n_lanes - 2, float(rng.uniform(*BOX_BLOCKER_RANGE))))
     for _ in range(int(rng.integers(STEADY_OTHERS[0], STEADY_OTHERS[1] + 1))):
         for _attempt in range(50):
             lane, ds = int(rng.integers(n_lanes)), float(rng.uniform(*STEADY_SPAN))

@@ -212,12 +212,14 @@ def test_steady_fraction_draws_steady_scenes_and_leaves_other_datasets_unchanged
         return [episode_task(CollectConfig(out="x", transitions=1, seed=3, **kw), i) for i in range(n)]
 
     plain, mixed = tasks(300), tasks(300, steady_fraction=0.25)
-    assert not any(t.steady for t in plain)
+    assert {t.scene for t in plain} == {"random"}
     assert [(t.seed, t.n_vehicles) for t in mixed] == [(t.seed, t.n_vehicles) for t in plain]
-    assert 0.15 < np.mean([t.steady for t in mixed]) < 0.35
-    assert all(t.steady for t in tasks(20, steady_fraction=1.0))
-    steady = next(t for t in mixed if t.steady)
-    assert reset_options(steady) == {"steady": True}
+    assert 0.15 < np.mean([t.scene == "steady" for t in mixed]) < 0.35
+    assert {t.scene for t in tasks(20, steady_fraction=1.0)} == {"steady"}
+    boxed = tasks(300, steady_fraction=0.25, steady_boxed=True)
+    assert [t.scene == "boxed" for t in boxed] == [t.scene == "steady" for t in mixed]
+    steady = next(t for t in mixed if t.scene == "steady")
+    assert reset_options(steady) == {"scene": "steady"}
     assert reset_options(plain[0]) == {"n_vehicles": plain[0].n_vehicles}
     with pytest.raises(CollectError, match="steady_fraction"):
         CollectConfig(out="x", transitions=1, steady_fraction=-0.1)
@@ -430,16 +432,17 @@ def test_real_sumo_rollout_labels(tmp_path: Path) -> None:
 
 
 @pytest.mark.sumo
-def test_real_sumo_rollout_labels_in_a_steady_scene(tmp_path: Path) -> None:
+def test_real_sumo_rollout_labels_in_steady_scenes(tmp_path: Path) -> None:
     libsumo = pytest.importorskip("libsumo")
 
     config = CollectConfig(out=str(tmp_path), transitions=1, rollout_horizon=3.0, max_episode_transitions=3,
                            steady_fraction=1.0, env_overrides={"episode_duration": 12.0})  # fmt: skip
-    task = EpisodeTask(index=0, seed=5, n_vehicles=0, steady=True)
-    record, arrays = _real_sumo_episode(libsumo, config, tmp_path, task)
-    assert record.count >= 2 and arrays["terminal"].all() and (arrays["reward"] > 0.0).all()
-    # The scene's vehicles (2-8), not a random one's, are around the ego.
-    assert 2 <= int(arrays["obs/vehicles_mask"][0].sum()) <= 8
+    for scene in ("steady", "boxed"):
+        task = EpisodeTask(index=0, seed=5, n_vehicles=0, scene=scene)
+        record, arrays = _real_sumo_episode(libsumo, config, tmp_path, task)
+        assert record.count >= 2 and arrays["terminal"].all() and (arrays["reward"] > 0.0).all()
+        # The scene's vehicles (2-8; boxed: 3-9), not a random one's, are around the ego.
+        assert 2 <= int(arrays["obs/vehicles_mask"][0].sum()) <= 10
 
 
 def test_stalled_worker_is_killed_and_its_episode_redone(tmp_path: Path) -> None:

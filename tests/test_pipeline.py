@@ -100,7 +100,7 @@ def test_rollout_labels_and_steady_scenes_reach_their_datasets(
     collect = {**TINY["collect"], "transitions": 500, "options_transitions": 120, "rollout_horizon": 20.0,
                "greedy_fraction": 0.8, "steady_fraction": 0.25}  # fmt: skip
     cfg = config_from_dict({**TINY, "collect": collect})
-    seen: dict[str, tuple[int, float, float, float]] = {}
+    seen: dict[str, tuple[Any, ...]] = {}
 
     def fake_collect(config: collect_module.CollectConfig, progress: bool = True) -> None:
         seen[config.mode] = (
@@ -108,12 +108,13 @@ def test_rollout_labels_and_steady_scenes_reach_their_datasets(
             config.rollout_horizon,
             config.steady_fraction,
             config.greedy_fraction,
+            config.steady_boxed,
         )
 
     monkeypatch.setattr(collect_module, "collect", fake_collect)
     monkeypatch.setattr("rlselect.dataset.read_manifest", lambda root: type("M", (), {"total": 0})())
     collect_stage(cfg, tmp_path, progress=False)
-    assert seen == {"options": (120, 20.0, 0.25, 0.8), "highlevel": (500, 0.0, 0.25, 0.0)}
+    assert seen == {"options": (120, 20.0, 0.25, 0.8, False), "highlevel": (500, 0.0, 0.25, 0.0, False)}
     assert options_data_description(cfg.collect) == (
         "greedy gap with probability 0.8, else a random proposal, every proposal labelled with its "
         "20-s rollout return, 25% steady-traffic scenes"

@@ -1,0 +1,83 @@
+"""What rollout labels say: how much the best gap of a decision beats greedy's, per scene family.
+
+A dataset collected with ``collect --rollout-horizon H`` stores, at every labelled decision, one
+terminal transition per proposal whose reward is that proposal's H-s return ("the gap, then
+greedy"). This script groups a dataset's rows into decisions (consecutive rows of one chunk
+with the same observation), finds greedy's gap in each (the planned-speed feature, the greedy
+agent's own rule: ``rlselect.targets.greedy_actions``) and prints, separately for random-traffic
+steady-traffic and boxed episodes (``collect --steady-fraction [--steady-boxed]``; the family of an episode is
+re-derived from its index with ``rlselect.collect.episode_task``), the number of decisions, how
+often greedy's gap has the best label, and quantiles of "best label minus greedy's label"
+[reward units; one unit over 20 s is about 1.5 m/s of average speed].
+
+    python experiments/label_stats.py runs/s11/data/mix20 > docs/data/s11/mix20_label_stats.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from rlselect.batch import ObsTensors
+from rlselect.collect import CollectConfig, episode_task
+from rlselect.dataset import read_chunk, read_manifest, read_metadata
+from rlselect.targets import greedy_actions
+
+
+def decision_gains(root: Path) -> dict[str, list[float]]:
+    """Best label minus greedy's label, per labelled decision, keyed by scene family."""
+    identity = read_metadata(root)["collect"]
+    config = CollectConfig(out=str(root), transitions=1, **identity)
+    gains: dict[str, list[float]] = {"random": [], "steady": [], "boxed": []}
+    for record in read_manifest(root).chunks:
+        arrays = read_chunk(root, record)
+        family = episode_task(config, record.episode).scene
+        rows_by_obs = itertools.groupby(range(record.count), key=lambda i: arrays["obs/gaps"][i].tobytes())
+        for _, group in rows_by_obs:
+            rows = list(group)
+            obs = ObsTensors(
+                ego=torch.as_tensor(arrays["obs/ego"][rows[:1]]),
+                vehicles=torch.as_tensor(arrays["obs/vehicles"][rows[:1]]),
+                vehicles_mask=torch.as_tensor(arrays["obs/vehicles_mask"][rows[:1]] != 0),
+                gaps=torch.as_tensor(arrays["obs/gaps"][rows[:1]]),
+                action_mask=torch.as_tensor(arrays["obs/action_mask"][rows[:1]] != 0),
+            )
+            greedy = int(greedy_actions(obs)[0])
+            labels = {int(arrays["action"][i]): float(arrays["reward"][i]) for i in rows}
+            if greedy in labels and len(labels) > 1:
+                gains[family].append(max(labels.values()) - labels[greedy])
+    return gains
+
+
+def summary(gains: list[float]) -> dict[str, Any]:
+    """Counts and quantiles of one family's gains."""
+    if not gains:
+        return {"decisions": 0}
+    g = np.asarray(gains)
+    q = np.quantile(g, [0.5, 0.75, 0.9, 0.99])
+    return {
+        "decisions": int(g.size),
+        "greedy_best_fraction": round(float(np.mean(g <= 0.0)), 3),
+        "gain_mean": round(float(g.mean()), 3),
+        "gain_q50_q75_q90_q99": [round(float(x), 3) for x in q],
+        "gain_over_1_fraction": round(float(np.mean(g > 1.0)), 3),
+    }
+
+
+def main() -> None:
+    """CLI: print the JSON summary of one dataset."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("data", type=Path, help="a dataset collected with --rollout-horizon")
+    args = parser.parse_args()
+    gains = decision_gains(args.data)
+    print(json.dumps({family: summary(g) for family, g in gains.items()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
