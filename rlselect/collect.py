@@ -116,7 +116,8 @@ class CollectConfig:
     of the critical scenarios) instead of random traffic (0: the paper's data; an extension,
     session 11, ``docs/learner.md``)."""
     steady_boxed: bool = False
-    """Steady scenes in the "boxed" layout: a blocker next to the ego in every other lane."""
+    """Steady scenes in the "boxed" layout: the ego in an outer lane, the lane beside it blocked
+    (:func:`sim.scenarios.steady_traffic` with ``boxed=True``)."""
     greedy_fraction: float = 0.0
     """Options policy: probability that a decision takes the greedy agent's gap instead of a
     uniform draw (0: the paper's random policy; an extension, ``docs/learner.md``)."""
@@ -403,7 +404,9 @@ class ScenarioResetEnv:
 
         options = dict(options or {})
         scene = options.get("scene")
-        if scene in ("steady", "boxed") and seed is not None:
+        if scene is not None and scene not in ("steady", "boxed"):
+            raise CollectError(f"reset option scene must be 'steady' or 'boxed', got {scene!r}")
+        if scene is not None and seed is not None:
             n_lanes = int(self.unwrapped.config.n_lanes)
             options = {
                 "scenario": scenarios.steady_traffic(int(seed), n_lanes=n_lanes, boxed=scene == "boxed")

@@ -23,6 +23,7 @@ from rlselect.collect import (
     PersistentRandomPolicy,
     RandomOptionPolicy,
     RolloutReturn,
+    ScenarioResetEnv,
     apply_overrides,
     branch_choices,
     branching_env,
@@ -223,6 +224,8 @@ def test_steady_fraction_draws_steady_scenes_and_leaves_other_datasets_unchanged
     assert reset_options(plain[0]) == {"n_vehicles": plain[0].n_vehicles}
     with pytest.raises(CollectError, match="steady_fraction"):
         CollectConfig(out="x", transitions=1, steady_fraction=-0.1)
+    with pytest.raises(CollectError, match="scene must be 'steady' or 'boxed'"):
+        ScenarioResetEnv(object()).reset(seed=1, options={"scene": "cubic"})
 
 
 def test_config_validation_and_overrides() -> None:
