@@ -422,30 +422,24 @@ def test_real_sumo_branched_episode(tmp_path: Path) -> None:
 
 
 @pytest.mark.sumo
-def test_real_sumo_rollout_labels(tmp_path: Path) -> None:
+@pytest.mark.parametrize("scene", ["random", "steady", "boxed"])
+def test_real_sumo_rollout_labels(tmp_path: Path, scene: str) -> None:
     libsumo = pytest.importorskip("libsumo")
 
+    random_scene = scene == "random"
     config = CollectConfig(out=str(tmp_path), transitions=1, rollout_horizon=3.0, max_episode_transitions=3,
+                           steady_fraction=0.0 if random_scene else 1.0,
                            env_overrides={"episode_duration": 12.0})  # fmt: skip
-    record, arrays = _real_sumo_episode(libsumo, config, tmp_path)
+    task = EpisodeTask(
+        index=0, seed=11 if random_scene else 5, n_vehicles=40 if random_scene else 0, scene=scene
+    )
+    record, arrays = _real_sumo_episode(libsumo, config, tmp_path, task)
     assert record.count >= 2 and arrays["terminal"].all()
     # A 3-s return of rewards <= 1 (the penalty is <= 0) over >= 3 intervals.
     assert (arrays["duration"] >= 3.0).all() and (arrays["reward"] <= arrays["duration"]).all()
     assert (arrays["reward"] > 0.0).all()
-
-
-@pytest.mark.sumo
-def test_real_sumo_rollout_labels_in_steady_scenes(tmp_path: Path) -> None:
-    libsumo = pytest.importorskip("libsumo")
-
-    config = CollectConfig(out=str(tmp_path), transitions=1, rollout_horizon=3.0, max_episode_transitions=3,
-                           steady_fraction=1.0, env_overrides={"episode_duration": 12.0})  # fmt: skip
-    for scene in ("steady", "boxed"):
-        task = EpisodeTask(index=0, seed=5, n_vehicles=0, scene=scene)
-        record, arrays = _real_sumo_episode(libsumo, config, tmp_path, task)
-        assert record.count >= 2 and arrays["terminal"].all() and (arrays["reward"] > 0.0).all()
-        # The scene's vehicles (2-8; boxed: 3-9), not a random one's, are around the ego.
-        assert 2 <= int(arrays["obs/vehicles_mask"][0].sum()) <= 10
+    if not random_scene:  # the scene's vehicles (2-8; boxed: 3-9), not 40 random ones, are around the ego
+        assert 2 <= int(arrays["obs/vehicles_mask"][0].sum()) <= 9
 
 
 def test_stalled_worker_is_killed_and_its_episode_redone(tmp_path: Path) -> None:
