@@ -163,7 +163,7 @@ BOX_BLOCKER_RANGE: tuple[float, float] = (-10.0, 35.0)
 def steady_traffic(seed: int, n_lanes: int = 3, boxed: bool = False) -> Scenario:
     """A random scene of the critical scenarios' kind: few slow vehicles that never change lanes.
 
-    A training family (an extension, ``docs/learner.md``): the ego and 2-8 "steady" vehicles
+    A training family (an extension, ``docs/learner.md``): the ego and 2-8 (boxed: 3-9) "steady" vehicles
     drive one common speed from :data:`STEADY_SPEED_RANGE` (below the ego's desired 30 m/s),
     the vehicles at their desired speed; the ego's lane is always blocked by a leader
     :data:`STEADY_LEADER_RANGE` ahead, the others sit anywhere in :data:`STEADY_SPAN` in any
