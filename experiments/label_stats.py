@@ -22,11 +22,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
-from rlselect.batch import ObsTensors
 from rlselect.collect import CollectConfig, episode_task
-from rlselect.dataset import read_chunk, read_manifest, read_metadata
+from rlselect.dataset import OBS_KEYS, ObsArrays, obs_to_tensors, read_chunk, read_manifest, read_metadata
 from rlselect.targets import greedy_actions
 
 
@@ -38,20 +36,14 @@ def decision_gains(root: Path) -> dict[str, list[float]]:
     for record in read_manifest(root).chunks:
         arrays = read_chunk(root, record)
         family = episode_task(config, record.episode).scene
+        obs = obs_to_tensors(ObsArrays(*(arrays[f"obs/{key}"] for key in OBS_KEYS)))
+        greedy = greedy_actions(obs).tolist()  # greedy's gap in every row's observation
         rows_by_obs = itertools.groupby(range(record.count), key=lambda i: arrays["obs/gaps"][i].tobytes())
         for _, group in rows_by_obs:
             rows = list(group)
-            obs = ObsTensors(
-                ego=torch.as_tensor(arrays["obs/ego"][rows[:1]]),
-                vehicles=torch.as_tensor(arrays["obs/vehicles"][rows[:1]]),
-                vehicles_mask=torch.as_tensor(arrays["obs/vehicles_mask"][rows[:1]] != 0),
-                gaps=torch.as_tensor(arrays["obs/gaps"][rows[:1]]),
-                action_mask=torch.as_tensor(arrays["obs/action_mask"][rows[:1]] != 0),
-            )
-            greedy = int(greedy_actions(obs)[0])
             labels = {int(arrays["action"][i]): float(arrays["reward"][i]) for i in rows}
-            if greedy in labels and len(labels) > 1:
-                gains[family].append(max(labels.values()) - labels[greedy])
+            if greedy[rows[0]] in labels and len(labels) > 1:
+                gains[family].append(max(labels.values()) - labels[greedy[rows[0]]])
     return gains
 
 
