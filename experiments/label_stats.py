@@ -4,11 +4,11 @@ A dataset collected with ``collect --rollout-horizon H`` stores, at every labell
 terminal transition per proposal whose reward is that proposal's H-s return ("the gap, then
 greedy"). This script groups a dataset's rows into decisions (consecutive rows of one chunk
 with the same observation), finds greedy's gap in each (the planned-speed feature, the greedy
-agent's own rule: ``rlselect.targets.greedy_actions``) and prints, separately for random-traffic
-steady-traffic and boxed episodes (``collect --steady-fraction [--steady-boxed]``; the family of an episode is
-re-derived from its index with ``rlselect.collect.episode_task``), the number of decisions, how
-often greedy's gap has the best label, and quantiles of "best label minus greedy's label"
-[reward units; one unit over 20 s is about 1.5 m/s of average speed].
+agent's own rule: ``rlselect.targets.greedy_actions``) and prints, separately for random-traffic,
+steady-traffic and boxed episodes (``collect --steady-fraction / --boxed-fraction``; the family
+of an episode is re-derived from its index with ``rlselect.collect.episode_task``), the number
+of decisions, how often greedy's gap has the best label, and quantiles of "best label minus
+greedy's label" [reward units; one unit over 20 s is about 1.5 m/s of average speed].
 
     python experiments/label_stats.py runs/s11/data/mix20 > docs/data/s11/mix20_label_stats.json
 """
@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from rlselect.collect import CollectConfig, episode_task
+from rlselect.collect import CollectConfig, episode_task, upgrade_identity
 from rlselect.dataset import OBS_KEYS, ObsArrays, obs_to_tensors, read_chunk, read_manifest, read_metadata
 from rlselect.targets import greedy_actions
 
 
 def decision_gains(root: Path) -> dict[str, list[float]]:
     """Best label minus greedy's label, per labelled decision, keyed by scene family."""
-    identity = read_metadata(root)["collect"]
+    identity = upgrade_identity(read_metadata(root)["collect"])
     config = CollectConfig(out=str(root), transitions=1, **identity)
     gains: dict[str, list[float]] = {"random": [], "steady": [], "boxed": []}
     for record in read_manifest(root).chunks:

@@ -111,13 +111,17 @@ class CollectConfig:
     persistence: float = 0.8
     """High-level policy: probability of keeping the previous action when it is possible."""
     steady_fraction: float = 0.0
-    """Probability that an episode's scene is a steady-traffic scene
+    """Probability that an episode's scene is an open steady-traffic scene
     (:func:`sim.scenarios.steady_traffic`: few slow vehicles that never change lanes, the kind
     of the critical scenarios) instead of random traffic (0: the paper's data; an extension,
     session 11, ``docs/learner.md``)."""
-    steady_boxed: bool = False
-    """Steady scenes in the "boxed" layout: the ego in an outer lane, the lane beside it blocked
-    (:func:`sim.scenarios.steady_traffic` with ``boxed=True``)."""
+    boxed_fraction: float = 0.0
+    """Probability of a steady scene in the "boxed" layout: the ego in an outer lane, the lane
+    beside it blocked (:func:`sim.scenarios.steady_traffic` with ``boxed=True``);
+    ``steady_fraction + boxed_fraction <= 1``."""
+    steady_episode_duration: float | None = None
+    """Time limit of the steady and boxed scenes [s] (``None``: the environment's
+    ``episode_duration``, as for random traffic)."""
     greedy_fraction: float = 0.0
     """Options policy: probability that a decision takes the greedy agent's gap instead of a
     uniform draw (0: the paper's random policy; an extension, ``docs/learner.md``)."""
@@ -155,6 +159,9 @@ class CollectConfig:
             "min_vehicles": 0 <= self.min_vehicles <= self.max_vehicles,
             "persistence": 0.0 <= self.persistence <= 1.0,
             "steady_fraction": 0.0 <= self.steady_fraction <= 1.0,
+            "boxed_fraction": 0.0 <= self.boxed_fraction <= 1.0 - self.steady_fraction,
+            "steady_episode_duration": self.steady_episode_duration is None
+            or self.steady_episode_duration > 0,
             "greedy_fraction": 0.0 <= self.greedy_fraction <= 1.0
             and (self.greedy_fraction == 0.0 or mode == "options"),
             "branch_actions": self.branch_actions >= 0,
@@ -197,6 +204,8 @@ class EpisodeTask:
     scene: str = "random"
     """"random" (``n_vehicles`` random vehicles), "steady" or "boxed"
     (:func:`sim.scenarios.steady_traffic` of ``seed``, ``n_vehicles`` unused)."""
+    episode_duration: float | None = None
+    """The scene's own time limit [s] (``None``: the environment's)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -232,9 +241,15 @@ def episode_task(config: CollectConfig, index: int) -> EpisodeTask:
     rng = np.random.default_rng(seed)
     n_vehicles = int(rng.integers(config.min_vehicles, config.max_vehicles + 1))
     # Drawn after n_vehicles, and only when enabled: datasets without steady scenes keep their tasks.
-    steady = config.steady_fraction > 0.0 and bool(rng.random() < config.steady_fraction)
-    scene = ("boxed" if config.steady_boxed else "steady") if steady else "random"
-    return EpisodeTask(index=index, seed=seed, n_vehicles=n_vehicles, scene=scene)
+    scene = "random"
+    if config.steady_fraction + config.boxed_fraction > 0.0:
+        u = float(rng.random())
+        if u < config.steady_fraction:
+            scene = "steady"
+        elif u < config.steady_fraction + config.boxed_fraction:
+            scene = "boxed"
+    duration = None if scene == "random" else config.steady_episode_duration
+    return EpisodeTask(index=index, seed=seed, n_vehicles=n_vehicles, scene=scene, episode_duration=duration)
 
 
 # ----------------------------------------------------------------------------- policies
@@ -388,7 +403,8 @@ class ScenarioResetEnv:
 
     ``reset(seed=s, options={"n_vehicles": n})`` becomes
     ``reset(seed=s, options={"scenario": sim.scenarios.random(n, s)})``, and
-    ``options={"scene": "steady" | "boxed"}`` becomes ``sim.scenarios.steady_traffic(s)``.
+    ``options={"scene": "steady" | "boxed"[, "episode_duration": T]}`` becomes
+    ``sim.scenarios.steady_traffic(s, boxed=..., episode_duration=T)``.
     """
 
     def __init__(self, env: Any) -> None:
@@ -408,9 +424,11 @@ class ScenarioResetEnv:
             raise CollectError(f"reset option scene must be 'steady' or 'boxed', got {scene!r}")
         if scene is not None and seed is not None:
             n_lanes = int(self.unwrapped.config.n_lanes)
-            options = {
-                "scenario": scenarios.steady_traffic(int(seed), n_lanes=n_lanes, boxed=scene == "boxed")
-            }
+            duration = options.get("episode_duration")
+            scenario = scenarios.steady_traffic(
+                int(seed), n_lanes=n_lanes, boxed=scene == "boxed", episode_duration=duration
+            )
+            options = {"scenario": scenario}
         elif "n_vehicles" in options and seed is not None:
             options = {"scenario": scenarios.random(int(options.pop("n_vehicles")), int(seed))}
         result: tuple[Any, dict[str, Any]] = self.env.reset(seed=seed, options=options)
@@ -446,8 +464,13 @@ def describe_env(env: Any) -> Any:
 
 def reset_options(task: EpisodeTask) -> dict[str, Any]:
     """``env.reset`` options of an episode: the number of surrounding vehicles, or the
-    steady-traffic scene."""
-    return {"n_vehicles": task.n_vehicles} if task.scene == "random" else {"scene": task.scene}
+    steady-traffic scene (with its time limit, when it has its own)."""
+    if task.scene == "random":
+        return {"n_vehicles": task.n_vehicles}
+    options: dict[str, Any] = {"scene": task.scene}
+    if task.episode_duration is not None:
+        options["episode_duration"] = task.episode_duration
+    return options
 
 
 # ----------------------------------------------------------------------------- one episode
@@ -758,6 +781,15 @@ def _directory_lock(root: Path) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+def upgrade_identity(stored: Mapping[str, Any]) -> dict[str, Any]:
+    """A stored collect identity in today's field names: session 11's ``steady_boxed=True``
+    with ``steady_fraction=F`` draws the same tasks as ``boxed_fraction=F``."""
+    data = dict(stored)
+    if data.pop("steady_boxed", False):
+        data["boxed_fraction"], data["steady_fraction"] = data.get("steady_fraction", 0.0), 0.0
+    return data
+
+
 def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
     """Load (resume) or create the manifest and metadata; refuse an incompatible resume."""
     metadata = read_metadata(root)
@@ -771,7 +803,7 @@ def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
         new = config.identity()
         # A setting added after a dataset was created counts as its default there.
         defaults = CollectConfig(out=config.out, transitions=1).identity()
-        old = {**defaults, **metadata.get("collect", {})}
+        old = {**defaults, **upgrade_identity(metadata.get("collect", {}))}
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
         if diff:
             raise CollectError(
@@ -788,8 +820,9 @@ def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
                     "run_seed": config.seed,
                     "episode_seed": "SeedSequence([run_seed, index]).generate_state(1)[0] & 0x7FFFFFFF",
                     "n_vehicles": "default_rng(episode_seed).integers(min_vehicles, max_vehicles+1)",
-                    "scene": "steady (boxed) if default_rng(episode_seed).random() < steady_fraction, "
-                    "drawn after n_vehicles, only if steady_fraction > 0",
+                    "scene": "u = default_rng(episode_seed).random() drawn after n_vehicles, only if "
+                    "steady_fraction + boxed_fraction > 0: steady if u < steady_fraction, boxed if "
+                    "u < steady_fraction + boxed_fraction",
                     "policy": "default_rng([episode_seed, 1])",
                 },
                 "versions": package_versions(),
@@ -1036,8 +1069,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-vehicles", type=int, default=70)
     parser.add_argument("--persistence", type=float, default=0.8, help="high-level: P(keep previous action)")
     parser.add_argument("--steady-fraction", type=float, default=0.0,
-                        help="P(steady-traffic scene) per episode (default 0: none)")  # fmt: skip
-    parser.add_argument("--steady-boxed", action="store_true", help="steady scenes in the boxed layout")
+                        help="P(open steady-traffic scene) per episode (default 0: none)")  # fmt: skip
+    parser.add_argument("--boxed-fraction", type=float, default=0.0,
+                        help="P(steady scene in the boxed layout) per episode (default 0: none)")  # fmt: skip
+    parser.add_argument("--steady-episode-duration", type=float, default=None, metavar="SECONDS",
+                        help="time limit of steady and boxed scenes (default: the env's)")  # fmt: skip
     parser.add_argument("--greedy-fraction", type=float, default=0.0,
                         help="options: P(greedy gap) per decision, else uniform (0: the paper)")  # fmt: skip
     parser.add_argument("--branch-actions", type=int, default=0,
@@ -1072,7 +1108,8 @@ def run(args: argparse.Namespace) -> int:
         max_vehicles=args.max_vehicles,
         persistence=args.persistence,
         steady_fraction=args.steady_fraction,
-        steady_boxed=args.steady_boxed,
+        boxed_fraction=args.boxed_fraction,
+        steady_episode_duration=args.steady_episode_duration,
         greedy_fraction=args.greedy_fraction,
         branch_actions=args.branch_actions,
         rollout_horizon=args.rollout_horizon,

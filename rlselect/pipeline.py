@@ -72,8 +72,12 @@ class CollectStage:
     steady_fraction: float = 0.0
     """Both datasets: probability of a steady-traffic scene per episode (0: the paper's random
     traffic; ``rlselect.collect.CollectConfig.steady_fraction``)."""
-    steady_boxed: bool = False
-    """Steady scenes in the "boxed" layout (``rlselect.collect.CollectConfig.steady_boxed``)."""
+    boxed_fraction: float = 0.0
+    """Both datasets: probability of a steady scene in the "boxed" layout per episode
+    (``rlselect.collect.CollectConfig.boxed_fraction``)."""
+    steady_episode_duration: float | None = None
+    """Time limit of the steady and boxed scenes [s] (``None``: ``env.episode_duration``;
+    ``rlselect.collect.CollectConfig.steady_episode_duration``)."""
     env: Mapping[str, Any] = field(default_factory=dict)
     """sim.HighwayConfig overrides during collection (dotted keys)."""
 
@@ -115,6 +119,10 @@ class TrainStage:
     options_value_offset: float | str = 0.0
     """Constant added to the options agent's q, or "auto": its data's mean reward per interval
     over 1 - gamma (``rlselect.trainer.data_value_offset``); 0: the paper."""
+    options_paper_gap_features: bool = False
+    """Train the options agent on the paper's 5 gap features only: the planned-speed column of
+    ``collect.env.gap_speed_feature`` data is dropped (``rlselect.trainer.paper_gap_features``);
+    evaluate it without the feature."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,8 +192,15 @@ def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
         raise ValueError(
             "collect.rollout_horizon must be >= 0 and cannot be combined with collect.branch_actions"
         )
-    if not 0.0 <= cfg.collect.steady_fraction <= 1.0:
-        raise ValueError(f"collect.steady_fraction must be in [0, 1], got {cfg.collect.steady_fraction!r}")
+    c = cfg.collect
+    if not 0.0 <= c.steady_fraction <= 1.0:
+        raise ValueError(f"collect.steady_fraction must be in [0, 1], got {c.steady_fraction!r}")
+    if not 0.0 <= c.boxed_fraction <= 1.0 - c.steady_fraction:
+        raise ValueError(
+            f"collect.boxed_fraction must be in [0, 1 - steady_fraction], got {c.boxed_fraction!r}"
+        )
+    if c.steady_episode_duration is not None and not c.steady_episode_duration > 0:
+        raise ValueError(f"collect.steady_episode_duration must be > 0, got {c.steady_episode_duration!r}")
     from sim.config import HighwayConfig
 
     env_gamma = float(cfg.collect.env.get("gamma", HighwayConfig().gamma))
@@ -214,6 +229,13 @@ def _check_options_training(cfg: ExperimentConfig) -> None:
                     "train.options_target_policy = 'greedy' reads greedy's gap from the planned-speed "
                     f"feature: set {stage}.env.gap_speed_feature = true"
                 )
+    if s.options_paper_gap_features and (
+        s.options_target_policy == "greedy" or cfg.evaluate.env.get("gap_speed_feature") is True
+    ):
+        raise ValueError(
+            "train.options_paper_gap_features drops the planned-speed feature: it needs "
+            "train.options_target_policy = 'max' and no evaluate.env.gap_speed_feature"
+        )
     offset = s.options_value_offset
     if isinstance(offset, str):
         if offset != "auto":
@@ -257,7 +279,8 @@ def collect_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str,
                     greedy_fraction=c.greedy_fraction if mode == "options" else 0.0,
                     rollout_horizon=c.rollout_horizon if mode == "options" else 0.0,
                     steady_fraction=c.steady_fraction,
-                    steady_boxed=c.steady_boxed,
+                    boxed_fraction=c.boxed_fraction,
+                    steady_episode_duration=c.steady_episode_duration,
                     env_overrides=dict(c.env),
                 ),
                 progress=progress,
@@ -267,8 +290,12 @@ def collect_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str,
 
 
 def _steady_text(c: CollectStage) -> str:
-    layout = " (boxed)" if c.steady_boxed else ""
-    return f", {c.steady_fraction:.0%} steady-traffic scenes{layout}" if c.steady_fraction > 0 else ""
+    parts = [f"{c.steady_fraction:.0%} steady-traffic scenes"] if c.steady_fraction > 0 else []
+    if c.boxed_fraction > 0:
+        parts.append(f"{c.boxed_fraction:.0%} boxed steady scenes")
+    if parts and c.steady_episode_duration is not None:
+        parts[-1] += f" ({c.steady_episode_duration:g}-s episodes)"
+    return "".join(f", {p}" for p in parts)
 
 
 def options_data_description(c: CollectStage) -> str:
@@ -360,12 +387,14 @@ def train_job(job: TrainJob) -> dict[str, Any]:
     import torch
 
     from rlselect.dataset import load_tensors
-    from rlselect.trainer import Trainer
+    from rlselect.trainer import Trainer, paper_gap_features
 
     torch.set_num_threads(1)
     out = Path(job.out)
     t0 = time.perf_counter()
     data = load_tensors(Path(job.data), mode=job.mode, gamma=job.stage.gamma)
+    if job.mode == "options" and job.stage.options_paper_gap_features:
+        data = paper_gap_features(data)
     config = _train_config(job, int(data.obs.gaps.shape[-1]), value_offset_of(job, data))
     trainer = Trainer(config, data, out_dir=out)
     trainer.resume()

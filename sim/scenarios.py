@@ -160,7 +160,9 @@ BOX_BLOCKER_RANGE: tuple[float, float] = (-10.0, 35.0)
 """Boxed layout: centre offset of the blocker in the lane next to the ego, uniform [m]."""
 
 
-def steady_traffic(seed: int, n_lanes: int = 3, boxed: bool = False) -> Scenario:
+def steady_traffic(
+    seed: int, n_lanes: int = 3, boxed: bool = False, episode_duration: float | None = None
+) -> Scenario:
     """A random scene of the critical scenarios' kind: few slow vehicles that never change lanes.
 
     A training family (an extension, ``docs/learner.md``): the ego and 2-8 (boxed: 3-9) "steady" vehicles
@@ -174,7 +176,8 @@ def steady_traffic(seed: int, n_lanes: int = 3, boxed: bool = False) -> Scenario
     ``boxed`` (the "boxed" layout, its own random stream): the ego starts in an outer lane and
     the lane next to it first gets a blocker :data:`BOX_BLOCKER_RANGE` from the ego, as in both
     critical scenarios: the one way to a lane further away, which may be free, starts by dropping
-    back or by changing into a slow gap.
+    back or by changing into a slow gap. ``episode_duration`` is the scene's own time limit [s]
+    (``None``: the config's).
     """
     name = f"{'boxed' if boxed else 'steady'}_s{seed}"
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -196,7 +199,11 @@ def steady_traffic(seed: int, n_lanes: int = 3, boxed: bool = False) -> Scenario
                 break
     vehicles = tuple(_steady(f"V{i}", lane, ds, v) for i, (lane, ds) in enumerate(occupied[1:]))
     return Scenario(
-        name=name, seed=seed, ego=EgoPlacement(lane=ego_lane, s=CRITICAL_EGO_S, speed=v), vehicles=vehicles
+        name=name,
+        seed=seed,
+        ego=EgoPlacement(lane=ego_lane, s=CRITICAL_EGO_S, speed=v),
+        vehicles=vehicles,
+        episode_duration=episode_duration,
     )
 
 

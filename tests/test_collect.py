@@ -7,6 +7,7 @@ marked ``sumo``.
 from __future__ import annotations
 
 import itertools
+import json
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,7 @@ from rlselect.collect import (
     run_episode,
 )
 from rlselect.dataset import load_transitions, read_chunk, read_manifest, read_metadata, verify_dataset
+from sim.scenarios import steady_traffic
 
 FAKE = "fake_highway_env:make_env"
 
@@ -191,7 +193,6 @@ def test_mixed_greedy_policy_mixes_the_greedy_gap_with_uniform_draws() -> None:
 
 
 def test_greedy_fraction_is_validated_and_older_datasets_resume(tmp_path: Path) -> None:
-    import json
 
     with pytest.raises(CollectError, match="greedy_fraction"):
         CollectConfig(out="x", transitions=1, greedy_fraction=1.5)
@@ -217,13 +218,61 @@ def test_steady_fraction_draws_steady_scenes_and_leaves_other_datasets_unchanged
     assert [(t.seed, t.n_vehicles) for t in mixed] == [(t.seed, t.n_vehicles) for t in plain]
     assert 0.15 < np.mean([t.scene == "steady" for t in mixed]) < 0.35
     assert {t.scene for t in tasks(20, steady_fraction=1.0)} == {"steady"}
-    boxed = tasks(300, steady_fraction=0.25, steady_boxed=True)
+    boxed = tasks(300, boxed_fraction=0.25)
     assert [t.scene == "boxed" for t in boxed] == [t.scene == "steady" for t in mixed]
     steady = next(t for t in mixed if t.scene == "steady")
     assert reset_options(steady) == {"scene": "steady"}
     assert reset_options(plain[0]) == {"n_vehicles": plain[0].n_vehicles}
     with pytest.raises(CollectError, match="steady_fraction"):
         CollectConfig(out="x", transitions=1, steady_fraction=-0.1)
+    with pytest.raises(CollectError, match="boxed_fraction"):
+        CollectConfig(out="x", transitions=1, steady_fraction=0.7, boxed_fraction=0.4)
+    with pytest.raises(CollectError, match="steady_episode_duration"):
+        CollectConfig(out="x", transitions=1, steady_episode_duration=0.0)
+
+
+def test_one_dataset_mixes_random_open_and_boxed_scenes_with_their_own_time_limit() -> None:
+    def tasks(**kw: Any) -> list[EpisodeTask]:
+        return [episode_task(CollectConfig(out="x", transitions=1, seed=3, **kw), i) for i in range(400)]
+
+    open_only, both = tasks(steady_fraction=0.2), tasks(steady_fraction=0.2, boxed_fraction=0.4,
+                                                        steady_episode_duration=40.0)  # fmt: skip
+    # The open scenes stay where they were; the boxed ones take the next 40 % of the draw.
+    assert [t.scene == "steady" for t in both] == [t.scene == "steady" for t in open_only]
+    assert 0.3 < np.mean([t.scene == "boxed" for t in both]) < 0.5
+    assert {t.episode_duration for t in both if t.scene != "random"} == {40.0}
+    assert {t.episode_duration for t in both if t.scene == "random"} == {None}
+    boxed = next(t for t in both if t.scene == "boxed")
+    assert reset_options(boxed) == {"scene": "boxed", "episode_duration": 40.0}
+
+    class Recorder:
+        unwrapped = type("U", (), {"config": type("C", (), {"n_lanes": 3})()})()
+
+        def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+            self.options = options
+            return {}, {}
+
+    env = Recorder()
+    ScenarioResetEnv(env).reset(seed=boxed.seed, options=reset_options(boxed))
+    scenario = env.options["scenario"]  # type: ignore[index]
+    assert scenario == steady_traffic(boxed.seed, boxed=True, episode_duration=40.0)
+    assert scenario.episode_duration == 40.0 and scenario.name == f"boxed_s{boxed.seed}"
+
+
+def test_a_session_11_boxed_dataset_resumes_under_the_new_field_names(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    collect(_config(root, 20, boxed_fraction=1.0), progress=False)
+    meta_path = root / "metadata.json"
+    meta = json.loads(meta_path.read_text())
+    # What session 11 stored: steady_boxed with the fraction under steady_fraction.
+    legacy = {
+        k: v for k, v in meta["collect"].items() if k not in ("boxed_fraction", "steady_episode_duration")
+    }
+    meta["collect"] = {**legacy, "steady_fraction": 1.0, "steady_boxed": True}
+    meta_path.write_text(json.dumps(meta))
+    assert collect(_config(root, 40, boxed_fraction=1.0), progress=False).transitions >= 40
+    with pytest.raises(CollectError, match="boxed_fraction"):
+        collect(_config(root, 60, steady_fraction=1.0), progress=False)
     with pytest.raises(CollectError, match="scene must be 'steady' or 'boxed'"):
         ScenarioResetEnv(object()).reset(seed=1, options={"scene": "cubic"})
 

@@ -98,7 +98,8 @@ def test_rollout_labels_and_steady_scenes_reach_their_datasets(
     from rlselect.pipeline import collect_stage, options_data_description
 
     collect = {**TINY["collect"], "transitions": 500, "options_transitions": 120, "rollout_horizon": 20.0,
-               "greedy_fraction": 0.8, "steady_fraction": 0.25}  # fmt: skip
+               "greedy_fraction": 0.8, "steady_fraction": 0.25, "boxed_fraction": 0.4,
+               "steady_episode_duration": 40.0}  # fmt: skip
     cfg = config_from_dict({**TINY, "collect": collect})
     seen: dict[str, tuple[Any, ...]] = {}
 
@@ -108,16 +109,20 @@ def test_rollout_labels_and_steady_scenes_reach_their_datasets(
             config.rollout_horizon,
             config.steady_fraction,
             config.greedy_fraction,
-            config.steady_boxed,
+            config.boxed_fraction,
+            config.steady_episode_duration,
         )
 
     monkeypatch.setattr(collect_module, "collect", fake_collect)
     monkeypatch.setattr("rlselect.dataset.read_manifest", lambda root: type("M", (), {"total": 0})())
     collect_stage(cfg, tmp_path, progress=False)
-    assert seen == {"options": (120, 20.0, 0.25, 0.8, False), "highlevel": (500, 0.0, 0.25, 0.0, False)}
+    assert seen == {
+        "options": (120, 20.0, 0.25, 0.8, 0.4, 40.0),
+        "highlevel": (500, 0.0, 0.25, 0.0, 0.4, 40.0),
+    }
     assert options_data_description(cfg.collect) == (
         "greedy gap with probability 0.8, else a random proposal, every proposal labelled with its "
-        "20-s rollout return, 25% steady-traffic scenes"
+        "20-s rollout return, 25% steady-traffic scenes, 40% boxed steady scenes (40-s episodes)"
     )
     assert options_data_description(load_config(CONFIG_DIR / "local.json").collect) == "random option policy"
 
@@ -128,6 +133,8 @@ def test_rollout_labels_and_steady_scenes_reach_their_datasets(
         ({"rollout_horizon": 20.0, "branch_actions": 4}, r"cannot be combined with collect.branch_actions"),
         ({"rollout_horizon": -1.0}, r"rollout_horizon must be >= 0"),
         ({"steady_fraction": 1.5}, r"steady_fraction must be in \[0, 1\]"),
+        ({"steady_fraction": 0.7, "boxed_fraction": 0.4}, r"boxed_fraction must be in \[0, 1 - steady"),
+        ({"steady_episode_duration": -1.0}, r"steady_episode_duration must be > 0"),
         ({"options_transitions": 0}, r"collect.options_transitions"),
     ],
 )
@@ -166,6 +173,22 @@ def test_the_options_value_offset_is_read_from_the_data_for_the_options_agent_on
     assert value_offset_of(fixed, data) == 12.5
 
 
+def test_rollout_config_is_session_11s_recipe_in_one_dataset() -> None:
+    from rlselect.pipeline import TrainJob, _train_config
+
+    cfg = load_config(CONFIG_DIR / "local-rollout.json")
+    local = load_config(CONFIG_DIR / "local.json")
+    c = cfg.collect
+    assert (c.target("options"), c.target("highlevel")) == (38_000, local.collect.transitions)
+    assert (c.greedy_fraction, c.rollout_horizon, c.steady_episode_duration) == (0.8, 20.0, 40.0)
+    assert 0 < c.steady_fraction < c.boxed_fraction and c.steady_fraction + c.boxed_fraction < 1
+    assert dict(c.env) == {"episode_duration": 80.0, "gap_speed_feature": True}
+    assert cfg.train.options_paper_gap_features and cfg.train.options_value_offset == "auto"
+    assert (cfg.train.models, cfg.evaluate) == (10, local.evaluate)
+    highlevel = _train_config(TrainJob("highlevel", 0, "d", "o", cfg.train), 5)
+    assert highlevel == _train_config(TrainJob("highlevel", 0, "d", "o", local.train), 5)
+
+
 @pytest.mark.parametrize(
     ("train", "message"),
     [
@@ -186,6 +209,32 @@ def test_the_greedy_target_needs_the_feature_in_the_evaluation_too() -> None:
     train = {**TINY["train"], "options_target_policy": "greedy"}
     with pytest.raises(ValueError, match=r"set evaluate.env.gap_speed_feature = true"):
         config_from_dict({**TINY, "collect": collect, "train": train})
+
+
+def test_paper_gap_features_train_the_options_agent_on_the_five_paper_features(tmp_path: Path) -> None:
+    from rlselect.collect import CollectConfig, collect
+    from rlselect.pipeline import TrainJob, TrainStage, train_job
+    from rlselect.trainer import TrainConfig, load_checkpoint
+
+    root = tmp_path / "data"
+    collect(CollectConfig(out=str(root), transitions=30, workers=1, env_factory="fake_highway_env:make_env",
+                          env_overrides={"gap_speed_feature": True}), progress=False)  # fmt: skip
+    for flag, gap_dim in ((False, 6), (True, 5)):
+        stage = TrainStage(models=1, steps=4, checkpoint_every=4, options_paper_gap_features=flag)
+        result = train_job(TrainJob("options", 0, str(root), str(tmp_path / f"run_{flag}"), stage))
+        config = TrainConfig.from_dict(load_checkpoint(Path(result["checkpoint"]))["config"])
+        assert (result["step"], config.network.gap_dim) == (4, gap_dim)
+    train = {**TINY["train"], "options_paper_gap_features": True}
+    assert config_from_dict({**TINY, "train": train}).train.options_paper_gap_features
+    feature = {"gap_speed_feature": True}
+    greedy_target = {**train, "options_target_policy": "greedy"}
+    evaluate = {**TINY["evaluate"], "env": feature}
+    for bad in (
+        {"train": greedy_target, "collect": {**TINY["collect"], "env": feature}, "evaluate": evaluate},
+        {"train": train, "evaluate": evaluate},
+    ):
+        with pytest.raises(ValueError, match="options_paper_gap_features drops the planned-speed feature"):
+            config_from_dict({**TINY, **bad})
 
 
 def test_a_train_gamma_other_than_the_collections_is_refused() -> None:

@@ -20,7 +20,7 @@ from gapplanner import GapId, ObjectState
 from sim.config import STEADY_TYPE, HighwayConfig, SensorConfig
 from sim.env import KEEP, LEFT, RIGHT, HighwayEnv, interval_reward
 from sim.errors import InvalidActionError, PlanningError, SnapshotError
-from sim.scenarios import Scenario, critical_boxed_in, critical_brake_to_merge, random
+from sim.scenarios import Scenario, critical_boxed_in, critical_brake_to_merge, random, steady_traffic
 from sim.traffic import EgoPlacement, VehiclePlacement
 
 pytestmark = pytest.mark.sumo
@@ -175,6 +175,14 @@ def test_episodes_run_to_the_end(make_env: Any, n: int) -> None:
         assert m["end_reason"] in ("time_limit", "collision"), report
         assert m["duration"] == pytest.approx(12.0) or m["collisions"] == 1, report
     assert m["distance"] > 0 and m["decisions"] >= 1, report
+
+
+def test_a_scenarios_own_time_limit_overrides_the_configs(make_env: Any) -> None:
+    env = make_env(episode_duration=12.0)
+    _, m = _run(env, seed=5, scenario=steady_traffic(5, boxed=True, episode_duration=4.0))
+    assert (m["end_reason"], m["duration"]) == ("time_limit", pytest.approx(4.0))
+    _, m = _run(env, seed=5, scenario=steady_traffic(5, boxed=True))
+    assert (m["end_reason"], m["duration"]) == ("time_limit", pytest.approx(12.0))
 
 
 def test_options_duration_discounting_and_reasking(make_env: Any) -> None:
