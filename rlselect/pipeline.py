@@ -294,7 +294,7 @@ def _steady_text(c: CollectStage) -> str:
     if c.boxed_fraction > 0:
         parts.append(f"{c.boxed_fraction:.0%} boxed steady scenes")
     if parts and c.steady_episode_duration is not None:
-        parts[-1] += f" ({c.steady_episode_duration:g}-s episodes)"
+        parts.append(f"steady scenes in {c.steady_episode_duration:g}-s episodes")
     return "".join(f", {p}" for p in parts)
 
 
