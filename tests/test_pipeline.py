@@ -122,7 +122,8 @@ def test_rollout_labels_and_steady_scenes_reach_their_datasets(
     }
     assert options_data_description(cfg.collect) == (
         "greedy gap with probability 0.8, else a random proposal, every proposal labelled with its "
-        "20-s rollout return, 25% steady-traffic scenes, 40% boxed steady scenes, steady scenes in 40-s episodes"
+        "20-s rollout return, 25% steady-traffic scenes, 40% boxed steady scenes, "
+        "steady scenes in 40-s episodes"
     )
     assert options_data_description(load_config(CONFIG_DIR / "local.json").collect) == "random option policy"
 
