@@ -252,39 +252,49 @@ def load_config(path: str | Path) -> ExperimentConfig:
 # ----------------------------------------------------------------------------- stages
 
 
-def collect_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str, int]:
-    """Collect (or complete) both datasets; returns transitions per dataset."""
-    from rlselect.collect import CollectConfig, collect
+DATASET_MODES: tuple[str, ...] = ("options", "highlevel")
+"""The two datasets, in collection order; dataset i is collected with seed ``collect.seed + i``."""
+
+
+def collect_config(cfg: ExperimentConfig, out: Path, mode: str) -> Any:
+    """The :class:`rlselect.collect.CollectConfig` of the ``mode`` dataset under ``out/data``."""
+    from rlselect.collect import CollectConfig
+
+    c = cfg.collect
+    options = mode == "options"
+    return CollectConfig(
+        out=str(out / "data" / mode),
+        transitions=c.target(mode),
+        workers=cfg.workers,
+        mode=mode,
+        seed=c.seed + DATASET_MODES.index(mode),
+        min_vehicles=c.min_vehicles,
+        max_vehicles=c.max_vehicles,
+        persistence=c.persistence,
+        branch_actions=c.branch_actions if options else 0,
+        greedy_fraction=c.greedy_fraction if options else 0.0,
+        rollout_horizon=c.rollout_horizon if options else 0.0,
+        steady_fraction=c.steady_fraction,
+        boxed_fraction=c.boxed_fraction,
+        steady_episode_duration=c.steady_episode_duration,
+        env_overrides=dict(c.env),
+    )
+
+
+def collect_stage(
+    cfg: ExperimentConfig, out: Path, progress: bool, modes: Sequence[str] = DATASET_MODES
+) -> dict[str, int]:
+    """Collect (or complete) the datasets of ``modes``; returns transitions per dataset."""
+    from rlselect.collect import collect
     from rlselect.dataset import read_manifest
 
     sizes: dict[str, int] = {}
-    c = cfg.collect
-    for i, mode in enumerate(("options", "highlevel")):
-        root = out / "data" / mode
-        done = 0
-        if (root / "manifest.json").exists():
-            done = read_manifest(root).total
-        if done < c.target(mode):
-            collect(
-                CollectConfig(
-                    out=str(root),
-                    transitions=c.target(mode),
-                    workers=cfg.workers,
-                    mode=mode,
-                    seed=c.seed + i,
-                    min_vehicles=c.min_vehicles,
-                    max_vehicles=c.max_vehicles,
-                    persistence=c.persistence,
-                    branch_actions=c.branch_actions if mode == "options" else 0,
-                    greedy_fraction=c.greedy_fraction if mode == "options" else 0.0,
-                    rollout_horizon=c.rollout_horizon if mode == "options" else 0.0,
-                    steady_fraction=c.steady_fraction,
-                    boxed_fraction=c.boxed_fraction,
-                    steady_episode_duration=c.steady_episode_duration,
-                    env_overrides=dict(c.env),
-                ),
-                progress=progress,
-            )
+    for mode in modes:
+        config = collect_config(cfg, out, mode)
+        root = Path(config.out)
+        done = read_manifest(root).total if (root / "manifest.json").exists() else 0
+        if done < config.transitions:
+            collect(config, progress=progress)
         sizes[mode] = read_manifest(root).total
     return sizes
 
