@@ -120,6 +120,9 @@ def test_rollout_labels_and_steady_scenes_reach_their_datasets(
         "options": (120, 20.0, 0.25, 0.8, 0.4, 40.0),
         "highlevel": (500, 0.0, 0.25, 0.0, 0.4, 40.0),
     }
+    seen.clear()
+    collect_stage(cfg, tmp_path, progress=False, modes=("options",))  # one dataset on its own
+    assert set(seen) == {"options"}
     assert options_data_description(cfg.collect) == (
         "greedy gap with probability 0.8, else a random proposal, every proposal labelled with its "
         "20-s rollout return, 25% steady-traffic scenes, 40% boxed steady scenes, "
