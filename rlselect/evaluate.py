@@ -1023,8 +1023,15 @@ def record_from_metrics(
     )
 
 
-def run_unit_in_sim(unit: EvalUnit, plan: EvalPlan, cache: dict[str, Any]) -> EpisodeRecord:
-    """Run ``unit`` in SUMO; ``cache`` keeps one environment per mode and the loaded agents."""
+def run_unit_in_sim(
+    unit: EvalUnit, plan: EvalPlan, cache: dict[str, Any], build: Callable[[EvalUnit], Agent] = build_agent
+) -> EpisodeRecord:
+    """Run ``unit`` in SUMO; ``cache`` keeps one environment per mode and the loaded agents.
+
+    ``build`` makes the unit's agent (default :func:`build_agent`); another one evaluates a
+    variant of an agent with this module's machinery, e.g.
+    ``run_evaluation(plan, out, runner=functools.partial(run_unit_in_sim, build=my_build))``
+    (a module-level ``my_build``, so that worker processes can unpickle it)."""
     mode = AGENT_KINDS[unit.agent].env_mode
     env_key = f"env:{mode}"
     if env_key not in cache:
@@ -1035,10 +1042,10 @@ def run_unit_in_sim(unit: EvalUnit, plan: EvalPlan, cache: dict[str, Any]) -> Ep
     # agent is built for its unit, so an episode never depends on the episodes run before it.
     agent_key = f"agent:{unit.agent}:{unit.model}:{unit.checkpoint}"
     if unit.checkpoint is None:
-        agent = build_agent(unit)
+        agent = build(unit)
     else:
         if agent_key not in cache:
-            cache[agent_key] = build_agent(unit)
+            cache[agent_key] = build(unit)
         agent = cache[agent_key]
     scenario = sim_scenario(unit.scenario)
     t0 = time.perf_counter()
