@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -11,6 +12,7 @@ from typing import Any
 
 import pytest
 
+from rlselect.agents import valid_actions
 from rlselect.evaluate import (
     ALL_DENSITIES,
     EpisodeRecord,
@@ -21,6 +23,7 @@ from rlselect.evaluate import (
     load_summary,
     paired_rows,
     run_evaluation,
+    run_unit_in_sim,
     write_results,
 )
 from rlselect.plots import write_plots
@@ -220,6 +223,36 @@ def test_reduced_sumo_evaluation_cli_writes_csv_json_png(tmp_path: Path) -> None
     assert len(rows) == 1 + 6
     assert main(argv) == 0  # resumed: nothing left to run
     assert json.loads((out / "summary.json").read_text())["episodes"] == 6
+
+
+class _LastProposal:
+    """A stand-in agent variant: always the last proposed gap; counts its decisions."""
+
+    def __init__(self) -> None:
+        self.decisions = 0
+
+    def reset(self) -> None:
+        """Stateless."""
+
+    def act(self, obs: Any, info: Any) -> int:
+        self.decisions += 1
+        return int(valid_actions(obs)[-1])
+
+
+@pytest.mark.sumo
+def test_a_custom_agent_builder_runs_through_the_sumo_runner(tmp_path: Path) -> None:
+    built: list[tuple[str, _LastProposal]] = []
+
+    def build(unit: EvalUnit) -> _LastProposal:
+        built.append((unit.key, _LastProposal()))
+        return built[-1][1]
+
+    plan = EvalPlan(agents=("greedy",), n_values=(20,), scenarios_per_n=2, critical=(), episode_seconds=6.0)
+    runner = functools.partial(run_unit_in_sim, build=build)
+    report = run_evaluation(plan, tmp_path / "eval", workers=0, runner=runner, progress=False)
+    assert [key for key, _ in built] == ["greedy/m000/eval_n20_0", "greedy/m000/eval_n20_1"]
+    assert all(agent.decisions >= 1 for _, agent in built)
+    assert len(report.records) == 2 and all(r.avg_speed > 0 for r in report.records)
 
 
 def test_claim_checks_report_a_violated_ordering_and_a_second_solver() -> None:
