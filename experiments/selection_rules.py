@@ -10,8 +10,6 @@ rule               action
 =================  ============================================================================
 ``greedy``         the greedy agent's gap (reference)
 ``m<k>``           argmax-q of model k alone (the evaluated options agent)
-``m<k>:<m>``       model k alone, greedy's gap unless its advantage over greedy's exceeds m
-                   (session 12: one model per agent, as the evaluation protocol has it)
 ``mean``           argmax of the mean q over the models
 ``anchor:<c>``     greedy's gap g unless some gap a has mean_k A_k - c * std_k A_k > 0,
                    A_k = q_k(a) - q_k(g) (deviate only when the ensemble is confident)
@@ -73,14 +71,12 @@ def choose(rule: str, q: NDArray[np.float64], mask: NDArray[Any], greedy: int) -
     c = float(arg) if arg else 0.0
     if name == "greedy":
         return greedy
-    if name.startswith("m") and name[1:].isdigit() and not arg:
+    if name.startswith("m") and name[1:].isdigit():
         return masked_argmax(q[int(name[1:])], mask)
     if name == "mean":
         return int(valid[np.argmax(q[:, valid].mean(axis=0))])
     advantage = q[:, valid] - q[:, [greedy]]  # (M, k) of every proposal over greedy's gap
-    if name.startswith("m") and name[1:].isdigit():
-        score = advantage[int(name[1:])] - c
-    elif name == "anchor":
+    if name == "anchor":
         score = advantage.mean(axis=0) - c * advantage.std(axis=0)
     elif name == "unanimous":
         score = advantage.min(axis=0) - c
