@@ -30,7 +30,7 @@ import os
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -256,6 +256,11 @@ DATASET_MODES: tuple[str, ...] = ("options", "highlevel")
 """The two datasets, in collection order; dataset i is collected with seed ``collect.seed + i``."""
 
 
+def learned_agents(cfg: ExperimentConfig) -> tuple[str, ...]:
+    """The learned agents that ``cfg`` evaluates: the datasets and models the pipeline builds."""
+    return tuple(m for m in DATASET_MODES if m in cfg.evaluate.agents)
+
+
 def collect_config(cfg: ExperimentConfig, out: Path, mode: str) -> Any:
     """The :class:`rlselect.collect.CollectConfig` of the ``mode`` dataset under ``out/data``."""
     from rlselect.collect import CollectConfig
@@ -428,8 +433,7 @@ def train_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str, l
         TrainJob(
             mode, s.seed + k, str(out / "data" / mode), str(out / "train" / mode / f"seed_{s.seed + k}"), s
         )
-        for mode in LEARNED
-        if mode in cfg.evaluate.agents
+        for mode in learned_agents(cfg)
         for k in range(s.models)
     ]
     todo = [j for j in jobs if not model_done(Path(j.out), s.steps)]
@@ -478,6 +482,18 @@ class PipelineResult:
     dataset_sizes: dict[str, int]
 
 
+def _dataset_facts(c: CollectStage, sizes: Mapping[str, int]) -> dict[str, str]:
+    facts: dict[str, str] = {}
+    if "options" in sizes:
+        facts["options dataset"] = f"{sizes['options']} transitions ({options_data_description(c)})"
+    if "highlevel" in sizes:
+        facts["high-level dataset"] = (
+            f"{sizes['highlevel']} transitions (persistent pseudo-random policy, "
+            f"p_keep = {c.persistence}{_steady_text(c)})"
+        )
+    return facts
+
+
 def _train_facts(out: Path, checkpoints: Mapping[str, Sequence[str]]) -> dict[str, str]:
     facts: dict[str, str] = {}
     for mode, paths in checkpoints.items():
@@ -510,7 +526,7 @@ def run_pipeline(
     t0 = time.perf_counter()
     stage_s: dict[str, float] = {}
     t = time.perf_counter()
-    sizes = collect_stage(cfg, out, progress)
+    sizes = collect_stage(cfg, out, progress, modes=learned_agents(cfg))
     stage_s["collect"] = time.perf_counter() - t
     t = time.perf_counter()
     checkpoints = train_stage(cfg, out, progress)
@@ -528,9 +544,7 @@ def run_pipeline(
     e = cfg.evaluate
     facts: dict[str, str] = {
         "configuration": config_path or cfg.name,
-        "options dataset": f"{sizes['options']} transitions ({options_data_description(cfg.collect)})",
-        "high-level dataset": f"{sizes['highlevel']} transitions (persistent pseudo-random policy, "
-        f"p_keep = {cfg.collect.persistence}{_steady_text(cfg.collect)})",
+        **_dataset_facts(cfg.collect, sizes),
         **_train_facts(out, checkpoints),
         "hyper-parameters": f"lr {cfg.train.lr:g}, tau {cfg.train.tau:g}, batch {cfg.train.batch_size}, "
         f"gamma {cfg.train.gamma}, phi {cfg.train.phi_hidden}/{cfg.train.phi_out}, "
@@ -573,6 +587,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--config", default=None, help="experiment JSON (demo default: rlselect/configs/demo.json)"
     )
     parser.add_argument("--workers", type=int, default=None, help="override the config's worker count")
+    parser.add_argument(
+        "--agents",
+        default=None,
+        help="comma-separated agents to run instead of the config's evaluate.agents (e.g. "
+        "random,greedy,sumo,options: a learned agent left out is neither collected nor trained)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -590,7 +610,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"{command}: error: {args.config}: {exc}")
         return 2
     if args.workers is not None:
-        cfg = ExperimentConfig(cfg.name, args.workers, cfg.collect, cfg.train, cfg.evaluate)
+        cfg = replace(cfg, workers=args.workers)
+    if args.agents is not None:
+        agents = tuple(a.strip() for a in args.agents.split(",") if a.strip())
+        unknown = [a for a in agents if a not in AGENT_KINDS]
+        if unknown or not agents:
+            what = unknown or "empty list"
+            print(f"{command}: error: --agents: unknown {what}; known: {list(AGENT_KINDS)}")
+            return 2
+        cfg = replace(cfg, evaluate=replace(cfg.evaluate, agents=agents))
     out = Path(args.out) if args.out else Path("runs") / cfg.name
     result = run_pipeline(cfg, out, progress=not args.no_progress, config_path=str(args.config))
     stages = {k: round(v, 1) for k, v in result.stage_s.items()}

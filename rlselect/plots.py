@@ -123,7 +123,8 @@ def plot_critical(summary: Summary, path: Path) -> Path:
         ax.set_ylabel(label)
         ax.set_title(("a) ", "b) ")[panel] + ("Average speed" if attr == "speed" else "Duration"))
         ax.grid(True, axis="y", alpha=0.3)
-    axes[0].legend(fontsize=7, loc="lower left")
+    if scenarios:
+        axes[0].legend(fontsize=7, loc="lower left")
     return _save(plt, fig, path)
 
 

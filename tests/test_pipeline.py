@@ -277,3 +277,40 @@ def test_demo_cli_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     assert (out / "train" / "highlevel" / "seed_0" / "checkpoints" / "last.pt").is_file()
     summary = json.loads((out / "eval" / "summary.json").read_text())
     assert summary["episodes"] == 5 * 3  # five agents x (1 random + 2 critical scenarios)
+
+
+@pytest.mark.sumo
+def test_reproduce_agents_option_builds_only_the_learned_agents_it_names(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--agents greedy,options``: no high-level dataset or model, a report of the two agents."""
+    from rlselect.cli import main
+
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps({**TINY, "evaluate": {**TINY["evaluate"], "critical": []}}))
+    out = tmp_path / "run"
+    args = ["reproduce", "--config", str(config), "--out", str(out), "--no-progress"]
+    assert main([*args, "--agents", "greedy,options"]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == f"report: {out / 'report.md'}"
+    assert (out / "data" / "options" / "manifest.json").is_file()
+    assert (out / "train" / "options" / "seed_0" / "checkpoints" / "last.pt").is_file()
+    assert not (out / "data" / "highlevel").exists() and not (out / "train" / "highlevel").exists()
+    assert json.loads((out / "config.json").read_text())["evaluate"]["agents"] == ["greedy", "options"]
+    report = (out / "report.md").read_text()
+    assert "AQL-MAP options" in report and "Greedy" in report
+    assert "High-level DQN" not in report and "high-level dataset" not in report
+    assert json.loads((out / "eval" / "summary.json").read_text())["episodes"] == 2
+
+
+@pytest.mark.parametrize("agents", ["greedy,pilot", ","])
+def test_reproduce_names_an_unknown_agent(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], agents: str
+) -> None:
+    from rlselect.cli import main
+
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(TINY))
+    assert main(["reproduce", "--config", str(config), "--out", str(tmp_path / "r"), "--agents", agents]) == 2
+    out = capsys.readouterr().out
+    assert "--agents" in out and "known" in out
+    assert not (tmp_path / "r").exists()
