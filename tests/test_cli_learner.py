@@ -48,46 +48,60 @@ def test_collect_and_train_from_the_command_line(tmp_path: Path) -> None:
     assert out["step"] == 60 and out["resumed"]
 
 
-def test_train_extension_flags_reach_the_config(tmp_path: Path) -> None:
+def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
+    """``main(args)`` in this process (no interpreter or torch start-up): exit code and stdout.
+
+    The real entry point, ``python -m rlselect``, is run by the test above."""
+    capsys.readouterr()
+    code = main(list(args))
+    return code, capsys.readouterr().out
+
+
+def _fake_collect(capsys: pytest.CaptureFixture[str], out: Path, *extra: str) -> str:
+    code, stdout = _run(capsys, "collect", "--out", str(out), "--workers", "1", "--no-progress",
+                        "--env-factory", "fake_highway_env:make_env", *extra)  # fmt: skip
+    assert code == 0, stdout
+    return stdout
+
+
+def test_train_extension_flags_reach_the_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     data = tmp_path / "data"
-    proc = _cli("collect", "--out", str(data), "--transitions", "30", "--workers", "1",
-                "--mode", "options", "--env-factory", "fake_highway_env:make_env")  # fmt: skip
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    _fake_collect(capsys, data, "--transitions", "30", "--mode", "options")
     run = tmp_path / "duel"
-    proc = _cli("train", "--data", str(data), "--out", str(run), "--steps", "20", "--dueling",
-                "--keep-dead-end-truncations", "--loss", "huber", "--huber-delta", "0.5")  # fmt: skip
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    code, out = _run(capsys, "train", "--data", str(data), "--out", str(run), "--steps", "20", "--dueling",
+                     "--keep-dead-end-truncations", "--loss", "huber", "--huber-delta", "0.5")  # fmt: skip
+    assert code == 0, out
     config = json.loads((run / "config.json").read_text())
     assert config["network"]["dueling"] is True
     assert config["drop_dead_end_truncations"] is False
     assert (config["loss"], config["huber_delta"]) == ("huber", 0.5)
     run = tmp_path / "offset"
-    proc = _cli("train", "--data", str(data), "--out", str(run), "--steps", "5", "--value-offset", "auto")
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    code, out = _run(
+        capsys, "train", "--data", str(data), "--out", str(run), "--steps", "5", "--value-offset", "auto"
+    )
+    assert code == 0, out
     assert json.loads((run / "config.json").read_text())["network"]["value_offset"] > 0
-    proc = _cli("train", "--data", str(data), "--out", str(tmp_path / "o2"), "--steps", "5",
-                "--value-offset", "high")  # fmt: skip
-    assert proc.returncode == 2
-    assert "train: error: --value-offset" in proc.stdout and "Traceback" not in proc.stderr
+    code, out = _run(capsys, "train", "--data", str(data), "--out", str(tmp_path / "o2"), "--steps", "5",
+                     "--value-offset", "high")  # fmt: skip
+    assert code == 2 and "train: error: --value-offset" in out
     # the prior needs the planned-speed feature, which this dataset does not have
-    proc = _cli("train", "--data", str(data), "--out", str(tmp_path / "prior"), "--steps", "5",
-                "--planner-prior", "6")  # fmt: skip
-    assert proc.returncode == 2
-    assert "train: error: NetworkConfig.planner_prior" in proc.stdout and "Traceback" not in proc.stderr
+    code, out = _run(capsys, "train", "--data", str(data), "--out", str(tmp_path / "prior"), "--steps", "5",
+                     "--planner-prior", "6")  # fmt: skip
+    assert code == 2 and "train: error: NetworkConfig.planner_prior" in out
     # so does evaluating the greedy agent
-    proc = _cli("train", "--data", str(data), "--out", str(tmp_path / "g5"), "--steps", "5",
-                "--target-policy", "greedy")  # fmt: skip
-    assert proc.returncode == 2
-    assert "train: error: TrainConfig.target_policy" in proc.stdout and "Traceback" not in proc.stderr
+    code, out = _run(capsys, "train", "--data", str(data), "--out", str(tmp_path / "g5"), "--steps", "5",
+                     "--target-policy", "greedy")  # fmt: skip
+    assert code == 2 and "train: error: TrainConfig.target_policy" in out
 
 
-def test_train_evaluates_the_greedy_agent_on_speed_feature_data(tmp_path: Path) -> None:
+def test_train_evaluates_the_greedy_agent_on_speed_feature_data(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     data, run = tmp_path / "data", tmp_path / "run"
-    proc = _cli("collect", "--out", str(data), "--transitions", "30", "--workers", "1", "--mode", "options",
-                "--env-factory", "fake_highway_env:make_env", "--env", "gap_speed_feature=true")  # fmt: skip
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    proc = _cli("train", "--data", str(data), "--out", str(run), "--steps", "20", "--target-policy", "greedy")
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    _fake_collect(capsys, data, "--transitions", "30", "--mode", "options", "--env", "gap_speed_feature=true")
+    code, out = _run(capsys, "train", "--data", str(data), "--out", str(run), "--steps", "20",
+                     "--target-policy", "greedy")  # fmt: skip
+    assert code == 0, out
     config = json.loads((run / "config.json").read_text())
     assert config["target_policy"] == "greedy" and config["network"]["gap_dim"] == 6
 
@@ -124,20 +138,22 @@ def test_verify_names_a_corrupted_chunk(tmp_path: Path, capsys: pytest.CaptureFi
     assert report["error"] == "CorruptChunkError" and report["chunk"] == victim and not report["ok"]
 
 
-def test_train_joins_several_datasets_of_one_mode(tmp_path: Path) -> None:
+def test_train_joins_several_datasets_of_one_mode(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     sizes = {}
     for name, mode, seed in (("a", "options", "0"), ("b", "options", "1"), ("hl", "highlevel", "0")):
-        proc = _cli("collect", "--out", str(tmp_path / name), "--transitions", "20", "--workers", "1",
-                    "--mode", mode, "--seed", seed, "--env-factory", "fake_highway_env:make_env")  # fmt: skip
-        assert proc.returncode == 0, proc.stdout + proc.stderr
-        sizes[name] = json.loads(proc.stdout.strip().splitlines()[-1])["transitions"]
+        out = _fake_collect(capsys, tmp_path / name, "--transitions", "20", "--mode", mode, "--seed", seed)
+        sizes[name] = json.loads(out.strip().splitlines()[-1])["transitions"]
     run = tmp_path / "run"
     both = (str(tmp_path / "a"), str(tmp_path / "b"))
-    proc = _cli("train", "--data", *both, "--out", str(run), "--steps", "10")
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    code, out = _run(capsys, "train", "--data", *both, "--out", str(run), "--steps", "10")
+    assert code == 0, out
     assert json.loads((run / "result.json").read_text())["transitions"] == sizes["a"] + sizes["b"]
     # the test-double env records no change penalty, so it cannot be retargeted
-    proc = _cli("train", "--data", *both, "--out", str(tmp_path / "p"), "--change-penalty", "-0.1")
-    assert proc.returncode == 2 and "env.change_penalty" in proc.stdout
-    proc = _cli("train", "--data", str(tmp_path / "a"), str(tmp_path / "hl"), "--out", str(tmp_path / "x"))
-    assert proc.returncode == 2 and "different modes" in proc.stdout and "Traceback" not in proc.stderr
+    code, out = _run(
+        capsys, "train", "--data", *both, "--out", str(tmp_path / "p"), "--change-penalty", "-0.1"
+    )
+    assert code == 2 and "env.change_penalty" in out
+    code, out = _run(
+        capsys, "train", "--data", str(tmp_path / "a"), str(tmp_path / "hl"), "--out", str(tmp_path / "x")
+    )
+    assert code == 2 and "different modes" in out
