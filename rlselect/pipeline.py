@@ -482,6 +482,13 @@ class PipelineResult:
     dataset_sizes: dict[str, int]
 
 
+def _tau_text(s: TrainStage) -> str:
+    """The target-network rate(s): one value, or the options / high-level pair when they differ."""
+    if s.highlevel_tau is None or s.highlevel_tau == s.tau:
+        return f"tau {s.tau:g}"
+    return f"tau {s.tau:g} (options) / {s.highlevel_tau:g} (high-level)"
+
+
 def _dataset_facts(c: CollectStage, sizes: Mapping[str, int]) -> dict[str, str]:
     facts: dict[str, str] = {}
     if "options" in sizes:
@@ -546,7 +553,7 @@ def run_pipeline(
         "configuration": config_path or cfg.name,
         **_dataset_facts(cfg.collect, sizes),
         **_train_facts(out, checkpoints),
-        "hyper-parameters": f"lr {cfg.train.lr:g}, tau {cfg.train.tau:g}, batch {cfg.train.batch_size}, "
+        "hyper-parameters": f"lr {cfg.train.lr:g}, {_tau_text(cfg.train)}, batch {cfg.train.batch_size}, "
         f"gamma {cfg.train.gamma}, phi {cfg.train.phi_hidden}/{cfg.train.phi_out}, "
         f"rho {cfg.train.rho_hidden}/{cfg.train.rho_out}, FC {cfg.train.fc}/{cfg.train.fc}",
         "random suite": f"n in {list(e.n_values)}, {e.scenarios_per_n} scenarios each, "

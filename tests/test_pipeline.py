@@ -48,6 +48,14 @@ def test_local_config_trains_each_agent_with_its_tau_and_the_huber_loss() -> Non
     assert options.drop_dead_end_truncations and highlevel.drop_dead_end_truncations
 
 
+def test_the_report_names_each_agents_tau() -> None:
+    from rlselect.pipeline import _tau_text
+
+    local = load_config(CONFIG_DIR / "local.json").train
+    assert _tau_text(local) == "tau 0.001 (options) / 0.0001 (high-level)"
+    assert _tau_text(load_config(CONFIG_DIR / "paper.json").train) == "tau 0.0001"
+
+
 def test_discount_variant_collects_and_trains_with_one_gamma() -> None:
     cfg = load_config(CONFIG_DIR / "local-gamma095.json")
     local = load_config(CONFIG_DIR / "local.json")
