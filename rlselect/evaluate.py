@@ -130,7 +130,7 @@ class EpisodeRecord:
             elif f.type in ("int", int):
                 v = int(v)
             elif f.type in ("bool", bool):
-                v = bool(v)
+                v = v.strip().lower() == "true" if isinstance(v, str) else bool(v)  # CSV text too
             kwargs[f.name] = v
         return cls(**kwargs)
 
@@ -862,6 +862,13 @@ def load_records(out_dir: Path) -> list[EpisodeRecord]:
         except (OSError, ValueError, KeyError, TypeError):
             continue
     return recs
+
+
+def read_episodes_csv(path: Path) -> list[EpisodeRecord]:
+    """The records of an ``episodes.csv`` written by :func:`write_results` (its floats carry
+    6 significant digits), e.g. to re-aggregate committed records without their units."""
+    with Path(path).open(newline="", encoding="utf-8") as handle:
+        return [EpisodeRecord.from_json(row) for row in csv.DictReader(handle)]
 
 
 def with_checkpoints(plan: EvalPlan, checkpoints: Mapping[str, Sequence[str | Path]]) -> EvalPlan:

@@ -22,6 +22,7 @@ from rlselect.evaluate import (
     aggregate,
     load_summary,
     paired_rows,
+    read_episodes_csv,
     run_evaluation,
     run_unit_in_sim,
     write_results,
@@ -148,6 +149,17 @@ def test_reduced_evaluation_writes_csv_json_png_and_report(tmp_path: Path) -> No
     assert {"scenario", "speed_mean", "duration_mean", "solved_fraction"} <= set(crit_header)
     loaded = load_summary(files.summary_json)
     assert loaded == summary
+    from_csv = read_episodes_csv(files.episodes_csv)  # typed again, booleans included
+
+    def key(r: EpisodeRecord) -> tuple[str, int, str]:
+        return (r.agent, r.model, r.scenario)
+
+    assert sorted(map(key, from_csv)) == sorted(map(key, report.records))
+    for a, b in zip(sorted(from_csv, key=key), sorted(report.records, key=key), strict=True):
+        assert (a.solved, a.lane_changes, a.kind) == (b.solved, b.lane_changes, b.kind)
+        assert a.avg_speed == pytest.approx(b.avg_speed, rel=1e-5)
+    false_text = {**report.records[0].to_json(), "solved": "False"}
+    assert EpisodeRecord.from_json(false_text).solved is False
     assert json.loads(files.summary_json.read_text())["plan"]["n_values"] == [10, 40]
     row = summary.speed_of("random", 10)
     assert row is not None and row.models == 2 and row.episodes == 4
