@@ -26,13 +26,14 @@ shares. Only the agents in the CSV count as baselines.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from rlselect.evaluate import read_episodes_csv
 
 REFERENCE = "options"
 
@@ -41,12 +42,10 @@ def scenario_speeds(path: Path) -> tuple[list[str], dict[int, np.ndarray]]:
     """Agents (reference first) and, per density, speeds [m/s] of shape (scenarios, agents)."""
     runs: dict[tuple[str, str], list[float]] = defaultdict(list)
     density: dict[str, int] = {}
-    with path.open(newline="", encoding="utf-8") as handle:
-        for row in csv.DictReader(handle):
-            if row["kind"] != "random":
-                continue
-            runs[(row["agent"], row["scenario"])].append(float(row["avg_speed"]))
-            density[row["scenario"]] = int(row["n_vehicles"])
+    for r in read_episodes_csv(path):
+        if r.kind == "random":
+            runs[(r.agent, r.scenario)].append(r.avg_speed)
+            density[r.scenario] = r.n_vehicles
     agents = sorted({a for a, _ in runs})
     if REFERENCE not in agents or len(agents) < 2:
         raise SystemExit(f"{path}: needs the {REFERENCE!r} agent and at least one baseline, has {agents}")
