@@ -27,33 +27,27 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rlselect.evaluate import read_episodes_csv
+from rlselect.evaluate import read_episodes_csv, scenario_speeds
 
 REFERENCE = "options"
 
 
-def scenario_speeds(path: Path) -> tuple[list[str], dict[int, np.ndarray]]:
+def band_speeds(path: Path) -> tuple[list[str], dict[int, np.ndarray]]:
     """Agents (reference first) and, per density, speeds [m/s] of shape (scenarios, agents)."""
-    runs: dict[tuple[str, str], list[float]] = defaultdict(list)
-    density: dict[str, int] = {}
-    for r in read_episodes_csv(path):
-        if r.kind == "random":
-            runs[(r.agent, r.scenario)].append(r.avg_speed)
-            density[r.scenario] = r.n_vehicles
-    agents = sorted({a for a, _ in runs})
+    speed, density = scenario_speeds(read_episodes_csv(path))
+    agents = sorted({a for a, _ in speed})
     if REFERENCE not in agents or len(agents) < 2:
         raise SystemExit(f"{path}: needs the {REFERENCE!r} agent and at least one baseline, has {agents}")
     agents = [REFERENCE, *(a for a in agents if a != REFERENCE)]
     bands: dict[int, np.ndarray] = {}
     for n in sorted(set(density.values())):
-        shared = [s for s in sorted(density) if density[s] == n and all((a, s) in runs for a in agents)]
-        bands[n] = np.array([[np.mean(runs[(a, s)]) for a in agents] for s in shared])
+        shared = [s for s in sorted(density) if density[s] == n and all((a, s) in speed for a in agents)]
+        bands[n] = np.array([[speed[(a, s)] for a in agents] for s in shared])
     return agents, bands
 
 
@@ -107,13 +101,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--odds", type=float, default=0.5, help="target probability of 'needed'")
     args = parser.parse_args()
-    agents, bands = scenario_speeds(args.episodes_csv)
+    agents, bands = band_speeds(args.episodes_csv)
     result: dict[str, Any] = {
         "episodes_csv": str(args.episodes_csv),
         "agents": agents,
         "scenarios_per_band": {str(n): int(s.shape[0]) for n, s in bands.items()},
         "options_minus_best_baseline_mean": {
-            str(n): round(float(s[:, 0].mean() - s[:, 1:].mean(axis=0).max()), 3) for n, s in bands.items()
+            str(n): round(float(s[:, 0].mean() - s[:, best_baseline(s)].mean()), 3) for n, s in bands.items()
         },
         "best_baseline": {str(n): agents[best_baseline(s)] for n, s in bands.items()},
         "per_scenario_sd_options_minus_best_baseline": {

@@ -661,19 +661,25 @@ def _std(xs: Iterable[float]) -> float:
     return float(a.std()) if a.size else float("nan")
 
 
-def paired_rows(records: Iterable[EpisodeRecord], reference: str = PAIRED_REFERENCE) -> list[PairedRow]:
-    """``reference`` against every other agent, per density and pooled (:class:`PairedRow`);
-    only scenarios of the random suite that both agents drove count (an agent without such a
-    scenario gets no row)."""
-    from scipy import stats
-
+def scenario_speeds(records: Iterable[EpisodeRecord]) -> tuple[dict[tuple[str, str], float], dict[str, int]]:
+    """Random-suite speed per (agent, scenario) [m/s], the mean over models / runs, and the
+    number of vehicles of each scenario."""
     per_scenario: dict[tuple[str, str], list[float]] = defaultdict(list)
     density: dict[str, int] = {}
     for r in records:
         if r.kind == "random":
             per_scenario[(r.agent, r.scenario)].append(r.avg_speed)
             density[r.scenario] = r.n_vehicles
-    speed = {key: _mean(v) for key, v in per_scenario.items()}
+    return {key: _mean(v) for key, v in per_scenario.items()}, density
+
+
+def paired_rows(records: Iterable[EpisodeRecord], reference: str = PAIRED_REFERENCE) -> list[PairedRow]:
+    """``reference`` against every other agent, per density and pooled (:class:`PairedRow`);
+    only scenarios of the random suite that both agents drove count (an agent without such a
+    scenario gets no row)."""
+    from scipy import stats
+
+    speed, density = scenario_speeds(records)
     agents = sorted({a for a, _ in speed} - {reference})
     rows: list[PairedRow] = []
     for agent in agents:

@@ -30,7 +30,7 @@ import os
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -179,9 +179,10 @@ def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
         if key in values:
             parts[key] = _build(cls, values.pop(key), key)
     cfg: ExperimentConfig = _build(ExperimentConfig, {**values, **parts}, "config")
-    for a in cfg.evaluate.agents:
-        if a not in AGENT_KINDS:
-            raise ValueError(f"evaluate.agents: unknown agent {a!r}")
+    unknown = [a for a in cfg.evaluate.agents if a not in AGENT_KINDS]
+    if unknown or not cfg.evaluate.agents:
+        what = f"unknown agents {unknown}" if unknown else "no agent"
+        raise ValueError(f"evaluate.agents: {what}; known: {list(AGENT_KINDS)}")
     if cfg.train.models < 1 or min(cfg.collect.target(m) for m in LEARNED) < 1 or cfg.workers < 1:
         raise ValueError(
             "train.models, collect.transitions, collect.options_transitions and workers must be >= 1"
@@ -616,16 +617,16 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError, TypeError) as exc:
         print(f"{command}: error: {args.config}: {exc}")
         return 2
+    data = cfg.to_json()
     if args.workers is not None:
-        cfg = replace(cfg, workers=args.workers)
+        data["workers"] = args.workers
     if args.agents is not None:
-        agents = tuple(a.strip() for a in args.agents.split(",") if a.strip())
-        unknown = [a for a in agents if a not in AGENT_KINDS]
-        if unknown or not agents:
-            what = unknown or "empty list"
-            print(f"{command}: error: --agents: unknown {what}; known: {list(AGENT_KINDS)}")
-            return 2
-        cfg = replace(cfg, evaluate=replace(cfg.evaluate, agents=agents))
+        data["evaluate"]["agents"] = [a.strip() for a in args.agents.split(",") if a.strip()]
+    try:  # the overrides go through the config's own checks
+        cfg = config_from_dict(data)
+    except (ValueError, TypeError) as exc:
+        print(f"{command}: error: {args.config} with --workers / --agents: {exc}")
+        return 2
     out = Path(args.out) if args.out else Path("runs") / cfg.name
     result = run_pipeline(cfg, out, progress=not args.no_progress, config_path=str(args.config))
     stages = {k: round(v, 1) for k, v in result.stage_s.items()}
