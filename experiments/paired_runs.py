@@ -1,0 +1,111 @@
+"""Paired comparison of agents taken from different evaluation runs.
+
+Each ``--take LABEL=CSV:AGENT`` reads one agent's episodes from an ``episodes.csv`` (any run
+of the same suite) and names it LABEL. The reference (``--reference``, a LABEL) is compared
+with every other label by scenario, as the report's ``paired.csv`` does
+(:func:`rlselect.evaluate.paired_rows`), beside each label's tables
+(:func:`rlselect.evaluate.aggregate`). Output: one JSON object.
+
+    python experiments/paired_runs.py --reference one_config \
+        --take one_config=runs/s14/opt/eval/episodes.csv:options \
+        --take two_datasets=docs/data/s12/test_mixbox10_episodes.csv:options \
+        --take greedy=docs/data/s12/test_mixbox10_episodes.csv:greedy
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+from rlselect.evaluate import (
+    ALL_DENSITIES,
+    PAIRED_REFERENCE,
+    EpisodeRecord,
+    aggregate,
+    read_episodes_csv,
+)
+
+
+def parse_take(text: str) -> tuple[str, Path, str]:
+    """``LABEL=CSV:AGENT`` -> (label, csv path, agent)."""
+    label, sep, rest = text.partition("=")
+    path, sep2, agent = rest.rpartition(":")
+    if not (sep and sep2 and label and path and agent):
+        raise argparse.ArgumentTypeError(f"--take wants LABEL=CSV:AGENT, got {text!r}")
+    return label, Path(path), agent
+
+
+def labelled_records(takes: list[tuple[str, Path, str]], reference: str) -> list[EpisodeRecord]:
+    """The episodes of every take, agent renamed to its label; the reference is named
+    :data:`PAIRED_REFERENCE` so that :func:`paired_rows` compares against it."""
+    labels = [label for label, _, _ in takes]
+    if reference not in labels:
+        raise SystemExit(f"--reference {reference!r} is not a --take label ({labels})")
+    if len(set(labels)) != len(labels) or (PAIRED_REFERENCE in labels and reference != PAIRED_REFERENCE):
+        raise SystemExit(f"labels must be distinct and not {PAIRED_REFERENCE!r} unless it is the reference")
+    out: list[EpisodeRecord] = []
+    for label, path, agent in takes:
+        recs = [r for r in read_episodes_csv(path) if r.agent == agent]
+        if not recs:
+            raise SystemExit(f"{path} has no episode of agent {agent!r}")
+        name = PAIRED_REFERENCE if label == reference else label
+        out += [dataclasses.replace(r, agent=name) for r in recs]
+    return out
+
+
+def compare(takes: list[tuple[str, Path, str]], reference: str) -> dict[str, Any]:
+    """Per label: speed per density and over the densities [m/s], lane changes and fallbacks
+    per episode, collisions, critical scenarios; and the reference minus every other label,
+    paired by scenario [m/s]."""
+    records = labelled_records(takes, reference)
+
+    def label(agent: str) -> str:
+        return reference if agent == PAIRED_REFERENCE else agent
+
+    summary = aggregate(records)
+    agents: dict[str, dict[str, Any]] = {}
+    for row in summary.speed:
+        agents.setdefault(label(row.agent), {"speed_by_n": {}})["speed_by_n"][str(row.n_vehicles)] = round(
+            row.speed_mean, 3
+        )
+    for entry in agents.values():
+        entry["speed_over_densities"] = round(sum(entry["speed_by_n"].values()) / len(entry["speed_by_n"]), 3)
+    for t in summary.totals:
+        agents[label(t.agent)].update(
+            lane_changes=round(t.lane_changes_mean, 2),
+            fallbacks=round(t.fallbacks_mean, 2),
+            collisions=t.collisions,
+        )
+    for c in summary.critical:
+        agents.setdefault(label(c.agent), {}).setdefault("critical", {})[c.scenario] = {
+            "speed": round(c.speed_mean, 2),
+            "solved": round(c.solved_fraction, 3),
+            "runs": c.runs,
+        }
+    paired: dict[str, dict[str, Any]] = {}
+    for p in summary.paired:
+        key = "all" if p.n_vehicles == ALL_DENSITIES else str(p.n_vehicles)
+        paired.setdefault(p.agent, {})[key] = {
+            "diff": round(p.diff_mean, 3),
+            "ci95": round(p.ci95, 3),
+            "won": p.wins,
+            "lost": p.losses,
+        }
+    return {"reference": reference, "agents": agents, "reference_minus": paired}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--reference", required=True, help="the label compared with every other")
+    parser.add_argument("--take", type=parse_take, action="append", required=True, metavar="LABEL=CSV:AGENT")
+    args = parser.parse_args()
+    print(json.dumps(compare(args.take, args.reference), indent=1))
+
+
+if __name__ == "__main__":
+    main()
