@@ -143,11 +143,12 @@ def claim_checks(summary: Summary) -> list[tuple[str, bool | None, str]]:
     present = [a for a in PAPER_ORDER if a in overall]
     if len(present) >= 2:
         measured = sorted(present, key=lambda a: overall[a])
-        strict = [a for a in PAPER_ORDER[:-1] if a in present]
-        # high-level <= options: compare the paper's order with ties allowed only at the top
-        holds = all(overall[x] < overall[y] for x, y in itertools.pairwise(strict))
-        if "options" in overall and "highlevel" in overall:
-            holds = holds and overall["highlevel"] <= overall["options"]
+        # the paper's chain over the agents present: strict, except the tie allowed between
+        # high-level and options (with the high-level agent absent, greedy < options)
+        holds = all(
+            overall[x] <= overall[y] if (x, y) == ("highlevel", "options") else overall[x] < overall[y]
+            for x, y in itertools.pairwise(present)
+        )
         out.append(
             (
                 "ordering random < SUMO < greedy < high-level <= options (mean over densities)",

@@ -299,6 +299,24 @@ def _episode(agent: str, model: int, scenario: str, n: int, speed: float) -> Epi
     )  # fmt: skip
 
 
+@pytest.mark.parametrize(
+    ("speeds", "holds"),
+    [
+        ({"greedy": 24.27, "sumo": 23.35, "options": 24.23}, False),  # session 14's run without high-level
+        ({"greedy": 24.27, "sumo": 23.35, "options": 24.30}, True),
+        ({"greedy": 24.0, "highlevel": 24.1, "options": 24.1}, True),  # the tie the paper allows
+        ({"greedy": 24.0, "highlevel": 24.2, "options": 24.1}, False),
+        ({"random": 22.0, "greedy": 24.0}, True),
+    ],
+)
+def test_the_ordering_claim_chains_the_agents_present(speeds: dict[str, float], holds: bool) -> None:
+    """With an agent left out (``--agents``), its neighbours in the paper's order are compared."""
+    recs = [_episode(a, 0, "eval_n10_0", 10, v) for a, v in speeds.items()]
+    checks = {c: h for c, h, _ in claim_checks(aggregate(recs))}
+    ordering = [h for c, h in checks.items() if c.startswith("ordering")]
+    assert ordering == [holds], checks
+
+
 def test_paired_rows_difference_scenario_means_with_a_student_t_interval() -> None:
     # Options: two models; greedy: one run. Per-scenario options means: 21, 23, 20 (n=10), 30 (n=40).
     options = {"a": (20.0, 22.0), "b": (23.0, 23.0), "c": (19.0, 21.0), "d": (30.0, 30.0)}
