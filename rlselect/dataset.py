@@ -258,7 +258,9 @@ def _fsync_dir(directory: Path) -> None:
 def atomic_write(path: Path) -> Iterator[Any]:
     """Open a temporary binary file next to ``path``; on success fsync it and rename onto ``path``.
 
-    On an exception the temporary file is removed and ``path`` is left untouched.
+    On an exception the temporary file is removed and ``path`` is left untouched. The file
+    gets mode 0o644, as ``sim.network``'s generated files (``mkstemp`` creates 0o600, which
+    made every result file unreadable to other users).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -268,6 +270,7 @@ def atomic_write(path: Path) -> Iterator[Any]:
             yield handle
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(tmp_name, 0o644)
         os.replace(tmp_name, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -197,6 +197,13 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.bin"]
 
 
+def test_atomic_write_gives_a_file_others_can_read(tmp_path: Path) -> None:
+    target = tmp_path / "result.json"
+    with atomic_write(target) as handle:
+        handle.write(b"{}")
+    assert target.stat().st_mode & 0o777 == 0o644
+
+
 def test_recommit_replaces_episode_and_empty_episode(tmp_path: Path) -> None:
     manifest = _dataset(tmp_path, (2, 2))
     arrays = _episode(7, 4)
