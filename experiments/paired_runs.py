@@ -6,10 +6,14 @@ with every other label by scenario, as the report's ``paired.csv`` does
 (:func:`rlselect.evaluate.paired_rows`), beside each label's tables
 (:func:`rlselect.evaluate.aggregate`). Output: one JSON object.
 
-    python experiments/paired_runs.py --reference one_config \
-        --take one_config=runs/s14/opt/eval/episodes.csv:options \
-        --take two_datasets=docs/data/s12/test_mixbox10_episodes.csv:options \
-        --take greedy=docs/data/s12/test_mixbox10_episodes.csv:greedy
+    python experiments/paired_runs.py --reference one_config \\
+        --take one_config=runs/s14/opt/eval/episodes.csv:options \\
+        --take two_datasets=docs/data/s12/test_mixbox10_episodes.csv:options \\
+        --take greedy=docs/data/s12/test_mixbox10_episodes.csv:greedy \\
+        --figures docs/figures/s14_example_
+
+With ``--figures PREFIX`` it also draws the report's two figures of the takes (the reference
+as the options agent).
 """
 
 from __future__ import annotations
@@ -54,6 +58,18 @@ def labelled_records(takes: list[tuple[str, Path, str]], reference: str) -> list
         name = PAIRED_REFERENCE if label == reference else label
         out += [dataclasses.replace(r, agent=name) for r in recs]
     return out
+
+
+def write_figures(records: list[EpisodeRecord], prefix: str, title: str | None) -> list[Path]:
+    """The report's two figures of the labelled records: ``<prefix>speed_vs_density.png`` and
+    ``<prefix>critical.png`` (a take labelled with an agent kind gets that kind's colour)."""
+    from rlselect.plots import plot_critical, plot_speed_vs_density
+
+    summary = aggregate(records)
+    return [
+        plot_speed_vs_density(summary, Path(f"{prefix}speed_vs_density.png"), title=title),
+        plot_critical(summary, Path(f"{prefix}critical.png")),
+    ]
 
 
 def compare(takes: list[tuple[str, Path, str]], reference: str) -> dict[str, Any]:
@@ -103,7 +119,13 @@ def main() -> None:
     )
     parser.add_argument("--reference", required=True, help="the label compared with every other")
     parser.add_argument("--take", type=parse_take, action="append", required=True, metavar="LABEL=CSV:AGENT")
+    parser.add_argument(
+        "--figures", metavar="PREFIX", help="also write PREFIXspeed_vs_density.png, PREFIXcritical.png"
+    )
+    parser.add_argument("--title", help="title of the speed figure")
     args = parser.parse_args()
+    if args.figures:
+        write_figures(labelled_records(args.take, args.reference), args.figures, args.title)
     print(json.dumps(compare(args.take, args.reference), indent=1))
 
 
