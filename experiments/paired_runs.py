@@ -28,6 +28,7 @@ from rlselect.evaluate import (
     ALL_DENSITIES,
     PAIRED_REFERENCE,
     EpisodeRecord,
+    Summary,
     aggregate,
     read_episodes_csv,
 )
@@ -60,35 +61,33 @@ def labelled_records(takes: list[tuple[str, Path, str]], reference: str) -> list
     return out
 
 
-def write_figures(records: list[EpisodeRecord], prefix: str, title: str | None) -> list[Path]:
-    """The report's two figures of the labelled records: ``<prefix>speed_vs_density.png`` and
-    ``<prefix>critical.png`` (a take labelled with an agent kind gets that kind's colour)."""
+def write_figures(summary: Summary, prefix: str, title: str | None) -> list[Path]:
+    """The report's two figures of the labelled records' summary: ``<prefix>speed_vs_density.png``
+    and ``<prefix>critical.png`` (a take labelled with an agent kind gets that kind's colour)."""
     from rlselect.plots import plot_critical, plot_speed_vs_density
 
-    summary = aggregate(records)
     return [
         plot_speed_vs_density(summary, Path(f"{prefix}speed_vs_density.png"), title=title),
         plot_critical(summary, Path(f"{prefix}critical.png")),
     ]
 
 
-def compare(takes: list[tuple[str, Path, str]], reference: str) -> dict[str, Any]:
+def compare(summary: Summary, reference: str) -> dict[str, Any]:
     """Per label: speed per density and over the densities [m/s], lane changes and fallbacks
     per episode, collisions, critical scenarios; and the reference minus every other label,
-    paired by scenario [m/s]."""
-    records = labelled_records(takes, reference)
+    paired by scenario [m/s]. ``summary`` aggregates :func:`labelled_records`."""
 
     def label(agent: str) -> str:
         return reference if agent == PAIRED_REFERENCE else agent
 
-    summary = aggregate(records)
     agents: dict[str, dict[str, Any]] = {}
-    for row in summary.speed:
-        agents.setdefault(label(row.agent), {"speed_by_n": {}})["speed_by_n"][str(row.n_vehicles)] = round(
-            row.speed_mean, 3
-        )
-    for entry in agents.values():
-        entry["speed_over_densities"] = round(sum(entry["speed_by_n"].values()) / len(entry["speed_by_n"]), 3)
+    for name in summary.agents():
+        rows = [r for r in summary.speed if r.agent == name]
+        if rows:
+            agents[label(name)] = {
+                "speed_by_n": {str(r.n_vehicles): round(r.speed_mean, 3) for r in rows},
+                "speed_over_densities": round(sum(r.speed_mean for r in rows) / len(rows), 3),
+            }
     for t in summary.totals:
         agents[label(t.agent)].update(
             lane_changes=round(t.lane_changes_mean, 2),
@@ -124,9 +123,10 @@ def main() -> None:
     )
     parser.add_argument("--title", help="title of the speed figure")
     args = parser.parse_args()
+    summary = aggregate(labelled_records(args.take, args.reference))
     if args.figures:
-        write_figures(labelled_records(args.take, args.reference), args.figures, args.title)
-    print(json.dumps(compare(args.take, args.reference), indent=1))
+        write_figures(summary, args.figures, args.title)
+    print(json.dumps(compare(summary, args.reference), indent=1))
 
 
 if __name__ == "__main__":
