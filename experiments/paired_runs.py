@@ -51,9 +51,10 @@ def labelled_records(takes: list[tuple[str, Path, str]], reference: str) -> list
         raise SystemExit(f"--reference {reference!r} is not a --take label ({labels})")
     if len(set(labels)) != len(labels) or (PAIRED_REFERENCE in labels and reference != PAIRED_REFERENCE):
         raise SystemExit(f"labels must be distinct and not {PAIRED_REFERENCE!r} unless it is the reference")
+    files = {path: read_episodes_csv(path) for _, path, _ in takes}  # each CSV read once
     out: list[EpisodeRecord] = []
     for label, path, agent in takes:
-        recs = [r for r in read_episodes_csv(path) if r.agent == agent]
+        recs = [r for r in files[path] if r.agent == agent]
         if not recs:
             raise SystemExit(f"{path} has no episode of agent {agent!r}")
         name = PAIRED_REFERENCE if label == reference else label

@@ -259,8 +259,7 @@ def atomic_write(path: Path) -> Iterator[Any]:
     """Open a temporary binary file next to ``path``; on success fsync it and rename onto ``path``.
 
     On an exception the temporary file is removed and ``path`` is left untouched. The file
-    gets mode 0o644, as ``sim.network``'s generated files (``mkstemp`` creates 0o600, which
-    made every result file unreadable to other users).
+    gets mode 0o644, as a plain ``open`` would under the usual umask (``mkstemp`` creates 0o600).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
