@@ -36,7 +36,7 @@ import multiprocessing.connection
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -227,6 +227,8 @@ class CollectResult:
     startup_s: float = 0.0
     """Wall time until every first-generation worker was ready: interpreter start, imports and
     building its environment [s]."""
+    dropped: int = 0
+    """Episodes this call committed past the dataset's end (:func:`prefix_end`) and removed."""
 
     @property
     def transitions_per_s(self) -> float:
@@ -842,8 +844,54 @@ def _remove_temp_files(root: Path) -> None:
             stale.unlink()
 
 
+def prefix_end(manifest: Manifest, target: int, running: Iterable[int] = ()) -> int | None:
+    """The dataset's episode count K for a target of ``target`` transitions, or None.
+
+    K is the smallest index such that every episode below K is committed or given up, and
+    the committed ones hold at least ``target`` transitions. Which episodes parallel workers
+    finish first depends on timing; this prefix does not, so a collection that stops at it
+    (and drops what it committed past it, :func:`drop_surplus`) holds the same episodes on
+    every run of the same command. Episodes in ``running`` count as done with no
+    transitions: if K exists then, it exists once they are done, and no new episode is needed.
+    """
+    counts = {c.episode: c.count for c in manifest.chunks}
+    given_up = {f.episode for f in manifest.failed} | set(running)
+    total, index = 0, 0
+    while total < target:
+        if index in counts:
+            total += counts[index]
+        elif index not in given_up:
+            return None
+        index += 1
+    return index
+
+
+def drop_surplus(root: Path, manifest: Manifest, end: int, keep: frozenset[int]) -> Manifest:
+    """Remove the committed episodes at index >= ``end`` that are not in ``keep`` (the
+    episodes earlier calls committed, which are never deleted): manifest first, then files.
+
+    A crash in between leaves unlisted chunk files, never a listed chunk without its file;
+    a later, larger collection recomputes those episodes from their seeds.
+    """
+    surplus = [c for c in manifest.chunks if c.episode >= end and c.episode not in keep]
+    if not surplus:
+        return manifest
+    gone = {c.episode for c in surplus}
+    kept = replace(manifest, chunks=tuple(c for c in manifest.chunks if c.episode not in gone))
+    write_manifest(root, kept)
+    for record in surplus:
+        with contextlib.suppress(FileNotFoundError):
+            (root / record.file).unlink()
+    return kept
+
+
 def collect(config: CollectConfig, progress: bool = True) -> CollectResult:
-    """Collect until ``config.transitions`` transitions are committed (resuming if possible)."""
+    """Collect episodes 0, 1, ... until they hold ``config.transitions`` transitions.
+
+    Resumes a dataset in ``config.out`` if there is one. The dataset ends at
+    :func:`prefix_end`: the same command gives the same episodes whatever the timing of its
+    workers.
+    """
     root = Path(config.out)
     with _directory_lock(root):
         return _collect_locked(config, root, progress)
@@ -854,7 +902,8 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
     manifest = _open_dataset(config, root)
     writer = ManifestWriter(root)
     start_total = manifest.total
-    skip = set(manifest.episodes)  # failed episodes of earlier runs are tried again
+    earlier = manifest.episodes
+    skip = set(earlier)  # failed episodes of earlier runs are tried again
     attempts: dict[int, int] = {}
     failures_in_a_row = 0
     seen_errors: set[str] = set()
@@ -955,9 +1004,12 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
 
     try:
         workers = [_start_worker(ctx, config) for _ in range(config.workers)]
-        while manifest.total < config.transitions:
+        while prefix_end(manifest, config.transitions) is None:
+            busy = [w.task.index for w in workers if w.task is not None]
+            enough = prefix_end(manifest, config.transitions, running=[*busy, *(t.index for t in retry)])
             for worker in workers:
-                if worker.ready and worker.task is None and worker.process.is_alive():
+                idle = worker.ready and worker.task is None and worker.process.is_alive()
+                if idle and (retry or enough is None):  # no episode past the end is started
                     worker.task = next_task()
                     worker.last_heard = time.monotonic()
                     with contextlib.suppress(BrokenPipeError, OSError):  # found dead below
@@ -1016,6 +1068,10 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
         bar.close()
         _stop_workers(workers)  # busy ones are terminated, possibly while writing a chunk
         _remove_temp_files(root)
+    end = prefix_end(manifest, config.transitions)
+    assert end is not None  # the loop ends only there
+    before = len(manifest.chunks)
+    manifest = drop_surplus(root, manifest, end, keep=earlier)
     return CollectResult(
         transitions=manifest.total,
         episodes=len(manifest.chunks),
@@ -1024,6 +1080,7 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
         worker_restarts=restarts,
         wall_s=time.perf_counter() - t0,
         startup_s=startup_s or 0.0,
+        dropped=before - len(manifest.chunks),
     )
 
 

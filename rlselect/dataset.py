@@ -173,6 +173,16 @@ class Manifest:
         """Indices of the committed episodes."""
         return frozenset(c.episode for c in self.chunks)
 
+    @property
+    def in_episode_order(self) -> tuple[ChunkRecord, ...]:
+        """The committed records sorted by episode index: the order the loader reads in.
+
+        The manifest lists records in commit order, which parallel workers make depend on
+        timing; reading in episode order makes the loaded rows, and so a seeded training run,
+        a function of the dataset's content alone.
+        """
+        return tuple(sorted(self.chunks, key=lambda c: c.episode))
+
     def header_json(self) -> dict[str, Any]:
         """Everything but the chunk list, JSON-serialisable."""
         return {
@@ -527,7 +537,7 @@ def commit_chunk(manifest: Manifest, record: ChunkRecord, schema: Mapping[str, A
     if old:  # a redone episode replaces its record in place
         i = old[0]
         chunks = (*manifest.chunks[:i], record, *manifest.chunks[i + 1 :])
-    else:  # commit order (the order the loader concatenates in)
+    else:  # commit order (the loader reads in episode order)
         chunks = (*manifest.chunks, record)
     failed = manifest.failed
     if any(f.episode == record.episode for f in failed):
@@ -647,7 +657,8 @@ def _used_extent(masks: list[NDArray[Any]]) -> int:
 def load_transitions(
     root: Path, verify: bool = True, trim: bool = True, mode: str | None = None
 ) -> TransitionArrays:
-    """Load every committed chunk into preallocated arrays (no intermediate concatenation).
+    """Load every committed chunk, in episode order, into preallocated arrays (no
+    intermediate concatenation).
 
     With ``trim`` the vehicle and gap padding is cut to the largest index any transition
     uses; the networks are invariant to padding, so this changes no q-value, only memory and
@@ -686,7 +697,7 @@ def load_transitions(
         k: np.zeros((n, *kept_shape(k)), dtype=np.dtype(schema[k][1])) for k in CHUNK_KEYS
     }
     row = 0
-    for record in manifest.chunks:
+    for record in manifest.in_episode_order:
         arrays = read_chunk(root, record, verify=verify)
         for k in CHUNK_KEYS:
             if list(arrays[k].shape[1:]) != schema[k][0]:

@@ -4,7 +4,8 @@ It follows the observation contract of docs/architecture.md with small paddings,
 SUMO, and can crash on purpose: ``kill_episode_seed`` + ``kill_flag`` make the process
 SIGKILL itself mid-episode once (the flag file records that it happened), ``hang_episode_seed``
 + ``hang_flag`` make it hang once, ``raise_episode_seed`` raises an exception mid-episode every
-time, ``fail_init`` makes the constructor raise, ``step_sleep_s`` slows steps down,
+time, ``fail_init`` makes the constructor raise, ``step_sleep_s`` slows steps down (and
+``slow_episode_seed`` + ``slow_episode_sleep_s`` the steps of one episode),
 ``gap_speed_feature`` adds the sixth gap feature. ``snapshot``/``restore`` save and restore the
 decision state (for branched collection), counted in ``restores``.
 """
@@ -91,6 +92,8 @@ class FakeHighwayEnv:
             raise ValueError(f"masked action {action}")
         self._t += 1
         sleep = float(self.overrides.get("step_sleep_s", 0.0))
+        if self._seed == self.overrides.get("slow_episode_seed"):
+            sleep += float(self.overrides.get("slow_episode_sleep_s", 0.0))
         if sleep:
             time.sleep(sleep)
         if self._seed == self.overrides.get("raise_episode_seed") and self._t == 2:

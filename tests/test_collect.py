@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -30,11 +31,20 @@ from rlselect.collect import (
     branching_env,
     collect,
     episode_task,
+    prefix_end,
     reset_options,
     rollout_returns,
     run_episode,
 )
-from rlselect.dataset import load_transitions, read_chunk, read_manifest, read_metadata, verify_dataset
+from rlselect.dataset import (
+    ChunkRecord,
+    Manifest,
+    load_transitions,
+    read_chunk,
+    read_manifest,
+    read_metadata,
+    verify_dataset,
+)
 from sim.scenarios import steady_traffic
 
 FAKE = "fake_highway_env:make_env"
@@ -89,6 +99,63 @@ def test_resume_skips_committed_episodes(tmp_path: Path) -> None:
         assert (root / record.file).stat().st_mtime_ns == mtimes[record.file]
     with pytest.raises(CollectError, match="seed"):
         collect(_config(root, 80, seed=1), progress=False)
+
+
+def test_same_command_same_dataset_whatever_the_workers_timing(tmp_path: Path) -> None:
+    """Episode 1 is slow, so two workers commit 2, 3, ... before it and cross the target
+    without it; the dataset still ends at the episode prefix a single worker gives."""
+    base = _config(tmp_path / "one", 12)
+    slow = {"slow_episode_seed": episode_task(base, 1).seed, "slow_episode_sleep_s": 1.0}
+    one = collect(replace(base, workers=1), progress=False)
+    two = collect(_config(tmp_path / "two", 12, env_overrides=slow), progress=False)
+    assert two.dropped >= 1  # the second worker ran past the prefix while episode 1 ran
+    first, second = read_manifest(tmp_path / "one"), verify_dataset(tmp_path / "two")
+    assert first.episodes == second.episodes == frozenset(range(len(first.chunks)))
+    assert one.transitions == two.transitions == first.total
+    listed = {Path(c.file).name for c in second.chunks}
+    unlisted = {p.name for p in (tmp_path / "two" / "chunks").iterdir()} - listed
+    assert len(unlisted) <= 1  # dropped files are deleted; a worker stopped after writing
+    # its chunk but before the commit may leave one file that no manifest lists
+    a, b = load_transitions(tmp_path / "one"), load_transitions(tmp_path / "two")
+    for x, y in zip(a.obs, b.obs, strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a.action, b.action)
+    np.testing.assert_array_equal(a.reward, b.reward)
+
+
+@given(
+    counts=st.lists(st.integers(0, 5), min_size=1, max_size=12),
+    target=st.integers(1, 20),
+    order_seed=st.integers(0, 2**16),
+)
+def test_prefix_end_does_not_depend_on_the_commit_order(
+    counts: list[int], target: int, order_seed: int
+) -> None:
+    """Commit the episodes in any order, stop as soon as the prefix is complete: the kept
+    episodes are always 0..K-1 with K the smallest prefix holding ``target`` transitions."""
+    total = np.cumsum(counts)
+    if total[-1] < target:
+        return
+    expected = int(np.argmax(total >= target)) + 1
+    order = np.random.default_rng(order_seed).permutation(len(counts))
+    manifest = Manifest()
+    for episode in order:
+        record = ChunkRecord(f"chunks/ep_{episode}.npz", int(episode), 0, counts[episode], 0, "")
+        manifest = replace(manifest, chunks=(*manifest.chunks, record))
+        end = prefix_end(manifest, target)
+        if end is not None:
+            break
+    assert end == expected
+    kept = {c.episode for c in manifest.chunks if c.episode < end}
+    assert kept == set(range(expected))
+
+
+def test_a_smaller_target_keeps_what_earlier_runs_committed(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    big = collect(_config(root, 40), progress=False)
+    again = collect(_config(root, 10), progress=False)
+    assert again.dropped == 0 and again.new_transitions == 0
+    assert read_manifest(root).total == big.transitions
 
 
 def test_sigkilled_worker_loses_nothing_and_episode_is_redone(tmp_path: Path) -> None:

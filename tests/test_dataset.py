@@ -88,6 +88,30 @@ def test_round_trip_keeps_every_array(tmp_path: Path) -> None:
     assert not list(tmp_path.rglob("*.tmp"))  # no temporary files left behind
 
 
+def test_rows_follow_episode_order_whatever_the_commit_order(tmp_path: Path) -> None:
+    """Parallel workers commit episodes in an order that depends on timing; the loaded rows
+    (and so a seeded training run's batches) must not."""
+    lengths = (5, 3, 7, 2)
+    arrays = {i: _episode(100 + i, n) for i, n in enumerate(lengths)}
+    loaded = []
+    for name, order in (("ordered", (0, 1, 2, 3)), ("scrambled", (2, 0, 3, 1))):
+        root = tmp_path / name
+        manifest = Manifest()
+        for i in order:
+            record = write_chunk(root, i, 100 + i, arrays[i])
+            manifest = commit_chunk(manifest, record, chunk_schema(arrays[i]))
+        write_manifest(root, manifest)
+        write_metadata(root, {"mode": "options"})
+        assert [c.episode for c in read_manifest(root).chunks] == list(order)  # commit order kept
+        loaded.append(load_transitions(root))
+    ordered, scrambled = loaded
+    for a, b in zip(ordered.obs, scrambled.obs, strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(ordered.action, scrambled.action)
+    np.testing.assert_array_equal(ordered.reward, scrambled.reward)
+    np.testing.assert_array_equal(ordered.obs.ego[5:8], arrays[1]["obs/ego"])  # episode 1 second
+
+
 def test_trim_cuts_padding_only(tmp_path: Path) -> None:
     _dataset(tmp_path)
     full = load_transitions(tmp_path, trim=False)
