@@ -21,7 +21,8 @@ that probability, else the uniform draw); the high-level agent's data uses
 ``persistence`` (if it is still possible) and otherwise draws uniformly among the possible
 actions, so that complete 3 s lane changes appear in the data.
 
-This is the only rlselect module that imports ``sim`` (inside :func:`make_sumo_env`).
+It imports ``sim`` only inside :func:`make_sumo_env` (as ``rlselect.evaluate`` does inside its functions),
+so importing this module starts no simulator.
 """
 
 from __future__ import annotations
