@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+from gapplanner._checks import is_real, plain
 from gapplanner.errors import PlannerConfigError
 
 
@@ -22,6 +23,17 @@ class CostWeights:
     """(d - target lane centre)^2, summed over knots."""
     gap_fit: float = 0.02
     """(end position - gap target point)^2."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            w = getattr(self, f.name)
+            if not (is_real(w) and math.isfinite(w) and w >= 0.0):
+                raise PlannerConfigError(f"weights.{f.name}", f"must be a finite number >= 0, got {w!r}")
+            object.__setattr__(self, f.name, plain(w))
+
+
+_NOT_NUMBERS = frozenset({"lane_change_durations", "lane_change_delays", "solver", "weights"})
+"""The fields of :class:`PlannerConfig` that are not plain numbers."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,10 +90,26 @@ class PlannerConfig:
 
     def __post_init__(self) -> None:
         for f in fields(self):
+            if f.name in _NOT_NUMBERS:
+                continue
             value = getattr(self, f.name)
-            is_number = isinstance(value, float | int) and not isinstance(value, bool)
-            if is_number and not math.isfinite(value):
+            if not is_real(value):
+                raise PlannerConfigError(f.name, f"must be a number, got {value!r}")
+            if not math.isfinite(value):
                 raise PlannerConfigError(f.name, f"must be finite, got {value!r}")
+            object.__setattr__(self, f.name, plain(value))
+        if not isinstance(self.solver, str):
+            raise PlannerConfigError("solver", f"must be a solver name (str), got {self.solver!r}")
+        if not isinstance(self.weights, CostWeights):
+            raise PlannerConfigError("weights", f"must be a CostWeights, got {self.weights!r}")
+        for name in ("lane_change_durations", "lane_change_delays"):
+            values = getattr(self, name)
+            if not isinstance(values, tuple | list) or not values:
+                raise PlannerConfigError(name, f"must be a non-empty tuple of times [s], got {values!r}")
+            for T in values:
+                if not (is_real(T) and math.isfinite(T)):
+                    raise PlannerConfigError(name, f"must hold finite numbers [s], got {T!r}")
+            object.__setattr__(self, name, tuple(plain(T) for T in values))
         positive = (
             "horizon",
             "dt",
@@ -114,19 +142,14 @@ class PlannerConfig:
                 "dt",
                 f"horizon {self.horizon} s must be a whole number (>= 2) of steps of {self.dt} s",
             )
-        if not self.lane_change_durations:
-            raise PlannerConfigError("lane_change_durations", "must not be empty")
         for T in self.lane_change_durations:
             if not (self.dt <= T <= self.horizon):
                 raise PlannerConfigError(
                     "lane_change_durations",
                     f"{T} s is outside [dt, horizon] = [{self.dt}, {self.horizon}]",
                 )
-        if not isinstance(self.lane_change_delays, tuple | list) or not self.lane_change_delays:
-            raise PlannerConfigError("lane_change_delays", "must be a non-empty tuple of delays [s]")
-        object.__setattr__(self, "lane_change_delays", tuple(self.lane_change_delays))
         for T in self.lane_change_delays:
-            if not (isinstance(T, float | int) and not isinstance(T, bool) and 0.0 <= T < self.horizon):
+            if not 0.0 <= T < self.horizon:
                 raise PlannerConfigError(
                     "lane_change_delays", f"{T!r} s is outside [0, horizon) = [0, {self.horizon})"
                 )
@@ -139,10 +162,6 @@ class PlannerConfig:
             raise PlannerConfigError("lane_change_delays", "no (delay, duration) pair fits into the horizon")
         if self.desired_speed > self.max_speed:
             raise PlannerConfigError("desired_speed", "must not exceed max_speed")
-        for f in fields(self.weights):
-            w = getattr(self.weights, f.name)
-            if not (math.isfinite(w) and w >= 0.0):
-                raise PlannerConfigError(f"weights.{f.name}", f"must be finite and >= 0, got {w!r}")
 
     @property
     def n_steps(self) -> int:

@@ -17,3 +17,8 @@ class PlannerInputError(ValueError):
 
 class PlannerConfigError(PlannerInputError):
     """A configuration value is invalid (``field`` is the config attribute)."""
+
+
+class SolverInputError(PlannerInputError):
+    """The matrices or vectors handed to a QP back-end are inconsistent (``field`` is ``"H"``,
+    ``"A"``, ``"q"``, ``"l"`` or ``"u"``): wrong shapes, non-finite entries, ``l > u``."""

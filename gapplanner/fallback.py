@@ -11,11 +11,16 @@ duration chosen so that the peak lateral acceleration 5.7735 |delta d| / T^2 sta
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from gapplanner._checks import is_real
 from gapplanner.config import PlannerConfig
+from gapplanner.errors import PlannerInputError
 from gapplanner.records import EgoState, FloatArray, Trajectory
 from gapplanner.road import Road
+from gapplanner.validation import checked_ego
 
 DEFAULT_RAMP_JERK = 10.0
 """Jerk of the acceleration ramp toward full braking [m/s^3]."""
@@ -91,7 +96,26 @@ def braking_trajectory(
     Returns:
         A :class:`Trajectory` with ``is_fallback=True``; jerks are the finite differences of the
         knot accelerations.
+
+    Raises:
+        PlannerInputError: naming the bad argument: ``ego`` (its fields as in
+            :func:`~gapplanner.validation.checked_ego`), ``config``, ``jerk`` (a finite number
+            > 0) or ``road``.
     """
+    ego = checked_ego(ego)
+    if not isinstance(config, PlannerConfig):
+        raise PlannerInputError("config", f"must be a PlannerConfig, got {type(config).__name__}")
+    if not (is_real(jerk) and math.isfinite(jerk) and jerk > 0.0):
+        raise PlannerInputError("jerk", f"must be a finite number > 0 [m/s^3], got {jerk!r}")
+    if road is not None and not isinstance(road, Road):
+        raise PlannerInputError("road", f"must implement the Road protocol or be None, got {road!r}")
+    return unchecked_braking_trajectory(ego, config, float(jerk), road)
+
+
+def unchecked_braking_trajectory(
+    ego: EgoState, config: PlannerConfig, jerk: float = DEFAULT_RAMP_JERK, road: Road | None = None
+) -> Trajectory:
+    """:func:`braking_trajectory` without the argument checks (for an ego the planner validated)."""
     n = config.n_steps
     t = np.arange(n + 1, dtype=np.float64) * config.dt
     s, v, a = _brake_1d(ego.s, ego.speed, ego.accel, config.max_decel, jerk, t)

@@ -13,14 +13,30 @@ from collections.abc import Collection
 
 import numpy as np
 
+from gapplanner._checks import is_int
 from gapplanner.config import PlannerConfig
+from gapplanner.errors import PlannerInputError
 from gapplanner.records import Gap, GapFeatures, GapId, ObjectState
 from gapplanner.road import Road
 from gapplanner.validation import Scene
 
 
 def candidate_lanes(ego_lane: int, road: Road) -> tuple[int, ...]:
-    """The ego lane and its existing direct neighbours, right to left."""
+    """The ego lane and its existing direct neighbours, right to left.
+
+    Raises:
+        PlannerInputError: ``road`` is not a :class:`Road`, or ``ego_lane`` is not a lane
+            index of it.
+    """
+    if not isinstance(road, Road):
+        raise PlannerInputError("road", f"must implement the Road protocol, got {type(road).__name__}")
+    if not (is_int(ego_lane) and 0 <= ego_lane < road.n_lanes):
+        raise PlannerInputError("ego_lane", f"must be a lane index in [0, {road.n_lanes}), got {ego_lane!r}")
+    return _candidate_lanes(int(ego_lane), road)
+
+
+def _candidate_lanes(ego_lane: int, road: Road) -> tuple[int, ...]:
+    """:func:`candidate_lanes` for a valid ``ego_lane`` (the scene's)."""
     return tuple(lane for lane in (ego_lane - 1, ego_lane, ego_lane + 1) if 0 <= lane < road.n_lanes)
 
 
@@ -83,7 +99,7 @@ def enumerate_gaps(
     rear_all, front_all = (scene.s + half).tolist(), (scene.s - half).tolist()
     objects = scene.objects
     gaps: list[Gap] = []
-    for lane in candidate_lanes(scene.ego_lane, road):
+    for lane in _candidate_lanes(scene.ego_lane, road):
         if lanes is not None and lane not in lanes:
             continue
         idx = np.flatnonzero(visible & scene.in_lane[:, lane])
@@ -113,7 +129,7 @@ def own_and_chosen_gap(
     sr = config.sensor_range
     lo, hi = ego.s - sr, ego.s + sr
     ego_lane = scene.ego_lane
-    if gap_id.lane not in candidate_lanes(ego_lane, road):
+    if gap_id.lane not in _candidate_lanes(ego_lane, road):
         return None, None
     visible = np.abs(scene.s - ego.s) <= sr
     half = 0.5 * scene.length

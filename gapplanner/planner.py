@@ -33,9 +33,10 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from gapplanner._checks import is_real
 from gapplanner.config import PlannerConfig
 from gapplanner.errors import PlannerInputError
-from gapplanner.fallback import braking_trajectory
+from gapplanner.fallback import unchecked_braking_trajectory
 from gapplanner.gaps import current_gap_id, enumerate_gaps, own_and_chosen_gap
 from gapplanner.prediction import planning_grid, predict_constant_velocity
 from gapplanner.qp import (
@@ -56,11 +57,12 @@ from gapplanner.records import (
     ObjectState,
     PlanResult,
     Trajectory,
+    check_gap_id,
 )
 from gapplanner.road import Road, StraightRoad
-from gapplanner.safety import body_conflicts, ttc_thw
+from gapplanner.safety import body_conflicts, unchecked_ttc_thw
 from gapplanner.solvers import QPSolution, QPSolver, SolverFactory, solver_factory
-from gapplanner.validation import Scene, validate_inputs
+from gapplanner.validation import Scene, check_trajectory, validate_inputs
 
 IntArray = NDArray[np.int64]
 _T = TypeVar("_T")
@@ -360,8 +362,8 @@ class Planner:
         Raises:
             PlannerInputError: bad input, naming the field.
         """
-        if previous_gap is not None and not isinstance(previous_gap, GapId):
-            raise PlannerInputError("previous_gap", "must be a GapId or None")
+        if previous_gap is not None:
+            check_gap_id("previous_gap", previous_gap)
         return _without_traceback(self._plan, ego, objects, previous_gap)
 
     def plan_gap(self, ego: EgoState, objects: Sequence[ObjectState], gap_id: GapId) -> GapPlan | None:
@@ -375,10 +377,10 @@ class Planner:
             ego lane or a lane directly beside it).
 
         Raises:
-            PlannerInputError: bad input, naming the field.
+            PlannerInputError: bad input, naming the field (``"gap_id"``, ``"gap_id.lane"``, ...
+                for a ``gap_id`` that is not a well-formed :class:`GapId`).
         """
-        if not isinstance(gap_id, GapId):
-            raise PlannerInputError("gap_id", "must be a GapId")
+        check_gap_id("gap_id", gap_id)
         return _without_traceback(self._plan_one, ego, objects, gap_id)
 
     def conflicts(
@@ -393,12 +395,21 @@ class Planner:
         objects. Only its knots from ``elapsed`` on are checked.
 
         Raises:
-            PlannerInputError: bad input, naming the field.
+            PlannerInputError: bad input, naming the field: the ego and objects as in
+                :meth:`plan`, ``"trajectory.<array>"`` for a trajectory that is not finite or
+                whose arrays disagree in length (:func:`~gapplanner.validation.check_trajectory`),
+                ``"elapsed"`` unless it is a number in ``[0, t[-1] - t[0]]``.
         """
-        if not isinstance(trajectory, Trajectory):
-            raise PlannerInputError("trajectory", "must be a Trajectory")
-        if not (math.isfinite(elapsed) and 0.0 <= elapsed <= float(trajectory.t[-1])):
-            raise PlannerInputError("elapsed", f"must lie in [0, {float(trajectory.t[-1])}], got {elapsed!r}")
+        check_trajectory("trajectory", trajectory)
+        span = float(trajectory.t[-1] - trajectory.t[0])
+        if not (is_real(elapsed) and math.isfinite(elapsed) and 0.0 <= elapsed <= span):
+            raise PlannerInputError("elapsed", f"must be a number in [0, {span}] [s], got {elapsed!r}")
+        return _without_traceback(self._conflicts, ego, objects, trajectory, float(elapsed))
+
+    def _conflicts(
+        self, ego: EgoState, objects: Sequence[ObjectState], trajectory: Trajectory, elapsed: float
+    ) -> tuple[str, ...]:
+        """:meth:`conflicts` of a checked trajectory and ``elapsed``."""
         scene = validate_inputs(ego, objects, self.road, self.config.lane_occupancy_margin)
         keep = trajectory.t >= trajectory.t[0] + elapsed - 1e-9
         t = trajectory.t[keep] - trajectory.t[keep][0]
@@ -428,7 +439,7 @@ class Planner:
         scene = validate_inputs(ego, objects, self.road, cfg.lane_occupancy_margin)
         gaps = enumerate_gaps(scene, self.road, cfg, previous_gap)
         own = self._own_gap(scene, gaps)
-        fallback = braking_trajectory(scene.ego, cfg, road=self.road)
+        fallback = unchecked_braking_trajectory(scene.ego, cfg, road=self.road)
         if not gaps:
             return PlanResult(ego_lane=scene.ego_lane, gaps=(), fallback=fallback)
         cycle = self._build(scene, gaps, own)
@@ -1079,7 +1090,7 @@ class Planner:
             return none, none.copy()
         ref = cyc.role_idx[:, rows]  # (R, C)
         mask = cyc.role_mask[:, rows]
-        ttc, thw = ttc_thw(
+        ttc, thw = unchecked_ttc_thw(
             s[None],
             v[None],
             cyc.scene.ego.length,

@@ -8,10 +8,14 @@ Arrays are float64 numpy arrays; shapes are given in the field docs, with
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+
+from gapplanner._checks import is_int, is_real
+from gapplanner.errors import PlannerInputError
 
 FloatArray = NDArray[np.float64]
 
@@ -74,6 +78,20 @@ class GapId:
     lane: int
     leader: str | None
     follower: str | None
+
+
+def check_gap_id(field: str, gap_id: object) -> GapId:
+    """``gap_id`` if it is a well-formed :class:`GapId` (int lane, str or ``None`` ends);
+    else :class:`PlannerInputError` naming ``field`` (e.g. ``"gap_id.lane"``)."""
+    if not isinstance(gap_id, GapId):
+        raise PlannerInputError(field, f"must be a GapId, got {type(gap_id).__name__}")
+    if not is_int(gap_id.lane):
+        raise PlannerInputError(f"{field}.lane", f"must be an int lane index, got {gap_id.lane!r}")
+    for end in ("leader", "follower"):
+        value = getattr(gap_id, end)
+        if value is not None and not isinstance(value, str):
+            raise PlannerInputError(f"{field}.{end}", f"must be an object id (str) or None, got {value!r}")
+    return gap_id
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,7 +187,16 @@ class Trajectory:
     """True for the closed-form stay-in-lane braking trajectory used when nothing is reachable."""
 
     def state_at(self, time: float) -> tuple[float, float, float, float]:
-        """(s [m], d [m], speed [m/s], accel [m/s^2]) linearly interpolated at ``time`` [s]."""
+        """(s [m], d [m], speed [m/s], accel [m/s^2]) linearly interpolated at ``time`` [s].
+
+        A ``time`` outside ``[t[0], t[-1]]`` is clamped: it gives the first or last knot's state
+        (a controller may ask for a set-point just past the end of a plan it is still following).
+
+        Raises:
+            PlannerInputError: ``field="time"`` when ``time`` is not a finite number.
+        """
+        if not (is_real(time) and math.isfinite(time)):
+            raise PlannerInputError("time", f"must be a finite number [s], got {time!r}")
         return (
             float(np.interp(time, self.t, self.s)),
             float(np.interp(time, self.t, self.d)),
@@ -248,14 +275,23 @@ class PlanResult:
         return not any(g.reachable for g in self.gaps)
 
     def plan_for(self, gap_id: GapId) -> GapPlan | None:
-        """The plan of the gap with identity ``gap_id``, ``None`` if it is not in this cycle."""
+        """The plan of the gap with identity ``gap_id``, ``None`` if it is not in this cycle.
+
+        Raises:
+            PlannerInputError: ``gap_id`` is not a well-formed :class:`GapId`.
+        """
+        check_gap_id("gap_id", gap_id)
         for g in self.gaps:
             if g.gap.id == gap_id:
                 return g
         return None
 
     def trajectory_to(self, gap_id: GapId) -> Trajectory:
-        """Best trajectory to ``gap_id``; the fallback when that gap is absent or unreachable."""
+        """Best trajectory to ``gap_id``; the fallback when that gap is absent or unreachable.
+
+        Raises:
+            PlannerInputError: ``gap_id`` is not a well-formed :class:`GapId`.
+        """
         plan = self.plan_for(gap_id)
         if plan is None or plan.trajectory is None:
             return self.fallback

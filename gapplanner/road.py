@@ -17,6 +17,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from gapplanner._checks import is_int, is_real, plain
 from gapplanner.errors import PlannerConfigError
 
 FloatArray = NDArray[np.float64]
@@ -61,10 +62,14 @@ class StraightRoad:
     """Lane width [m]."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.n_lanes, int) or self.n_lanes < 1:
+        if not is_int(self.n_lanes) or self.n_lanes < 1:
             raise PlannerConfigError("road.n_lanes", f"must be a positive int, got {self.n_lanes!r}")
-        if not (math.isfinite(self.lane_width) and self.lane_width > 0.0):
-            raise PlannerConfigError("road.lane_width", f"must be > 0, got {self.lane_width!r}")
+        if not (is_real(self.lane_width) and math.isfinite(self.lane_width) and self.lane_width > 0.0):
+            raise PlannerConfigError(
+                "road.lane_width", f"must be a finite number > 0, got {self.lane_width!r}"
+            )
+        object.__setattr__(self, "n_lanes", int(self.n_lanes))
+        object.__setattr__(self, "lane_width", plain(self.lane_width))  # numpy scalar -> float
 
     def is_lane(self, lane: int) -> bool:
         """Whether ``lane`` is a lane index of this road."""

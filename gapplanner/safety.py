@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gapplanner._checks import real_array
+from gapplanner.errors import PlannerInputError
 from gapplanner.road import BoolArray, FloatArray
 
 
@@ -29,14 +31,55 @@ def ttc_thw(
     """Element-wise ttc [s] and thw [s] of host against reference (arrays broadcast).
 
     Args:
-        host_s, host_v: host centre positions [m] and speeds [m/s].
-        host_length: host length(s) [m].
-        ref_s, ref_v: reference centre positions [m] and speeds [m/s].
-        ref_length: reference length(s) [m].
+        host_s, host_v: host centre positions [m] and speeds [m/s] (>= 0).
+        host_length: host length(s) [m] (> 0).
+        ref_s, ref_v: reference centre positions [m] and speeds [m/s] (>= 0).
+        ref_length: reference length(s) [m] (> 0).
 
     Returns:
         ``(ttc, thw)`` with the broadcast shape of the inputs.
+
+    Raises:
+        PlannerInputError: naming the argument that is not numeric, not finite, out of its
+            range, or whose shape does not broadcast with the arguments before it.
     """
+    args = {
+        "host_s": host_s,
+        "host_v": host_v,
+        "host_length": host_length,
+        "ref_s": ref_s,
+        "ref_v": ref_v,
+        "ref_length": ref_length,
+    }
+    arrays: dict[str, FloatArray] = {}
+    shape: tuple[int, ...] = ()
+    for name, value in args.items():
+        arr = real_array(name, value)
+        try:
+            shape = np.broadcast_shapes(shape, arr.shape)
+        except ValueError:
+            raise PlannerInputError(
+                name, f"shape {arr.shape} does not broadcast with the arguments before it ({shape})"
+            ) from None
+        arrays[name] = arr
+    for name in ("host_v", "ref_v"):
+        if (arrays[name] < 0.0).any():
+            raise PlannerInputError(name, "speeds must be >= 0")
+    for name in ("host_length", "ref_length"):
+        if (arrays[name] <= 0.0).any():
+            raise PlannerInputError(name, "lengths must be > 0")
+    return unchecked_ttc_thw(*arrays.values())
+
+
+def unchecked_ttc_thw(
+    host_s: FloatArray,
+    host_v: FloatArray,
+    host_length: float | FloatArray,
+    ref_s: FloatArray,
+    ref_v: FloatArray,
+    ref_length: float | FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`ttc_thw` without the input checks, for the planner's own (valid) arrays."""
     delta = np.asarray(ref_s) - np.asarray(host_s)
     gap = np.abs(delta) - 0.5 * (np.asarray(host_length) + np.asarray(ref_length))
     host_behind = delta > 0.0

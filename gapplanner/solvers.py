@@ -18,6 +18,7 @@ given at construction, with ``q``, ``l``, ``u`` changing per solve (``+-inf`` fo
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -26,7 +27,7 @@ from typing import Protocol
 import numpy as np
 import scipy.sparse as sp
 
-from gapplanner.errors import PlannerConfigError
+from gapplanner.errors import PlannerConfigError, SolverInputError
 from gapplanner.records import FloatArray
 
 DAQP_INF = 1e30
@@ -58,6 +59,80 @@ class QPSolver(Protocol):
 SolverFactory = Callable[[FloatArray, FloatArray], QPSolver]
 """Builds a solver from the constant ``(H, A)``."""
 
+_F64 = np.dtype(np.float64)
+_SYMMETRY_TOLERANCE = 1e-9
+"""Largest accepted ``|H - H'|``, relative to ``max |H|`` (the planner's are ~1e-15)."""
+
+
+def _matrix(name: str, value: object) -> FloatArray:
+    """``value`` as a finite 2-D float64 array, else :class:`SolverInputError` naming ``name``."""
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf" or arr.ndim != 2:
+        raise SolverInputError(
+            name, f"must be a 2-D array of numbers, got shape {arr.shape}, dtype {arr.dtype}"
+        )
+    arr = np.asarray(arr, dtype=np.float64)
+    if not np.isfinite(arr).all():
+        raise SolverInputError(name, "must be finite")
+    return arr
+
+
+def check_problem(H: FloatArray, A: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``(H, A)`` as float64 arrays: ``H`` (n, n) symmetric, ``A`` (m, n), both finite.
+
+    Raises:
+        SolverInputError: naming ``H`` or ``A``.
+    """
+    H, A = _matrix("H", H), _matrix("A", A)
+    n = H.shape[0]
+    if n == 0 or H.shape != (n, n):
+        raise SolverInputError("H", f"must be square (n, n) with n >= 1, got shape {H.shape}")
+    if np.abs(H - H.T).max() > _SYMMETRY_TOLERANCE * max(1.0, float(np.abs(H).max())):
+        raise SolverInputError("H", "must be symmetric")
+    if A.shape[1] != n:
+        raise SolverInputError("A", f"must have n = {n} columns like H, got shape {A.shape}")
+    return H, A
+
+
+def check_vectors(
+    q: FloatArray, l: FloatArray, u: FloatArray, n: int, m: int
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(q, l, u)`` as float64 arrays after checking them against a problem with ``n``
+    variables and ``m`` rows: ``q`` (n,) finite, ``l``, ``u`` (m,) with ``l <= u`` (``-inf`` /
+    ``+inf`` for a free side; NaN is never <=).
+
+    Raises:
+        SolverInputError: naming ``q``, ``l`` or ``u``.
+    """
+    if not (  # fast path (every solve of the planner): float64 arrays of the right shapes
+        type(q) is np.ndarray
+        and type(l) is np.ndarray
+        and type(u) is np.ndarray
+        and q.dtype is _F64
+        and l.dtype is _F64
+        and u.dtype is _F64
+        and q.shape == (n,)
+        and l.shape == (m,)
+        and u.shape == (m,)
+    ):
+        out = []
+        for name, value, size in (("q", q, n), ("l", l, m), ("u", u, m)):
+            arr = np.asarray(value)
+            if arr.dtype.kind not in "iuf" or arr.shape != (size,):
+                raise SolverInputError(
+                    name, f"must have shape ({size},) of numbers, got shape {arr.shape}, dtype {arr.dtype}"
+                )
+            out.append(arr.astype(np.float64, copy=False))
+        q, l, u = out
+    if not math.isfinite(q @ q) and not np.isfinite(q).all():  # q @ q overflows only beyond ~1e154
+        raise SolverInputError("q", "must be finite")
+    ordered = l <= u
+    if not ordered.all():
+        i = int(np.argmin(ordered))
+        raise SolverInputError("l", f"l[{i}] = {l[i]!r} must be <= u[{i}] = {u[i]!r} (and not NaN)")
+    return q, l, u
+
+
 _DAQP_STATUS: Mapping[int, str] = MappingProxyType(
     {
         1: "solved",
@@ -85,15 +160,25 @@ class DaqpSolver:
     def __init__(self, H: FloatArray, A: FloatArray) -> None:
         import daqp
 
+        H, A = check_problem(H, A)
         self._daqp = daqp
-        R = np.linalg.cholesky(np.asarray(H, dtype=np.float64)).T  # H = R'R, R upper
+        self._n, self._m = H.shape[0], A.shape[0]
+        try:
+            R = np.linalg.cholesky(H).T  # H = R'R, R upper
+        except np.linalg.LinAlgError:
+            raise SolverInputError("H", "must be positive definite (DAQP factorises it)") from None
         self._R_inv = np.linalg.inv(R)
         self._R_inv_T = np.ascontiguousarray(self._R_inv.T)
         self._I = np.eye(H.shape[0])
-        self._A = np.ascontiguousarray(np.asarray(A, dtype=np.float64) @ self._R_inv)
+        self._A = np.ascontiguousarray(A @ self._R_inv)
 
     def solve(self, q: FloatArray, l: FloatArray, u: FloatArray) -> QPSolution:
-        """Solve; equality rows (``l == u``) are passed to DAQP as equalities."""
+        """Solve; equality rows (``l == u``) are passed to DAQP as equalities.
+
+        Raises:
+            SolverInputError: bad vectors (:func:`check_vectors`).
+        """
+        q, l, u = check_vectors(q, l, u, self._n, self._m)
         lo = np.maximum(l, -DAQP_INF)
         up = np.minimum(u, DAQP_INF)
         eq = lo == up
@@ -132,11 +217,15 @@ class OsqpSolver:
     def __init__(self, H: FloatArray, A: FloatArray) -> None:
         import osqp
 
+        H, A = check_problem(H, A)
         self._osqp = osqp
         self._H = sp.csc_matrix(np.triu(H))
         self._A = sp.csc_matrix(A)
         self._n, self._m = H.shape[0], A.shape[0]
-        self._setup()
+        try:
+            self._setup()
+        except Exception as exc:  # e.g. a non-convex H
+            raise SolverInputError("H", f"OSQP rejected the problem ({type(exc).__name__}: {exc})") from exc
 
     def _setup(self) -> None:
         self._solver = self._osqp.OSQP()
@@ -150,7 +239,12 @@ class OsqpSolver:
         )
 
     def solve(self, q: FloatArray, l: FloatArray, u: FloatArray) -> QPSolution:
-        """Solve; after any failure the workspace is rebuilt for the next solve."""
+        """Solve; after any failure the workspace is rebuilt for the next solve.
+
+        Raises:
+            SolverInputError: bad vectors (:func:`check_vectors`).
+        """
+        q, l, u = check_vectors(q, l, u, self._n, self._m)
         try:
             self._solver.update(q=q, l=l, u=u)
             res = self._solver.solve(raise_error=False)
@@ -173,11 +267,15 @@ class QpsolversSolver:
 
         self._qps = qpsolvers
         self.name = solver
-        self._H = np.asarray(H, dtype=np.float64)
-        self._A = np.asarray(A, dtype=np.float64)
+        self._H, self._A = check_problem(H, A)
 
     def solve(self, q: FloatArray, l: FloatArray, u: FloatArray) -> QPSolution:
-        """Solve via ``qpsolvers.solve_problem``; ``found`` is the only success signal."""
+        """Solve via ``qpsolvers.solve_problem``; ``found`` is the only success signal.
+
+        Raises:
+            SolverInputError: bad vectors (:func:`check_vectors`).
+        """
+        q, l, u = check_vectors(q, l, u, self._H.shape[0], self._A.shape[0])
         eq = l == u
         up = ~eq & np.isfinite(u)
         lo = ~eq & np.isfinite(l)
@@ -209,8 +307,20 @@ def available_solvers() -> tuple[str, ...]:
     return tuple(names)
 
 
+def _check_name(name: object) -> None:
+    if not isinstance(name, str):
+        raise PlannerConfigError("solver", f"must be a solver name (str), got {name!r}")
+
+
 def make_solver(name: str, H: FloatArray, A: FloatArray) -> QPSolver:
-    """Back-end by name: ``"daqp"``, ``"osqp"`` or ``"qpsolvers:<name>"`` / a qpsolvers name."""
+    """Back-end by name: ``"daqp"``, ``"osqp"`` or ``"qpsolvers:<name>"`` / a qpsolvers name.
+
+    Raises:
+        PlannerConfigError: ``field="solver"`` for a name that is not a str or not available.
+        SolverInputError: ``H`` / ``A`` are not a valid problem (:func:`check_problem`; DAQP
+            also needs ``H`` positive definite).
+    """
+    _check_name(name)
     if name == "daqp":
         return DaqpSolver(H, A)
     if name == "osqp":
@@ -227,6 +337,7 @@ def make_solver(name: str, H: FloatArray, A: FloatArray) -> QPSolver:
 
 def solver_factory(name: str) -> SolverFactory:
     """A :data:`SolverFactory` for the back-end ``name`` (validated now, built later)."""
+    _check_name(name)
     if name not in ("daqp", "osqp"):
         import qpsolvers
 

@@ -24,6 +24,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 from scipy.special import gammaincinv
 
+from gapplanner._checks import is_real, plain
 from gapplanner.errors import PlannerConfigError, PlannerInputError
 from gapplanner.records import FloatArray, ObjectState
 
@@ -89,10 +90,11 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
+            if not is_real(value):
                 raise PlannerConfigError(f.name, f"must be a number, got {value!r}")
             if not math.isfinite(value):
                 raise PlannerConfigError(f.name, f"must be finite, got {value!r}")
+            object.__setattr__(self, f.name, plain(value))
         for name in (
             "accel_std",
             "lat_accel_std",
@@ -175,14 +177,11 @@ class _TrackState:
 
 
 def _valid(det: Detection) -> bool:
-    """Whether every number of ``det`` is finite and its size positive."""
-    try:
-        values = [float(det.s), float(det.d), float(det.length), float(det.width)]
-        if det.speed is not None:
-            values.append(float(det.speed))
-    except (TypeError, ValueError):
-        return False
-    if not all(math.isfinite(v) for v in values):
+    """Whether every number of ``det`` is a finite real (not a bool or str) and its size positive."""
+    values = [det.s, det.d, det.length, det.width]
+    if det.speed is not None:
+        values.append(det.speed)
+    if not all(is_real(v) and math.isfinite(v) for v in values):
         return False
     return det.length > 0.0 and det.width > 0.0
 
@@ -199,6 +198,10 @@ class KalmanTracker:
     """
 
     def __init__(self, config: TrackerConfig | None = None) -> None:
+        if config is not None and not isinstance(config, TrackerConfig):
+            raise PlannerConfigError(
+                "config", f"must be a TrackerConfig or None, got {type(config).__name__}"
+            )
         self.config = config if config is not None else TrackerConfig()
         c = self.config
         self._R_full = np.diag([c.position_std**2, c.speed_std**2, c.lateral_std**2])
@@ -246,12 +249,14 @@ class KalmanTracker:
         in :attr:`rejected`: the result is the same as if it had not been passed.
 
         Raises:
-            PlannerInputError: ``field="t"`` when ``t`` is not finite or earlier than the last
-                update.
+            PlannerInputError: ``field="t"`` when ``t`` is not a finite number or earlier than
+                the last update; ``field="detections"`` (``"detections[i]"``) when
+                ``detections`` is not a sequence of :class:`Detection`. Nothing changes then.
         """
         t = self._check_time(t)
+        dets = self._check_detections(detections)
         valid: list[Detection] = []
-        for det in detections:
+        for det in dets:
             if _valid(det):
                 valid.append(det)
             else:
@@ -315,11 +320,25 @@ class KalmanTracker:
 
     # -- internals -------------------------------------------------------------------------
 
-    def _check_time(self, t: float) -> float:
+    @staticmethod
+    def _check_detections(detections: Sequence[Detection]) -> tuple[Detection, ...]:
+        if isinstance(detections, str | bytes | Detection):
+            raise PlannerInputError("detections", f"must be a sequence of Detection, got {detections!r}")
         try:
-            t = float(t)
-        except (TypeError, ValueError) as exc:
-            raise PlannerInputError("t", f"must be a number, got {t!r}") from exc
+            dets = tuple(detections)
+        except TypeError:
+            raise PlannerInputError(
+                "detections", f"must be a sequence of Detection, got {type(detections).__name__}"
+            ) from None
+        for i, det in enumerate(dets):
+            if not isinstance(det, Detection):
+                raise PlannerInputError(f"detections[{i}]", f"must be a Detection, got {type(det).__name__}")
+        return dets
+
+    def _check_time(self, t: float) -> float:
+        if not is_real(t):
+            raise PlannerInputError("t", f"must be a number, got {t!r}")
+        t = float(t)
         if not math.isfinite(t):
             raise PlannerInputError("t", f"must be finite, got {t!r}")
         if self._time is not None and t < self._time:

@@ -6,22 +6,43 @@ never sees a numpy or solver traceback for bad input.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import operator
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import chain
+from operator import countOf
 
 import numpy as np
 from numpy.typing import NDArray
 
+from gapplanner._checks import is_int, is_real, plain
 from gapplanner.errors import PlannerInputError
-from gapplanner.records import EgoState, FloatArray, ObjectState
-from gapplanner.road import Road, lane_of_many, overlap_matrix
+from gapplanner.records import EgoState, FloatArray, ObjectState, Trajectory
+from gapplanner.road import Road, StraightRoad, lane_of_many, overlap_matrix
 
 _EGO_FIELDS = ("s", "d", "speed", "accel", "lat_speed", "lat_accel", "length", "width")
 _OBJECT_FIELDS = ("s", "speed", "length", "width")
 _OBJECT_GETTER = operator.attrgetter(*_OBJECT_FIELDS, "d", "lane", "id", "lat_speed")
 """One object's (s, speed, length, width, d, lane, id, lat_speed)."""
+_NUMERIC_OBJECT_FIELDS = (*_OBJECT_FIELDS, "lat_speed")
+_PLAIN_NUMBERS = frozenset({float, int})
+_PLAIN_OPTIONAL = frozenset({float, int, type(None)})
+
+MAX_ABS_S = 1.0e9
+"""Largest accepted ``|s|`` of the ego and the objects [m]. float64 still resolves ~1e-7 m there
+(the checks need millimetres); verdicts were measured to agree with the same scene at s ~ 0 up
+to 1e10 m and to differ from 1e12 m on."""
+LANE_SLACK = 1e-6
+"""An object given both ``lane`` and ``d`` must overlap that lane: ``|d - lane centre| <=
+(lane width + its width) / 2`` plus this rounding slack [m]. So a vehicle in the middle of a
+lane change (centre up to half its width beyond the lane boundary) keeps its lane; one whose
+body lies wholly in another lane is rejected (it would bound gaps in both)."""
+_ABS_LIMITS = np.array([[MAX_ABS_S], [sys.float_info.max], [sys.float_info.max], [sys.float_info.max]])
+"""Upper limits of |(s, speed, length, width)|, (4, 1): the range of s, and finiteness."""
+_ABS_LIMITS.setflags(write=False)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -57,18 +78,42 @@ class Scene:
         return len(self.ids)
 
 
-def validate_ego(ego: EgoState, road: Road) -> int:
-    """Check the ego state; return the lane containing its centre."""
+def checked_ego(ego: EgoState) -> EgoState:
+    """Check the ego's numbers (no road needed); return it with numpy scalars made floats.
+
+    Raises:
+        PlannerInputError: naming the field: not a finite real number (bools and strings are
+            not numbers), ``speed < 0``, ``length``/``width <= 0``, ``|s| > MAX_ABS_S``.
+    """
     if not isinstance(ego, EgoState):
         raise PlannerInputError("ego", f"must be an EgoState, got {type(ego).__name__}")
+    exotic = False
     for name in _EGO_FIELDS:
         value = getattr(ego, name)
-        if not isinstance(value, int | float) or not math.isfinite(value):
+        kind = type(value)
+        if kind is not float and kind is not int:
+            if not is_real(value):
+                raise PlannerInputError(f"ego.{name}", f"must be a finite number, got {value!r}")
+            exotic = True
+        if not math.isfinite(value):
             raise PlannerInputError(f"ego.{name}", f"must be a finite number, got {value!r}")
     if ego.speed < 0.0:
         raise PlannerInputError("ego.speed", f"must be >= 0, got {ego.speed!r}")
     if ego.length <= 0.0 or ego.width <= 0.0:
         raise PlannerInputError("ego.length" if ego.length <= 0 else "ego.width", "must be > 0")
+    if abs(ego.s) > MAX_ABS_S:
+        raise PlannerInputError("ego.s", f"{ego.s!r} m is outside the coordinate range +-{MAX_ABS_S:g} m")
+    if exotic:  # numpy scalars: plain floats, so no float32 arithmetic leaks into the plan
+        ego = dataclasses.replace(ego, **{name: float(getattr(ego, name)) for name in _EGO_FIELDS})
+    return ego
+
+
+def validate_ego(ego: EgoState, road: Road) -> int:
+    """Check the ego state (:func:`checked_ego`); return the lane containing its centre."""
+    return _ego_lane(checked_ego(ego), road)
+
+
+def _ego_lane(ego: EgoState, road: Road) -> int:
     lane = road.lane_of(ego.d)
     if lane < 0:
         raise PlannerInputError("ego.d", f"{ego.d!r} m lies off the road")
@@ -76,21 +121,31 @@ def validate_ego(ego: EgoState, road: Road) -> int:
 
 
 def _object_lane(i: int, obj: ObjectState, road: Road) -> tuple[int, float]:
-    """Primary lane and lateral offset of one object (validated)."""
+    """Primary lane and lateral offset of one object (validated; its width already is)."""
     if obj.lane is not None:
-        if not isinstance(obj.lane, int | np.integer) or not 0 <= int(obj.lane) < road.n_lanes:
+        if not is_int(obj.lane) or not 0 <= int(obj.lane) < road.n_lanes:
             raise PlannerInputError(f"objects[{i}].lane", f"unknown lane {obj.lane!r}")
         lane = int(obj.lane)
         if obj.d is None:
             return lane, road.lane_center(lane)
     if obj.d is None:
         raise PlannerInputError(f"objects[{i}]", "needs d or lane")
-    if not isinstance(obj.d, int | float) or not math.isfinite(obj.d):
+    if not is_real(obj.d) or not math.isfinite(obj.d):
         raise PlannerInputError(f"objects[{i}].d", f"must be a finite number, got {obj.d!r}")
-    lane_of_d = road.lane_of(obj.d)
+    d = float(obj.d)
+    lane_of_d = road.lane_of(d)
     if lane_of_d < 0:
         raise PlannerInputError(f"objects[{i}].d", f"{obj.d!r} m lies off the road")
-    return (int(obj.lane) if obj.lane is not None else lane_of_d), float(obj.d)
+    if obj.lane is None:
+        return lane_of_d, d
+    centre, reach = road.lane_center(lane), 0.5 * (road.lane_width + float(obj.width)) + LANE_SLACK
+    if not abs(d - centre) <= reach:
+        raise PlannerInputError(
+            f"objects[{i}].lane",
+            f"lane {lane} contradicts d = {d!r} m: a body {float(obj.width)!r} m wide there does not "
+            f"overlap lane {lane} (|d - {centre!r}| must be <= {reach!r} m)",
+        )
+    return lane, d
 
 
 _SMALLEST_SUBNORMAL = 5e-324
@@ -141,18 +196,24 @@ def _first_overlap(
 
 
 def _object_lanes(
-    objs: tuple[ObjectState, ...], lanes: Sequence[object], ds: Sequence[object], road: Road
+    objs: tuple[ObjectState, ...],
+    lanes: Sequence[object],
+    ds: Sequence[object],
+    lane_types: set[type],
+    d_types: set[type],
+    width: FloatArray,
+    road: Road,
 ) -> tuple[NDArray[np.int64], FloatArray]:
-    """Primary lanes (n,) and lateral offsets (n,) [m] of all objects, vectorised.
+    """Primary lanes (n,) and lateral offsets (n,) [m] of all objects (widths ``width`` (n,) [m];
+    ``lane_types``/``d_types``: the types found in ``lanes``/``ds``), vectorised.
 
     Same verdicts as :func:`_object_lane` per object: when any object is invalid, the first
     one is handed to it, which raises the error naming its field.
     """
     n = len(objs)
-    lane_types, d_types = set(map(type, lanes)), set(map(type, ds))
-    plain = all(t is type(None) or (issubclass(t, int | np.integer)) for t in lane_types) and all(
-        t is type(None) or issubclass(t, int | float) for t in d_types
-    )
+    plain = all(
+        t is type(None) or (issubclass(t, int | np.integer) and t is not bool) for t in lane_types
+    ) and all(t is type(None) or (issubclass(t, int | float) and t is not bool) for t in d_types)
     if not plain:  # exotic types: the scalar path decides (and raises)
         pairs = [_object_lane(i, o, road) for i, o in enumerate(objs)]
         return np.array([p[0] for p in pairs], dtype=np.int64), np.array([p[1] for p in pairs])
@@ -171,13 +232,15 @@ def _object_lanes(
     lane_ok = (lane_in >= 0) & (lane_in < road.n_lanes)
     lane_of_d = lane_of_many(road, np.where(np.isfinite(d), d, -1.0))
     d_ok = np.isfinite(d) & (lane_of_d >= 0)
-    bad = np.where(lane_given, ~lane_ok | (d_given & ~d_ok), ~d_given | ~d_ok)
+    lane_idx = np.where(lane_given & lane_ok, lane_in, 0).astype(np.int64)
+    centres = np.array([road.lane_center(j) for j in range(road.n_lanes)], dtype=np.float64)
+    # Both given: the body must overlap the given lane (see _object_lane).
+    off_lane = ~(np.abs(d - centres[lane_idx]) <= 0.5 * (road.lane_width + width) + LANE_SLACK)
+    bad = np.where(lane_given, ~lane_ok | (d_given & (~d_ok | off_lane)), ~d_given | ~d_ok)
     if bad.any():
         i = int(np.argmax(bad))
         _object_lane(i, objs[i], road)  # raises the error of object i
         raise PlannerInputError(f"objects[{i}]", "invalid lane or d")  # not reached
-    lane_idx = np.where(lane_given, lane_in, 0).astype(np.int64)
-    centres = np.array([road.lane_center(j) for j in range(road.n_lanes)], dtype=np.float64)
     d_out = np.where(d_given, d, centres[lane_idx]) if n else d
     lane_out = np.where(lane_given, lane_idx, lane_of_d).astype(np.int64)
     return lane_out, d_out
@@ -188,10 +251,21 @@ def validate_inputs(
 ) -> Scene:
     """Validate the planning input and return it as a :class:`Scene`.
 
-    Raises :class:`PlannerInputError` naming the field for NaN/inf values, negative speeds,
-    non-positive sizes, unknown lanes, duplicate ids and overlapping vehicles (ego included).
+    Raises :class:`PlannerInputError` naming the field for values that are not finite real
+    numbers (bools and strings are not numbers; numpy scalars are), negative speeds,
+    non-positive sizes, ``|s| > MAX_ABS_S``, unknown lanes, a ``lane`` that the body at ``d``
+    does not overlap (when both are given), duplicate ids and overlapping vehicles (ego
+    included), and for a ``road`` that is not a :class:`Road` or a ``occupancy_margin`` [m]
+    that is not a finite number >= 0.
     """
-    ego_lane = validate_ego(ego, road)
+    if type(road) is not StraightRoad and not isinstance(road, Road):
+        raise PlannerInputError("road", f"must implement the Road protocol, got {type(road).__name__}")
+    if not (is_real(occupancy_margin) and math.isfinite(occupancy_margin) and occupancy_margin >= 0.0):
+        raise PlannerInputError(
+            "occupancy_margin", f"must be a finite number >= 0 [m], got {occupancy_margin!r}"
+        )
+    ego = checked_ego(ego)
+    ego_lane = _ego_lane(ego, road)
     if isinstance(objects, ObjectState) or not isinstance(objects, Sequence):
         raise PlannerInputError("objects", "must be a sequence of ObjectState")
     objs = tuple(objects)
@@ -201,23 +275,31 @@ def validate_inputs(
             if not isinstance(obj, ObjectState):
                 raise PlannerInputError(f"objects[{i}]", f"must be an ObjectState, got {type(obj).__name__}")
     columns = list(zip(*map(_OBJECT_GETTER, objs), strict=True)) if n else [()] * 8
-    try:
-        # (4, n + 1): the fields of _OBJECT_FIELDS, the (validated) ego as the last body.
-        full = np.array(
-            [(*columns[k], getattr(ego, f)) for k, f in enumerate(_OBJECT_FIELDS)], dtype=np.float64
+    lane_types, d_types = set(map(type, columns[5])), set(map(type, columns[4]))
+    numeric = (*columns[:4], columns[7])  # s, speed, length, width, lat_speed
+    if not (
+        (
+            sum(countOf(map(type, col), float) for col in numeric) == 5 * n  # all floats: the usual
+            or set(map(type, chain(*numeric))) <= _PLAIN_NUMBERS
         )
-    except (TypeError, ValueError) as exc:
-        where = next(
-            (i, f)
-            for i, o in enumerate(objs)
-            for f in _OBJECT_FIELDS
-            if not isinstance(getattr(o, f), int | float)
-        )
-        raise PlannerInputError(f"objects[{where[0]}].{where[1]}", "must be a number") from exc
-    finite = np.isfinite(full[:, :n])
-    if not finite.all():
-        i, k = np.argwhere(~finite.T)[0]
-        raise PlannerInputError(f"objects[{i}].{_OBJECT_FIELDS[k]}", "must be finite")
+        and lane_types <= _PLAIN_OPTIONAL
+        and d_types <= _PLAIN_OPTIONAL
+    ):
+        # Bools, strings, None... raise; numpy scalars become Python numbers.
+        objs = _plain_objects(objs)
+        columns = list(zip(*map(_OBJECT_GETTER, objs), strict=True))
+        lane_types, d_types = set(map(type, columns[5])), set(map(type, columns[4]))
+    # (4, n + 1): the fields of _OBJECT_FIELDS, the (validated) ego as the last body.
+    full = np.array([(*columns[k], getattr(ego, f)) for k, f in enumerate(_OBJECT_FIELDS)], dtype=np.float64)
+    # Finite (|x| <= the largest float; NaN fails), and |s| within the coordinate range.
+    in_range = np.abs(full[:, :n]) <= _ABS_LIMITS
+    if not in_range.all():
+        i, k = np.argwhere(~in_range.T)[0]
+        where = f"objects[{i}].{_OBJECT_FIELDS[k]}"
+        value = float(full[k, i])
+        if not math.isfinite(value):
+            raise PlannerInputError(where, "must be finite")
+        raise PlannerInputError(where, f"{value!r} m is outside the coordinate range +-{MAX_ABS_S:g} m")
     s, speed, length, width = full[0, :n], full[1, :n], full[2, :n], full[3, :n]
     # One pass for speed >= 0, length > 0, width > 0 (x > 0 iff x >= the smallest subnormal);
     # on a failure, the per-field loop names the first bad object of the first bad field.
@@ -234,7 +316,7 @@ def validate_inputs(
                     f"objects[{i}].id", f"duplicate id {oid!r} (also objects[{seen[oid]}])"
                 )
             seen[oid] = i
-    lane, d = _object_lanes(objs, columns[5], columns[4], road)
+    lane, d = _object_lanes(objs, columns[5], columns[4], lane_types, d_types, width, road)
     lat_speed = _lateral_speeds(columns[7])
 
     # Overlaps, ego included as the last body.
@@ -264,13 +346,32 @@ def validate_inputs(
     )
 
 
+def _plain_objects(objs: tuple[ObjectState, ...]) -> tuple[ObjectState, ...]:
+    """``objs`` with numpy scalars replaced by Python numbers (objects without any kept as they
+    are); raises for the first numeric field (s, speed, length, width, lat_speed) of the first
+    object that is not a real number (a bool or str is not). ``d`` and ``lane`` are converted
+    only; :func:`_object_lane` judges them."""
+    out = []
+    for i, obj in enumerate(objs):
+        changes: dict[str, object] = {}
+        for name in _NUMERIC_OBJECT_FIELDS:
+            value = getattr(obj, name)
+            if not is_real(value):
+                raise PlannerInputError(f"objects[{i}].{name}", f"must be a number, got {value!r}")
+            if type(value) is not float and type(value) is not int:
+                changes[name] = float(value)
+        for name in ("d", "lane"):
+            value = getattr(obj, name)
+            if isinstance(value, np.generic) and plain(value) is not value:
+                changes[name] = plain(value)
+        out.append(dataclasses.replace(obj, **changes) if changes else obj)  # type: ignore[arg-type]
+    return tuple(out)
+
+
 def _lateral_speeds(values: Sequence[object]) -> FloatArray:
-    """The objects' ``lat_speed`` as an array (n,) [m/s]; names the first non-finite one."""
-    try:
-        lat_speed = np.array(values, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        i = next(i for i, v in enumerate(values) if not isinstance(v, int | float))
-        raise PlannerInputError(f"objects[{i}].lat_speed", "must be a number") from exc
+    """The objects' ``lat_speed`` (real numbers) as an array (n,) [m/s]; names the first
+    non-finite one."""
+    lat_speed = np.array(values, dtype=np.float64)
     if not np.isfinite(lat_speed).all():
         i = int(np.flatnonzero(~np.isfinite(lat_speed))[0])
         raise PlannerInputError(f"objects[{i}].lat_speed", "must be finite")
@@ -285,15 +386,24 @@ def objects_from_arrays(
     length: FloatArray | float = 5.0,
     width: FloatArray | float = 1.8,
 ) -> tuple[ObjectState, ...]:
-    """Build objects from column arrays of shape (n,), checking the shapes agree."""
+    """Build objects from column arrays of shape (n,), checking the shapes agree.
+
+    ``ids`` is a sequence (or 1-D array) of n ids, each made a ``str``; the columns hold real
+    numbers (a scalar ``length``/``width`` applies to all). Their values are judged when the
+    objects are planned with (:func:`validate_inputs`).
+
+    Raises:
+        PlannerInputError: naming ``ids`` or the column that is not numeric or has the wrong shape.
+    """
+    if isinstance(ids, str | bytes) or not (isinstance(ids, Sequence) or np.ndim(ids) == 1):
+        raise PlannerInputError("ids", f"must be a sequence of object ids, got {type(ids).__name__}")
     n = len(ids)
     cols: dict[str, FloatArray] = {}
     for name, value in (("s", s), ("d", d), ("speed", speed), ("length", length), ("width", width)):
-        arr = (
-            np.broadcast_to(np.asarray(value, dtype=np.float64), (n,))
-            if np.ndim(value) == 0
-            else np.asarray(value, dtype=np.float64)
-        )
+        raw = np.asarray(value)
+        if raw.dtype.kind not in "iuf":
+            raise PlannerInputError(name, f"must hold real numbers, got dtype {raw.dtype}")
+        arr = np.broadcast_to(raw.astype(np.float64), (n,)) if raw.ndim == 0 else raw.astype(np.float64)
         if arr.shape != (n,):
             raise PlannerInputError(name, f"must have shape ({n},) like ids, got {arr.shape}")
         cols[name] = arr
@@ -308,3 +418,37 @@ def objects_from_arrays(
         )
         for i in range(n)
     )
+
+
+_TRAJECTORY_KNOT_FIELDS = ("t", "s", "d", "speed", "accel", "lat_speed", "lat_accel")
+_TRAJECTORY_INTERVAL_FIELDS = ("jerk", "lat_jerk")
+
+
+def check_trajectory(field: str, trajectory: object) -> Trajectory:
+    """``trajectory`` if it is a consistent :class:`Trajectory`: every array 1-D, finite and
+    numeric, ``K >= 2`` knots in every knot array, ``K - 1`` entries in ``jerk``/``lat_jerk``,
+    ``t`` strictly increasing.
+
+    Raises:
+        PlannerInputError: naming the array, e.g. ``"trajectory.s"``.
+    """
+    if not isinstance(trajectory, Trajectory):
+        raise PlannerInputError(field, f"must be a Trajectory, got {type(trajectory).__name__}")
+    k = None
+    for name in (*_TRAJECTORY_KNOT_FIELDS, *_TRAJECTORY_INTERVAL_FIELDS):
+        arr = np.asarray(getattr(trajectory, name))
+        where = f"{field}.{name}"
+        if arr.dtype.kind not in "iuf":
+            raise PlannerInputError(where, f"must be an array of numbers, got dtype {arr.dtype}")
+        if k is None:  # t
+            if arr.ndim != 1 or arr.shape[0] < 2:
+                raise PlannerInputError(where, f"must have shape (K,) with K >= 2 knots, got {arr.shape}")
+            k = arr.shape[0]
+        want = (k,) if name in _TRAJECTORY_KNOT_FIELDS else (k - 1,)
+        if arr.shape != want:
+            raise PlannerInputError(where, f"must have shape {want} like t, got {arr.shape}")
+        if not np.isfinite(arr).all():
+            raise PlannerInputError(where, "must be finite")
+    if not (np.diff(trajectory.t) > 0.0).all():
+        raise PlannerInputError(f"{field}.t", "must be strictly increasing")
+    return trajectory

@@ -93,13 +93,19 @@ def test_wrong_array_shapes_are_rejected() -> None:
         ({"lane_change_durations": (9.0,)}, "lane_change_durations"),
         ({"max_decel": math.nan}, "max_decel"),
         ({"desired_speed": 50.0}, "desired_speed"),
-        ({"weights": CostWeights(speed=-1.0)}, "weights.speed"),
     ],
 )
 def test_bad_config_names_the_field(kwargs: dict[str, object], field: str) -> None:
     with pytest.raises(PlannerConfigError) as err:
         PlannerConfig(**kwargs)  # type: ignore[arg-type]
     assert err.value.field == field
+
+
+def test_bad_cost_weight_names_the_field() -> None:
+    """CostWeights checks itself (it used to be checked only inside PlannerConfig)."""
+    with pytest.raises(PlannerConfigError) as err:
+        PlannerConfig(weights=CostWeights(speed=-1.0))
+    assert err.value.field == "weights.speed"
 
 
 def test_road_lane_geometry_round_trips() -> None:
