@@ -15,11 +15,13 @@
 Every rate is also given per CPU second of the measuring process (``*_cpu_s``): on a shared
 machine wall-clock rates fall with the load, CPU-time rates much less.
 
-Run: ``.venv/bin/python benchmarks/bench_env.py`` (about 1.5 minutes on 2 cores).
+Run: ``.venv/bin/python benchmarks/bench_env.py`` (about 1.5 minutes on 2 cores; ``--help``
+for the options, whose defaults are the run above).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import multiprocessing as mp
 import platform
@@ -32,17 +34,23 @@ SIM_SECONDS = 40.0
 """Simulated time per measured episode [s]."""
 SCENES = (0, 1)
 """Scene seeds per vehicle count."""
+SIZES = (10, 40, 80)
+"""Vehicle counts of the planner-in-loop and plain-SUMO scenes."""
+COLLECTION_SECONDS = 20.0
+"""Wall time of each collection run (1 worker, then 2) [s]."""
 
 
-def _planner_in_loop(n: int) -> dict[str, float]:
+def _planner_in_loop(
+    n: int, sim_seconds: float = SIM_SECONDS, scenes: tuple[int, ...] = SCENES
+) -> dict[str, float]:
     from sim.config import HighwayConfig
     from sim.env import HighwayEnv
     from sim.scenarios import random
 
-    env = HighwayEnv(HighwayConfig(episode_duration=SIM_SECONDS))
+    env = HighwayEnv(HighwayConfig(episode_duration=sim_seconds))
     sim_time = wall = cpu = 0.0
     decisions = steps = 0
-    for seed in SCENES:
+    for seed in scenes:
         rng = np.random.default_rng(seed)
         obs, _ = env.reset(options={"scenario": random(n, 1000 + seed)})
         t0, c0 = time.perf_counter(), time.process_time()
@@ -67,15 +75,17 @@ def _planner_in_loop(n: int) -> dict[str, float]:
     }
 
 
-def _plain_sumo(n: int) -> dict[str, float]:
+def _plain_sumo(
+    n: int, sim_seconds: float = SIM_SECONDS, scenes: tuple[int, ...] = SCENES
+) -> dict[str, float]:
     from sim.config import HighwayConfig
     from sim.scenarios import random
     from sim.world import HighwayWorld
 
-    world = HighwayWorld(HighwayConfig(mode="sumo", episode_duration=SIM_SECONDS))
+    world = HighwayWorld(HighwayConfig(mode="sumo", episode_duration=sim_seconds))
     sim_time = wall = cpu = 0.0
-    n_steps = round(SIM_SECONDS / world.config.step_length)
-    for seed in SCENES:
+    n_steps = round(sim_seconds / world.config.step_length)
+    for seed in scenes:
         world.reset(random(n, 1000 + seed), ego_mode="sumo")
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(n_steps):
@@ -177,27 +187,62 @@ def _critical() -> dict[str, Any]:
     return out
 
 
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line; the defaults are the documented run."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--sim-seconds", type=float, default=SIM_SECONDS, help="simulated time per episode [s] (%(default)s)"
+    )
+    parser.add_argument(
+        "--scenes",
+        type=int,
+        default=len(SCENES),
+        help="scenes (seeds 0..N-1) per vehicle count (%(default)s)",
+    )
+    parser.add_argument(
+        "--sizes", type=int, nargs="+", default=list(SIZES), metavar="N", help="vehicle counts (%(default)s)"
+    )
+    parser.add_argument(
+        "--collection-seconds",
+        type=float,
+        default=COLLECTION_SECONDS,
+        help="wall time of each collection run [s] (%(default)s)",
+    )
+    args = parser.parse_args(argv)
+    if not args.sim_seconds > 0:
+        parser.error(f"--sim-seconds must be > 0, got {args.sim_seconds}")
+    if args.scenes < 1:
+        parser.error(f"--scenes must be >= 1, got {args.scenes}")
+    if min(args.sizes) < 0:
+        parser.error(f"--sizes must be >= 0 vehicles, got {args.sizes}")
+    if not args.collection_seconds > 0:
+        parser.error(f"--collection-seconds must be > 0, got {args.collection_seconds}")
+    return args
+
+
 def main() -> None:
+    args = parse_args()
+    scenes = tuple(range(args.scenes))
     t_start = time.perf_counter()
     result: dict[str, Any] = {
         "machine": {"python": platform.python_version(), "cpus": mp.cpu_count()},
-        "sim_seconds_per_episode": SIM_SECONDS,
-        "scenes_per_count": len(SCENES),
+        "sim_seconds_per_episode": args.sim_seconds,
+        "scenes_per_count": len(scenes),
         "planner_in_loop": {},
         "plain_sumo": {},
         "ratio_planner_vs_plain": {},
         "ratio_planner_vs_plain_cpu": {},
     }
-    for n in (10, 40, 80):
+    for n in args.sizes:
         ctx = mp.get_context("spawn")
         with ctx.Pool(1) as pool:  # a fresh process per measurement: one libsumo each
-            loop = pool.apply(_planner_in_loop, (n,))
-            plain = pool.apply(_plain_sumo, (n,))
+            loop = pool.apply(_planner_in_loop, (n, args.sim_seconds, scenes))
+            plain = pool.apply(_plain_sumo, (n, args.sim_seconds, scenes))
         result["planner_in_loop"][str(n)] = loop
         result["plain_sumo"][str(n)] = plain
         result["ratio_planner_vs_plain"][str(n)] = loop["sim_s_per_wall_s"] / plain["sim_s_per_wall_s"]
         result["ratio_planner_vs_plain_cpu"][str(n)] = loop["sim_s_per_cpu_s"] / plain["sim_s_per_cpu_s"]
-    result["collection"] = _collection(seconds=20.0)
+    result["collection"] = _collection(seconds=args.collection_seconds)
     ctx = mp.get_context("spawn")
     with ctx.Pool(1) as pool:
         result["critical_scenarios"] = pool.apply(_critical)

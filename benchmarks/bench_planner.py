@@ -241,6 +241,16 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile", action="store_true", help="cProfile the 80-vehicle cycle")
     args = parser.parse_args()
+    if args.scenes < 1:
+        parser.error(f"--scenes must be >= 1, got {args.scenes}")
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
+    if args.naive_scenes < 1:
+        parser.error(f"--naive-scenes must be >= 1, got {args.naive_scenes}")
+    if min(args.sizes) < 0:
+        parser.error(f"--sizes must be >= 0 vehicles, got {args.sizes}")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
 
     road = StraightRoad(n_lanes=3, lane_width=3.2)
     cfg = PlannerConfig()

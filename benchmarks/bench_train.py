@@ -27,21 +27,23 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
-
-from rlselect.batch import TransitionTensors
 from rlselect.collect import CollectConfig, collect
 from rlselect.dataset import load_tensors
-from rlselect.synthetic import random_transitions
-from rlselect.trainer import TrainConfig, Trainer
+
+if TYPE_CHECKING:  # torch: imported where it trains, so --help and the argument checks start fast
+    from rlselect.batch import TransitionTensors
 
 PAPER_STEPS = 75_000
 
 
 def bench_training(data: TransitionTensors, steps: int, warmup: int = 200) -> dict[str, Any]:
     """Steps/s of :class:`Trainer` at Table I settings on ``data`` (after ``warmup`` steps)."""
+    import torch
+
+    from rlselect.trainer import TrainConfig, Trainer
+
     trainer = Trainer(TrainConfig(steps=warmup + steps), data)
     trainer.train(steps=warmup, progress=False)
     t0 = time.perf_counter()
@@ -64,6 +66,8 @@ def bench_training(data: TransitionTensors, steps: int, warmup: int = 200) -> di
 
 def bench_full_training(data: TransitionTensors) -> dict[str, Any]:
     """Wall time of all 75K Table I steps."""
+    from rlselect.trainer import TrainConfig, Trainer
+
     t0 = time.perf_counter()
     Trainer(TrainConfig(), data).train(progress=False)
     return {"steps": PAPER_STEPS, "wall_s": round(time.perf_counter() - t0, 1)}
@@ -115,6 +119,12 @@ def main() -> None:
     parser.add_argument("--full-train", action="store_true", help="also time all 75K steps")
     parser.add_argument("--no-collect", action="store_true", help="skip the SUMO runs")
     args = parser.parse_args()
+    for flag in ("steps", "transitions", "max_vehicles", "max_gaps", "repeats"):
+        if getattr(args, flag) < 1:
+            parser.error(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
+    import torch
+
+    from rlselect.synthetic import random_transitions
 
     report: dict[str, Any] = {
         "machine": {

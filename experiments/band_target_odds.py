@@ -101,7 +101,22 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--odds", type=float, default=0.5, help="target probability of 'needed'")
     args = parser.parse_args()
-    agents, bands = band_speeds(args.episodes_csv)
+    if not args.episodes_csv.is_file():
+        parser.error(f"{args.episodes_csv}: not an existing file")
+    if min(args.scenarios) < 1:
+        parser.error(f"--scenarios must be >= 1 per band, got {args.scenarios}")
+    if args.draws < 1:
+        parser.error(f"--draws must be >= 1, got {args.draws}")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if not 0.0 < args.odds < 1.0:
+        parser.error(f"--odds must be a probability in (0, 1), got {args.odds}")
+    try:
+        agents, bands = band_speeds(args.episodes_csv)
+    except KeyError as exc:
+        parser.error(f"{args.episodes_csv}: not an evaluation's episodes.csv (no column {exc})")
+    except ValueError as exc:  # an unparsable number, not text
+        parser.error(f"{args.episodes_csv}: not an evaluation's episodes.csv ({exc})")
     result: dict[str, Any] = {
         "episodes_csv": str(args.episodes_csv),
         "agents": agents,

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from selection_rules import checkpoints_under, load_agent, suite_plan  # the sibling script
+from selection_rules import checkpoints_under, load_agent, models_dir, suite_plan  # the sibling script
 
 from rlselect.agents import GreedyAgent, valid_actions
 from rlselect.collect import rollout_returns
@@ -65,12 +65,21 @@ def critical_values(
 def main() -> None:
     """CLI."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--models", type=Path, required=True, help="dir with seed_*/checkpoints/last.pt")
+    parser.add_argument(
+        "--models", type=models_dir, required=True, help="dir with seed_*/checkpoints/last.pt"
+    )
     parser.add_argument("--speed-feature", action="store_true", help="models use the 6th gap feature")
     parser.add_argument("--horizon", type=float, default=20.0, help="rollout length [s]")
     parser.add_argument("--decisions", type=int, default=3, help="first decisions per scenario")
     parser.add_argument("--out", type=Path, required=True, help="JSON file")
     args = parser.parse_args()
+    if not args.horizon > 0:
+        parser.error(f"--horizon must be > 0 s, got {args.horizon}")
+    if args.decisions < 1:
+        parser.error(f"--decisions must be >= 1, got {args.decisions}")
+    if args.out.is_dir():
+        parser.error(f"--out {args.out} is a directory, not a JSON file")
+    args.out.parent.mkdir(parents=True, exist_ok=True)  # before the run, not after it
     records = critical_values(args.models, args.speed_feature, args.horizon, args.decisions)
     args.out.write_text(json.dumps(records, indent=1))
     for r in records:

@@ -24,9 +24,10 @@ import json
 from pathlib import Path
 
 import torch
+from selection_rules import models_dir  # the sibling script
 
 from rlselect.batch import ObsTensors
-from rlselect.dataset import load_tensors
+from rlselect.dataset import DatasetError, load_tensors
 from rlselect.network import QNetwork
 from rlselect.trained_agent import GapAgent
 
@@ -61,12 +62,19 @@ def main() -> None:
     """CLI: print the per-length bias as JSON."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True, help="dataset directory")
-    parser.add_argument("--a", type=Path, required=True, help="ensemble A (seed_*/ dirs)")
-    parser.add_argument("--b", type=Path, required=True, help="ensemble B (seed_*/ dirs)")
+    parser.add_argument("--a", type=models_dir, required=True, help="ensemble A (seed_*/ dirs)")
+    parser.add_argument("--b", type=models_dir, required=True, help="ensemble B (seed_*/ dirs)")
     parser.add_argument("--max-k", type=int, default=8, help="longest option length reported")
     args = parser.parse_args()
+    if not args.data.is_dir():
+        parser.error(f"--data {args.data}: not an existing directory")
+    if args.max_k < 1:
+        parser.error(f"--max-k must be >= 1, got {args.max_k}")
     torch.set_num_threads(1)
-    data = load_tensors(args.data, verify=False)
+    try:
+        data = load_tensors(args.data, verify=False)
+    except DatasetError as exc:
+        parser.error(f"--data {args.data}: {exc}")
     nets_a, gamma = load_networks(args.a)
     nets_b, gamma_b = load_networks(args.b)
     if gamma_b != gamma:

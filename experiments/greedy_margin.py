@@ -27,7 +27,15 @@ from typing import Any
 
 import numpy as np
 
-from rlselect.agents import Agent, GreedyAgent, QAgent, load_learned_agent, masked_argmax, valid_actions
+from rlselect.agents import (
+    AGENT_KINDS,
+    Agent,
+    GreedyAgent,
+    QAgent,
+    load_learned_agent,
+    masked_argmax,
+    valid_actions,
+)
 from rlselect.evaluate import EvalPlan, EvalUnit, build_agent, run_evaluation, run_unit_in_sim, write_results
 from rlselect.report import write_figures_and_report
 
@@ -75,12 +83,23 @@ def main() -> None:
     parser.add_argument("--margin", type=float, required=True, help="q advantage to leave greedy's gap")
     parser.add_argument("--models", type=Path, required=True, help="dir with seed_*/checkpoints/last.pt")
     parser.add_argument("--suite", choices=sorted(SUITES), default="validation")
-    parser.add_argument("--agents", nargs="+", default=["greedy", "options"])
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(  # highlevel: a learned agent whose checkpoints this script does not take
+        "--agents",
+        nargs="+",
+        default=["greedy", "options"],
+        choices=[a for a in AGENT_KINDS if a != "highlevel"],
+    )
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (0: in this one)")
     args = parser.parse_args()
+    if not args.margin >= 0:
+        parser.error(f"--margin must be >= 0, got {args.margin}")
+    if args.workers < 0:
+        parser.error(f"--workers must be >= 0, got {args.workers}")
+    if not args.models.is_dir():
+        parser.error(f"--models {args.models}: not an existing directory")
     checkpoints = tuple(sorted(str(p) for p in args.models.glob("seed_*/checkpoints/last.pt")))
     if not checkpoints:
-        raise SystemExit(f"no seed_*/checkpoints/last.pt under {args.models}")
+        parser.error(f"--models: no seed_*/checkpoints/last.pt under {args.models}")
     plan = EvalPlan(agents=tuple(args.agents), checkpoints=(("options", checkpoints),), **SUITES[args.suite])
     runner = functools.partial(run_unit_in_sim, build=functools.partial(build, margin=args.margin))
     report = run_evaluation(plan, args.out, workers=args.workers, runner=runner, progress=False)

@@ -24,16 +24,38 @@ from typing import Any
 import numpy as np
 
 from rlselect.collect import CollectConfig, episode_task, upgrade_identity
-from rlselect.dataset import OBS_KEYS, ObsArrays, obs_to_tensors, read_chunk, read_manifest, read_metadata
-from rlselect.targets import greedy_actions
+from rlselect.dataset import (
+    OBS_KEYS,
+    DatasetError,
+    ObsArrays,
+    obs_to_tensors,
+    read_chunk,
+    read_manifest,
+    read_metadata,
+)
 
 
 def decision_gains(root: Path) -> dict[str, list[float]]:
-    """Best label minus greedy's label, per labelled decision, keyed by scene family."""
-    identity = upgrade_identity(read_metadata(root)["collect"])
-    config = CollectConfig(out=str(root), transitions=1, **identity)
+    """Best label minus greedy's label, per labelled decision, keyed by scene family.
+
+    Raises :class:`rlselect.dataset.DatasetError` if ``root`` is not a dataset written by
+    ``collect`` or its observations lack the planned-speed gap feature."""
+    manifest = read_manifest(root)  # ManifestError (a DatasetError) if there is none
+    stored = read_metadata(root).get("collect")
+    if stored is None:
+        raise DatasetError(f"{root}: metadata.json has no 'collect' identity (not written by collect)")
+    from rlselect.network import PLANNED_SPEED_COLUMN  # torch: imported once the input is a dataset
+    from rlselect.targets import greedy_actions
+
+    gaps_schema = (manifest.schema or {}).get("obs/gaps")  # ([gaps, features], dtype)
+    if gaps_schema is not None and gaps_schema[0][-1] <= PLANNED_SPEED_COLUMN:
+        raise DatasetError(
+            f"{root}: the dataset lacks the planned-speed gap feature that greedy's gap needs "
+            f"({gaps_schema[0][-1]} features per gap; collect with --env gap_speed_feature=true)"
+        )
+    config = CollectConfig(out=str(root), transitions=1, **upgrade_identity(stored))
     gains: dict[str, list[float]] = {"random": [], "steady": [], "boxed": []}
-    for record in read_manifest(root).chunks:
+    for record in manifest.chunks:
         arrays = read_chunk(root, record)
         family = episode_task(config, record.episode).scene
         obs = obs_to_tensors(ObsArrays(*(arrays[f"obs/{key}"] for key in OBS_KEYS)))
@@ -67,7 +89,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("data", type=Path, help="a dataset collected with --rollout-horizon")
     args = parser.parse_args()
-    gains = decision_gains(args.data)
+    if not args.data.is_dir():
+        parser.error(f"{args.data}: not an existing directory")
+    try:
+        gains = decision_gains(args.data)
+    except DatasetError as exc:
+        parser.error(str(exc))
     print(json.dumps({family: summary(g) for family, g in gains.items()}, indent=1))
 
 

@@ -40,6 +40,8 @@ def parse_take(text: str) -> tuple[str, Path, str]:
     path, sep2, agent = rest.rpartition(":")
     if not (sep and sep2 and label and path and agent):
         raise argparse.ArgumentTypeError(f"--take wants LABEL=CSV:AGENT, got {text!r}")
+    if not Path(path).is_file():
+        raise argparse.ArgumentTypeError(f"{path}: not an existing file (in --take {text!r})")
     return label, Path(path), agent
 
 
@@ -124,7 +126,13 @@ def main() -> None:
     )
     parser.add_argument("--title", help="title of the speed figure")
     args = parser.parse_args()
-    summary = aggregate(labelled_records(args.take, args.reference))
+    try:
+        records = labelled_records(args.take, args.reference)
+    except KeyError as exc:
+        parser.error(f"--take: a CSV that is not an evaluation's episodes.csv (no column {exc})")
+    except ValueError as exc:  # an unparsable number, not text
+        parser.error(f"--take: a CSV that is not an evaluation's episodes.csv ({exc})")
+    summary = aggregate(records)
     if args.figures:
         write_figures(summary, args.figures, args.title)
     print(json.dumps(compare(summary, args.reference), indent=1))

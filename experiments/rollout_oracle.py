@@ -29,7 +29,13 @@ from pathlib import Path
 from typing import Any
 
 from numpy.typing import NDArray
-from selection_rules import append_episodes, episode_record, read_records, suite_plan  # the sibling script
+from selection_rules import (  # the sibling script
+    RecordsError,
+    append_episodes,
+    episode_record,
+    read_records,
+    suite_plan,
+)
 
 from rlselect.agents import GreedyAgent, valid_actions
 from rlselect.collect import branching_env, rollout_returns
@@ -112,7 +118,21 @@ def main() -> None:
     p_run.add_argument("--suite", choices=("validation", "test"), default="validation")
     p_run.add_argument("--scenarios", nargs="*", default=(), help="only these scenario names")
     args = parser.parse_args()
-    run(args.out, args.horizon, args.tolerance, args.workers, args.suite, args.scenarios)
+    if not args.horizon >= 0:
+        p_run.error(f"--horizon must be >= 0 s (0: restored greedy), got {args.horizon}")
+    if not args.tolerance >= 0:
+        p_run.error(f"--tolerance must be >= 0, got {args.tolerance}")
+    if args.workers < 1:
+        p_run.error(f"--workers must be >= 1, got {args.workers}")
+    unknown = sorted(set(args.scenarios) - {ref.name for ref in suite_plan(args.suite).scenarios()})
+    if unknown:
+        p_run.error(f"--scenarios: not in the {args.suite} suite: {', '.join(unknown)}")
+    if args.out.is_dir():
+        p_run.error(f"--out {args.out} is a directory, not a JSON-lines file")
+    try:
+        run(args.out, args.horizon, args.tolerance, args.workers, args.suite, args.scenarios)
+    except RecordsError as exc:
+        p_run.error(f"--out: {exc}")
 
 
 if __name__ == "__main__":

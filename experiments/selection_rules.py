@@ -49,7 +49,7 @@ from collections import defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,9 +57,9 @@ from numpy.typing import NDArray
 from gapplanner.records import GAP_FEATURE_NAMES
 from rlselect.agents import GreedyAgent, masked_argmax, valid_actions
 from rlselect.evaluate import EvalPlan, ScenarioRef, make_env, run_episode, sim_scenario
-from rlselect.network import build_network
-from rlselect.trained_agent import GapAgent
-from rlselect.trainer import TrainConfig, load_checkpoint
+
+if TYPE_CHECKING:  # torch: imported where a model is loaded, so --help and the CLI checks start fast
+    from rlselect.trained_agent import GapAgent
 
 
 def choose(rule: str, q: NDArray[np.float64], mask: NDArray[Any], greedy: int) -> int:
@@ -90,6 +90,10 @@ def choose(rule: str, q: NDArray[np.float64], mask: NDArray[Any], greedy: int) -
 
 def load_agent(checkpoint: Path, weights: str = "model") -> GapAgent:
     """The checkpoint's online network (``model``) or its target network (``target``)."""
+    from rlselect.network import build_network
+    from rlselect.trained_agent import GapAgent
+    from rlselect.trainer import TrainConfig, load_checkpoint
+
     if weights not in ("model", "target"):
         raise ValueError(f"weights must be 'model' or 'target', got {weights!r}")
     ckpt = load_checkpoint(checkpoint)
@@ -229,6 +233,28 @@ def append_episodes(
                 print(record, flush=True)
 
 
+def models_dir(text: str) -> Path:
+    """argparse ``type`` of a models directory: one with ``seed_*/checkpoints/last.pt``."""
+    path = Path(text)
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: not an existing directory")
+    if not any(path.glob("seed_*/checkpoints/last.pt")):
+        raise argparse.ArgumentTypeError(f"no seed_*/checkpoints/last.pt under {text}")
+    return path
+
+
+def check_rule(rule: str, n_models: int) -> None:
+    """Raise ``ValueError`` unless ``rule`` is a rule of :func:`choose` (or ``lanes:<rule>``) for
+    an ensemble of ``n_models``: the rule applied to a dummy ensemble."""
+    try:
+        choose(rule.removeprefix("lanes:"), np.zeros((n_models, 2)), np.ones(2), 0)
+    except (ValueError, IndexError) as exc:  # unknown name, bad number, model index out of range
+        raise ValueError(
+            f"bad rule {rule!r}; the rules: greedy, m<k> (k < {n_models}), mean, anchor:<c>, "
+            "unanimous:<m>, margin:<m>, lanes:<rule>"
+        ) from exc
+
+
 def checkpoints_under(models: Path | Sequence[Path]) -> tuple[str, ...]:
     """Every ``seed_*/checkpoints/last.pt`` under ``models`` (one directory or several, in order)."""
     dirs = [models] if isinstance(models, Path) else list(models)
@@ -266,9 +292,30 @@ def run(
     append_episodes(_episode, jobs, out, workers)
 
 
+RECORD_KEYS = frozenset({"rule", "scenario", "kind", "n", "avg_speed", "lane_changes"})
+"""What ``summary`` and ``run`` read of an episode record (:func:`episode_record`)."""
+
+
+class RecordsError(ValueError):
+    """A records file that is not JSON lines of episode records."""
+
+
 def read_records(paths: Sequence[Path]) -> list[dict[str, Any]]:
-    """Every episode record of the JSON-lines files ``paths``."""
-    return [json.loads(line) for p in paths for line in p.read_text().splitlines() if line.strip()]
+    """Every episode record of the JSON-lines files ``paths``; :class:`RecordsError` names the
+    file and line of one that is not JSON or lacks a field of :data:`RECORD_KEYS`."""
+    records: list[dict[str, Any]] = []
+    for p in paths:
+        for number, line in enumerate(p.read_text().splitlines(), start=1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError as exc:
+                raise RecordsError(f"{p}:{number}: not JSON ({exc})") from exc
+            if not isinstance(record, dict) or not RECORD_KEYS.issubset(record):
+                raise RecordsError(f"{p}:{number}: not an episode record (needs {sorted(RECORD_KEYS)})")
+            records.append(record)
+    return records
 
 
 def speed_by_density(records: Sequence[Mapping[str, Any]], rule: str) -> list[float]:
@@ -305,7 +352,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p_run = sub.add_parser("run")
-    p_run.add_argument("--models", type=Path, nargs="+", required=True,
+    p_run.add_argument("--models", type=models_dir, nargs="+", required=True,
                        help="dirs with seed_*/checkpoints/last.pt (several: one joint ensemble)")  # fmt: skip
     p_run.add_argument("--out", type=Path, required=True, help="JSON-lines file (appended)")
     p_run.add_argument("--rules", nargs="+", required=True)
@@ -313,7 +360,7 @@ def main() -> None:
     p_run.add_argument("--speed-feature", action="store_true", help="models use the 6th gap feature")
     p_run.add_argument("--weights", choices=("model", "target"), default="model",
                        help="act with the online network (evaluated) or the target network")  # fmt: skip
-    p_run.add_argument("--anchor-models", type=Path, default=None,
+    p_run.add_argument("--anchor-models", type=models_dir, default=None,
                        help="anchor the rules on this ensemble's mean-q gap instead of greedy's")  # fmt: skip
     p_run.add_argument("--suite", choices=("validation", "test"), default="validation",
                        help="the validation suite (default) or the evaluation's test suite")  # fmt: skip
@@ -321,10 +368,29 @@ def main() -> None:
     p_sum.add_argument("files", type=Path, nargs="+")
     args = parser.parse_args()
     if args.command == "run":
-        run(args.models, args.out, args.rules, args.workers, args.speed_feature, args.weights,
-            args.anchor_models, args.suite)  # fmt: skip
+        if args.workers < 1:
+            p_run.error(f"--workers must be >= 1, got {args.workers}")
+        if args.out.is_dir():
+            p_run.error(f"--out {args.out} is a directory, not a JSON-lines file")
+        n_models = len(checkpoints_under(args.models))
+        try:
+            for rule in args.rules:
+                check_rule(rule, n_models)
+        except ValueError as exc:
+            p_run.error(f"--rules: {exc}")
+        try:
+            run(args.models, args.out, args.rules, args.workers, args.speed_feature, args.weights,
+                args.anchor_models, args.suite)  # fmt: skip
+        except RecordsError as exc:
+            p_run.error(f"--out: {exc}")
     else:
-        print(summary(args.files))
+        missing = [str(f) for f in args.files if not f.is_file()]
+        if missing:
+            p_sum.error(f"not an existing file: {', '.join(missing)}")
+        try:
+            print(summary(args.files))
+        except RecordsError as exc:
+            p_sum.error(str(exc))
 
 
 if __name__ == "__main__":

@@ -27,6 +27,12 @@ def main() -> None:
     parser.add_argument("--vehicles", type=int, default=65)
     parser.add_argument("--seed", type=int, default=100)
     args = parser.parse_args()
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.vehicles < 0:
+        parser.error(f"--vehicles must be >= 0, got {args.vehicles}")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
     env = make_sumo_env("options", {})
     base = env.unwrapped  # type: ignore[attr-defined]
     rows: list[tuple[float, float, float, float]] = []

@@ -20,7 +20,13 @@ from typing import Any, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
-from selection_rules import EnsembleRuleAgent, checkpoints_under, validation_plan  # the sibling script
+from selection_rules import (  # the sibling script
+    EnsembleRuleAgent,
+    check_rule,
+    checkpoints_under,
+    models_dir,
+    validation_plan,
+)
 
 from gapplanner.records import GAP_FEATURE_NAMES
 from rlselect.agents import valid_actions
@@ -70,7 +76,9 @@ class DeviationTracer(EnsembleRuleAgent):
 def main() -> None:
     """CLI: trace one validation episode."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--models", type=Path, nargs="+", required=True, help="seed_* directories' parents")
+    parser.add_argument(
+        "--models", type=models_dir, nargs="+", required=True, help="seed_* directories' parents"
+    )
     parser.add_argument("--rule", required=True, help="a selection_rules.py rule, e.g. unanimous:0")
     parser.add_argument("--scenario", required=True, help="validation scenario name, e.g. eval_n40_2")
     parser.add_argument("--out", type=Path, required=True, help="JSON-lines file (appended)")
@@ -78,12 +86,19 @@ def main() -> None:
     plan = validation_plan()
     refs = {r.name: r for r in plan.scenarios()}
     if args.scenario not in refs:
-        raise SystemExit(f"unknown scenario {args.scenario!r}; one of {sorted(refs)}")
+        parser.error(f"unknown --scenario {args.scenario!r}; one of {sorted(refs)}")
+    checkpoints = checkpoints_under(args.models)
+    try:
+        check_rule(args.rule, len(checkpoints))
+    except ValueError as exc:
+        parser.error(f"--rule: {exc}")
+    if args.out.is_dir():
+        parser.error(f"--out {args.out} is a directory, not a JSON-lines file")
     env = make_env("options", plan)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with args.out.open("a") as sink:
         try:
-            agent = DeviationTracer(checkpoints_under(args.models), args.rule, sink, args.scenario)
+            agent = DeviationTracer(checkpoints, args.rule, sink, args.scenario)
             metrics, _ = run_episode(env, agent, sim_scenario(refs[args.scenario]))
         finally:
             env.close()
