@@ -240,22 +240,30 @@ class QAgent:
         return masked_argmax(self.q_values(obs), np.asarray(obs["action_mask"]))
 
 
-def load_learned_agent(checkpoint: str | Path, name: str = "options") -> QAgent:
+def load_learned_agent(checkpoint: str | Path, name: str = "options", mode: str | None = None) -> QAgent:
     """A :class:`QAgent` around ``rlselect.trained_agent.GapAgent.from_checkpoint(checkpoint)``.
 
     The same loader serves the options network (q of shape (max_gaps,)) and the high-level
-    variant (q of shape (3,)); the checkpoint says which it holds.
+    variant (q of shape (3,)); the checkpoint says which it holds. ``mode`` ("options" or
+    "highlevel"): the network the checkpoint must hold (``ValueError`` otherwise); None: either.
+    A file that is no trainer checkpoint raises ``rlselect.trainer.CheckpointError``.
     """
     from rlselect.trained_agent import GapAgent
 
     gap_agent = GapAgent.from_checkpoint(Path(checkpoint))
+    if mode is not None and gap_agent.network_mode != mode:
+        raise ValueError(
+            f"{checkpoint}: holds the {gap_agent.network_mode!r} network, agent {name!r} needs {mode!r}"
+        )
     return QAgent(gap_agent.q_values, name=name)
 
 
 def make_agent(kind: str, *, seed: int = 0, checkpoint: str | Path | None = None) -> Agent:
     """Build agent ``kind`` (a key of :data:`AGENT_KINDS`).
 
-    ``seed`` seeds the random agent; ``checkpoint`` is required for the learned agents.
+    ``seed`` seeds the random agent; ``checkpoint`` is required for the learned agents and
+    must hold the agent's network (the options agent refuses a high-level checkpoint and
+    vice versa).
     """
     if kind not in AGENT_KINDS:
         raise ValueError(f"unknown agent {kind!r}; choose from {sorted(AGENT_KINDS)}")
@@ -267,4 +275,4 @@ def make_agent(kind: str, *, seed: int = 0, checkpoint: str | Path | None = None
         return SumoAgent()
     if checkpoint is None:
         raise ValueError(f"agent {kind!r} needs a checkpoint")
-    return load_learned_agent(checkpoint, name=kind)
+    return load_learned_agent(checkpoint, name=kind, mode=kind)

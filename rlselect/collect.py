@@ -21,8 +21,11 @@ that probability, else the uniform draw); the high-level agent's data uses
 ``persistence`` (if it is still possible) and otherwise draws uniformly among the possible
 actions, so that complete 3 s lane changes appear in the data.
 
-It imports ``sim`` only inside :func:`make_sumo_env` (as ``rlselect.evaluate`` does inside its functions),
-so importing this module starts no simulator.
+It imports ``sim`` only inside :func:`make_sumo_env` and :func:`check_environment` (as
+``rlselect.evaluate`` does inside its functions), so importing this module starts no simulator.
+Before it creates a dataset or starts a worker, :func:`collect` checks in the parent what it can
+(:func:`check_environment`: the factory imports, the SUMO overrides are valid), and a dataset
+that already holds its episode prefix is returned without starting any worker.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ import importlib
 import json
 import multiprocessing
 import multiprocessing.connection
+import signal
+import sys
 import time
 import traceback
 from collections import deque
@@ -47,8 +52,12 @@ from typing import Any, Protocol, SupportsFloat
 import numpy as np
 from tqdm import tqdm
 
+from rlselect.cli import UsageError, check_output_dir, describe_invalid
 from rlselect.dataset import (
     CHUNK_DIR,
+    MANIFEST_NAME,
+    METADATA_NAME,
+    SEGMENT_DIR,
     ChunkRecord,
     DatasetError,
     EpisodeBuffer,
@@ -74,6 +83,29 @@ PROGRESS_PERIOD_S = 0.25
 
 class CollectError(RuntimeError):
     """The collection cannot run (bad config, directory in use, incompatible resume)."""
+
+
+CLI_FLAGS: Mapping[str, str] = MappingProxyType(
+    {"stall_timeout_s": "--stall-timeout", "env_overrides": "--env"}
+)
+"""``collect``'s flags whose name is not the :class:`CollectConfig` field's with dashes."""
+
+
+class CollectConfigError(CollectError):
+    """An invalid :class:`CollectConfig` setting or combination of settings.
+
+    ``requirement`` is a template with a ``{field}`` per setting involved, ``values`` those
+    settings' values; :meth:`command_line_message` words it with ``collect``'s flags.
+    """
+
+    def __init__(self, requirement: str, values: Mapping[str, Any]) -> None:
+        self.requirement = requirement
+        self.values = dict(values)
+        super().__init__(describe_invalid("CollectConfig", requirement, self.values))
+
+    def command_line_message(self) -> str:
+        """The message in terms of ``collect``'s flags (``--min-vehicles`` for ``min_vehicles``)."""
+        return describe_invalid("CollectConfig", self.requirement, self.values, CLI_FLAGS)
 
 
 class EnvLike(Protocol):
@@ -153,30 +185,62 @@ class CollectConfig:
     def __post_init__(self) -> None:
         mode = MODE_ALIASES.get(self.mode, self.mode)
         object.__setattr__(self, "mode", mode)
-        checks = {
-            "transitions": self.transitions > 0,
-            "workers": self.workers > 0,
-            "mode": mode in COLLECT_MODES,
-            "min_vehicles": 0 <= self.min_vehicles <= self.max_vehicles,
-            "persistence": 0.0 <= self.persistence <= 1.0,
-            "steady_fraction": 0.0 <= self.steady_fraction <= 1.0,
-            "boxed_fraction": 0.0 <= self.boxed_fraction <= 1.0 - self.steady_fraction,
-            "steady_episode_duration": self.steady_episode_duration is None
-            or self.steady_episode_duration > 0,
-            "greedy_fraction": 0.0 <= self.greedy_fraction <= 1.0
-            and (self.greedy_fraction == 0.0 or mode == "options"),
-            "branch_actions": self.branch_actions >= 0,
-            "rollout_horizon": self.rollout_horizon == 0.0
-            or (self.rollout_horizon > 0.0 and mode == "options" and self.branch_actions == 0),
-            "max_episode_transitions": self.max_episode_transitions is None
-            or self.max_episode_transitions > 0,
-            "max_attempts": self.max_attempts > 0,
-            "stall_timeout_s": self.stall_timeout_s > 0,
-            "env_factory": ":" in self.env_factory,
-        }
-        for name, ok in checks.items():
+        rh, ba, gf = self.rollout_horizon, self.branch_actions, self.greedy_fraction
+        # (ok, requirement with a {field} per setting involved, the settings involved)
+        checks: tuple[tuple[bool, str, tuple[str, ...]], ...] = (
+            (self.transitions > 0, "{transitions} must be >= 1", ("transitions",)),
+            (self.workers > 0, "{workers} must be >= 1", ("workers",)),
+            (mode in COLLECT_MODES, "{mode} must be " + " or ".join(COLLECT_MODES), ("mode",)),
+            (self.seed >= 0, "{seed} must be >= 0", ("seed",)),
+            (self.min_vehicles >= 0, "{min_vehicles} must be >= 0", ("min_vehicles",)),
+            (
+                self.min_vehicles <= self.max_vehicles,
+                "{min_vehicles} must be <= {max_vehicles}",
+                ("min_vehicles", "max_vehicles"),
+            ),
+            (0.0 <= self.persistence <= 1.0, "{persistence} must be in [0, 1]", ("persistence",)),
+            (0.0 <= self.steady_fraction <= 1.0, "{steady_fraction} must be in [0, 1]", ("steady_fraction",)),
+            (0.0 <= self.boxed_fraction <= 1.0, "{boxed_fraction} must be in [0, 1]", ("boxed_fraction",)),
+            (
+                self.boxed_fraction <= 1.0 - self.steady_fraction,
+                "{boxed_fraction} + {steady_fraction} must be <= 1",
+                ("boxed_fraction", "steady_fraction"),
+            ),
+            (
+                self.steady_episode_duration is None or self.steady_episode_duration > 0,
+                "{steady_episode_duration} must be > 0",
+                ("steady_episode_duration",),
+            ),
+            (0.0 <= gf <= 1.0, "{greedy_fraction} must be in [0, 1]", ("greedy_fraction",)),
+            (
+                gf == 0.0 or mode == "options",
+                "{greedy_fraction} > 0 needs {mode} options",
+                ("greedy_fraction", "mode"),
+            ),
+            (ba >= 0, "{branch_actions} must be >= 0", ("branch_actions",)),
+            (rh >= 0.0, "{rollout_horizon} must be >= 0", ("rollout_horizon",)),
+            (
+                rh == 0.0 or mode == "options",
+                "{rollout_horizon} > 0 needs {mode} options",
+                ("rollout_horizon", "mode"),
+            ),
+            (
+                rh == 0.0 or ba == 0,
+                "{rollout_horizon} > 0 excludes {branch_actions} > 0",
+                ("rollout_horizon", "branch_actions"),
+            ),
+            (
+                self.max_episode_transitions is None or self.max_episode_transitions > 0,
+                "{max_episode_transitions} must be >= 1",
+                ("max_episode_transitions",),
+            ),
+            (self.max_attempts > 0, "{max_attempts} must be >= 1", ("max_attempts",)),
+            (self.stall_timeout_s > 0, "{stall_timeout_s} must be > 0", ("stall_timeout_s",)),
+            (":" in self.env_factory, "{env_factory} must be 'module:function'", ("env_factory",)),
+        )
+        for ok, requirement, names in checks:
             if not ok:
-                raise CollectError(f"CollectConfig.{name}: invalid value {getattr(self, name)!r}")
+                raise CollectConfigError(requirement, {n: getattr(self, n) for n in names})
 
     def to_dict(self) -> dict[str, Any]:
         """JSON form."""
@@ -357,16 +421,40 @@ def make_policy(config: CollectConfig, seed: int) -> BehaviourPolicy:
 
 
 def load_factory(spec: str) -> EnvFactory:
-    """Import ``"module:function"``."""
+    """Import ``"module:function"``; :class:`CollectError` if it is missing or not callable."""
     module_name, _, attr = spec.partition(":")
     try:
         factory: EnvFactory = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as exc:
+    except (ImportError, AttributeError, ValueError) as exc:  # ValueError: an empty module name
         raise CollectError(f"env factory {spec!r} cannot be imported: {exc}") from exc
+    if not callable(factory):
+        raise CollectError(f"env factory {spec!r} is a {type(factory).__name__}, not a function")
     return factory
 
 
-def apply_overrides(config: Any, overrides: Mapping[str, Any]) -> Any:
+def check_environment(config: CollectConfig) -> None:
+    """What the parent can check before it creates a dataset or starts a worker, without
+    building an environment: the env factory imports and is callable, and, with the default
+    SUMO factory (:func:`make_sumo_env`), the env overrides name fields of
+    :class:`sim.config.HighwayConfig` and give them valid values (no simulator is started).
+
+    Raises:
+        CollectError: naming the factory or the override.
+    """
+    factory = load_factory(config.env_factory)
+    if factory is not make_sumo_env:
+        return  # another factory's overrides are its own business
+    from sim.config import HighwayConfig
+
+    base = HighwayConfig(mode="high_level" if config.mode == "highlevel" else "options")
+    try:
+        apply_overrides(base, config.env_overrides)
+    except (TypeError, ValueError, AttributeError) as exc:  # sim.errors.HighwayConfigError is a ValueError
+        overrides = ", ".join(f"{k}={v!r}" for k, v in config.env_overrides.items())
+        raise CollectError(f"env overrides {overrides}: {exc}") from exc
+
+
+def apply_overrides(config: Any, overrides: Mapping[str, Any], _prefix: str = "") -> Any:
     """Frozen dataclass ``config`` with dotted-name overrides applied (``"traffic.speed_std"``)."""
     nested: dict[str, dict[str, Any]] = {}
     direct: dict[str, Any] = {}
@@ -379,9 +467,15 @@ def apply_overrides(config: Any, overrides: Mapping[str, Any]) -> Any:
     names = {f.name for f in fields(config)}
     for key in (*direct, *nested):
         if key not in names:
-            raise CollectError(f"env override {key!r}: {type(config).__name__} has no such field")
+            raise CollectError(f"env override {_prefix + key!r}: {type(config).__name__} has no such field")
     for head, sub in nested.items():
-        direct[head] = apply_overrides(getattr(config, head), sub)
+        section = getattr(config, head)
+        if not (is_dataclass(section) and not isinstance(section, type)):
+            raise CollectError(
+                f"env override {_prefix + head}.{next(iter(sub))}: {type(config).__name__}.{head} "
+                f"is a {type(section).__name__}, not a section with fields"
+            )
+        direct[head] = apply_overrides(section, sub, f"{_prefix}{head}.")
     for key, value in direct.items():
         current = getattr(config, key)
         if isinstance(current, tuple) and isinstance(value, list):
@@ -793,6 +887,30 @@ def upgrade_identity(stored: Mapping[str, Any]) -> dict[str, Any]:
     return data
 
 
+def settings_conflict(config: CollectConfig, metadata: Mapping[str, Any]) -> str | None:
+    """Why the dataset described by ``metadata`` cannot be resumed by ``config``, or None.
+
+    A setting added after a dataset was created counts as its default there.
+    """
+    new = config.identity()
+    defaults = CollectConfig(out=config.out, transitions=1).identity()
+    old = {**defaults, **upgrade_identity(metadata.get("collect", {}))}
+    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    if not diff:
+        return None
+    return (
+        f"{config.out} was collected with other settings ({', '.join(diff)}): "
+        f"{ {k: old.get(k) for k in diff} } vs { {k: new.get(k) for k in diff} }"
+    )
+
+
+def complete_before_prefix_rule(manifest: Manifest, target: int) -> bool:
+    """A dataset collected before the episode-prefix rule (session 15) that holds ``target``
+    transitions but not their episode prefix (e.g. episode 2484 without 2483). It is complete
+    as it is; resuming it would add episodes under the models trained on it."""
+    return manifest.total >= target and prefix_end(manifest, target) is None
+
+
 def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
     """Load (resume) or create the manifest and metadata; refuse an incompatible resume."""
     metadata = read_metadata(root)
@@ -803,16 +921,9 @@ def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
             raise
         manifest = Manifest()
     if metadata:
-        new = config.identity()
-        # A setting added after a dataset was created counts as its default there.
-        defaults = CollectConfig(out=config.out, transitions=1).identity()
-        old = {**defaults, **upgrade_identity(metadata.get("collect", {}))}
-        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-        if diff:
-            raise CollectError(
-                f"{root} was collected with other settings ({', '.join(diff)}): "
-                f"{ {k: old.get(k) for k in diff} } vs { {k: new.get(k) for k in diff} }"
-            )
+        conflict = settings_conflict(config, metadata)
+        if conflict is not None:
+            raise CollectError(conflict)
     else:
         write_metadata(
             root,
@@ -891,16 +1002,85 @@ def collect(config: CollectConfig, progress: bool = True) -> CollectResult:
 
     Resumes a dataset in ``config.out`` if there is one. The dataset ends at
     :func:`prefix_end`: the same command gives the same episodes whatever the timing of its
-    workers.
+    workers. A dataset that already holds its episode prefix is only checked against
+    ``config`` (its identity, :meth:`CollectConfig.identity`) and returned: no worker starts.
+    :func:`check_environment` runs first, so a wrong factory or override creates nothing.
     """
     root = Path(config.out)
+    try:
+        check_output_dir(root, "CollectConfig.out")
+    except UsageError as exc:
+        raise CollectError(str(exc)) from None
+    check_environment(config)
+    existed = root.exists()
     with _directory_lock(root):
-        return _collect_locked(config, root, progress)
+        fresh = not (root / METADATA_NAME).exists()
+        try:
+            return _collect_locked(config, root, progress)
+        except BaseException:
+            if fresh:  # e.g. workers that cannot start: leave no empty dataset behind
+                _remove_empty_dataset(root, remove_dir=not existed)
+            raise
+
+
+def _remove_empty_dataset(root: Path, remove_dir: bool) -> None:
+    """Delete a dataset this call created if it holds no episode (committed or failed): its
+    manifest, metadata, lock and empty folders (and ``root`` itself with ``remove_dir``)."""
+    try:
+        manifest = read_manifest(root)
+    except DatasetError:
+        return
+    if manifest.chunks or manifest.failed:
+        return
+    for name in (MANIFEST_NAME, METADATA_NAME, ".lock"):
+        with contextlib.suppress(FileNotFoundError):
+            (root / name).unlink()
+    for folder in [root / CHUNK_DIR, root / SEGMENT_DIR] + ([root] if remove_dir else []):
+        with contextlib.suppress(OSError):  # not empty: someone else's files stay
+            folder.rmdir()
+
+
+def _note(text: str) -> None:
+    """A diagnostic line for the user, on stderr with the progress bar (stdout holds only the
+    command's JSON summary or its one-line error)."""
+    tqdm.write(text, file=sys.stderr)
+
+
+def _exit_reason(code: int | None) -> str:
+    """A worker's exit code in words."""
+    if code is None:
+        return "no exit code"
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
+def _startup_failure(config: CollectConfig, fatal: str, code: int | None) -> str:
+    """Why workers keep failing at start-up: the factory's exception, else how they died."""
+    if fatal.strip():
+        last = fatal.strip().splitlines()[-1]
+        return f"workers keep failing at start-up: the env factory {config.env_factory!r} raised {last}"
+    return (
+        f"workers keep dying at start-up ({_exit_reason(code)}); can the env factory "
+        f"{config.env_factory!r} build an env in a fresh process?"
+    )
 
 
 def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> CollectResult:
     t0 = time.perf_counter()
     manifest = _open_dataset(config, root)
+    if prefix_end(manifest, config.transitions) is not None:  # complete already: start nothing
+        return CollectResult(
+            transitions=manifest.total,
+            episodes=len(manifest.chunks),
+            new_transitions=0,
+            failed=len(manifest.failed),
+            worker_restarts=0,
+            wall_s=time.perf_counter() - t0,
+        )
     writer = ManifestWriter(root)
     start_total = manifest.total
     earlier = manifest.episodes
@@ -948,7 +1128,7 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
             manifest = replace(manifest, failed=(*manifest.failed, failed))
             writer.write(manifest)
             skip.add(task.index)
-            tqdm.write(f"episode {task.index} (seed {task.seed}) failed {failed.attempts}x, skipped")
+            _note(f"episode {task.index} (seed {task.seed}) failed {failed.attempts}x, skipped")
         else:
             retry.appendleft(task)
 
@@ -965,7 +1145,7 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
             worker.fatal = str(message[2])
             if worker.fatal not in seen_errors:
                 seen_errors.add(worker.fatal)
-                tqdm.write(f"worker {worker.process.pid} cannot build its environment:\n{worker.fatal}")
+                _note(f"worker {worker.process.pid} cannot build its environment:\n{worker.fatal}")
             return
         if worker.task is None or worker.task.index != index:
             return
@@ -989,9 +1169,9 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
             last_line = text.strip().splitlines()[-1] if text.strip() else "?"
             if text not in seen_errors:  # the whole traceback once, then one line per repeat
                 seen_errors.add(text)
-                tqdm.write(f"episode {task.index} (seed {task.seed}) raised:\n{text}")
+                _note(f"episode {task.index} (seed {task.seed}) raised:\n{text}")
             else:
-                tqdm.write(f"episode {task.index} (seed {task.seed}) raised {last_line}")
+                _note(f"episode {task.index} (seed {task.seed}) raised {last_line}")
             give_up_or_retry(task, text)
 
     def drain(worker: _Worker) -> bool:
@@ -1026,7 +1206,7 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
                     and time.monotonic() - worker.last_heard > config.stall_timeout_s
                 )
                 if stalled:
-                    tqdm.write(f"worker {worker.process.pid} silent for {config.stall_timeout_s} s: killed")
+                    _note(f"worker {worker.process.pid} silent for {config.stall_timeout_s} s: killed")
                     worker.process.kill()
                     alive = False
                 if alive:
@@ -1040,18 +1220,14 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
                 if not worker.ready:
                     failures_in_a_row += 1
                     if failures_in_a_row > max_failures_in_a_row:
-                        last = worker.fatal.strip().splitlines()[-1] if worker.fatal else ""
-                        raise CollectError(
-                            f"workers keep dying at start-up (exit code {code}) {last}; can the "
-                            f"env factory {config.env_factory!r} build an env in a fresh process?"
-                        )
+                        raise CollectError(_startup_failure(config, worker.fatal, code))
                 if worker.task is not None:
                     task = worker.task
-                    tqdm.write(
-                        f"worker {worker.process.pid} died (exit code {code}) in episode "
+                    _note(
+                        f"worker {worker.process.pid} died ({_exit_reason(code)}) in episode "
                         f"{task.index} (seed {task.seed}); redoing it"
                     )
-                    give_up_or_retry(task, f"worker died with exit code {code}")
+                    give_up_or_retry(task, f"worker died ({_exit_reason(code)})")
                 worker.conn.close()
                 workers[i] = _start_worker(ctx, config)
                 restarts += 1
@@ -1156,7 +1332,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``collect`` from parsed arguments; prints a JSON summary."""
-    config = CollectConfig(
+    try:
+        config = config_from_args(args)
+        check_output_dir(config.out)
+        result = collect(config, progress=not args.no_progress)
+    except CollectConfigError as exc:
+        print(f"collect: error: {exc.command_line_message()}")
+        return 2
+    except (CollectError, DatasetError, UsageError) as exc:
+        print(f"collect: error: {exc}")
+        return 2
+    summary = asdict(result)
+    summary["transitions_per_s"] = result.transitions_per_s
+    print(json.dumps(summary))
+    return 0
+
+
+def config_from_args(args: argparse.Namespace) -> CollectConfig:
+    """The :class:`CollectConfig` of ``collect``'s parsed arguments."""
+    return CollectConfig(
         out=str(args.out),
         transitions=args.transitions,
         workers=args.workers,
@@ -1177,21 +1371,13 @@ def run(args: argparse.Namespace) -> int:
         env_factory=args.env_factory,
         env_overrides=dict(args.env),
     )
-    try:
-        result = collect(config, progress=not args.no_progress)
-    except (CollectError, DatasetError) as exc:
-        print(f"collect: error: {exc}")
-        return 2
-    summary = asdict(result)
-    summary["transitions_per_s"] = result.transitions_per_s
-    print(json.dumps(summary))
-    return 0
 
 
 __all__ = [
     "BehaviourPolicy",
     "BranchingEnv",
     "CollectConfig",
+    "CollectConfigError",
     "CollectError",
     "CollectResult",
     "EnvFactory",
@@ -1204,7 +1390,9 @@ __all__ = [
     "add_arguments",
     "branch_choices",
     "branching_env",
+    "check_environment",
     "collect",
+    "config_from_args",
     "episode_task",
     "make_policy",
     "make_sumo_env",

@@ -247,7 +247,7 @@ class Manifest:
                 if raw_schema is None
                 else {str(k): (list(map(int, v[0])), str(v[1])) for k, v in raw_schema.items()}
             )
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
             raise ManifestError(f"malformed manifest: {exc!r}") from exc
         return Manifest(chunks=chunks, failed=failed, schema=schema)
 
@@ -420,10 +420,17 @@ def read_manifest(root: Path) -> Manifest:
         data = json.loads(path.read_text("utf-8"))
     except FileNotFoundError as exc:
         raise ManifestError(f"no manifest at {path}") from exc
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ManifestError(f"unreadable manifest {path}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ManifestError(f"unreadable manifest {path}: a JSON {type(data).__name__}, not an object")
     sealed: list[Any] = []
-    for segment in data.get("segments", []):
+    segments = data.get("segments", [])
+    if not isinstance(segments, list) or not all(
+        isinstance(g, dict) and "file" in g and "sha256" in g for g in segments
+    ):
+        raise ManifestError(f"malformed manifest {path}: 'segments' is not a list of file records")
+    for segment in segments:
         seg_path = Path(root) / str(segment["file"])
         try:
             raw = seg_path.read_bytes()
@@ -431,9 +438,18 @@ def read_manifest(root: Path) -> Manifest:
             raise ManifestError(f"manifest segment {segment['file']!r} unreadable: {exc}") from exc
         if hashlib.sha256(raw).hexdigest() != segment["sha256"]:
             raise ManifestError(f"manifest segment {segment['file']!r} fails its sha256")
-        sealed.extend(json.loads(raw))
+        try:
+            records = json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ManifestError(f"manifest segment {segment['file']!r} unreadable: {exc}") from exc
+        if not isinstance(records, list):
+            raise ManifestError(f"manifest segment {segment['file']!r} is not a JSON list")
+        sealed.extend(records)
     if sealed:
-        data = {**data, "chunks": sealed + list(data.get("chunks", []))}
+        chunks = data.get("chunks", [])
+        if not isinstance(chunks, list):
+            raise ManifestError(f"malformed manifest {path}: 'chunks' is not a list")
+        data = {**data, "chunks": sealed + chunks}
     return Manifest.from_json(data)
 
 
@@ -550,13 +566,29 @@ def write_metadata(root: Path, metadata: Mapping[str, Any]) -> None:
     atomic_write_json(Path(root) / METADATA_NAME, dict(metadata))
 
 
+class MetadataError(DatasetError):
+    """``metadata.json`` is unreadable or not a JSON object."""
+
+
 def read_metadata(root: Path) -> dict[str, Any]:
-    """Read ``metadata.json`` (empty dict if absent)."""
+    """Read ``metadata.json`` (empty dict if absent); :class:`MetadataError` if unreadable."""
     path = Path(root) / METADATA_NAME
     if not path.exists():
         return {}
-    data: dict[str, Any] = json.loads(path.read_text("utf-8"))
+    try:
+        data = json.loads(path.read_text("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MetadataError(f"unreadable {path}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise MetadataError(f"unreadable {path}: a JSON {type(data).__name__}, not an object")
     return data
+
+
+def recorded_env(metadata: Mapping[str, Any]) -> dict[str, Any]:
+    """The environment description of a dataset's metadata (``env``; empty when the data has
+    none yet, e.g. a collection that committed no episode, or when it is not an object)."""
+    env = metadata.get("env")
+    return dict(env) if isinstance(env, Mapping) else {}
 
 
 def package_versions() -> dict[str, str]:
@@ -773,7 +805,7 @@ def check_discount(root: Path, gamma: float) -> None:
     (``metadata.json``: ``env.gamma``); the trainer discounts the next state with gamma^k.
     Both must be the same number, or the targets mix two discount factors.
     """
-    env_gamma = read_metadata(Path(root)).get("env", {}).get("gamma")
+    env_gamma = recorded_env(read_metadata(Path(root))).get("gamma")
     if env_gamma is not None and not math.isclose(float(env_gamma), gamma, rel_tol=0.0, abs_tol=1e-12):
         raise DiscountMismatchError(
             f"{root}: the data was collected with gamma = {env_gamma} (env.gamma in {METADATA_NAME}), "
@@ -845,9 +877,19 @@ def load_tensors(
     joined with :func:`concatenate_transitions`.
     """
     roots = [Path(root)] if isinstance(root, str | Path) else [Path(r) for r in root]
-    modes = {str(read_metadata(r).get("mode", "options")) for r in roots}
+    seen: dict[Path, Path] = {}
+    for r in roots:
+        first = seen.setdefault(r.resolve(), r)
+        if first is not r:
+            same = "" if str(first) == str(r) else f" (as {str(first)!r} and {str(r)!r})"
+            raise DatasetMismatchError(f"dataset {str(r)!r} is given twice{same}: its rows would count twice")
+    recorded = {r: read_metadata(r).get("mode") for r in roots}
+    modes = {str(m or "options") for m in recorded.values()}
     if mode is None and len(modes) > 1:
         raise DatasetMismatchError(f"datasets of different modes {sorted(modes)}: {[str(r) for r in roots]}")
+    for r, m in recorded.items():
+        if mode is not None and m is not None and str(m) != mode:
+            raise DatasetMismatchError(f"dataset {r} holds {m} data, the requested mode is {mode}")
     parts = []
     for r in roots:
         if gamma is not None:

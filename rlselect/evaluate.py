@@ -33,7 +33,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -208,6 +208,139 @@ class EvalPlan:
         return d
 
 
+# ----------------------------------------------------------------------------- checks
+
+
+class PlanError(ValueError):
+    """An evaluation that cannot run as asked (a bad setting, scenario or checkpoint), found
+    by :func:`check_plan` / :func:`check_checkpoints` before any simulator starts."""
+
+
+class EvalResumeError(ValueError):
+    """The output directory holds episodes that were evaluated with other settings than the
+    plan's (:func:`check_resume`)."""
+
+
+def cli_flag(name: str) -> str:
+    """The ``evaluate`` option of :class:`EvalPlan` field ``name`` (names it in messages)."""
+    return {"env_overrides": "--env", "checkpoints": "--checkpoint"}.get(name, "--" + name.replace("_", "-"))
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _repeated(values: Sequence[Any]) -> list[Any]:
+    return sorted({v for v in values if list(values).count(v) > 1}, key=str)
+
+
+def check_plan(plan: EvalPlan, label: Callable[[str], str] = cli_flag, checkpoints: bool = True) -> None:
+    """:class:`PlanError` for a plan whose episodes cannot run, before any simulator starts.
+
+    Checks the agents (known, not repeated), ``n_values`` (integers >= 0, not repeated),
+    ``scenarios_per_n`` >= 1, ``suite_seed`` >= 0, the critical scenarios (sim's names, not
+    repeated), ``random_runs`` (>= 1 with the random agent), ``episode_seconds`` (finite, > 0),
+    ``env_overrides`` (every environment the agents need is built as a ``sim.HighwayConfig``)
+    and that every scenario can be placed on that road. With ``checkpoints``, also that every
+    learned agent has a checkpoint and that none is given for an agent the plan leaves out
+    (the files are read by :func:`check_checkpoints`). ``label(field)`` names a plan field in
+    the messages (default: the ``evaluate`` option).
+    """
+    from sim import scenarios
+
+    def fail(name: str, what: str) -> NoReturn:
+        raise PlanError(f"{label(name)}: {what}")
+
+    agents = list(plan.agents)
+    unknown = [a for a in agents if a not in AGENT_KINDS]
+    if unknown or not agents:
+        what = f"unknown agents {unknown}" if unknown else "no agent"
+        fail("agents", f"{what}; known: {list(AGENT_KINDS)}")
+    if _repeated(agents):
+        fail("agents", f"{_repeated(agents)} given more than once")
+    bad_n = [n for n in plan.n_values if not _is_int(n) or n < 0]
+    if bad_n:
+        fail("n_values", f"numbers of vehicles must be integers >= 0, got {bad_n}")
+    if _repeated(plan.n_values):
+        fail("n_values", f"{_repeated(plan.n_values)} given more than once")
+    if plan.n_values and (not _is_int(plan.scenarios_per_n) or plan.scenarios_per_n < 1):
+        fail("scenarios_per_n", f"must be an integer >= 1, got {plan.scenarios_per_n!r}")
+    if not _is_int(plan.suite_seed) or plan.suite_seed < 0:
+        fail("suite_seed", f"must be an integer >= 0, got {plan.suite_seed!r}")
+    known = [sc.name for sc in scenarios.critical_scenarios()]
+    bogus = [c for c in plan.critical if c not in known]
+    if bogus:
+        fail("critical", f"unknown critical scenarios {bogus}; known: {known}")
+    if _repeated(plan.critical):
+        fail("critical", f"{_repeated(plan.critical)} given more than once")
+    least_runs = 1 if any(AGENT_KINDS[a].stochastic for a in agents) else 0
+    if not _is_int(plan.random_runs) or plan.random_runs < least_runs:
+        fail("random_runs", f"must be an integer >= {least_runs}, got {plan.random_runs!r}")
+    seconds = plan.episode_seconds
+    if (
+        isinstance(seconds, bool)
+        or not isinstance(seconds, int | float)
+        or not math.isfinite(seconds)
+        or seconds <= 0
+    ):
+        fail("episode_seconds", f"must be a finite number > 0, got {seconds!r}")
+    refs = plan.scenarios()
+    if not refs:
+        fail("n_values", f"nothing to evaluate: no density and no {label('critical')} scenario")
+    for mode in sorted({AGENT_KINDS[a].env_mode for a in agents}):
+        try:
+            config = env_config(mode, plan)
+        except (ValueError, RuntimeError) as exc:  # HighwayConfigError, CollectError (unknown field)
+            fail("env_overrides", str(exc))
+        except TypeError as exc:  # a dotted key into a field that has no fields
+            fail("env_overrides", f"{dict(plan.env_overrides)} cannot be applied: {exc}")
+        for ref in refs:
+            try:
+                scenarios.materialize(sim_scenario(ref), config)
+            except ValueError as exc:  # ScenarioError
+                fail("n_values" if ref.kind == "random" else "critical", str(exc))
+    if checkpoints:
+        for agent, _paths in plan.checkpoints:
+            if agent not in AGENT_KINDS or not AGENT_KINDS[agent].learned:
+                learned = [a for a, k in AGENT_KINDS.items() if k.learned]
+                fail("checkpoints", f"{agent!r} is not a learned agent; learned: {learned}")
+            if agent not in agents:
+                fail("checkpoints", f"given for agent {agent!r}, which {label('agents')} {agents} leaves out")
+        for agent in agents:
+            if AGENT_KINDS[agent].learned and not plan.checkpoints_of(agent):
+                fail("checkpoints", f"learned agent {agent!r} needs at least one ({agent}=PATH)")
+
+
+def check_checkpoints(plan: EvalPlan, label: Callable[[str], str] = cli_flag) -> None:
+    """:class:`PlanError` unless every checkpoint of the plan is a trainer checkpoint of its
+    agent's network (the options agent's ``gap_dim`` also fits ``env_overrides``'
+    ``gap_speed_feature``). Reads each file once (they are small)."""
+    from rlselect.trained_agent import checkpoint_network
+    from rlselect.trainer import CheckpointError
+
+    for agent, paths in plan.checkpoints:
+        for path in paths:
+            try:
+                network = checkpoint_network(Path(path))
+            except CheckpointError as exc:
+                text = str(exc)  # names the path first: "<path>: no such file", "<path> is not ..."
+                rest = text[len(str(path)) :] if text.startswith(str(path)) else f": {text}"
+                raise PlanError(f"{label('checkpoints')} {agent}={path}{rest}") from exc
+            if network.mode != agent:
+                raise PlanError(
+                    f"{label('checkpoints')} {agent}={path}: it holds the {network.mode!r} network, "
+                    f"agent {agent!r} needs the {agent!r} one"
+                )
+            if agent == "options":
+                feature = bool(env_config(AGENT_KINDS[agent].env_mode, plan).gap_speed_feature)
+                if network.gap_dim != (6 if feature else 5):
+                    raise PlanError(
+                        f"{label('checkpoints')} {agent}={path}: the network reads {network.gap_dim} "
+                        f"features per gap, the environment gives {6 if feature else 5} "
+                        f"(gap_speed_feature = {str(feature).lower()} in {label('env_overrides')})"
+                    )
+
+
 # ----------------------------------------------------------------------------- storage
 
 
@@ -217,8 +350,13 @@ def atomic_write_text(path: Path, text: str) -> None:
         handle.write(text.encode("utf-8"))
 
 
+SETTINGS_KEY = "settings"
+"""Key of a stored unit's :func:`unit_settings` next to its record's fields."""
+
+
 class UnitStore:
-    """Finished units, one JSON file each under ``root/units/<agent>/m<model>/<scenario>.json``."""
+    """Finished units, one JSON file each under ``root/units/<agent>/m<model>/<scenario>.json``:
+    the record's fields and, under :data:`SETTINGS_KEY`, the unit's :func:`unit_settings`."""
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
@@ -232,19 +370,121 @@ class UnitStore:
         """True when ``unit`` has a readable stored record."""
         return self.load(unit) is not None
 
-    def load(self, unit: EvalUnit) -> EpisodeRecord | None:
-        """The stored record of ``unit``; ``None`` if absent or unreadable (then it is rerun)."""
+    def entry(self, unit: EvalUnit) -> tuple[EpisodeRecord, dict[str, Any] | None] | None:
+        """The stored record of ``unit`` and its settings (``None`` in a unit stored before
+        they were); ``None`` if absent or unreadable (then it is rerun)."""
         p = self.path(unit)
         if not p.is_file():
             return None
         try:
-            return EpisodeRecord.from_json(json.loads(p.read_text(encoding="utf-8")))
-        except (OSError, ValueError, KeyError, TypeError):
+            data = json.loads(p.read_text(encoding="utf-8"))
+            settings = data.get(SETTINGS_KEY)
+            return EpisodeRecord.from_json(data), dict(settings) if isinstance(settings, dict) else None
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
             return None
 
-    def save(self, unit: EvalUnit, record: EpisodeRecord) -> None:
-        """Store ``record`` for ``unit`` atomically."""
-        atomic_write_text(self.path(unit), json.dumps(record.to_json(), indent=1))
+    def load(self, unit: EvalUnit) -> EpisodeRecord | None:
+        """The stored record of ``unit``; ``None`` if absent or unreadable (then it is rerun)."""
+        entry = self.entry(unit)
+        return None if entry is None else entry[0]
+
+    def save(self, unit: EvalUnit, record: EpisodeRecord, settings: Mapping[str, Any] | None = None) -> None:
+        """Store ``record`` for ``unit`` atomically, with the unit's ``settings`` if given."""
+        data = record.to_json()
+        if settings is not None:
+            data[SETTINGS_KEY] = dict(settings)
+        atomic_write_text(self.path(unit), json.dumps(data, indent=1))
+
+
+def checkpoint_identity(path: str | Path) -> str | None:
+    """``sha256:<hex>`` of a checkpoint file; ``None`` when there is no such file (yet)."""
+    p = Path(path)
+    if not p.is_file():
+        return None
+    import hashlib
+
+    digest = hashlib.sha256()
+    with p.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return f"sha256:{digest.hexdigest()}"
+
+
+def _json_normal(value: Any) -> Any:
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
+
+
+def unit_settings(
+    unit: EvalUnit, plan: EvalPlan, identities: Mapping[str, str | None] | None = None
+) -> dict[str, Any]:
+    """What determines ``unit``'s episode besides its key: the scenario seed (from
+    ``suite_seed``), the environment overrides, the episode length (random suite; a critical
+    scenario brings its own) and the checkpoint's :func:`checkpoint_identity` (learned agents;
+    ``identities`` caches them by path). Stored with the unit, compared by :func:`check_resume`."""
+    settings: dict[str, Any] = {
+        "scenario_seed": int(unit.scenario.seed),
+        "env_overrides": _json_normal(dict(plan.env_overrides)),
+    }
+    if unit.scenario.kind == "random":
+        settings["episode_seconds"] = float(plan.episode_seconds)
+    if unit.checkpoint is not None:
+        ids = identities if identities is not None else {}
+        settings["checkpoint"] = (
+            ids[unit.checkpoint] if unit.checkpoint in ids else checkpoint_identity(unit.checkpoint)
+        )
+    return settings
+
+
+def _plan_settings(plan: EvalPlan, units: Sequence[EvalUnit]) -> dict[str, dict[str, Any]]:
+    identities = {p: checkpoint_identity(p) for _, paths in plan.checkpoints for p in set(paths)}
+    return {u.key: unit_settings(u, plan, identities) for u in units}
+
+
+def _resume_conflicts(
+    out_dir: Path,
+    units: Sequence[EvalUnit],
+    entries: Mapping[str, tuple[EpisodeRecord, dict[str, Any] | None] | None],
+    settings: Mapping[str, Mapping[str, Any]],
+) -> str | None:
+    """The message of :class:`EvalResumeError` when a stored unit's settings differ from the
+    plan's; a setting that either side does not know (an old unit, a missing checkpoint) is not
+    compared."""
+    groups: dict[tuple[str, str, str], list[str]] = defaultdict(list)
+    for unit in units:
+        entry = entries.get(unit.key)
+        if entry is None or entry[1] is None:
+            continue
+        stored, now = entry[1], settings[unit.key]
+        for name in sorted(set(stored) & set(now)):
+            old, new = stored[name], now[name]
+            if old is None or new is None or old == new:
+                continue
+            what = name if name != "checkpoint" else f"checkpoint of {unit.agent} model {unit.model}"
+            if name == "checkpoint":  # sha256:<first 12 hex digits>
+                groups[(what, str(old)[:19], str(new)[:19])].append(unit.key)
+            else:
+                groups[(what, json.dumps(old), json.dumps(new))].append(unit.key)
+    if not groups:
+        return None
+    parts = [
+        f"{what} {old} (now {new}) in {len(keys)} stored unit{'s' if len(keys) > 1 else ''}, e.g. {keys[0]}"
+        for (what, old, new), keys in list(groups.items())[:5]
+    ]
+    more = f"; and {len(groups) - 5} more" if len(groups) > 5 else ""
+    return f"{out_dir} was evaluated with other settings: {'; '.join(parts)}{more}; use another --out"
+
+
+def check_resume(plan: EvalPlan, out_dir: Path) -> None:
+    """:class:`EvalResumeError` when a unit of ``plan`` is stored in ``out_dir`` with other
+    :func:`unit_settings` than the plan gives it (it would be reused, not rerun). Units the
+    plan adds (agents, models, scenarios) are fine."""
+    store = UnitStore(out_dir)
+    units = plan.units()
+    message = _resume_conflicts(
+        Path(out_dir), units, {u.key: store.entry(u) for u in units}, _plan_settings(plan, units)
+    )
+    if message is not None:
+        raise EvalResumeError(message)
 
 
 # ----------------------------------------------------------------------------- running
@@ -321,13 +561,20 @@ def run_evaluation(
     ``workers`` >= 1 spawns that many processes; 0 runs in this process (tests, debugging).
     A unit that raises, or whose worker dies, is retried up to ``max_attempts`` times in
     total; after that it is reported in ``failed`` and left unstored (a rerun retries it).
+    Every unit is stored with its :func:`unit_settings`; :class:`EvalResumeError` (before
+    anything runs) when a stored unit of ``plan`` has other settings than the plan gives it.
     """
     from tqdm import tqdm
 
     runner = runner if runner is not None else run_unit_in_sim
     store = UnitStore(out_dir)
     units = plan.units()
-    pending = _order_for_balance([u for u in units if not store.done(u)])
+    settings = _plan_settings(plan, units)
+    entries = {u.key: store.entry(u) for u in units}
+    conflict = _resume_conflicts(Path(out_dir), units, entries, settings)
+    if conflict is not None:
+        raise EvalResumeError(conflict)
+    pending = _order_for_balance([u for u in units if entries[u.key] is None])
     by_key = {u.key: u for u in pending}
     attempts: dict[str, int] = defaultdict(int)
     failed: dict[str, str] = {}
@@ -348,7 +595,7 @@ def run_evaluation(
                     while True:
                         attempts[unit.key] += 1
                         try:
-                            store.save(unit, runner(unit, plan, cache))
+                            store.save(unit, runner(unit, plan, cache), settings[unit.key])
                             bar.update(1)
                             break
                         except Exception:
@@ -359,7 +606,9 @@ def run_evaluation(
             finally:
                 _close_cache(cache)
         elif pending:
-            _run_parallel(plan, pending, by_key, store, runner, workers, max_attempts, attempts, failed, bar)
+            _run_parallel(
+                plan, pending, by_key, store, runner, workers, max_attempts, attempts, failed, bar, settings
+            )
     finally:
         bar.close()
     records = [r for r in (store.load(u) for u in units) if r is not None]
@@ -382,6 +631,7 @@ def _run_parallel(
     attempts: dict[str, int],
     failed: dict[str, str],
     bar: Any,
+    settings: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> None:
     from multiprocessing.connection import wait
 
@@ -464,7 +714,7 @@ def _run_parallel(
                 kind, key, payload = message
                 busy.pop(wid)
                 if kind == "done":
-                    store.save(by_key[key], payload)
+                    store.save(by_key[key], payload, None if settings is None else settings[key])
                     bar.update(1)
                 else:
                     retry_or_fail(key, str(payload))
@@ -912,17 +1162,23 @@ def sim_scenario(ref: ScenarioRef) -> Any:
     return scenarios.Scenario(name=ref.name, seed=ref.seed, n_vehicles=ref.n_vehicles)
 
 
+def env_config(mode: str, plan: EvalPlan) -> Any:
+    """The ``sim.HighwayConfig`` of the ``mode`` environment: the plan's episode length and
+    overrides (builds no simulator; ``HighwayConfigError`` / ``CollectError`` for bad ones)."""
+    from rlselect.collect import apply_overrides
+    from sim.config import HighwayConfig
+
+    config = HighwayConfig(mode=mode, episode_duration=plan.episode_seconds)  # type: ignore[arg-type]
+    return apply_overrides(config, dict(plan.env_overrides))
+
+
 def make_env(mode: str, plan: EvalPlan) -> Any:
     """``gymnasium.make("sim/Highway-v0")`` in ``mode`` with the plan's episode length and overrides."""
     import gymnasium
 
     import sim
-    from rlselect.collect import apply_overrides
-    from sim.config import HighwayConfig
 
-    config = HighwayConfig(mode=mode, episode_duration=plan.episode_seconds)  # type: ignore[arg-type]
-    config = apply_overrides(config, dict(plan.env_overrides))
-    return gymnasium.make(sim.ENV_ID, config=config)
+    return gymnasium.make(sim.ENV_ID, config=env_config(mode, plan))
 
 
 @dataclass(frozen=True, slots=True)
@@ -1144,7 +1400,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``evaluate`` from parsed arguments: units, results, figures, report; prints JSON."""
+    """Run ``evaluate`` from parsed arguments: units, results, figures, report; prints JSON.
+
+    Every input is checked before a simulator starts (:func:`check_plan`, the checkpoints,
+    :func:`check_resume` in ``run_evaluation``): a bad one is one ``evaluate: error:`` line
+    and exit code 2, nothing is written."""
+    if args.workers < 0:
+        print(f"evaluate: error: --workers: must be >= 0 (0: in this process), got {args.workers}")
+        return 2
     ckpts: dict[str, list[str]] = defaultdict(list)
     for agent, path in args.checkpoint:
         ckpts[agent].append(path)
@@ -1160,12 +1423,17 @@ def run(args: argparse.Namespace) -> int:
         env_overrides=tuple(sorted(dict(args.env).items())),
     )
     try:
-        plan.units()
-    except ValueError as exc:
+        check_plan(plan)
+        check_checkpoints(plan)
+    except PlanError as exc:
         print(f"evaluate: error: {exc}")
         return 2
     out = Path(args.out)
-    report = run_evaluation(plan, out, workers=args.workers, progress=not args.no_progress)
+    try:
+        report = run_evaluation(plan, out, workers=args.workers, progress=not args.no_progress)
+    except EvalResumeError as exc:
+        print(f"evaluate: error: {exc}")
+        return 2
     summary, files = write_results(report.records, out, plan)
     written = [str(p) for p in files.paths()]
     if not args.no_plots:

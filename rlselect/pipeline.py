@@ -32,7 +32,8 @@ from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from types import UnionType
+from typing import Any, Union, get_args, get_origin, get_type_hints
 
 from rlselect.agents import AGENT_KINDS, AGENT_LABELS
 
@@ -157,44 +158,108 @@ class ExperimentConfig:
         return d
 
 
-def _build(cls: Any, data: Mapping[str, Any], where: str) -> Any:
+REQUIRED_SECTIONS: tuple[str, ...] = ("collect", "train", "evaluate")
+"""Sections a config must have: ``{}`` would otherwise start the paper-scale defaults (hours)."""
+
+
+class ResumeError(ValueError):
+    """``OUT`` holds data or models made with other settings than the config's (a resume would
+    reuse them): refused before anything runs or is written."""
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _fits(hint: Any, value: Any) -> bool:
+    """Whether a JSON value fits a stage field's annotation (int: not bool; float: finite, an int too)."""
+    origin = get_origin(hint)
+    if origin is Union or origin is UnionType:
+        return any(_fits(h, value) for h in get_args(hint))
+    if hint is Any:
+        return True
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return _is_int(value)
+    if hint is float:
+        return (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
+    if hint is str:
+        return isinstance(value, str)
+    if origin is tuple:
+        (item, *_rest) = get_args(hint)
+        return isinstance(value, list | tuple) and all(_fits(item, v) for v in value)
+    if origin is Mapping or origin is dict:
+        return isinstance(value, Mapping) and all(isinstance(k, str) for k in value)
+    raise TypeError(f"config check: no rule for the annotation {hint!r}")  # a new field type
+
+
+def _describe(hint: Any) -> str:
+    origin = get_origin(hint)
+    if origin is Union or origin is UnionType:
+        return " or ".join(_describe(h) for h in get_args(hint))
+    if origin is tuple:
+        return f"a list of {_describe(get_args(hint)[0]).removeprefix('an ').removeprefix('a ')}s"
+    if origin is Mapping or origin is dict:
+        return "an object"
+    names = {type(None): "null", bool: "true or false", int: "an integer", float: "a finite number"}
+    return names.get(hint, "a string" if hint is str else str(hint))
+
+
+def _build(cls: Any, data: Any, where: str) -> Any:
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{where}: expected an object of settings, got {data!r}")
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(f"{where}: unknown keys {unknown}; known: {sorted(known)}")
+    hints = get_type_hints(cls)
     values = dict(data)
-    for f in fields(cls):
-        if f.name in values and isinstance(values[f.name], list):
-            values[f.name] = tuple(values[f.name])
+    for name, value in values.items():
+        if cls is ExperimentConfig and name in REQUIRED_SECTIONS:
+            continue  # a stage, built (and checked) by config_from_dict
+        if not _fits(hints[name], value):
+            key = name if cls is ExperimentConfig else f"{where}.{name}"
+            raise ValueError(f"{key}: expected {_describe(hints[name])}, got {value!r}")
+        if isinstance(value, list):
+            values[name] = tuple(value)
     return cls(**values)
 
 
-def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
-    """Parse a config mapping; unknown keys raise ``ValueError`` naming them."""
-    values = dict(data)
-    values.pop("comment", None)
-    values.pop("_doc", None)
-    parts: dict[str, Any] = {}
-    for key, cls in (("collect", CollectStage), ("train", TrainStage), ("evaluate", EvalStage)):
-        if key in values:
-            parts[key] = _build(cls, values.pop(key), key)
-    cfg: ExperimentConfig = _build(ExperimentConfig, {**values, **parts}, "config")
-    unknown = [a for a in cfg.evaluate.agents if a not in AGENT_KINDS]
-    if unknown or not cfg.evaluate.agents:
-        what = f"unknown agents {unknown}" if unknown else "no agent"
-        raise ValueError(f"evaluate.agents: {what}; known: {list(AGENT_KINDS)}")
-    if cfg.train.models < 1 or min(cfg.collect.target(m) for m in LEARNED) < 1 or cfg.workers < 1:
+def _check_name(name: str) -> None:
+    if not name or name in (".", "..") or Path(name).name != name or "\\" in name or "\0" in name:
+        raise ValueError(f"name: {name!r} is not a plain directory name (the default output is runs/<name>)")
+
+
+def _in_unit(value: float) -> bool:
+    return 0.0 <= value <= 1.0
+
+
+def _check_collect(cfg: ExperimentConfig) -> None:
+    c = cfg.collect
+    for key, count in (("transitions", c.transitions), ("options_transitions", c.options_transitions)):
+        if count is not None and count < 1:
+            raise ValueError(f"collect.{key} must be >= 1, got {count!r}")
+    if c.min_vehicles < 0:
+        raise ValueError(f"collect.min_vehicles must be >= 0, got {c.min_vehicles!r}")
+    if c.max_vehicles < c.min_vehicles:
         raise ValueError(
-            "train.models, collect.transitions, collect.options_transitions and workers must be >= 1"
+            f"collect.max_vehicles must be >= collect.min_vehicles ({c.min_vehicles}), got {c.max_vehicles!r}"
         )
-    if cfg.collect.rollout_horizon < 0 or (
-        cfg.collect.rollout_horizon > 0 and cfg.collect.branch_actions > 0
-    ):
+    if c.seed < 0:
+        raise ValueError(f"collect.seed must be >= 0, got {c.seed!r}")
+    if c.branch_actions < 0:
+        raise ValueError(f"collect.branch_actions must be >= 0, got {c.branch_actions!r}")
+    for key, fraction in (("persistence", c.persistence), ("greedy_fraction", c.greedy_fraction)):
+        if not _in_unit(fraction):
+            raise ValueError(f"collect.{key} must be in [0, 1], got {fraction!r}")
+    if c.rollout_horizon < 0 or (c.rollout_horizon > 0 and c.branch_actions > 0):
         raise ValueError(
             "collect.rollout_horizon must be >= 0 and cannot be combined with collect.branch_actions"
         )
-    c = cfg.collect
-    if not 0.0 <= c.steady_fraction <= 1.0:
+    if not _in_unit(c.steady_fraction):
         raise ValueError(f"collect.steady_fraction must be in [0, 1], got {c.steady_fraction!r}")
     if not 0.0 <= c.boxed_fraction <= 1.0 - c.steady_fraction:
         raise ValueError(
@@ -202,15 +267,109 @@ def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
         )
     if c.steady_episode_duration is not None and not c.steady_episode_duration > 0:
         raise ValueError(f"collect.steady_episode_duration must be > 0, got {c.steady_episode_duration!r}")
+    from rlselect.collect import CollectError
+
+    for mode in DATASET_MODES:  # the stage's own checks, and the environment it would build
+        try:
+            collect_config(cfg, Path("OUT"), mode)
+        except CollectError as exc:
+            raise ValueError(f"collect ({mode} dataset): {exc}") from exc
+        try:
+            collect_env_config(cfg, mode)
+        except (ValueError, CollectError) as exc:  # HighwayConfigError, an unknown field
+            raise ValueError(f"collect.env: {exc}") from exc
+        except TypeError as exc:  # a dotted key into a field that has no fields
+            raise ValueError(f"collect.env: {dict(cfg.collect.env)} cannot be applied: {exc}") from exc
+
+
+def collect_env_config(cfg: ExperimentConfig, mode: str) -> Any:
+    """The ``sim.HighwayConfig`` that collects the ``mode`` dataset (as ``collect.make_sumo_env``)."""
+    from rlselect.collect import apply_overrides
     from sim.config import HighwayConfig
 
-    env_gamma = float(cfg.collect.env.get("gamma", HighwayConfig().gamma))
+    config = HighwayConfig(mode="high_level" if mode == "highlevel" else "options")
+    return apply_overrides(config, dict(cfg.collect.env))
+
+
+def gap_dim_of(cfg: ExperimentConfig, mode: str) -> int:
+    """Features per gap of the ``mode`` network: 6 with ``collect.env.gap_speed_feature`` (5 for
+    the options agent with ``train.options_paper_gap_features``), else 5."""
+    from gapplanner.records import GAP_FEATURE_NAMES
+
+    paper = len(GAP_FEATURE_NAMES)
+    if mode == "options" and cfg.train.options_paper_gap_features:
+        return paper
+    return paper + 1 if collect_env_config(cfg, mode).gap_speed_feature else paper
+
+
+def _check_train(cfg: ExperimentConfig) -> None:
+    s = cfg.train
+    for key, value in (("models", s.models), ("steps", s.steps), ("checkpoint_every", s.checkpoint_every)):
+        if value < 1:
+            raise ValueError(f"train.{key} must be >= 1, got {value!r}")
+    for key, tau in (("tau", s.tau), ("highlevel_tau", s.highlevel_tau)):
+        if tau is not None and not _in_unit(tau):
+            raise ValueError(f"train.{key} must be in [0, 1], got {tau!r}")
+    for mode in DATASET_MODES:  # the TrainConfig / NetworkConfig checks of every model
+        job = TrainJob(mode, s.seed, "", "", s)
+        offset = s.options_value_offset
+        constant = float(offset) if mode == "options" and not isinstance(offset, str) else 0.0
+        try:
+            _train_config(job, gap_dim_of(cfg, mode), constant)
+        except ValueError as exc:
+            raise ValueError(f"train ({mode} agent): {exc}") from exc
+
+
+def eval_label(name: str) -> str:
+    """The config key of :class:`rlselect.evaluate.EvalPlan` field ``name`` (for messages)."""
+    return "evaluate." + {"env_overrides": "env"}.get(name, name)
+
+
+def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
+    """Parse and check a config mapping: ``ValueError`` naming the key for an unknown key, a
+    missing section (:data:`REQUIRED_SECTIONS`), a value of the wrong type (the stage
+    dataclasses' annotations) or range, ``collect.env`` / ``evaluate.env`` overrides that
+    ``sim.HighwayConfig`` rejects, unknown critical scenarios, and anything the stages'
+    ``CollectConfig`` / ``TrainConfig`` would refuse, before any stage runs."""
+    if not isinstance(data, Mapping):
+        raise ValueError(f"expected a JSON object with the sections {list(REQUIRED_SECTIONS)}")
+    values = dict(data)
+    values.pop("comment", None)
+    values.pop("_doc", None)
+    known = {f.name for f in fields(ExperimentConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"config: unknown keys {unknown}; known: {sorted(known)}")
+    parts: dict[str, Any] = {}
+    for key, cls in (("collect", CollectStage), ("train", TrainStage), ("evaluate", EvalStage)):
+        if key in values:
+            parts[key] = _build(cls, values.pop(key), key)
+    missing = [k for k in REQUIRED_SECTIONS if k not in parts]
+    if missing:
+        raise ValueError(
+            f"config: missing sections {missing}; a config needs {list(REQUIRED_SECTIONS)} (each may be "
+            "{} for the paper-scale defaults; rlselect/configs/demo.json is a small example)"
+        )
+    cfg: ExperimentConfig = _build(ExperimentConfig, {**values, **parts}, "config")
+    _check_name(cfg.name)
+    unknown = [a for a in cfg.evaluate.agents if a not in AGENT_KINDS]
+    if unknown or not cfg.evaluate.agents:
+        what = f"unknown agents {unknown}" if unknown else "no agent"
+        raise ValueError(f"evaluate.agents: {what}; known: {list(AGENT_KINDS)}")
+    if cfg.workers < 1:
+        raise ValueError(f"workers must be >= 1, got {cfg.workers!r}")
+    _check_collect(cfg)
+    env_gamma = float(collect_env_config(cfg, "options").gamma)
     if env_gamma != cfg.train.gamma:
         raise ValueError(
             f"train.gamma = {cfg.train.gamma} but the options are collected with collect.env.gamma = "
             f"{env_gamma}: the environment discounts the rewards inside an option with it, set both"
         )
     _check_options_training(cfg)
+    _check_train(cfg)
+    from rlselect.evaluate import check_plan
+
+    check_plan(eval_plan(cfg, {}), label=eval_label, checkpoints=False)  # PlanError: a ValueError
     return cfg
 
 
@@ -290,19 +449,45 @@ def collect_config(cfg: ExperimentConfig, out: Path, mode: str) -> Any:
 def collect_stage(
     cfg: ExperimentConfig, out: Path, progress: bool, modes: Sequence[str] = DATASET_MODES
 ) -> dict[str, int]:
-    """Collect (or complete) the datasets of ``modes``; returns transitions per dataset."""
-    from rlselect.collect import collect
+    """Collect (or complete) the datasets of ``modes``; returns transitions per dataset.
+
+    ``rlselect.collect.collect`` runs for every dataset, complete or not: it refuses a dataset
+    collected with other settings (``CollectError``) and returns at once for a complete one.
+    A dataset collected before the episode-prefix rule that holds the target is kept as it is
+    (:func:`rlselect.collect.complete_before_prefix_rule`), after the same settings check."""
+    from rlselect.collect import CollectError, collect, complete_before_prefix_rule
     from rlselect.dataset import read_manifest
 
     sizes: dict[str, int] = {}
     for mode in modes:
         config = collect_config(cfg, out, mode)
         root = Path(config.out)
-        done = read_manifest(root).total if (root / "manifest.json").exists() else 0
-        if done < config.transitions:
-            collect(config, progress=progress)
+        if (root / "manifest.json").is_file():
+            manifest = read_manifest(root)
+            if complete_before_prefix_rule(manifest, config.transitions):
+                conflict = collect_conflict(config)
+                if conflict is not None:
+                    raise CollectError(conflict)
+                sizes[mode] = manifest.total
+                continue
+        collect(config, progress=progress)
         sizes[mode] = read_manifest(root).total
     return sizes
+
+
+def collect_conflict(config: Any) -> str | None:
+    """Why the dataset in ``config.out`` cannot be resumed by ``config`` (a
+    :class:`rlselect.collect.CollectConfig`), or None: the comparison ``collect`` makes before it
+    collects (:func:`rlselect.collect.settings_conflict`)."""
+    from rlselect.collect import settings_conflict
+    from rlselect.dataset import DatasetError, read_metadata
+
+    root = Path(config.out)
+    try:
+        metadata = read_metadata(root)
+    except (OSError, ValueError, DatasetError) as exc:
+        return f"{root}: its metadata.json cannot be read ({exc})"
+    return settings_conflict(config, metadata) if metadata else None
 
 
 def _steady_text(c: CollectStage) -> str:
@@ -387,6 +572,104 @@ def value_offset_of(job: TrainJob, data: Any) -> float:
     return float(offset)  # a finite number (config_from_dict checks it)
 
 
+_UNCOMPARED_TRAIN_KEYS = ("log_every", "checkpoint_every", "num_threads")
+"""TrainConfig fields that do not change the trained model (logging, checkpoint period, threads)."""
+
+
+def train_conflict(job: TrainJob, gap_dim: int) -> str | None:
+    """Why the model in ``job.out`` does not match ``job`` (its stored ``config.json`` against
+    the :class:`TrainConfig` the job trains with; fields added since count as their defaults,
+    an ``"auto"`` value offset, read from the data, is not compared), or None."""
+    from rlselect.network import NetworkConfig
+    from rlselect.trainer import TrainConfig
+
+    path = Path(job.out) / "config.json"
+    if not path.is_file():
+        return None
+    try:
+        stored = json.loads(path.read_text(encoding="utf-8"))
+        old = {**TrainConfig().to_dict(), **stored}
+        old["network"] = {**NetworkConfig().to_dict(), **stored.get("network", {})}
+    except (OSError, ValueError, TypeError, AttributeError) as exc:
+        return f"{path} cannot be read ({exc})"
+    offset = job.stage.options_value_offset if job.mode == "options" else 0.0
+    new = _train_config(job, gap_dim, 0.0 if isinstance(offset, str) else float(offset)).to_dict()
+    if isinstance(offset, str):
+        new["network"]["value_offset"] = old["network"].get("value_offset")
+
+    def flat(d: Mapping[str, Any]) -> dict[str, Any]:
+        out = {k: v for k, v in d.items() if k != "network" and k not in _UNCOMPARED_TRAIN_KEYS}
+        out.update({f"network.{k}": v for k, v in d["network"].items()})
+        return json.loads(json.dumps(out))  # tuples as lists, as stored
+
+    a, b = flat(old), flat(new)
+    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    if not diff:
+        return None
+    return (
+        f"{job.out} was trained with other settings ({', '.join(diff)}): "
+        f"{ {k: a.get(k) for k in diff} } vs { {k: b.get(k) for k in diff} }"
+    )
+
+
+def train_jobs(cfg: ExperimentConfig, out: Path) -> list[TrainJob]:
+    """Every model of ``cfg``: ``models`` seeds per learned agent, under ``out/train``."""
+    s = cfg.train
+    return [
+        TrainJob(
+            mode, s.seed + k, str(out / "data" / mode), str(out / "train" / mode / f"seed_{s.seed + k}"), s
+        )
+        for mode in learned_agents(cfg)
+        for k in range(s.models)
+    ]
+
+
+def check_resume(cfg: ExperimentConfig, out: Path) -> None:
+    """:class:`ResumeError` (or ``rlselect.evaluate.EvalResumeError``) when ``out`` holds a
+    dataset, a model or evaluated episodes that ``cfg`` would reuse although they were made with
+    other settings; reads only small files, so it runs before any stage (and before
+    ``OUT/config.json`` is rewritten)."""
+    from rlselect.collect import complete_before_prefix_rule, prefix_end
+    from rlselect.dataset import DatasetError, read_manifest
+    from rlselect.evaluate import check_resume as check_eval_resume
+
+    problems: list[str] = []
+    jobs = train_jobs(cfg, out)
+    for mode in learned_agents(cfg):
+        config = collect_config(cfg, out, mode)
+        conflict = collect_conflict(config)
+        if conflict is not None:
+            problems.append(conflict)
+            continue
+        root = Path(config.out)
+        trained = [j.out for j in jobs if j.mode == mode and (Path(j.out) / "config.json").is_file()]
+        if trained and (root / "manifest.json").is_file():
+            try:
+                manifest = read_manifest(root)
+            except (DatasetError, OSError, ValueError) as exc:
+                problems.append(f"{root}: {exc}")
+                continue
+            extends = prefix_end(manifest, config.transitions) is None
+            if extends and not complete_before_prefix_rule(manifest, config.transitions):
+                problems.append(
+                    f"{root} does not hold the episode prefix of {config.transitions} transitions "
+                    f"({manifest.total} in {len(manifest.chunks)} episodes): collect would add episodes, "
+                    f"but {trained[0]} was trained on the dataset as it is"
+                )
+    for job in jobs:
+        conflict = train_conflict(job, gap_dim_of(cfg, job.mode))
+        if conflict is not None:
+            problems.append(conflict)
+    if problems:
+        raise ResumeError(
+            f"{out} cannot be resumed with this config: {'; '.join(problems)}; use another --out"
+        )
+    checkpoints: dict[str, list[str]] = {}
+    for job in jobs:
+        checkpoints.setdefault(job.mode, []).append(str(Path(job.out) / "checkpoints" / "last.pt"))
+    check_eval_resume(eval_plan(cfg, checkpoints), out / "eval")
+
+
 def model_done(run_dir: Path, steps: int) -> bool:
     """True when ``run_dir`` holds a finished run of ``steps`` steps with its checkpoint."""
     result = run_dir / "result.json"
@@ -430,13 +713,7 @@ def train_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str, l
     from tqdm import tqdm
 
     s = cfg.train
-    jobs = [
-        TrainJob(
-            mode, s.seed + k, str(out / "data" / mode), str(out / "train" / mode / f"seed_{s.seed + k}"), s
-        )
-        for mode in learned_agents(cfg)
-        for k in range(s.models)
-    ]
+    jobs = train_jobs(cfg, out)
     todo = [j for j in jobs if not model_done(Path(j.out), s.steps)]
     with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="train", unit="model",
               disable=not progress) as bar:  # fmt: skip
@@ -523,12 +800,16 @@ def _train_facts(out: Path, checkpoints: Mapping[str, Sequence[str]]) -> dict[st
 def run_pipeline(
     cfg: ExperimentConfig, out: Path, progress: bool = True, config_path: str = ""
 ) -> PipelineResult:
-    """Run (or resume) every stage of ``cfg`` in ``out``; returns the report's path."""
+    """Run (or resume) every stage of ``cfg`` in ``out``; returns the report's path.
+
+    :func:`check_resume` first: :class:`ResumeError` / ``EvalResumeError`` when ``out`` holds
+    data, models or episodes made with other settings (nothing is written then)."""
     from rlselect.evaluate import run_evaluation, write_results
     from rlselect.plots import write_plots
     from rlselect.report import ReportContext, write_report
 
     out = Path(out)
+    check_resume(cfg, out)  # before anything in OUT is written
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(cfg.to_json(), indent=1), encoding="utf-8")
     t0 = time.perf_counter()
@@ -627,8 +908,16 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, TypeError) as exc:
         print(f"{command}: error: {args.config} with --workers / --agents: {exc}")
         return 2
+    from rlselect.collect import CollectError
+    from rlselect.dataset import DatasetError
+    from rlselect.evaluate import EvalResumeError
+
     out = Path(args.out) if args.out else Path("runs") / cfg.name
-    result = run_pipeline(cfg, out, progress=not args.no_progress, config_path=str(args.config))
+    try:
+        result = run_pipeline(cfg, out, progress=not args.no_progress, config_path=str(args.config))
+    except (ResumeError, EvalResumeError, CollectError, DatasetError) as exc:  # OUT it cannot resume
+        print(f"{command}: error: {exc}")
+        return 2
     stages = {k: round(v, 1) for k, v in result.stage_s.items()}
     info = {"wall_s": round(result.wall_s, 1), "stages_s": stages, "datasets": result.dataset_sizes}
     print(json.dumps({**info, "summary": str(result.summary_json)}))

@@ -11,11 +11,36 @@ import torch
 from numpy.typing import NDArray
 
 from rlselect.network import NetworkConfig, ObsTensors, QNetwork, build_network, greedy_actions
-from rlselect.trainer import TrainConfig, load_checkpoint
+from rlselect.trainer import CheckpointError, TrainConfig, load_checkpoint
 
 
 class NoProposalError(ValueError):
     """The observation proposes no action (its ``action_mask`` is all zero)."""
+
+
+def read_checkpoint(path: Path) -> tuple[dict[str, Any], TrainConfig]:
+    """A trainer checkpoint and its :class:`TrainConfig`; :class:`CheckpointError` (one line,
+    naming ``path``) when ``path`` is missing, a directory, or any file that is not one."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such file")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: not a file")
+    try:
+        ckpt = load_checkpoint(path)
+    except CheckpointError:
+        raise
+    except Exception as exc:  # torch.load on a foreign file: KeyError, EOFError, UnpicklingError, ...
+        raise CheckpointError(f"{path}: not a trainer checkpoint ({type(exc).__name__})") from exc
+    try:
+        return ckpt, TrainConfig.from_dict(ckpt["config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: the checkpoint has no valid config ({exc})") from exc
+
+
+def checkpoint_network(path: Path) -> NetworkConfig:
+    """The network config of the trainer checkpoint ``path`` (:func:`read_checkpoint`)."""
+    return read_checkpoint(path)[1].network
 
 
 def obs_batch(obs: Mapping[str, Any]) -> ObsTensors:
@@ -57,10 +82,10 @@ class GapAgent:
 
     @classmethod
     def from_checkpoint(cls, path: Path) -> Self:
-        """Load the online network of a trainer checkpoint (``weights_only=True``)."""
-        ckpt = load_checkpoint(Path(path))
-        config: NetworkConfig = TrainConfig.from_dict(ckpt["config"]).network
-        network = build_network(config)
+        """Load the online network of a trainer checkpoint (``weights_only=True``);
+        :class:`CheckpointError` for a file that is not one (:func:`read_checkpoint`)."""
+        ckpt, train_config = read_checkpoint(Path(path))
+        network = build_network(train_config.network)
         network.load_state_dict(ckpt["model"])
         return cls(network)
 

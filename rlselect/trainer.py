@@ -104,7 +104,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         checks = {
-            "steps": self.steps >= 0,
+            "steps": self.steps >= 1,
             "batch_size": self.batch_size > 0,
             "gamma": 0.0 <= self.gamma <= 1.0,
             "lr": self.lr > 0,
@@ -124,10 +124,13 @@ class TrainConfig:
                 and self.network.mode == "options"
                 and self.network.gap_dim > PLANNED_SPEED_COLUMN
             ),
+            # NetworkConfig lets nan through (nan < 0 is False): a nan prior is silently off
+            "network.planner_prior": math.isfinite(self.network.planner_prior),
         }
         for name, ok in checks.items():
             if not ok:
-                raise ValueError(f"TrainConfig.{name}: invalid value {getattr(self, name)!r}")
+                value = self.network.planner_prior if name == "network.planner_prior" else getattr(self, name)
+                raise ValueError(f"TrainConfig.{name}: invalid value {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON / checkpoint friendly form."""
@@ -268,11 +271,44 @@ def data_fingerprint(data: TransitionTensors) -> str:
     return digest.hexdigest()
 
 
+CHECKPOINT_KEYS: tuple[str, ...] = ("format", "step", "config", "model", "target", "optimizer", "rng", "data")
+"""The keys of every checkpoint :meth:`Trainer.state` writes."""
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
+
+
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Load a checkpoint with ``torch.load(..., weights_only=True)``; checks its format."""
-    ckpt: dict[str, Any] = torch.load(Path(path), map_location="cpu", weights_only=True)
+    """Load a checkpoint with ``torch.load(..., weights_only=True)`` and check it.
+
+    Raises:
+        CheckpointError: ``path`` does not exist, is a directory, is not a readable torch file
+            (garbage, truncated), is not an ``aql-map-checkpoint-v1`` dict, lacks one of
+            :data:`CHECKPOINT_KEYS`, or its training config does not parse.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    if path.is_dir():
+        raise CheckpointError(f"{path} is a directory, not a checkpoint file")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a garbage file: UnpicklingError, KeyError, RuntimeError, EOFError, ...
+        raise CheckpointError(f"{path} is not a readable checkpoint ({_first_line(exc)})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not an {CHECKPOINT_FORMAT} checkpoint")
+    missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{path}: the checkpoint lacks {', '.join(missing)}")
+    if not isinstance(ckpt["model"], Mapping) or not isinstance(ckpt["config"], Mapping):
+        raise CheckpointError(f"{path}: the checkpoint's model or config is not a mapping")
+    try:
+        TrainConfig.from_dict(ckpt["config"])
+    except (TypeError, ValueError, AttributeError) as exc:
+        reason = _first_line(exc)
+        raise CheckpointError(f"{path}: the checkpoint's training config is invalid ({reason})") from exc
     return ckpt
 
 
@@ -388,21 +424,28 @@ class Trainer:
         The network config and dataset must match; other hyper-parameters come from
         ``self.config`` (so a run can be extended to more steps).
         """
-        saved = TrainConfig.from_dict(ckpt["config"])
+        try:
+            saved = TrainConfig.from_dict(ckpt["config"])
+            data = ckpt["data"]
+            size, fingerprint = int(data["size"]), str(data["fingerprint"])
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise CheckpointError(f"checkpoint is malformed ({_first_line(exc)})") from exc
         if saved.network != self.config.network:
             raise CheckpointError(f"checkpoint network {saved.network} differs from {self.config.network}")
-        data = ckpt["data"]
-        if data["size"] != self.data.size or data["fingerprint"] != self._fingerprint:
+        if size != self.data.size or fingerprint != self._fingerprint:
             raise CheckpointError(
-                f"checkpoint was trained on other data ({data['size']} transitions, "
-                f"fingerprint {data['fingerprint'][:12]}), this dataset has {self.data.size} "
+                f"checkpoint was trained on other data ({size} transitions, "
+                f"fingerprint {fingerprint[:12]}), this dataset has {self.data.size} "
                 f"({self._fingerprint[:12]})"
             )
-        self.online.load_state_dict(ckpt["model"])
-        self.target.load_state_dict(ckpt["target"])
-        self.optimizer.load_state_dict(ckpt["optimizer"])
-        _set_rng_state(ckpt["rng"], self.sampler)
-        self.step = int(ckpt["step"])
+        try:
+            self.online.load_state_dict(ckpt["model"])
+            self.target.load_state_dict(ckpt["target"])
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+            _set_rng_state(ckpt["rng"], self.sampler)
+            self.step = int(ckpt["step"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"checkpoint state cannot be restored ({_first_line(exc)})") from exc
 
     # ------------------------------------------------------------------ loop
 
@@ -579,9 +622,9 @@ def recorded_env_setting(roots: Sequence[Path], key: str, flag: str) -> float:
     Raises :class:`rlselect.dataset.DatasetError`, naming the CLI ``flag`` that needs it, if it
     is not recorded or the datasets differ.
     """
-    from rlselect.dataset import DatasetError, read_metadata
+    from rlselect.dataset import DatasetError, read_metadata, recorded_env
 
-    values = {read_metadata(r).get("env", {}).get(key) for r in roots}
+    values: set[Any] = {recorded_env(read_metadata(r)).get(key) for r in roots}
     if None in values or len(values) != 1:
         raise DatasetError(f"{flag} needs one recorded env.{key}, the data has {values}")
     return float(values.pop())
@@ -623,10 +666,12 @@ def paper_gap_features(data: TransitionTensors) -> TransitionTensors:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``train`` from parsed arguments; prints a JSON summary."""
+    from rlselect.cli import check_output_dir
     from rlselect.dataset import DatasetError, load_tensors, read_metadata
 
     roots = [Path(d) for d in args.data]
     try:
+        check_output_dir(args.out)
         check_gamma = None if args.rediscount else args.gamma
         data = load_tensors(roots, verify=not args.no_verify, mode=args.mode, gamma=check_gamma)
         if args.paper_gap_features:
@@ -672,10 +717,10 @@ def run(args: argparse.Namespace) -> int:
             target_policy=args.target_policy,
             network=network,
         )
+        trainer = Trainer(config, data, out_dir=Path(args.out))
     except ValueError as exc:  # a bad size or an extension the data cannot feed
         print(f"train: error: {exc}")
         return 2
-    trainer = Trainer(config, data, out_dir=Path(args.out))
     last = trainer.checkpoint_dir / "last.pt" if trainer.checkpoint_dir else None
     if last is not None and last.exists() and not args.resume:
         print(f"train: error: {last} exists; pass --resume to continue or use another --out")

@@ -26,16 +26,18 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import torch
 
-from rlselect.dataset import TransitionTensors, load_tensors
+from rlselect.cli import check_output_dir, describe_invalid
+from rlselect.dataset import DatasetError, TransitionTensors, load_tensors
 from rlselect.network import NetworkConfig
-from rlselect.trainer import TrainConfig, Trainer
+from rlselect.trainer import TrainConfig, Trainer, usable_indices
 
 LR_CHOICES: tuple[float, ...] = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
 """Table I: learning rate and tau in [1e-1, 1e-2, ..., 1e-6]."""
@@ -48,6 +50,28 @@ PHI_OUT_RANGE: tuple[int, int, int] = (50, 130, 10)
 RHO_HIDDEN_RANGE: tuple[int, int, int] = (50, 130, 10)
 RHO_OUT_RANGE: tuple[int, int, int] = (10, 100, 10)
 OBJECTIVES: tuple[str, ...] = ("eval", "td")
+CLI_FLAGS: Mapping[str, str] = MappingProxyType(
+    {"n_trials": "--trials", "dataset": "--data", "out_dir": "--out"}
+)
+"""``tune``'s flags whose name is not the :class:`TuneConfig` field's with dashes."""
+
+
+class TuneError(RuntimeError):
+    """The tuning cannot run (e.g. its Optuna storage cannot be opened)."""
+
+
+class TuneConfigError(ValueError):
+    """An invalid :class:`TuneConfig` setting: ``requirement`` is a template with a ``{field}`` per
+    setting involved, ``values`` their values (:func:`rlselect.cli.describe_invalid`)."""
+
+    def __init__(self, requirement: str, values: Mapping[str, Any]) -> None:
+        self.requirement = requirement
+        self.values = dict(values)
+        super().__init__(describe_invalid("TuneConfig", requirement, self.values))
+
+    def command_line_message(self) -> str:
+        """The message in terms of ``tune``'s flags (``--trials`` for ``n_trials``)."""
+        return describe_invalid("TuneConfig", self.requirement, self.values, CLI_FLAGS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,14 +107,31 @@ class TuneConfig:
     """Simulated length of a validation episode [s]."""
 
     def __post_init__(self) -> None:
-        if self.mode not in ("options", "highlevel"):
-            raise ValueError(f"TuneConfig.mode: {self.mode!r}")
-        if self.objective not in OBJECTIVES:
-            raise ValueError(f"TuneConfig.objective: {self.objective!r} not in {OBJECTIVES}")
-        if self.steps < 1 or self.reports < 1 or self.n_trials < 0:
-            raise ValueError("TuneConfig: steps, reports must be >= 1 and n_trials >= 0")
-        if not 0.0 < self.val_fraction < 1.0:
-            raise ValueError("TuneConfig.val_fraction must be in (0, 1)")
+        # (ok, requirement with a {field} per setting involved, the settings involved)
+        checks: tuple[tuple[bool, str, tuple[str, ...]], ...] = (
+            (self.mode in ("options", "highlevel"), "{mode} must be options or highlevel", ("mode",)),
+            (self.objective in OBJECTIVES, "{objective} must be " + " or ".join(OBJECTIVES), ("objective",)),
+            (self.n_trials >= 0, "{n_trials} must be >= 0", ("n_trials",)),
+            (self.steps >= 1, "{steps} must be >= 1", ("steps",)),
+            (self.reports >= 1, "{reports} must be >= 1", ("reports",)),
+            (self.reduction_factor >= 2, "{reduction_factor} must be >= 2", ("reduction_factor",)),
+            (self.batch_size >= 1, "{batch_size} must be >= 1", ("batch_size",)),
+            (0.0 <= self.gamma <= 1.0, "{gamma} must be in [0, 1]", ("gamma",)),
+            (0.0 < self.val_fraction < 1.0, "{val_fraction} must be in (0, 1)", ("val_fraction",)),
+            (
+                math.isfinite(self.eval_seconds) and self.eval_seconds > 0,
+                "{eval_seconds} must be > 0",
+                ("eval_seconds",),
+            ),
+            (
+                self.objective != "eval" or len(self.eval_scenarios) > 0,
+                "{objective} eval needs {eval_scenarios}",
+                ("objective", "eval_scenarios"),
+            ),
+        )
+        for ok, requirement, names in checks:
+            if not ok:
+                raise TuneConfigError(requirement, {n: getattr(self, n) for n in names})
 
 
 @dataclass(frozen=True, slots=True)
@@ -201,6 +242,7 @@ def make_objective(cfg: TuneConfig, data: TransitionTensors) -> Callable[[Any], 
     train_data, val_data = split_validation(data, cfg.val_fraction, cfg.seed)
     if cfg.objective == "eval":
         train_data = data  # the validation is driving, not held-out transitions
+    usable_indices(train_data)  # ValueError now, not in the first trial, if nothing is trainable
 
     def objective(trial: optuna.Trial) -> float:
         params = suggest(trial)
@@ -227,12 +269,43 @@ def make_objective(cfg: TuneConfig, data: TransitionTensors) -> Callable[[Any], 
     return objective
 
 
-def run_tuning(cfg: TuneConfig, data: TransitionTensors | None = None, progress: bool = False) -> TuneResult:
-    """Create or join the study of ``cfg`` and run ``cfg.n_trials`` trials in this process."""
+def open_storage(cfg: TuneConfig) -> Any:
+    """The Optuna storage of ``cfg.storage`` (None: in-memory, made by the study).
+
+    Raises :class:`TuneError` naming the URL if it cannot be opened (a malformed URL, an
+    unknown dialect, a missing driver, an unreachable database).
+    """
+    if cfg.storage is None:
+        return None
     import optuna
 
-    if data is None:
-        data = load_tensors(Path(cfg.dataset), mode=cfg.mode, gamma=cfg.gamma)
+    try:
+        return optuna.storages.get_storage(cfg.storage)
+    except Exception as exc:  # sqlalchemy's ArgumentError, NoSuchModuleError, OperationalError, ...
+        text = str(exc).strip().splitlines()
+        reason = f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+        raise TuneError(f"Optuna storage {cfg.storage!r} cannot be opened ({reason})") from exc
+
+
+def load_data(cfg: TuneConfig) -> TransitionTensors:
+    """The dataset of ``cfg`` (its mode and discount checked); :class:`DatasetError` otherwise."""
+    return load_tensors(Path(cfg.dataset), mode=cfg.mode, gamma=cfg.gamma)
+
+
+def prepare_study(
+    cfg: TuneConfig, data: TransitionTensors, storage: Any = None
+) -> tuple[Any, Callable[[Any], float]]:
+    """Create or join the study of ``cfg`` and build its objective, before any trial: every
+    mistake in ``cfg`` and ``data`` that can be found without training shows here.
+
+    ``storage``: :func:`open_storage`'s, if already opened. Returns ``(study, objective)``.
+    Raises :class:`TuneError` (storage) or ``ValueError`` (data too small, nothing trainable).
+    """
+    import optuna
+
+    if storage is None:
+        storage = open_storage(cfg)
+    objective = make_objective(cfg, data)
     Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
     pruner = optuna.pruners.HyperbandPruner(
         min_resource=max(1, cfg.steps // cfg.reports),
@@ -241,7 +314,7 @@ def run_tuning(cfg: TuneConfig, data: TransitionTensors | None = None, progress:
     )
     study = optuna.create_study(
         study_name=cfg.study_name,
-        storage=cfg.storage,
+        storage=storage,
         load_if_exists=True,
         direction="maximize",
         sampler=optuna.samplers.RandomSampler(seed=cfg.seed),
@@ -251,12 +324,30 @@ def run_tuning(cfg: TuneConfig, data: TransitionTensors | None = None, progress:
         # A job joining a shared study must not replay the draws of the jobs before it.
         study = optuna.load_study(
             study_name=cfg.study_name,
-            storage=cfg.storage,
+            storage=storage,
             sampler=optuna.samplers.RandomSampler(seed=cfg.seed * 1_000_003 + len(study.trials)),
             pruner=pruner,
         )
     study.set_user_attr("tune_config", json.loads(json.dumps(asdict(cfg), default=str)))
-    study.optimize(make_objective(cfg, data), n_trials=cfg.n_trials, show_progress_bar=progress)
+    return study, objective
+
+
+def run_tuning(cfg: TuneConfig, data: TransitionTensors | None = None, progress: bool = False) -> TuneResult:
+    """Create or join the study of ``cfg`` and run ``cfg.n_trials`` trials in this process."""
+    if data is None:
+        data = load_data(cfg)
+    study, objective = prepare_study(cfg, data)
+    return optimize(cfg, study, objective, progress)
+
+
+def optimize(
+    cfg: TuneConfig, study: Any, objective: Callable[[Any], float], progress: bool = False
+) -> TuneResult:
+    """Run ``cfg.n_trials`` trials of :func:`prepare_study`'s ``study`` and ``objective``; writes
+    ``out_dir/tune_result.json``."""
+    import optuna
+
+    study.optimize(objective, n_trials=cfg.n_trials, show_progress_bar=progress)
     states = [t.state for t in study.trials]
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     best = max(complete, key=lambda t: t.value if t.value is not None else -math.inf, default=None)
@@ -313,6 +404,17 @@ def with_steps(cfg: TuneConfig, steps: int) -> TuneConfig:
 
 def run(args: argparse.Namespace) -> int:
     """``python -m rlselect tune`` from parsed arguments (the CLI registry's entry point)."""
-    result = run_tuning(config_from_args(args), progress=not args.no_progress)
+    try:
+        cfg = config_from_args(args)
+        check_output_dir(cfg.out_dir)
+        storage = open_storage(cfg)  # before the (slow) data load
+        study, objective = prepare_study(cfg, load_data(cfg), storage)
+    except TuneConfigError as exc:
+        print(f"tune: error: {exc.command_line_message()}")
+        return 2
+    except (TuneError, DatasetError, ValueError) as exc:  # ValueError: rlselect.cli.UsageError, tiny data
+        print(f"tune: error: {exc}")
+        return 2
+    result = optimize(cfg, study, objective, progress=not args.no_progress)
     print(json.dumps(asdict(result), indent=1, default=str))
     return 0

@@ -181,3 +181,11 @@ def test_agent_kinds_and_factory() -> None:
         make_agent("options")
     with pytest.raises(ValueError, match="unknown"):
         make_agent("nope")
+
+
+def test_a_learned_agent_refuses_the_other_agents_checkpoint(tmp_path: Path) -> None:
+    options, highlevel = _options_checkpoint(tmp_path, "options"), _options_checkpoint(tmp_path, "highlevel")
+    with pytest.raises(ValueError, match="holds the 'options' network, agent 'highlevel' needs 'highlevel'"):
+        make_agent("highlevel", checkpoint=options)
+    with pytest.raises(ValueError, match="holds the 'highlevel' network, agent 'options' needs 'options'"):
+        make_agent("options", checkpoint=highlevel)

@@ -191,16 +191,76 @@ def test_failing_episode_is_retried_then_recorded(tmp_path: Path) -> None:
 
 
 def test_unimportable_factory_is_a_clear_error(tmp_path: Path) -> None:
-    config = CollectConfig(out=str(tmp_path / "ds"), transitions=5, workers=1, env_factory="nope_mod:make")
-    with pytest.raises(CollectError, match="start-up"):
-        collect(config, progress=False)
+    """Checked in the parent, before any worker starts or the dataset directory is made."""
+    for spec, message in (("nope_mod:make", "cannot be imported"), ("rlselect.collect:COLLECT_MODES",
+                          "is a tuple, not a function")):  # fmt: skip
+        config = CollectConfig(out=str(tmp_path / "ds"), transitions=5, workers=1, env_factory=spec)
+        with pytest.raises(CollectError, match=message):
+            collect(config, progress=False)
+        assert not (tmp_path / "ds").exists()
+
+
+def test_sumo_env_overrides_are_checked_before_anything_starts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With the default SUMO factory the overrides are checked against ``HighwayConfig`` in the
+    parent: no worker (no SUMO), no dataset directory."""
+    import rlselect.collect as collect_module
+
+    def no_worker(*args: Any) -> Any:
+        raise AssertionError("a worker was started")
+
+    monkeypatch.setattr(collect_module, "_start_worker", no_worker)
+    root = tmp_path / "ds"
+    for overrides, message in (
+        ({"bogus_key": 3}, "'bogus_key': HighwayConfig has no such field"),
+        ({"traffic.nope": 1}, "'traffic.nope': TrafficConfig has no such field"),
+        ({"mode.x": 1}, "HighwayConfig.mode is a str"),
+        ({"episode_duration": -1}, "episode_duration: must be > 0"),
+    ):
+        config = CollectConfig(out=str(root), transitions=5, workers=1, env_overrides=overrides)
+        with pytest.raises(CollectError, match=message):
+            collect(config, progress=False)
+        assert not root.exists()
 
 
 def test_env_that_cannot_start_is_a_start_up_error_not_a_failed_episode(tmp_path: Path) -> None:
     config = _config(tmp_path / "ds", 5, env_overrides={"fail_init": True})
-    with pytest.raises(CollectError, match=r"start-up.*fake simulator cannot start"):
+    with pytest.raises(
+        CollectError, match=r"start-up: the env factory .* raised RuntimeError: fake simulator"
+    ) as info:
         collect(config, progress=False)
-    assert read_manifest(tmp_path / "ds").failed == ()  # no episode was blamed
+    assert "exit code" not in str(info.value)  # the worker exited cleanly; the reason is the exception
+    assert not (tmp_path / "ds").exists()  # no episode was blamed, no empty dataset is left behind
+    existing = tmp_path / "mine"
+    existing.mkdir()
+    with pytest.raises(CollectError, match="start-up"):
+        collect(replace(config, out=str(existing)), progress=False)
+    assert existing.is_dir() and list(existing.iterdir()) == []  # the user's folder stays, emptied
+
+
+def test_a_complete_dataset_starts_no_worker(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A dataset that holds its episode prefix is checked and returned: no worker, no simulator."""
+    import rlselect.collect as collect_module
+
+    root = tmp_path / "ds"
+    first = collect(_config(root, 20), progress=False)
+    before = read_manifest(root)
+
+    def no_worker(*args: Any) -> Any:
+        raise AssertionError("a worker was started")
+
+    monkeypatch.setattr(collect_module, "_start_worker", no_worker)
+    again = collect(_config(root, 20), progress=False)
+    assert again.new_transitions == 0 and again.worker_restarts == 0
+    assert (again.transitions, again.episodes) == (first.transitions, first.episodes)
+    assert read_manifest(root) == before
+    smaller = collect(_config(root, 5), progress=False)  # a smaller target is held as well
+    assert smaller.new_transitions == 0 and smaller.transitions == first.transitions
+    with pytest.raises(CollectError, match="seed"):  # the identity is still checked
+        collect(_config(root, 20, seed=1), progress=False)
+    with pytest.raises(AssertionError, match="a worker was started"):  # a larger target needs workers
+        collect(_config(root, first.transitions + 50), progress=False)
 
 
 def test_episode_tasks_are_deterministic_and_cover_the_vehicle_range() -> None:

@@ -187,6 +187,53 @@ def test_pickled_object_arrays_are_refused(tmp_path: Path) -> None:
         read_chunk(tmp_path, bad)
 
 
+def test_manifest_and_metadata_that_are_not_objects(tmp_path: Path) -> None:
+    from rlselect.dataset import MetadataError, read_metadata
+
+    for content in ("[1, 2]", '"text"', "3", "null"):
+        (tmp_path / "manifest.json").write_text(content)
+        with pytest.raises(ManifestError, match="not an object"):
+            read_manifest(tmp_path)
+        with pytest.raises(ManifestError, match="not an object"):
+            verify_dataset(tmp_path)
+    for bad in ({"segments": [3]}, {"segments": "x"}, {"chunks": [1]}, {"chunks": [{"file": "f"}]},
+                {"schema": [1]}):  # fmt: skip
+        (tmp_path / "manifest.json").write_text(json.dumps({**Manifest().to_json(), **bad}))
+        with pytest.raises(ManifestError, match="malformed"):
+            read_manifest(tmp_path)
+    (tmp_path / "metadata.json").write_text("[]")
+    with pytest.raises(MetadataError, match="not an object"):
+        read_metadata(tmp_path)
+    (tmp_path / "metadata.json").write_text("{half")
+    with pytest.raises(MetadataError, match="unreadable"):
+        read_metadata(tmp_path)
+
+
+def test_a_dataset_without_env_description_loads_to_a_clear_error(tmp_path: Path) -> None:
+    """What a collection that committed nothing leaves: ``"env": null``, no chunks."""
+    from rlselect.dataset import check_discount
+
+    write_manifest(tmp_path, Manifest())
+    write_metadata(tmp_path, {"mode": "options", "env": None})
+    check_discount(tmp_path, 0.99)  # nothing recorded, nothing to refuse
+    with pytest.raises(ManifestError, match="has no committed transitions"):
+        load_tensors(tmp_path, gamma=0.99)
+
+
+def test_load_tensors_refuses_a_repeated_dataset_and_another_mode(tmp_path: Path) -> None:
+    from rlselect.dataset import DatasetMismatchError
+
+    root = tmp_path / "a"
+    _dataset(root)
+    write_metadata(root, {"mode": "options"})
+    assert load_tensors([root]).size == 15
+    for second in (root, tmp_path / "." / "a", tmp_path / "b" / ".." / "a"):
+        with pytest.raises(DatasetMismatchError, match="given twice"):
+            load_tensors([root, second])
+    with pytest.raises(DatasetMismatchError, match="holds options data, the requested mode is highlevel"):
+        load_tensors(root, mode="highlevel")
+
+
 def test_manifest_errors(tmp_path: Path) -> None:
     with pytest.raises(ManifestError, match="no manifest"):
         read_manifest(tmp_path)

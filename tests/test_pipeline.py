@@ -285,6 +285,15 @@ def test_demo_cli_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     assert (out / "train" / "highlevel" / "seed_0" / "checkpoints" / "last.pt").is_file()
     summary = json.loads((out / "eval" / "summary.json").read_text())
     assert summary["episodes"] == 5 * 3  # five agents x (1 random + 2 critical scenarios)
+    units = sorted(p.stat().st_mtime_ns for p in (out / "eval" / "units").rglob("*.json"))
+    assert main(["demo", "--config", str(config), "--out", str(out), "--no-progress"]) == 0  # resumed
+    assert sorted(p.stat().st_mtime_ns for p in (out / "eval" / "units").rglob("*.json")) == units
+    stored = (out / "config.json").read_text()
+    config.write_text(json.dumps({**TINY, "collect": {**TINY["collect"], "seed": 2}}))
+    capsys.readouterr()
+    assert main(["demo", "--config", str(config), "--out", str(out), "--no-progress"]) == 2
+    assert "was collected with other settings (seed)" in capsys.readouterr().out
+    assert (out / "config.json").read_text() == stored
 
 
 @pytest.mark.sumo
@@ -322,3 +331,265 @@ def test_reproduce_names_an_unknown_agent(
     out = capsys.readouterr().out
     assert "--agents" in out and "known" in out
     assert not (tmp_path / "r").exists()
+
+
+def _with(section: str, **changes: Any) -> dict[str, Any]:
+    """:data:`TINY` with ``changes`` in ``section`` (``""``: the top level)."""
+    if not section:
+        return {**TINY, **changes}
+    return {**TINY, section: {**TINY[section], **changes}}
+
+
+@pytest.mark.parametrize(
+    ("config", "message"),
+    [
+        (_with("train", steps="ten"), r"^train.steps: expected an integer, got 'ten'$"),
+        (_with("train", lr="x"), r"^train.lr: expected a finite number, got 'x'$"),
+        (_with("train", steps=30.0), r"^train.steps: expected an integer"),
+        (_with("train", highlevel_tau=3.0), r"^train.highlevel_tau must be in \[0, 1\]"),
+        (_with("train", batch_size=0), r"^train \(options agent\): TrainConfig.batch_size"),
+        (_with("train", loss="l1"), r"TrainConfig.loss"),
+        (_with("evaluate", n_values="10"), r"^evaluate.n_values: expected a list of integers, got '10'$"),
+        (_with("evaluate", n_values=[10, 10]), r"^evaluate.n_values: \[10\] given more than once"),
+        (
+            _with("evaluate", critical=["bogus"]),
+            r"^evaluate.critical: unknown critical scenarios \['bogus'\]",
+        ),
+        (_with("evaluate", episode_seconds=-1), r"^evaluate.episode_seconds: must be a finite number > 0"),
+        (_with("evaluate", scenarios_per_n=0), r"^evaluate.scenarios_per_n: must be an integer >= 1"),
+        (_with("evaluate", env={"bogus": 1}), r"^evaluate.env: env override 'bogus'"),
+        (_with("collect", max_vehicles=-3), r"^collect.max_vehicles must be >= collect.min_vehicles"),
+        (_with("collect", env={"bogus": 1}), r"^collect.env: env override 'bogus'"),
+        (_with("collect", env={"gamma": 2.0}), r"^collect.env: gamma: must be <= 1"),
+        (_with("collect", transitions=True), r"^collect.transitions: expected an integer, got True$"),
+        (_with("collect", seed=-1), r"^collect.seed must be >= 0"),
+        (_with("collect", persistence=1.5), r"^collect.persistence must be in \[0, 1\]"),
+        (_with("", collect=[]), r"^collect: expected an object of settings"),
+        (_with("", workers=1.5), r"^workers: expected an integer, got 1.5$"),
+        (_with("", name="../../escaped"), r"^name: '../../escaped' is not a plain directory name"),
+        (_with("", name=""), r"^name: '' is not a plain directory name"),
+        ({}, r"^config: missing sections \['collect', 'train', 'evaluate'\]"),
+        ({"name": "x", "train": {}}, r"^config: missing sections \['collect', 'evaluate'\]"),
+    ],
+)
+def test_bad_config_values_are_named_before_any_stage(config: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        config_from_dict(config)
+
+
+def test_empty_sections_still_mean_the_paper_defaults() -> None:
+    cfg = config_from_dict({"collect": {}, "train": {}, "evaluate": {}})
+    assert cfg.collect.transitions == 500_000 and cfg.train.models == 10 and cfg.train.lr == 1e-4
+    assert config_from_dict(_with("train", lr=1)).train.lr == 1  # an int where a float is expected
+
+
+@pytest.fixture
+def no_stages(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every stage fails the test if it starts."""
+    import rlselect.collect as collect_module
+    import rlselect.evaluate as evaluate_module
+    import rlselect.pipeline as pipeline_module
+
+    def started(*args: Any, **kwargs: Any) -> Any:
+        raise AssertionError("a stage started")
+
+    monkeypatch.setattr(collect_module, "collect", started)
+    monkeypatch.setattr(pipeline_module, "train_job", started)
+    monkeypatch.setattr(evaluate_module, "run_evaluation", started)
+
+
+def _reproduce(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, config: dict[str, Any], *args: str
+) -> tuple[int, str]:
+    from rlselect.cli import main
+
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(config))
+    capsys.readouterr()
+    code = main(["reproduce", "--config", str(path), "--no-progress", *args])
+    return code, capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("config", "message"),
+    [
+        (_with("train", steps="ten"), "train.steps: expected an integer"),
+        (_with("evaluate", critical=["bogus"]), "evaluate.critical: unknown critical scenarios"),
+        (_with("", name="../../escaped"), "name: '../../escaped' is not a plain directory name"),
+        ({}, "config: missing sections ['collect', 'train', 'evaluate']"),
+    ],
+)
+def test_reproduce_refuses_a_bad_config_in_one_line_before_any_stage(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, no_stages: None,
+    config: dict[str, Any], message: str,
+) -> None:  # fmt: skip
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)  # no --out: runs/<name> under here
+    code, out = _reproduce(capsys, tmp_path, config)
+    assert code == 2 and out.count("\n") == 1 and out.startswith("reproduce: error: ") and message in out
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["a", "b", "config.json"]  # nothing written
+
+
+def _manifest_with(root: Path, counts: dict[int, int]) -> None:
+    """A manifest listing episodes ``counts`` (index -> transitions); no chunk files needed."""
+    from rlselect.dataset import ChunkRecord, Manifest, write_manifest
+
+    records = tuple(ChunkRecord(f"chunks/ep_{i:07d}.npz", i, 0, n, 0, "") for i, n in counts.items())
+    root.mkdir(parents=True, exist_ok=True)
+    write_manifest(root, Manifest(chunks=records))
+
+
+def test_collect_stage_asks_collect_even_for_a_complete_dataset(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``collect`` itself refuses a dataset collected with other settings; a count is no check."""
+    import rlselect.collect as collect_module
+    from rlselect.pipeline import collect_stage
+
+    seen: list[int] = []
+    monkeypatch.setattr(collect_module, "collect", lambda config, progress=True: seen.append(config.seed))
+    for mode in ("options", "highlevel"):  # two complete datasets: episodes 0 and 1
+        _manifest_with(tmp_path / "data" / mode, {0: 10**6, 1: 10**6})
+    sizes = collect_stage(config_from_dict(TINY), tmp_path, progress=False)
+    assert seen == [1, 2] and sizes == {"options": 2 * 10**6, "highlevel": 2 * 10**6}
+
+
+def test_collect_stage_keeps_a_dataset_made_before_the_prefix_rule(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Episodes 0 and 2 hold the target but not its prefix (collected before session 15): the
+    dataset is kept as it is, not extended under its models, after the settings check."""
+    import rlselect.collect as collect_module
+    from rlselect.collect import CollectError
+    from rlselect.dataset import write_metadata
+    from rlselect.pipeline import collect_config, collect_stage
+
+    seen: list[str] = []
+    monkeypatch.setattr(collect_module, "collect", lambda config, progress=True: seen.append(config.mode))
+    cfg = config_from_dict(TINY)
+    sizes = {}
+    for mode in ("options", "highlevel"):
+        root, config = tmp_path / "data" / mode, collect_config(cfg, tmp_path, mode)
+        _manifest_with(root, {0: config.transitions - 1, 2: config.transitions})
+        write_metadata(root, {"mode": mode, "collect": config.identity()})
+        sizes[mode] = 2 * config.transitions - 1
+    assert collect_stage(cfg, tmp_path, progress=False) == sizes
+    assert seen == []
+    other = config_from_dict({**TINY, "collect": {**TINY["collect"], "seed": 99}})
+    with pytest.raises(CollectError, match="other settings"):
+        collect_stage(other, tmp_path, progress=False)
+
+
+def _learned(config: dict[str, Any]) -> dict[str, Any]:
+    return {**config, "evaluate": {**config["evaluate"], "agents": ["greedy", "options"], "critical": []}}
+
+
+def test_reproduce_refuses_a_dataset_collected_with_other_settings(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], no_stages: None
+) -> None:
+    from rlselect.dataset import write_metadata
+    from rlselect.pipeline import collect_config
+
+    out = tmp_path / "run"
+    old = config_from_dict(_learned(TINY))
+    write_metadata(
+        out / "data" / "options",
+        {"mode": "options", "collect": collect_config(old, out, "options").identity()},
+    )
+    (out / "config.json").write_text("the first call's config")
+    code, printed = _reproduce(capsys, tmp_path, _learned(_with("collect", seed=7)), "--out", str(out))
+    assert code == 2, printed
+    data = out / "data" / "options"
+    assert f"reproduce: error: {out} cannot be resumed with this config: {data} was collected with " \
+        "other settings (seed): {'seed': 1} vs {'seed': 7}; use another --out" in printed  # fmt: skip
+    assert (out / "config.json").read_text() == "the first call's config"
+
+
+def test_reproduce_refuses_a_model_trained_with_other_settings(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], no_stages: None
+) -> None:
+    from rlselect.pipeline import TrainJob, _train_config, train_conflict
+
+    out = tmp_path / "run"
+    run = out / "train" / "options" / "seed_0"
+    run.mkdir(parents=True)
+    old = config_from_dict(_learned(_with("train", steps=60))).train
+    job = TrainJob("options", 0, str(out / "data" / "options"), str(run), old)
+    (run / "config.json").write_text(json.dumps(_train_config(job, 5).to_dict()))
+    assert train_conflict(job, 5) is None
+    code, printed = _reproduce(capsys, tmp_path, _learned(TINY), "--out", str(out))
+    assert code == 2, printed
+    assert f"{run} was trained with other settings (steps): {{'steps': 60}} vs {{'steps': 30}}" in printed
+    assert not (out / "config.json").exists()
+
+
+def test_a_stored_model_matches_the_job_that_trained_it(tmp_path: Path) -> None:
+    """No false alarm on resume: a model's stored config equals what its job would train, with
+    an ``auto`` value offset and the paper's gap features too; another lr is named."""
+    from rlselect.collect import CollectConfig, collect
+    from rlselect.pipeline import TrainJob, TrainStage, train_conflict, train_job
+
+    root = tmp_path / "data"
+    collect(CollectConfig(out=str(root), transitions=30, workers=1, env_factory="fake_highway_env:make_env",
+                          env_overrides={"gap_speed_feature": True}), progress=False)  # fmt: skip
+    stage = TrainStage(models=1, steps=4, checkpoint_every=4, options_value_offset="auto",
+                       options_paper_gap_features=True, tau=1e-3, highlevel_tau=1e-2)  # fmt: skip
+    job = TrainJob("options", 0, str(root), str(tmp_path / "run"), stage)
+    train_job(job)
+    assert train_conflict(job, 5) is None
+    assert train_conflict(replace(job, stage=replace(stage, checkpoint_every=2)), 5) is None
+    conflict = train_conflict(replace(job, stage=replace(stage, lr=1e-3)), 5)
+    assert conflict is not None and "(lr): {'lr': 0.0001} vs {'lr': 0.001}" in conflict
+
+
+def test_reproduce_refuses_models_of_a_dataset_it_would_extend(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import rlselect.collect as collect_module
+    import rlselect.pipeline as pipeline_module
+    from rlselect.collect import collect
+
+    def fake_config(cfg: Any, out: Path, mode: str, real: Any = pipeline_module.collect_config) -> Any:
+        return replace(real(cfg, out, mode), env_factory="fake_highway_env:make_env", workers=1)
+
+    out = tmp_path / "run"
+    monkeypatch.setattr(pipeline_module, "collect_config", fake_config)
+    first = config_from_dict(_learned(TINY))
+    collect(fake_config(first, out, "options"), progress=False)
+    run = out / "train" / "options" / "seed_0"
+    run.mkdir(parents=True)
+    from rlselect.pipeline import TrainJob, _train_config
+
+    job = TrainJob("options", 0, "", str(run), first.train)
+    (run / "config.json").write_text(json.dumps(_train_config(job, 5).to_dict()))
+    monkeypatch.setattr(collect_module, "collect", None)  # not to be called
+    code, printed = _reproduce(
+        capsys, tmp_path, _learned(_with("collect", transitions=4000)), "--out", str(out)
+    )
+    assert (
+        code == 2
+        and "does not hold the episode prefix of 4000 transitions" in printed
+        and str(run) in printed
+    ), printed
+
+
+def test_reproduce_refuses_episodes_evaluated_with_other_settings(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], no_stages: None
+) -> None:
+    from rlselect.evaluate import EpisodeRecord, UnitStore, unit_settings
+    from rlselect.pipeline import eval_plan
+
+    greedy = {**TINY, "evaluate": {**TINY["evaluate"], "agents": ["greedy"], "critical": []}}
+    out = tmp_path / "run"
+    plan = eval_plan(config_from_dict(greedy), {})
+    (unit,) = plan.units()
+    seed = unit.scenario.seed
+    record = EpisodeRecord("greedy", 0, unit.scenario.name, "random", 10, seed, 20.0, 120.0, 6.0, 0, 0,
+                           float("inf"), 2.0, 0, 1.0, 6, False, 0.0)  # fmt: skip
+    UnitStore(out / "eval").save(unit, record, unit_settings(unit, plan))  # as run_evaluation stores it
+    longer = {**greedy, "evaluate": {**greedy["evaluate"], "episode_seconds": 9.0}}
+    code, printed = _reproduce(capsys, tmp_path, longer, "--out", str(out))
+    assert code == 2, printed
+    assert "episode_seconds 6.0 (now 9.0) in 1 stored unit, e.g. greedy/m000/eval_n10_0" in printed
+    assert not (out / "config.json").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 from pathlib import Path
 
 import pytest
@@ -237,6 +238,55 @@ def test_checkpoint_loads_with_weights_only_and_refuses_other_data(tmp_path: Pat
     wrong_net = Trainer(TrainConfig(network=NetworkConfig(head_hidden=(50, 50))), trainer.data)
     with pytest.raises(CheckpointError, match="network"):
         wrong_net.load_state(ckpt)
+
+
+def test_load_checkpoint_refuses_what_is_not_a_checkpoint(tmp_path: Path) -> None:
+    """Every way a path can fail to be a checkpoint is a CheckpointError naming it (the
+    evaluation loads checkpoints with the same function)."""
+    _run(tmp_path, 5)
+    good = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
+    cases: list[tuple[Path, str]] = [
+        (tmp_path / "missing.pt", "no such checkpoint file"),
+        (tmp_path / "checkpoints", "is a directory"),
+    ]
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"junk junk junk")
+    cases.append((junk, "is not a readable checkpoint"))
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    cases.append((empty, "is not a readable checkpoint"))
+    for name, obj, message in (
+        ("list.pt", [1, 2], "not an aql-map-checkpoint-v1 checkpoint"),
+        ("other.pt", {"format": "other"}, "not an aql-map-checkpoint-v1 checkpoint"),
+        ("bare.pt", {"format": good["format"]}, "lacks step, config, model"),
+        ("cfg.pt", {**good, "config": {"steps": -3}}, "training config is invalid"),
+    ):
+        torch.save(obj, tmp_path / name)
+        cases.append((tmp_path / name, message))
+    for path, message in cases:
+        with pytest.raises(CheckpointError, match=message) as info:
+            load_checkpoint(path)
+        assert str(path) in str(info.value)
+        with pytest.raises(CheckpointError, match=re.escape(str(path))):  # the evaluation's entry point
+            GapAgent.from_checkpoint(path)
+
+
+def test_resume_from_junk_is_a_checkpoint_error(tmp_path: Path) -> None:
+    trainer = _run(tmp_path, 5)
+    (tmp_path / "checkpoints" / "last.pt").write_bytes(b"\x80\x02junk")
+    with pytest.raises(CheckpointError, match=r"last\.pt is not a readable checkpoint"):
+        Trainer(trainer.config, trainer.data, out_dir=tmp_path).resume()
+    broken = {**trainer.state(), "data": {"size": 300}}  # malformed, not a KeyError
+    with pytest.raises(CheckpointError, match="malformed"):
+        trainer.load_state(broken)
+
+
+def test_config_rejects_no_steps_and_a_nan_prior() -> None:
+    with pytest.raises(ValueError, match=r"TrainConfig\.steps: invalid value 0"):
+        TrainConfig(steps=0)
+    net = NetworkConfig(gap_dim=6, planner_prior=float("nan"))  # NetworkConfig lets it through
+    with pytest.raises(ValueError, match=r"TrainConfig\.network\.planner_prior: invalid value nan"):
+        TrainConfig(network=net)
 
 
 def test_huber_loss_grad_clip_and_config_validation() -> None:

@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import optuna
 import pytest
 
 from rlselect.synthetic import random_transitions
-from rlselect.tune import FC_CHOICES, LR_CHOICES, TuneConfig, run_tuning
+from rlselect.tune import (
+    FC_CHOICES,
+    LR_CHOICES,
+    TuneConfig,
+    TuneConfigError,
+    TuneError,
+    open_storage,
+    run_tuning,
+)
 
 
 def test_two_tiny_trials_share_an_sqlite_study(tmp_path: Path) -> None:
@@ -46,6 +55,30 @@ def test_two_tiny_trials_share_an_sqlite_study(tmp_path: Path) -> None:
 def test_bad_config_is_rejected() -> None:
     with pytest.raises(ValueError, match="objective"):
         TuneConfig(dataset="", out_dir="", objective="loss")
+    bad: list[tuple[dict[str, Any], str]] = [
+        ({"steps": 0}, "steps"),
+        ({"reports": 0}, "reports"),
+        ({"n_trials": -1}, "n_trials"),
+        ({"eval_seconds": -1.0}, "eval_seconds"),
+        ({"eval_seconds": float("nan")}, "eval_seconds"),
+        ({"reduction_factor": 1}, "reduction_factor"),
+    ]
+    for kw, field in bad:
+        with pytest.raises(TuneConfigError, match=rf"TuneConfig\.{field}: {field} must be") as info:
+            TuneConfig(dataset="", out_dir="", **kw)
+        flag = {"n_trials": "--trials"}.get(field, "--" + field.replace("_", "-"))
+        assert info.value.command_line_message().startswith(f"{flag} must be")
+
+
+def test_a_storage_that_cannot_be_opened_is_a_tune_error(tmp_path: Path) -> None:
+    data = random_transitions(50, max_vehicles=4, max_gaps=4, seed=1)
+    for url in ("bogus://x", "bogus", f"sqlite:///{tmp_path / 'no' / 'such' / 'dir.db'}"):
+        cfg = TuneConfig(dataset="", out_dir=str(tmp_path / "t"), objective="td", storage=url)
+        with pytest.raises(TuneError, match="cannot be opened"):
+            open_storage(cfg)
+        with pytest.raises(TuneError, match="cannot be opened"):
+            run_tuning(cfg, data)
+    assert not (tmp_path / "t").exists()  # refused before anything is written
 
 
 @pytest.mark.sumo
