@@ -892,14 +892,18 @@ def settings_conflict(config: CollectConfig, metadata: Mapping[str, Any]) -> str
 
     A setting added after a dataset was created counts as its default there.
     """
-    new = config.identity()
     defaults = CollectConfig(out=config.out, transitions=1).identity()
     old = {**defaults, **upgrade_identity(metadata.get("collect", {}))}
+    return settings_difference(f"{config.out} was collected", old, config.identity())
+
+
+def settings_difference(what: str, old: Mapping[str, Any], new: Mapping[str, Any]) -> str | None:
+    """``"<what> with other settings (keys): {old values} vs {new values}"``, or None if equal."""
     diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
     if not diff:
         return None
     return (
-        f"{config.out} was collected with other settings ({', '.join(diff)}): "
+        f"{what} with other settings ({', '.join(diff)}): "
         f"{ {k: old.get(k) for k in diff} } vs { {k: new.get(k) for k in diff} }"
     )
 

@@ -580,6 +580,7 @@ def train_conflict(job: TrainJob, gap_dim: int) -> str | None:
     """Why the model in ``job.out`` does not match ``job`` (its stored ``config.json`` against
     the :class:`TrainConfig` the job trains with; fields added since count as their defaults,
     an ``"auto"`` value offset, read from the data, is not compared), or None."""
+    from rlselect.collect import settings_difference
     from rlselect.network import NetworkConfig
     from rlselect.trainer import TrainConfig
 
@@ -602,14 +603,7 @@ def train_conflict(job: TrainJob, gap_dim: int) -> str | None:
         out.update({f"network.{k}": v for k, v in d["network"].items()})
         return json.loads(json.dumps(out))  # tuples as lists, as stored
 
-    a, b = flat(old), flat(new)
-    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-    if not diff:
-        return None
-    return (
-        f"{job.out} was trained with other settings ({', '.join(diff)}): "
-        f"{ {k: a.get(k) for k in diff} } vs { {k: b.get(k) for k in diff} }"
-    )
+    return settings_difference(f"{job.out} was trained", flat(old), flat(new))
 
 
 def train_jobs(cfg: ExperimentConfig, out: Path) -> list[TrainJob]:
