@@ -11,7 +11,7 @@ import torch
 from numpy.typing import NDArray
 
 from rlselect.network import NetworkConfig, ObsTensors, QNetwork, build_network, greedy_actions
-from rlselect.trainer import CheckpointError, TrainConfig, load_checkpoint
+from rlselect.trainer import TrainConfig, load_checkpoint
 
 
 class NoProposalError(ValueError):
@@ -20,22 +20,10 @@ class NoProposalError(ValueError):
 
 def read_checkpoint(path: Path) -> tuple[dict[str, Any], TrainConfig]:
     """A trainer checkpoint and its :class:`TrainConfig`; :class:`CheckpointError` (one line,
-    naming ``path``) when ``path`` is missing, a directory, or any file that is not one."""
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"{path}: no such file")
-    if not path.is_file():
-        raise CheckpointError(f"{path}: not a file")
-    try:
-        ckpt = load_checkpoint(path)
-    except CheckpointError:
-        raise
-    except Exception as exc:  # torch.load on a foreign file: KeyError, EOFError, UnpicklingError, ...
-        raise CheckpointError(f"{path}: not a trainer checkpoint ({type(exc).__name__})") from exc
-    try:
-        return ckpt, TrainConfig.from_dict(ckpt["config"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{path}: the checkpoint has no valid config ({exc})") from exc
+    naming ``path``) when ``path`` is missing, a directory, or any file that is not one
+    (:func:`rlselect.trainer.load_checkpoint` makes every check)."""
+    ckpt = load_checkpoint(Path(path))
+    return ckpt, TrainConfig.from_dict(ckpt["config"])
 
 
 def checkpoint_network(path: Path) -> NetworkConfig:
