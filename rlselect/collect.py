@@ -25,7 +25,8 @@ It imports ``sim`` only inside :func:`make_sumo_env` and :func:`check_environmen
 ``rlselect.evaluate`` does inside its functions), so importing this module starts no simulator.
 Before it creates a dataset or starts a worker, :func:`collect` checks in the parent what it can
 (:func:`check_environment`: the factory imports, the SUMO overrides are valid), and a dataset
-that already holds its episode prefix is returned without starting any worker.
+that needs nothing (it holds its episode prefix, or it was collected before the prefix rule and
+holds its target, :func:`kept_as_collected`) is returned without starting any worker or writing.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import importlib
 import json
 import multiprocessing
 import multiprocessing.connection
+import os
 import signal
 import sys
 import time
@@ -47,7 +49,7 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from multiprocessing.connection import Connection
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Protocol, SupportsFloat
+from typing import IO, Any, Protocol, SupportsFloat
 
 import numpy as np
 from tqdm import tqdm
@@ -282,7 +284,7 @@ class CollectResult:
     episodes: int
     """Committed episodes in the dataset."""
     new_transitions: int
-    """Transitions committed by this call."""
+    """Transitions committed by this call (and kept)."""
     failed: int
     """Episodes given up."""
     worker_restarts: int
@@ -293,7 +295,8 @@ class CollectResult:
     """Wall time until every first-generation worker was ready: interpreter start, imports and
     building its environment [s]."""
     dropped: int = 0
-    """Episodes this call committed past the dataset's end (:func:`prefix_end`) and removed."""
+    """Committed episodes past the dataset's end, ``max(prefix_end, recorded end)``, removed:
+    this call's, or an interrupted earlier call's (:func:`drop_surplus`)."""
 
     @property
     def transitions_per_s(self) -> float:
@@ -839,6 +842,48 @@ def config_from_json(text: str) -> CollectConfig:
     return CollectConfig(**data)
 
 
+class _PrefixCache:
+    """:func:`prefix_end` and the total of the parent loop's manifest, recomputed only when the
+    manifest object changes (it is immutable and replaced on every commit and failure) or,
+    for :meth:`enough`, the set of running episodes does: the loop wakes on every progress
+    report, and each computation walks every chunk."""
+
+    __slots__ = ("_end", "_enough", "_manifest", "_running", "_total", "target")
+
+    def __init__(self, target: int) -> None:
+        self.target = target
+        self._manifest: Manifest | None = None
+        self._end: int | None = None
+        self._total = 0
+        self._running: frozenset[int] | None = None
+        self._enough: int | None = None
+
+    def _sync(self, manifest: Manifest) -> None:
+        if manifest is not self._manifest:
+            self._manifest = manifest
+            self._end = prefix_end(manifest, self.target)
+            self._total = manifest.total
+            self._running = None
+
+    def end(self, manifest: Manifest) -> int | None:
+        """``prefix_end(manifest, target)``."""
+        self._sync(manifest)
+        return self._end
+
+    def total(self, manifest: Manifest) -> int:
+        """``manifest.total``."""
+        self._sync(manifest)
+        return self._total
+
+    def enough(self, manifest: Manifest, running: frozenset[int]) -> int | None:
+        """``prefix_end(manifest, target, running)``."""
+        self._sync(manifest)
+        if running != self._running:
+            self._running = running
+            self._enough = self._end if self._end is not None else prefix_end(manifest, self.target, running)
+        return self._enough
+
+
 @dataclass(slots=True)
 class _Worker:
     process: multiprocessing.process.BaseProcess
@@ -864,18 +909,53 @@ def _start_worker(ctx: Any, config: CollectConfig) -> _Worker:
     return _Worker(process=process, conn=parent)
 
 
+LOCK_NAME = ".lock"
+_LOCK_TRIES = 10
+
+
+def _lock_file(root: Path) -> IO[str] | None:
+    """``root/.lock`` opened and locked (``flock``, exclusive), or None if the file was
+    unlinked or replaced before it was locked (try again); :class:`CollectError` if another
+    collection holds it."""
+    path = root / LOCK_NAME
+    root.mkdir(parents=True, exist_ok=True)
+    try:
+        handle = open(path, "a")  # noqa: SIM115 (closed below or by _directory_lock)
+    except FileNotFoundError:  # root removed in between by a failed collection
+        return None
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        now = os.stat(path)
+    except BlockingIOError as exc:
+        handle.close()
+        raise CollectError(f"{root} is being written by another collection") from exc
+    except FileNotFoundError:
+        handle.close()
+        return None
+    opened = os.fstat(handle.fileno())
+    if (now.st_dev, now.st_ino) != (opened.st_dev, opened.st_ino):
+        handle.close()
+        return None
+    return handle
+
+
 @contextlib.contextmanager
 def _directory_lock(root: Path) -> Iterator[None]:
-    root.mkdir(parents=True, exist_ok=True)
-    with open(root / ".lock", "w") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as exc:
-            raise CollectError(f"{root} is being written by another collection") from exc
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    """Hold ``root/.lock`` for writing. The file is never unlinked while a dataset may use it
+    (:func:`_remove_empty_dataset` removes it only with a folder it created, under the lock);
+    a collector that locked the file just before that finds it unlinked and tries again, so
+    two collectors never hold locks on two different files of one directory."""
+    for _ in range(_LOCK_TRIES):
+        handle = _lock_file(root)
+        if handle is not None:
+            break
+    else:
+        raise CollectError(f"{root / LOCK_NAME} keeps being replaced; is another collection removing it?")
+    try:
+        yield
+    finally:
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        handle.close()
 
 
 def upgrade_identity(stored: Mapping[str, Any]) -> dict[str, Any]:
@@ -908,49 +988,121 @@ def settings_difference(what: str, old: Mapping[str, Any], new: Mapping[str, Any
     )
 
 
-def complete_before_prefix_rule(manifest: Manifest, target: int) -> bool:
-    """A dataset collected before the episode-prefix rule (session 15) that holds ``target``
-    transitions but not their episode prefix (e.g. episode 2484 without 2483). It is complete
-    as it is; resuming it would add episodes under the models trained on it."""
-    return manifest.total >= target and prefix_end(manifest, target) is None
+STOPPING_KEY = "stopping"
+STOPPING_RULE = "episode-prefix"
+"""``metadata.json``'s ``"stopping": "episode-prefix"``: the dataset was made under the
+episode-prefix rule (:func:`prefix_end`); written when a dataset is created (or adopted,
+:func:`_open_dataset`). A dataset whose metadata lacks it was collected before the rule."""
+EPISODE_END_KEY = "episode_end"
+"""``metadata.json``'s ``"episode_end": K``: the largest episode prefix end a completed call
+reached (every committed episode lies below it); episodes below it are never dropped."""
 
 
-def _open_dataset(config: CollectConfig, root: Path) -> Manifest:
-    """Load (resume) or create the manifest and metadata; refuse an incompatible resume."""
+def follows_prefix_rule(metadata: Mapping[str, Any]) -> bool:
+    """The dataset of ``metadata`` carries the episode-prefix marker (:data:`STOPPING_RULE`)."""
+    return metadata.get(STOPPING_KEY) == STOPPING_RULE
+
+
+def recorded_end(metadata: Mapping[str, Any]) -> int:
+    """The recorded episode end (:data:`EPISODE_END_KEY`; 0 where none is recorded)."""
+    value = metadata.get(EPISODE_END_KEY)
+    return value if isinstance(value, int) and not isinstance(value, bool) and value > 0 else 0
+
+
+def _pre_rule(metadata: Mapping[str, Any]) -> bool:
+    """A dataset collected before the episode-prefix rule: metadata without the marker."""
+    return bool(metadata) and not follows_prefix_rule(metadata)
+
+
+def _surplus_bound(metadata: Mapping[str, Any], end: int) -> int:
+    """Committed episodes at or past this index are surplus: max(``end``, recorded end)."""
+    return max(end, recorded_end(metadata))
+
+
+def _holds_as_is(metadata: Mapping[str, Any], manifest: Manifest, target: int) -> bool:
+    """The dataset needs no episode and no write for ``target``: a pre-rule dataset holding
+    ``target`` transitions (:func:`kept_as_collected`), or a marked one holding its episode
+    prefix with nothing committed past ``max(K, recorded end)`` (an interrupted call may have
+    left such episodes; they are dropped under the lock)."""
+    if _pre_rule(metadata):
+        return manifest.total >= target
+    if not metadata:
+        return False
+    end = prefix_end(manifest, target)
+    if end is None:
+        return False
+    bound = _surplus_bound(metadata, end)
+    return all(c.episode < bound for c in manifest.chunks)
+
+
+def kept_as_collected(root: Path, manifest: Manifest, target: int) -> bool:
+    """The dataset at ``root`` (with manifest ``manifest``) was collected before the
+    episode-prefix rule (session 15: its ``metadata.json`` exists but lacks
+    ``"stopping": "episode-prefix"``) and holds ``target`` transitions (``manifest.total >=
+    target``). :func:`collect` keeps such a dataset exactly as it is, hole below its end or not
+    (e.g. episode 2484 without 2483): completing it would change the data under the models
+    trained on it. Raises :class:`rlselect.dataset.MetadataError` if the metadata is unreadable.
+
+    A dataset created under the rule carries the marker, so one whose collection was
+    interrupted after its total passed the target, with an episode below K still running, is
+    completed, not kept."""
+    return _pre_rule(read_metadata(Path(root))) and manifest.total >= target
+
+
+def _read_dataset(config: CollectConfig, root: Path) -> tuple[Manifest, dict[str, Any]]:
+    """The dataset's manifest and metadata (empty ones if absent), reading only; refuse an
+    incompatible resume (:func:`settings_conflict`)."""
     metadata = read_metadata(root)
     try:
         manifest = read_manifest(root)
     except ManifestError:
-        if (root / "manifest.json").exists():
+        if (root / MANIFEST_NAME).exists():
             raise
         manifest = Manifest()
     if metadata:
         conflict = settings_conflict(config, metadata)
         if conflict is not None:
             raise CollectError(conflict)
-    else:
-        write_metadata(
-            root,
-            {
-                "mode": config.mode,
-                "collect": config.identity(),
-                "seeds": {
-                    "run_seed": config.seed,
-                    "episode_seed": "SeedSequence([run_seed, index]).generate_state(1)[0] & 0x7FFFFFFF",
-                    "n_vehicles": "default_rng(episode_seed).integers(min_vehicles, max_vehicles+1)",
-                    "scene": "u = default_rng(episode_seed).random() drawn after n_vehicles, only if "
-                    "steady_fraction + boxed_fraction > 0: steady if u < steady_fraction, boxed if "
-                    "u < steady_fraction + boxed_fraction",
-                    "policy": "default_rng([episode_seed, 1])",
-                },
-                "versions": package_versions(),
-                "env": None,
-                "created_unix": time.time(),
+    return manifest, metadata
+
+
+def _open_dataset(
+    config: CollectConfig, root: Path, manifest: Manifest, metadata: Mapping[str, Any]
+) -> dict[str, Any]:
+    """Make the dataset ready for writing (the lock held); returns its metadata.
+
+    A new dataset gets its metadata with the episode-prefix marker (:data:`STOPPING_RULE`). A
+    pre-rule dataset extended to a larger target is adopted: the marker, and as recorded end
+    1 + its last episode, so that none of its episodes is ever dropped and an interrupted
+    extension is completed like any marked dataset. Then stale temporary chunks are removed
+    and the manifest is (re)written."""
+    if not metadata:
+        metadata = {
+            "mode": config.mode,
+            STOPPING_KEY: STOPPING_RULE,
+            "collect": config.identity(),
+            "seeds": {
+                "run_seed": config.seed,
+                "episode_seed": "SeedSequence([run_seed, index]).generate_state(1)[0] & 0x7FFFFFFF",
+                "n_vehicles": "default_rng(episode_seed).integers(min_vehicles, max_vehicles+1)",
+                "scene": "u = default_rng(episode_seed).random() drawn after n_vehicles, only if "
+                "steady_fraction + boxed_fraction > 0: steady if u < steady_fraction, boxed if "
+                "u < steady_fraction + boxed_fraction",
+                "policy": "default_rng([episode_seed, 1])",
             },
-        )
+            "versions": package_versions(),
+            "env": None,
+            "created_unix": time.time(),
+        }
+        write_metadata(root, metadata)
+    elif not follows_prefix_rule(metadata):
+        metadata = {**metadata, STOPPING_KEY: STOPPING_RULE}
+        if manifest.chunks:
+            metadata[EPISODE_END_KEY] = max(recorded_end(metadata), 1 + max(manifest.episodes))
+        write_metadata(root, metadata)
     _remove_temp_files(root)
     write_manifest(root, manifest)
-    return manifest
+    return dict(metadata)
 
 
 def _remove_temp_files(root: Path) -> None:
@@ -966,7 +1118,7 @@ def prefix_end(manifest: Manifest, target: int, running: Iterable[int] = ()) -> 
     K is the smallest index such that every episode below K is committed or given up, and
     the committed ones hold at least ``target`` transitions. Which episodes parallel workers
     finish first depends on timing; this prefix does not, so a collection that stops at it
-    (and drops what it committed past it, :func:`drop_surplus`) holds the same episodes on
+    (and drops what is committed past it, :func:`drop_surplus`) holds the same episodes on
     every run of the same command. Episodes in ``running`` count as done with no
     transitions: if K exists then, it exists once they are done, and no new episode is needed.
     """
@@ -982,18 +1134,19 @@ def prefix_end(manifest: Manifest, target: int, running: Iterable[int] = ()) -> 
     return index
 
 
-def drop_surplus(root: Path, manifest: Manifest, end: int, keep: frozenset[int]) -> Manifest:
-    """Remove the committed episodes at index >= ``end`` that are not in ``keep`` (the
-    episodes earlier calls committed, which are never deleted): manifest first, then files.
+def drop_surplus(root: Path, manifest: Manifest, bound: int) -> Manifest:
+    """Remove every committed episode at index >= ``bound``: manifest first, then files.
 
-    A crash in between leaves unlisted chunk files, never a listed chunk without its file;
-    a later, larger collection recomputes those episodes from their seeds.
+    :func:`collect` passes ``max(prefix_end, recorded end)``: an episode past it is surplus
+    whether this call or an interrupted earlier one committed it, and the episodes of an
+    earlier completed call (all below the recorded end) stay. A crash in between leaves
+    unlisted chunk files, never a listed chunk without its file; a later, larger collection
+    recomputes those episodes from their seeds.
     """
-    surplus = [c for c in manifest.chunks if c.episode >= end and c.episode not in keep]
+    surplus = [c for c in manifest.chunks if c.episode >= bound]
     if not surplus:
         return manifest
-    gone = {c.episode for c in surplus}
-    kept = replace(manifest, chunks=tuple(c for c in manifest.chunks if c.episode not in gone))
+    kept = replace(manifest, chunks=tuple(c for c in manifest.chunks if c.episode < bound))
     write_manifest(root, kept)
     for record in surplus:
         with contextlib.suppress(FileNotFoundError):
@@ -1006,8 +1159,10 @@ def collect(config: CollectConfig, progress: bool = True) -> CollectResult:
 
     Resumes a dataset in ``config.out`` if there is one. The dataset ends at
     :func:`prefix_end`: the same command gives the same episodes whatever the timing of its
-    workers. A dataset that already holds its episode prefix is only checked against
-    ``config`` (its identity, :meth:`CollectConfig.identity`) and returned: no worker starts.
+    workers, interrupted and resumed or not. A dataset that needs nothing (it holds its
+    episode prefix and nothing past it, or it was collected before the prefix rule and holds
+    the target, :func:`kept_as_collected`) is only checked against ``config`` (its identity,
+    :meth:`CollectConfig.identity`) and returned: no worker starts, nothing is written.
     :func:`check_environment` runs first, so a wrong factory or override creates nothing.
     """
     root = Path(config.out)
@@ -1016,32 +1171,55 @@ def collect(config: CollectConfig, progress: bool = True) -> CollectResult:
     except UsageError as exc:
         raise CollectError(str(exc)) from None
     check_environment(config)
+    t0 = time.perf_counter()
+    manifest, metadata = _read_dataset(config, root)
+    if _holds_as_is(metadata, manifest, config.transitions):  # read-only: no lock, no write
+        return _held(manifest, t0)
     existed = root.exists()
     with _directory_lock(root):
         fresh = not (root / METADATA_NAME).exists()
         try:
-            return _collect_locked(config, root, progress)
+            return _collect_locked(config, root, progress, t0)
         except BaseException:
             if fresh:  # e.g. workers that cannot start: leave no empty dataset behind
                 _remove_empty_dataset(root, remove_dir=not existed)
             raise
 
 
+def _held(manifest: Manifest, t0: float) -> CollectResult:
+    """The result of a call that found its dataset needing nothing."""
+    return CollectResult(
+        transitions=manifest.total,
+        episodes=len(manifest.chunks),
+        new_transitions=0,
+        failed=len(manifest.failed),
+        worker_restarts=0,
+        wall_s=time.perf_counter() - t0,
+    )
+
+
 def _remove_empty_dataset(root: Path, remove_dir: bool) -> None:
     """Delete a dataset this call created if it holds no episode (committed or failed): its
-    manifest, metadata, lock and empty folders (and ``root`` itself with ``remove_dir``)."""
+    manifest, metadata and empty folders; the lock file (still held) stays, so that every
+    collector locks the same file. Only with ``remove_dir`` (``root`` was made by this call)
+    and nothing else left in it are the lock file and ``root`` removed too; a collector that
+    locked that file meanwhile finds it unlinked and tries again (:func:`_directory_lock`)."""
     try:
         manifest = read_manifest(root)
     except DatasetError:
         return
     if manifest.chunks or manifest.failed:
         return
-    for name in (MANIFEST_NAME, METADATA_NAME, ".lock"):
+    for name in (MANIFEST_NAME, METADATA_NAME):
         with contextlib.suppress(FileNotFoundError):
             (root / name).unlink()
-    for folder in [root / CHUNK_DIR, root / SEGMENT_DIR] + ([root] if remove_dir else []):
+    for folder in (root / CHUNK_DIR, root / SEGMENT_DIR):
         with contextlib.suppress(OSError):  # not empty: someone else's files stay
             folder.rmdir()
+    if remove_dir and [p.name for p in root.iterdir()] == [LOCK_NAME]:
+        with contextlib.suppress(OSError):
+            (root / LOCK_NAME).unlink()
+            root.rmdir()
 
 
 def _note(text: str) -> None:
@@ -1073,22 +1251,16 @@ def _startup_failure(config: CollectConfig, fatal: str, code: int | None) -> str
     )
 
 
-def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> CollectResult:
-    t0 = time.perf_counter()
-    manifest = _open_dataset(config, root)
-    if prefix_end(manifest, config.transitions) is not None:  # complete already: start nothing
-        return CollectResult(
-            transitions=manifest.total,
-            episodes=len(manifest.chunks),
-            new_transitions=0,
-            failed=len(manifest.failed),
-            worker_restarts=0,
-            wall_s=time.perf_counter() - t0,
-        )
+def _collect_locked(config: CollectConfig, root: Path, progress: bool, t0: float) -> CollectResult:
+    manifest, metadata = _read_dataset(config, root)  # again, under the lock
+    if _holds_as_is(metadata, manifest, config.transitions):
+        return _held(manifest, t0)
+    metadata = _open_dataset(config, root, manifest, metadata)
     writer = ManifestWriter(root)
     start_total = manifest.total
     earlier = manifest.episodes
     skip = set(earlier)  # failed episodes of earlier runs are tried again
+    prefix = _PrefixCache(config.transitions)
     attempts: dict[int, int] = {}
     failures_in_a_row = 0
     seen_errors: set[str] = set()
@@ -1188,17 +1360,20 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
         return True
 
     try:
-        workers = [_start_worker(ctx, config) for _ in range(config.workers)]
-        while prefix_end(manifest, config.transitions) is None:
-            busy = [w.task.index for w in workers if w.task is not None]
-            enough = prefix_end(manifest, config.transitions, running=[*busy, *(t.index for t in retry)])
+        if prefix.end(manifest) is None:  # else only surplus of an interrupted call to drop
+            workers = [_start_worker(ctx, config) for _ in range(config.workers)]
+        while prefix.end(manifest) is None:
             for worker in workers:
-                idle = worker.ready and worker.task is None and worker.process.is_alive()
-                if idle and (retry or enough is None):  # no episode past the end is started
-                    worker.task = next_task()
-                    worker.last_heard = time.monotonic()
-                    with contextlib.suppress(BrokenPipeError, OSError):  # found dead below
-                        worker.conn.send(asdict(worker.task))
+                if not (worker.ready and worker.task is None and worker.process.is_alive()):
+                    continue
+                if not retry:  # no new episode once the prefix is sure with the running ones
+                    running = frozenset(w.task.index for w in workers if w.task is not None)
+                    if prefix.enough(manifest, running) is not None:
+                        continue
+                worker.task = next_task()
+                worker.last_heard = time.monotonic()
+                with contextlib.suppress(BrokenPipeError, OSError):  # found dead below
+                    worker.conn.send(asdict(worker.task))
             waitables: list[Any] = [w.conn for w in workers]
             waitables += [w.process.sentinel for w in workers]
             multiprocessing.connection.wait(waitables, timeout=0.5)
@@ -1235,11 +1410,11 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
                 worker.conn.close()
                 workers[i] = _start_worker(ctx, config)
                 restarts += 1
-            running = sum(w.running for w in workers if w.task is not None)
-            bar.n = min(manifest.total + running, config.transitions)
+            total = prefix.total(manifest)
+            bar.n = min(total + sum(w.running for w in workers if w.task is not None), config.transitions)
             elapsed = time.perf_counter() - t0
             bar.set_postfix(
-                tr_s=f"{(manifest.total - start_total) / max(elapsed, 1e-9):.1f}",
+                tr_s=f"{(total - start_total) / max(elapsed, 1e-9):.1f}",
                 eps=len(manifest.chunks),
                 restarts=restarts,
                 refresh=False,
@@ -1249,14 +1424,18 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool) -> Collec
         bar.close()
         _stop_workers(workers)  # busy ones are terminated, possibly while writing a chunk
         _remove_temp_files(root)
-    end = prefix_end(manifest, config.transitions)
+    end = prefix.end(manifest)
     assert end is not None  # the loop ends only there
+    bound = _surplus_bound(metadata, end)
     before = len(manifest.chunks)
-    manifest = drop_surplus(root, manifest, end, keep=earlier)
+    manifest = drop_surplus(root, manifest, bound)
+    meta = read_metadata(root)  # the env description may have been added meanwhile
+    if meta.get(EPISODE_END_KEY) != bound:
+        write_metadata(root, {**meta, EPISODE_END_KEY: bound})
     return CollectResult(
         transitions=manifest.total,
         episodes=len(manifest.chunks),
-        new_transitions=manifest.total - start_total,
+        new_transitions=sum(c.count for c in manifest.chunks if c.episode not in earlier),
         failed=len(manifest.failed),
         worker_restarts=restarts,
         wall_s=time.perf_counter() - t0,
@@ -1397,9 +1576,14 @@ __all__ = [
     "check_environment",
     "collect",
     "config_from_args",
+    "drop_surplus",
     "episode_task",
+    "follows_prefix_rule",
+    "kept_as_collected",
     "make_policy",
     "make_sumo_env",
+    "prefix_end",
+    "recorded_end",
     "rollout_returns",
     "run",
     "run_episode",

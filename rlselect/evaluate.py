@@ -30,7 +30,7 @@ import time
 import traceback
 import zlib
 from collections import defaultdict
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, NoReturn
@@ -226,8 +226,19 @@ def cli_flag(name: str) -> str:
     return {"env_overrides": "--env", "checkpoints": "--checkpoint"}.get(name, "--" + name.replace("_", "-"))
 
 
-def _is_int(value: Any) -> bool:
+def is_int(value: Any) -> bool:
+    """An ``int`` and not a ``bool`` (config and plan checks)."""
     return isinstance(value, int) and not isinstance(value, bool)
+
+
+def is_finite_number(value: Any) -> bool:
+    """A finite float or an int (not a bool) within float's range (``10**400`` is not)."""
+    if not (is_int(value) or isinstance(value, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int beyond float's range
+        return False
 
 
 def _repeated(values: Sequence[Any]) -> list[Any]:
@@ -258,14 +269,14 @@ def check_plan(plan: EvalPlan, label: Callable[[str], str] = cli_flag, checkpoin
         fail("agents", f"{what}; known: {list(AGENT_KINDS)}")
     if _repeated(agents):
         fail("agents", f"{_repeated(agents)} given more than once")
-    bad_n = [n for n in plan.n_values if not _is_int(n) or n < 0]
+    bad_n = [n for n in plan.n_values if not is_int(n) or n < 0]
     if bad_n:
         fail("n_values", f"numbers of vehicles must be integers >= 0, got {bad_n}")
     if _repeated(plan.n_values):
         fail("n_values", f"{_repeated(plan.n_values)} given more than once")
-    if plan.n_values and (not _is_int(plan.scenarios_per_n) or plan.scenarios_per_n < 1):
+    if plan.n_values and (not is_int(plan.scenarios_per_n) or plan.scenarios_per_n < 1):
         fail("scenarios_per_n", f"must be an integer >= 1, got {plan.scenarios_per_n!r}")
-    if not _is_int(plan.suite_seed) or plan.suite_seed < 0:
+    if not is_int(plan.suite_seed) or plan.suite_seed < 0:
         fail("suite_seed", f"must be an integer >= 0, got {plan.suite_seed!r}")
     known = [sc.name for sc in scenarios.critical_scenarios()]
     bogus = [c for c in plan.critical if c not in known]
@@ -274,15 +285,10 @@ def check_plan(plan: EvalPlan, label: Callable[[str], str] = cli_flag, checkpoin
     if _repeated(plan.critical):
         fail("critical", f"{_repeated(plan.critical)} given more than once")
     least_runs = 1 if any(AGENT_KINDS[a].stochastic for a in agents) else 0
-    if not _is_int(plan.random_runs) or plan.random_runs < least_runs:
+    if not is_int(plan.random_runs) or plan.random_runs < least_runs:
         fail("random_runs", f"must be an integer >= {least_runs}, got {plan.random_runs!r}")
     seconds = plan.episode_seconds
-    if (
-        isinstance(seconds, bool)
-        or not isinstance(seconds, int | float)
-        or not math.isfinite(seconds)
-        or seconds <= 0
-    ):
+    if not is_finite_number(seconds) or seconds <= 0:
         fail("episode_seconds", f"must be a finite number > 0, got {seconds!r}")
     refs = plan.scenarios()
     if not refs:
@@ -290,9 +296,9 @@ def check_plan(plan: EvalPlan, label: Callable[[str], str] = cli_flag, checkpoin
     for mode in sorted({AGENT_KINDS[a].env_mode for a in agents}):
         try:
             config = env_config(mode, plan)
-        except (ValueError, RuntimeError) as exc:  # HighwayConfigError, CollectError (unknown field)
+        except (ValueError, RuntimeError) as exc:  # HighwayConfigError, CollectError (apply_overrides)
             fail("env_overrides", str(exc))
-        except TypeError as exc:  # a dotted key into a field that has no fields
+        except (TypeError, AttributeError) as exc:  # a value sim.config does not type-check ({"traffic": 1})
             fail("env_overrides", f"{dict(plan.env_overrides)} cannot be applied: {exc}")
         for ref in refs:
             try:
@@ -440,16 +446,33 @@ def _plan_settings(plan: EvalPlan, units: Sequence[EvalUnit]) -> dict[str, dict[
     return {u.key: unit_settings(u, plan, identities) for u in units}
 
 
+def _effective_env(mode: str, overrides: Any, plan: EvalPlan, cache: dict[tuple[str, str], Any]) -> Any:
+    """The ``sim.HighwayConfig`` (as JSON) that ``overrides`` give the ``mode`` environment of
+    ``plan`` (:func:`env_config`), or None if they do not build one (then the raw overrides are
+    compared). ``cache`` holds them by (mode, overrides)."""
+    key = (mode, json.dumps(overrides, sort_keys=True, default=str))
+    if key not in cache:
+        cache[key] = None
+        if isinstance(overrides, Mapping):
+            trial = replace(plan, env_overrides=tuple(sorted(overrides.items())))
+            with contextlib.suppress(ValueError, RuntimeError, TypeError, AttributeError):
+                cache[key] = _json_normal(asdict(env_config(mode, trial)))
+    return cache[key]
+
+
 def _resume_conflicts(
     out_dir: Path,
+    plan: EvalPlan,
     units: Sequence[EvalUnit],
     entries: Mapping[str, tuple[EpisodeRecord, dict[str, Any] | None] | None],
     settings: Mapping[str, Mapping[str, Any]],
 ) -> str | None:
     """The message of :class:`EvalResumeError` when a stored unit's settings differ from the
     plan's; a setting that either side does not know (an old unit, a missing checkpoint) is not
-    compared."""
+    compared. Environment overrides are compared by the environment they give the unit's agent
+    (``{"gamma": 0.99}``, the default, equals ``{}``); the message names the overrides."""
     groups: dict[tuple[str, str, str], list[str]] = defaultdict(list)
+    envs: dict[tuple[str, str], Any] = {}
     for unit in units:
         entry = entries.get(unit.key)
         if entry is None or entry[1] is None:
@@ -459,6 +482,11 @@ def _resume_conflicts(
             old, new = stored[name], now[name]
             if old is None or new is None or old == new:
                 continue
+            if name == "env_overrides":
+                mode = AGENT_KINDS[unit.agent].env_mode
+                before, after = (_effective_env(mode, o, plan, envs) for o in (old, new))
+                if before is not None and before == after:
+                    continue
             what = name if name != "checkpoint" else f"checkpoint of {unit.agent} model {unit.model}"
             if name == "checkpoint":  # sha256:<first 12 hex digits>
                 groups[(what, str(old)[:19], str(new)[:19])].append(unit.key)
@@ -474,15 +502,47 @@ def _resume_conflicts(
     return f"{out_dir} was evaluated with other settings: {'; '.join(parts)}{more}; use another --out"
 
 
-def check_resume(plan: EvalPlan, out_dir: Path) -> None:
+def _stale_after_training(
+    out_dir: Path,
+    units: Sequence[EvalUnit],
+    entries: Mapping[str, tuple[EpisodeRecord, dict[str, Any] | None] | None],
+    trained_further: Collection[str],
+) -> str | None:
+    """The message of :class:`EvalResumeError` when stored units belong to checkpoints that
+    will change before the evaluation runs (models trained further): their stored identity
+    would no longer match, and :func:`run_evaluation` would refuse them only then."""
+    changing = set(trained_further)
+    stale: dict[str, list[str]] = defaultdict(list)
+    for unit in units:
+        entry = entries.get(unit.key)
+        if unit.checkpoint not in changing or entry is None or entry[1] is None:
+            continue
+        if entry[1].get("checkpoint") is not None:  # compared, so refused after the training
+            stale[str(unit.checkpoint)].append(unit.key)
+    if not stale:
+        return None
+    count = sum(len(keys) for keys in stale.values())
+    checkpoint, keys = next(iter(stale.items()))
+    models = f"{len(stale)} model{'s' if len(stale) > 1 else ''}"
+    return (
+        f"{out_dir} holds {count} evaluated episode{'s' if count > 1 else ''} of {models} that this run "
+        f"trains further (e.g. {keys[0]}, of {checkpoint}): their checkpoints will change, so the "
+        f"evaluation would refuse them after the training; remove {out_dir} or use another --out"
+    )
+
+
+def check_resume(plan: EvalPlan, out_dir: Path, trained_further: Collection[str] = ()) -> None:
     """:class:`EvalResumeError` when a unit of ``plan`` is stored in ``out_dir`` with other
-    :func:`unit_settings` than the plan gives it (it would be reused, not rerun). Units the
-    plan adds (agents, models, scenarios) are fine."""
+    :func:`unit_settings` than the plan gives it (it would be reused, not rerun), or is stored
+    for one of the checkpoints ``trained_further`` (paths of models that will be trained on
+    before the evaluation, e.g. to more steps). Units the plan adds (agents, models, scenarios)
+    are fine."""
     store = UnitStore(out_dir)
     units = plan.units()
-    message = _resume_conflicts(
-        Path(out_dir), units, {u.key: store.entry(u) for u in units}, _plan_settings(plan, units)
-    )
+    entries = {u.key: store.entry(u) for u in units}
+    message = _resume_conflicts(Path(out_dir), plan, units, entries, _plan_settings(plan, units))
+    if message is None:
+        message = _stale_after_training(Path(out_dir), units, entries, trained_further)
     if message is not None:
         raise EvalResumeError(message)
 
@@ -571,7 +631,7 @@ def run_evaluation(
     units = plan.units()
     settings = _plan_settings(plan, units)
     entries = {u.key: store.entry(u) for u in units}
-    conflict = _resume_conflicts(Path(out_dir), units, entries, settings)
+    conflict = _resume_conflicts(Path(out_dir), plan, units, entries, settings)
     if conflict is not None:
         raise EvalResumeError(conflict)
     pending = _order_for_balance([u for u in units if entries[u.key] is None])

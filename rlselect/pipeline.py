@@ -9,8 +9,9 @@ experiment (5e5 transitions per dataset, 10 models x 75K steps per learned agent
 this project's 2-core machine (docs/results.md).
 
 Every stage resumes: collection continues its dataset, a model whose ``result.json``
-reports the full step count is not retrained (an interrupted one continues from its last
-checkpoint), evaluation skips stored units. Layout of ``OUT``::
+reports the full step count is not retrained (an interrupted one, or one trained to fewer
+steps than ``train.steps``, continues from its last checkpoint), evaluation skips stored
+units. Layout of ``OUT``::
 
     OUT/config.json                      the configuration used
     OUT/data/{options,highlevel}/        the two datasets (rlselect.dataset format)
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing as mp
 import os
 import time
@@ -36,6 +36,7 @@ from types import UnionType
 from typing import Any, Union, get_args, get_origin, get_type_hints
 
 from rlselect.agents import AGENT_KINDS, AGENT_LABELS
+from rlselect.evaluate import is_finite_number, is_int
 
 LEARNED: tuple[str, ...] = ("highlevel", "options")
 """The learned agents; also the dataset / network modes (rlselect.network.MODES)."""
@@ -167,10 +168,6 @@ class ResumeError(ValueError):
     reuse them): refused before anything runs or is written."""
 
 
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
 def _fits(hint: Any, value: Any) -> bool:
     """Whether a JSON value fits a stage field's annotation (int: not bool; float: finite, an int too)."""
     origin = get_origin(hint)
@@ -183,9 +180,9 @@ def _fits(hint: Any, value: Any) -> bool:
     if hint is bool:
         return isinstance(value, bool)
     if hint is int:
-        return _is_int(value)
+        return is_int(value)
     if hint is float:
-        return (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
+        return is_finite_number(value)
     if hint is str:
         return isinstance(value, str)
     if origin is tuple:
@@ -208,6 +205,13 @@ def _describe(hint: Any) -> str:
     return names.get(hint, "a string" if hint is str else str(hint))
 
 
+def _shown(value: Any) -> str:
+    """``repr(value)``, an integer of more than 20 digits by its length (10**400 is valid JSON)."""
+    if is_int(value) and abs(value) >= 10**20:
+        return f"an integer of {len(str(abs(value)))} digits"
+    return repr(value)
+
+
 def _build(cls: Any, data: Any, where: str) -> Any:
     if not isinstance(data, Mapping):
         raise ValueError(f"{where}: expected an object of settings, got {data!r}")
@@ -222,7 +226,7 @@ def _build(cls: Any, data: Any, where: str) -> Any:
             continue  # a stage, built (and checked) by config_from_dict
         if not _fits(hints[name], value):
             key = name if cls is ExperimentConfig else f"{where}.{name}"
-            raise ValueError(f"{key}: expected {_describe(hints[name])}, got {value!r}")
+            raise ValueError(f"{key}: expected {_describe(hints[name])}, got {_shown(value)}")
         if isinstance(value, list):
             values[name] = tuple(value)
     return cls(**values)
@@ -237,48 +241,37 @@ def _in_unit(value: float) -> bool:
     return 0.0 <= value <= 1.0
 
 
-def _check_collect(cfg: ExperimentConfig) -> None:
-    c = cfg.collect
-    for key, count in (("transitions", c.transitions), ("options_transitions", c.options_transitions)):
-        if count is not None and count < 1:
-            raise ValueError(f"collect.{key} must be >= 1, got {count!r}")
-    if c.min_vehicles < 0:
-        raise ValueError(f"collect.min_vehicles must be >= 0, got {c.min_vehicles!r}")
-    if c.max_vehicles < c.min_vehicles:
-        raise ValueError(
-            f"collect.max_vehicles must be >= collect.min_vehicles ({c.min_vehicles}), got {c.max_vehicles!r}"
-        )
-    if c.seed < 0:
-        raise ValueError(f"collect.seed must be >= 0, got {c.seed!r}")
-    if c.branch_actions < 0:
-        raise ValueError(f"collect.branch_actions must be >= 0, got {c.branch_actions!r}")
-    for key, fraction in (("persistence", c.persistence), ("greedy_fraction", c.greedy_fraction)):
-        if not _in_unit(fraction):
-            raise ValueError(f"collect.{key} must be in [0, 1], got {fraction!r}")
-    if c.rollout_horizon < 0 or (c.rollout_horizon > 0 and c.branch_actions > 0):
-        raise ValueError(
-            "collect.rollout_horizon must be >= 0 and cannot be combined with collect.branch_actions"
-        )
-    if not _in_unit(c.steady_fraction):
-        raise ValueError(f"collect.steady_fraction must be in [0, 1], got {c.steady_fraction!r}")
-    if not 0.0 <= c.boxed_fraction <= 1.0 - c.steady_fraction:
-        raise ValueError(
-            f"collect.boxed_fraction must be in [0, 1 - steady_fraction], got {c.boxed_fraction!r}"
-        )
-    if c.steady_episode_duration is not None and not c.steady_episode_duration > 0:
-        raise ValueError(f"collect.steady_episode_duration must be > 0, got {c.steady_episode_duration!r}")
-    from rlselect.collect import CollectError
+def _collect_keys(cfg: ExperimentConfig, mode: str) -> dict[str, str]:
+    """The config key of each :class:`rlselect.collect.CollectConfig` field of the ``mode``
+    dataset (for ``rlselect.cli.describe_invalid``): ``collect.<field>``, ``collect.env`` for
+    the overrides, ``collect.options_transitions`` for the options dataset's target when set."""
+    keys = {f.name: f"collect.{f.name}" for f in fields(CollectStage)}
+    keys.update(env_overrides="collect.env", workers="workers")
+    if mode == "options" and cfg.collect.options_transitions is not None:
+        keys["transitions"] = "collect.options_transitions"
+    return keys
 
-    for mode in DATASET_MODES:  # the stage's own checks, and the environment it would build
+
+def _check_collect(cfg: ExperimentConfig) -> None:
+    """``ValueError`` for collection settings the datasets' own :class:`rlselect.collect.
+    CollectConfig` checks refuse (worded with the config's keys, ``collect.<field>``) or an
+    environment ``collect.env`` cannot build."""
+    from rlselect.cli import describe_invalid
+    from rlselect.collect import CollectConfigError, CollectError
+
+    for mode in DATASET_MODES:  # options first: a setting both share is named by its check
         try:
             collect_config(cfg, Path("OUT"), mode)
+        except CollectConfigError as exc:
+            keys = _collect_keys(cfg, mode)
+            raise ValueError(describe_invalid("CollectConfig", exc.requirement, exc.values, keys)) from exc
         except CollectError as exc:
             raise ValueError(f"collect ({mode} dataset): {exc}") from exc
         try:
             collect_env_config(cfg, mode)
-        except (ValueError, CollectError) as exc:  # HighwayConfigError, an unknown field
+        except (ValueError, CollectError) as exc:  # HighwayConfigError, CollectError (apply_overrides)
             raise ValueError(f"collect.env: {exc}") from exc
-        except TypeError as exc:  # a dotted key into a field that has no fields
+        except (TypeError, AttributeError) as exc:  # a value sim.config does not type-check ({"traffic": 1})
             raise ValueError(f"collect.env: {dict(cfg.collect.env)} cannot be applied: {exc}") from exc
 
 
@@ -400,7 +393,7 @@ def _check_options_training(cfg: ExperimentConfig) -> None:
     if isinstance(offset, str):
         if offset != "auto":
             raise ValueError(f"train.options_value_offset: expected a number or 'auto', got {offset!r}")
-    elif isinstance(offset, bool) or not isinstance(offset, int | float) or not math.isfinite(offset):
+    elif not is_finite_number(offset):
         raise ValueError(f"train.options_value_offset: expected a finite number or 'auto', got {offset!r}")
 
 
@@ -452,26 +445,17 @@ def collect_stage(
     """Collect (or complete) the datasets of ``modes``; returns transitions per dataset.
 
     ``rlselect.collect.collect`` runs for every dataset, complete or not: it refuses a dataset
-    collected with other settings (``CollectError``) and returns at once for a complete one.
-    A dataset collected before the episode-prefix rule that holds the target is kept as it is
-    (:func:`rlselect.collect.complete_before_prefix_rule`), after the same settings check."""
-    from rlselect.collect import CollectError, collect, complete_before_prefix_rule
+    collected with other settings (``CollectError``), returns at once for a complete one and
+    keeps a dataset collected before the episode-prefix rule that holds the target as it is
+    (:func:`rlselect.collect.kept_as_collected`)."""
+    from rlselect.collect import collect
     from rlselect.dataset import read_manifest
 
     sizes: dict[str, int] = {}
     for mode in modes:
         config = collect_config(cfg, out, mode)
-        root = Path(config.out)
-        if (root / "manifest.json").is_file():
-            manifest = read_manifest(root)
-            if complete_before_prefix_rule(manifest, config.transitions):
-                conflict = collect_conflict(config)
-                if conflict is not None:
-                    raise CollectError(conflict)
-                sizes[mode] = manifest.total
-                continue
         collect(config, progress=progress)
-        sizes[mode] = read_manifest(root).total
+        sizes[mode] = read_manifest(Path(config.out)).total
     return sizes
 
 
@@ -576,11 +560,13 @@ _UNCOMPARED_TRAIN_KEYS = ("log_every", "checkpoint_every", "num_threads")
 """TrainConfig fields that do not change the trained model (logging, checkpoint period, threads)."""
 
 
-def train_conflict(job: TrainJob, gap_dim: int) -> str | None:
-    """Why the model in ``job.out`` does not match ``job`` (its stored ``config.json`` against
-    the :class:`TrainConfig` the job trains with; fields added since count as their defaults,
-    an ``"auto"`` value offset, read from the data, is not compared), or None."""
-    from rlselect.collect import settings_difference
+def _train_settings(job: TrainJob, gap_dim: int) -> tuple[dict[str, Any], dict[str, Any]] | str | None:
+    """The settings of the model in ``job.out`` (its stored ``config.json``; fields added since
+    count as their defaults) and of the :class:`TrainConfig` the job trains with, flat
+    (``network.<field>``), as far as they make the model: None without a stored model, a message
+    if it cannot be read. An ``"auto"`` value offset, read from the data, is not compared; a
+    stored ``steps`` up to the job's is not a difference (``train_job`` resumes the model to
+    more steps), a larger one is (a model is not trained back to fewer)."""
     from rlselect.network import NetworkConfig
     from rlselect.trainer import TrainConfig
 
@@ -597,13 +583,52 @@ def train_conflict(job: TrainJob, gap_dim: int) -> str | None:
     new = _train_config(job, gap_dim, 0.0 if isinstance(offset, str) else float(offset)).to_dict()
     if isinstance(offset, str):
         new["network"]["value_offset"] = old["network"].get("value_offset")
+    if is_int(old.get("steps")) and old["steps"] <= new["steps"]:
+        old["steps"] = new["steps"]
 
     def flat(d: Mapping[str, Any]) -> dict[str, Any]:
         out = {k: v for k, v in d.items() if k != "network" and k not in _UNCOMPARED_TRAIN_KEYS}
         out.update({f"network.{k}": v for k, v in d["network"].items()})
         return json.loads(json.dumps(out))  # tuples as lists, as stored
 
-    return settings_difference(f"{job.out} was trained", flat(old), flat(new))
+    return flat(old), flat(new)
+
+
+def train_conflict(job: TrainJob, gap_dim: int) -> str | None:
+    """Why the model in ``job.out`` does not match ``job`` (:func:`_train_settings`), or None."""
+    from rlselect.collect import settings_difference
+
+    settings = _train_settings(job, gap_dim)
+    if settings is None or isinstance(settings, str):
+        return settings
+    return settings_difference(f"{job.out} was trained", *settings)
+
+
+def train_conflicts(cfg: ExperimentConfig, jobs: Sequence[TrainJob], out: Path) -> list[str]:
+    """:func:`train_conflict` of every job, the models with the same difference in one clause
+    (``"10 models under OUT/train (e.g. OUT/train/options/seed_0) were trained with other
+    settings (lr): ..."``)."""
+    from rlselect.collect import settings_difference
+
+    problems: list[str] = []
+    groups: dict[str, list[tuple[TrainJob, tuple[dict[str, Any], dict[str, Any]]]]] = {}
+    for job in jobs:
+        settings = _train_settings(job, gap_dim_of(cfg, job.mode))
+        if isinstance(settings, str):
+            problems.append(settings)
+        elif settings is not None:
+            difference = settings_difference("", *settings)
+            if difference is not None:
+                groups.setdefault(difference, []).append((job, settings))
+    for members in groups.values():
+        (first, settings), count = members[0], len(members)
+        what = (
+            f"{first.out} was"
+            if count == 1
+            else f"{count} models under {out / 'train'} (e.g. {first.out}) were"
+        )
+        problems.append(str(settings_difference(f"{what} trained", *settings)))
+    return problems
 
 
 def train_jobs(cfg: ExperimentConfig, out: Path) -> list[TrainJob]:
@@ -622,8 +647,14 @@ def check_resume(cfg: ExperimentConfig, out: Path) -> None:
     """:class:`ResumeError` (or ``rlselect.evaluate.EvalResumeError``) when ``out`` holds a
     dataset, a model or evaluated episodes that ``cfg`` would reuse although they were made with
     other settings; reads only small files, so it runs before any stage (and before
-    ``OUT/config.json`` is rewritten)."""
-    from rlselect.collect import complete_before_prefix_rule, prefix_end
+    ``OUT/config.json`` is rewritten).
+
+    A model stored with fewer ``train.steps`` is fine (it is trained on to the config's), but
+    episodes evaluated with its checkpoint are refused up front: that checkpoint will change,
+    and the evaluation would refuse them only after the training. A model stored with more
+    steps is refused (:func:`_train_settings`); models with the same difference are named in
+    one clause (:func:`train_conflicts`)."""
+    from rlselect.collect import kept_as_collected, prefix_end
     from rlselect.dataset import DatasetError, read_manifest
     from rlselect.evaluate import check_resume as check_eval_resume
 
@@ -644,28 +675,30 @@ def check_resume(cfg: ExperimentConfig, out: Path) -> None:
                 problems.append(f"{root}: {exc}")
                 continue
             extends = prefix_end(manifest, config.transitions) is None
-            if extends and not complete_before_prefix_rule(manifest, config.transitions):
+            if extends and not kept_as_collected(root, manifest, config.transitions):
                 problems.append(
                     f"{root} does not hold the episode prefix of {config.transitions} transitions "
                     f"({manifest.total} in {len(manifest.chunks)} episodes): collect would add episodes, "
                     f"but {trained[0]} was trained on the dataset as it is"
                 )
-    for job in jobs:
-        conflict = train_conflict(job, gap_dim_of(cfg, job.mode))
-        if conflict is not None:
-            problems.append(conflict)
+    problems += train_conflicts(cfg, jobs, out)
     if problems:
         raise ResumeError(
             f"{out} cannot be resumed with this config: {'; '.join(problems)}; use another --out"
         )
     checkpoints: dict[str, list[str]] = {}
+    further: list[str] = []  # checkpoints train_stage changes: models resumed to cfg.train.steps
     for job in jobs:
-        checkpoints.setdefault(job.mode, []).append(str(Path(job.out) / "checkpoints" / "last.pt"))
-    check_eval_resume(eval_plan(cfg, checkpoints), out / "eval")
+        last = Path(job.out) / "checkpoints" / "last.pt"
+        checkpoints.setdefault(job.mode, []).append(str(last))
+        if last.is_file() and not model_done(Path(job.out), cfg.train.steps):
+            further.append(str(last))
+    check_eval_resume(eval_plan(cfg, checkpoints), out / "eval", trained_further=further)
 
 
 def model_done(run_dir: Path, steps: int) -> bool:
-    """True when ``run_dir`` holds a finished run of ``steps`` steps with its checkpoint."""
+    """True when ``run_dir`` holds a finished run of at least ``steps`` steps with its checkpoint
+    (:func:`check_resume` refuses a model stored with more steps than a config asks for)."""
     result = run_dir / "result.json"
     if not result.is_file() or not (run_dir / "checkpoints" / "last.pt").is_file():
         return False
@@ -679,8 +712,9 @@ def train_job(job: TrainJob) -> dict[str, Any]:
     """Train (or finish training) one model; returns its result (module level: a process job)."""
     import torch
 
+    from rlselect.batch import TransitionTensors
     from rlselect.dataset import load_tensors
-    from rlselect.trainer import Trainer, paper_gap_features
+    from rlselect.trainer import Trainer, paper_gap_features, resume_trainer
 
     torch.set_num_threads(1)
     out = Path(job.out)
@@ -688,9 +722,14 @@ def train_job(job: TrainJob) -> dict[str, Any]:
     data = load_tensors(Path(job.data), mode=job.mode, gamma=job.stage.gamma)
     if job.mode == "options" and job.stage.options_paper_gap_features:
         data = paper_gap_features(data)
-    config = _train_config(job, int(data.obs.gaps.shape[-1]), value_offset_of(job, data))
-    trainer = Trainer(config, data, out_dir=out)
-    trainer.resume()
+
+    def build(rows: TransitionTensors) -> Trainer:
+        config = _train_config(job, int(rows.obs.gaps.shape[-1]), value_offset_of(job, rows))
+        return Trainer(config, rows, out_dir=out)
+
+    trainer, _resumed, note = resume_trainer(build(data), build, data, [Path(job.data)])
+    if note is not None:
+        print(f"train: note: {note}", flush=True)
     result = trainer.train(progress=False)
     return {
         "mode": job.mode,

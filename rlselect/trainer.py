@@ -28,7 +28,7 @@ import hashlib
 import json
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -262,11 +262,15 @@ def _set_rng_state(state: Mapping[str, Any], sampler: torch.Generator) -> None:
     sampler.set_state(state["sampler"])
 
 
-def data_fingerprint(data: TransitionTensors) -> str:
-    """A cheap sha256 over the dataset's scalar arrays (detects resuming on other data)."""
+def data_fingerprint(data: TransitionTensors, order: torch.Tensor | None = None) -> str:
+    """A cheap sha256 over the dataset's scalar arrays (detects resuming on other data).
+
+    With ``order`` (int64 row indices), the fingerprint of ``data.index(order)``, computed
+    without copying the observations."""
     digest = hashlib.sha256()
     for tensor in (data.action, data.reward, data.duration, data.terminal):
-        digest.update(tensor.contiguous().numpy().tobytes())
+        rows = tensor if order is None else tensor.index_select(0, order)
+        digest.update(rows.contiguous().numpy().tobytes())
     digest.update(str([tuple(t.shape) for t in (*data.obs, *data.next_obs)]).encode())
     return digest.hexdigest()
 
@@ -558,6 +562,77 @@ class Trainer:
         )
 
 
+def commit_order(roots: Sequence[Path]) -> torch.Tensor:
+    """Row indices (int64) that put the rows of ``rlselect.dataset.load_tensors(roots)`` into
+    the manifests' commit order: ``data.index(commit_order(roots))`` are the rows as the loader
+    read them before session 15 (chunk after chunk as the manifest lists them, an order that
+    parallel workers make depend on timing).
+
+    The loader reads each dataset's chunks in ``Manifest.in_episode_order``, a chunk's rows
+    one block, and joins several datasets in the given order; this reads only the manifests.
+    """
+    from rlselect.dataset import read_manifest
+
+    pieces: list[torch.Tensor] = []
+    offset = 0
+    for root in roots:
+        manifest = read_manifest(Path(root))
+        starts: dict[Any, list[int]] = {}  # record -> first loaded row (a list: equal records)
+        for record in manifest.in_episode_order:
+            starts.setdefault(record, []).append(offset)
+            offset += record.count
+        for record in manifest.chunks:
+            start = starts[record].pop(0)
+            pieces.append(torch.arange(start, start + record.count, dtype=torch.int64))
+    return torch.cat(pieces) if pieces else torch.zeros(0, dtype=torch.int64)
+
+
+class Resumed(NamedTuple):
+    """What :func:`resume_trainer` did."""
+
+    trainer: Trainer
+    resumed: bool
+    """A checkpoint was loaded."""
+    note: str | None
+    """One line when the trainer continues on the rows in commit order (else None)."""
+
+
+def resume_trainer(
+    trainer: Trainer,
+    build: Callable[[TransitionTensors], Trainer],
+    data: TransitionTensors,
+    roots: Sequence[Path],
+) -> Resumed:
+    """``trainer`` (``build(data)``, ``data`` loaded from the datasets ``roots``) resumed from
+    its ``out_dir/checkpoints/last.pt``, if that exists.
+
+    A checkpoint trained before session 15 holds the fingerprint of the rows in the manifests'
+    commit order (the loader's order then), not of ``data`` (episode order). When the stored
+    fingerprint differs from ``data``'s but equals the commit-ordered rows'
+    (:func:`commit_order`), the trainer is rebuilt with ``build`` on those rows: the run
+    continues bit-exactly, and ``note`` says so. ``build(rows)`` must make the Trainer on
+    ``rows`` as given (what depends on the rows, e.g. an ``auto`` value offset, is computed
+    from them again). Otherwise :meth:`Trainer.load_state`'s checks and ``CheckpointError``.
+    """
+    last = None if trainer.checkpoint_dir is None else trainer.checkpoint_dir / "last.pt"
+    if last is None or not last.exists():
+        return Resumed(trainer, False, None)
+    ckpt = load_checkpoint(last)
+    stored = ckpt["data"] if isinstance(ckpt["data"], Mapping) else {}  # load_state names a bad one
+    fingerprint, note = stored.get("fingerprint"), None
+    other = isinstance(fingerprint, str) and fingerprint != trainer._fingerprint
+    if other and stored.get("size") == data.size:
+        order = commit_order(roots)
+        if order.numel() == data.size and data_fingerprint(data, order) == fingerprint:
+            trainer = build(data.index(order))
+            note = (
+                f"{last} was trained on the rows in the manifests' commit order (the loader's "
+                "order before session 15): this run continues on that order, bit-exactly"
+            )
+    trainer.load_state(ckpt)
+    return Resumed(trainer, True, note)
+
+
 def with_mode(config: TrainConfig, mode: str) -> TrainConfig:
     """``config`` with its network switched to ``mode``."""
     return replace(config, network=replace(config.network, mode=mode))
@@ -679,16 +754,17 @@ def run(args: argparse.Namespace) -> int:
         mode = args.mode or str(read_metadata(roots[0]).get("mode", "options"))  # one mode, checked
         shift = 0.0 if args.change_penalty is None else args.change_penalty - data_change_penalty(roots)
         data_gamma = data_discount(roots) if args.rediscount else None
-        offset = parse_value_offset(
-            args.value_offset, data, args.gamma if data_gamma is None else data_gamma, args.gamma
-        )
     except (DatasetError, ValueError) as exc:
         print(f"train: error: {exc}")
         return 2
-    try:
+
+    def build(rows: TransitionTensors) -> Trainer:
+        offset = parse_value_offset(
+            args.value_offset, rows, args.gamma if data_gamma is None else data_gamma, args.gamma
+        )
         network = NetworkConfig(
             mode=mode,
-            gap_dim=int(data.obs.gaps.shape[-1]),  # 5 (paper) or 6 (HighwayConfig.gap_speed_feature)
+            gap_dim=int(rows.obs.gaps.shape[-1]),  # 5 (paper) or 6 (HighwayConfig.gap_speed_feature)
             phi_hidden=args.phi[0],
             phi_out=args.phi[1],
             rho_hidden=args.rho[0],
@@ -717,19 +793,26 @@ def run(args: argparse.Namespace) -> int:
             target_policy=args.target_policy,
             network=network,
         )
-        trainer = Trainer(config, data, out_dir=Path(args.out))
-    except ValueError as exc:  # a bad size or an extension the data cannot feed
+        return Trainer(config, rows, out_dir=Path(args.out))
+
+    try:
+        trainer = build(data)
+    except ValueError as exc:  # a bad size, value offset or an extension the data cannot feed
         print(f"train: error: {exc}")
         return 2
     last = trainer.checkpoint_dir / "last.pt" if trainer.checkpoint_dir else None
     if last is not None and last.exists() and not args.resume:
         print(f"train: error: {last} exists; pass --resume to continue or use another --out")
         return 2
-    try:
-        resumed = trainer.resume() if args.resume else False
-    except CheckpointError as exc:
-        print(f"train: error: {exc}")
-        return 2
+    resumed = False
+    if args.resume:
+        try:
+            trainer, resumed, note = resume_trainer(trainer, build, data, roots)
+        except (CheckpointError, DatasetError, ValueError) as exc:
+            print(f"train: error: {exc}")
+            return 2
+        if note is not None:
+            print(f"train: note: {note}")
     result = trainer.train(progress=not args.no_progress)
     summary = asdict(result)
     summary["checkpoint"] = None if result.checkpoint is None else str(result.checkpoint)

@@ -157,3 +157,60 @@ def test_train_joins_several_datasets_of_one_mode(tmp_path: Path, capsys: pytest
         capsys, "train", "--data", str(tmp_path / "a"), str(tmp_path / "hl"), "--out", str(tmp_path / "x")
     )
     assert code == 2 and "different modes" in out
+
+
+def test_train_resumes_a_checkpoint_of_the_commit_ordered_rows(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A run trained before session 15 (the loader read chunks in commit order) resumes on its
+    own rows: one note line, and the same weights as an uninterrupted run on them."""
+    import torch
+
+    from rlselect.dataset import (
+        Manifest,
+        chunk_schema,
+        commit_chunk,
+        read_chunk,
+        read_manifest,
+        write_chunk,
+        write_manifest,
+    )
+
+    data, before = tmp_path / "data", tmp_path / "before"
+    _fake_collect(capsys, data, "--transitions", "30", "--mode", "options")
+    manifest = read_manifest(data)
+    commit = (*manifest.chunks[1:], manifest.chunks[0])  # as two workers might have committed them
+    write_manifest(data, Manifest(chunks=commit, failed=manifest.failed, schema=manifest.schema))
+    renumbered = Manifest()  # the same chunks, numbered in that commit order: what the loader read
+    for episode, record in enumerate(commit):
+        arrays = read_chunk(data, record)
+        record = write_chunk(before, episode, record.seed, arrays)
+        renumbered = commit_chunk(renumbered, record, chunk_schema(arrays))
+    write_manifest(before, renumbered)
+    (before / "metadata.json").write_bytes((data / "metadata.json").read_bytes())
+    flags = ("--value-offset", "auto", "--log-every", "5", "--checkpoint-every", "10", "--no-progress")
+
+    def train(source: Path, run: str, steps: int, *more: str) -> tuple[int, str]:
+        out = str(tmp_path / run)
+        return _run(
+            capsys, "train", "--data", str(source), "--out", out, "--steps", str(steps), *flags, *more
+        )
+
+    assert train(before, "straight", 40)[0] == 0
+    assert train(before, "old", 20)[0] == 0  # the old run, stopped at step 20
+    code, out = train(data, "old", 40, "--resume")
+    assert code == 0, out
+    lines = out.strip().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("train: note: ") and "commit order" in lines[0], out
+    assert json.loads(lines[1])["resumed"] and json.loads(lines[1])["step"] == 40
+    a, b = (
+        torch.load(tmp_path / r / "checkpoints" / "last.pt", weights_only=True) for r in ("straight", "old")
+    )
+    assert a["config"] == b["config"] and a["data"] == b["data"]
+    for key in ("model", "target"):
+        assert all(torch.equal(a[key][name], b[key][name]) for name in a[key])
+    shuffled = tmp_path / "shuffled"  # other rows than either order: refused as before (their auto
+    # value offset differs too, and the network is checked first)
+    _fake_collect(capsys, shuffled, "--transitions", "30", "--mode", "options", "--seed", "5")
+    code, out = train(shuffled, "old", 50, "--resume")
+    assert code == 2 and out.startswith("train: error: checkpoint network") and "note" not in out, out

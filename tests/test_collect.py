@@ -44,6 +44,8 @@ from rlselect.dataset import (
     read_manifest,
     read_metadata,
     verify_dataset,
+    write_manifest,
+    write_metadata,
 )
 from sim.scenarios import steady_traffic
 
@@ -236,7 +238,9 @@ def test_env_that_cannot_start_is_a_start_up_error_not_a_failed_episode(tmp_path
     existing.mkdir()
     with pytest.raises(CollectError, match="start-up"):
         collect(replace(config, out=str(existing)), progress=False)
-    assert existing.is_dir() and list(existing.iterdir()) == []  # the user's folder stays, emptied
+    # The user's folder stays, emptied but for the lock file: a lock file is never unlinked
+    # while another collector may be opening it (it would lock a new file and both would run).
+    assert existing.is_dir() and [p.name for p in existing.iterdir()] == [".lock"]
 
 
 def test_a_complete_dataset_starts_no_worker(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -261,6 +265,249 @@ def test_a_complete_dataset_starts_no_worker(tmp_path: Path, monkeypatch: pytest
         collect(_config(root, 20, seed=1), progress=False)
     with pytest.raises(AssertionError, match="a worker was started"):  # a larger target needs workers
         collect(_config(root, first.transitions + 50), progress=False)
+
+
+def _no_worker(monkeypatch: pytest.MonkeyPatch) -> None:
+    import rlselect.collect as collect_module
+
+    def no_worker(*args: Any) -> Any:
+        raise AssertionError("a worker was started")
+
+    monkeypatch.setattr(collect_module, "_start_worker", no_worker)
+
+
+def _files(root: Path) -> dict[str, int]:
+    """Every file under ``root`` with its mtime [ns]."""
+    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()}
+
+
+def _edit_metadata(root: Path, *remove: str) -> None:
+    meta = read_metadata(root)
+    for key in remove:
+        meta.pop(key, None)
+    write_metadata(root, meta)
+
+
+def _keep_only(root: Path, keep: Any) -> Manifest:
+    """The dataset with the episodes not in ``keep`` never committed (records and files gone)."""
+    manifest = read_manifest(root)
+    for record in manifest.chunks:
+        if record.episode not in keep:
+            (root / record.file).unlink()
+    manifest = replace(manifest, chunks=tuple(c for c in manifest.chunks if c.episode in keep))
+    write_manifest(root, manifest)
+    return manifest
+
+
+def test_a_dataset_collected_before_the_prefix_rule_is_kept_as_it_is(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Like session 14's high-level data (episode 2484 but not 2483): no marker, a hole below
+    the prefix end, the target held. Rerunning its command adds nothing, starts no worker and
+    writes nothing (the API and the CLI); its settings are still checked."""
+    import argparse
+
+    from rlselect.collect import add_arguments, run
+
+    root = tmp_path / "ds"
+    collect(_config(root, 60), progress=False)
+    _edit_metadata(root, "stopping", "episode_end")  # as written before the rule
+    manifest = _keep_only(root, read_manifest(root).episodes - {1})
+    target = manifest.total
+    assert prefix_end(manifest, target) is None
+    before = _files(root)
+    _no_worker(monkeypatch)
+    result = collect(_config(root, target), progress=False)
+    assert (result.new_transitions, result.transitions, result.dropped) == (0, target, 0)
+    assert read_manifest(root) == manifest and _files(root) == before
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--out", str(root), "--transitions", str(target), "--env-factory", FAKE,
+                              "--no-progress"])  # fmt: skip
+    assert run(args) == 0 and json.loads(capsys.readouterr().out)["new_transitions"] == 0
+    assert _files(root) == before
+    with pytest.raises(CollectError, match="seed"):
+        collect(_config(root, target, seed=1), progress=False)
+    from rlselect.collect import kept_as_collected
+
+    assert kept_as_collected(root, manifest, target)
+    assert not kept_as_collected(root, manifest, target + 1)  # a larger target extends it
+
+
+def test_an_interrupted_new_dataset_past_its_target_is_completed_not_kept(tmp_path: Path) -> None:
+    """A marked dataset whose collection stopped (Ctrl-C, crash) after its total passed the
+    target while an episode below K still ran: the rerun fills the hole and ends at the
+    prefix, as an uninterrupted collection does."""
+    root = tmp_path / "ds"
+    collect(_config(root, 60), progress=False)
+    _edit_metadata(root, "episode_end")  # no call completed
+    manifest = _keep_only(root, read_manifest(root).episodes - {1})
+    target = manifest.total - max(manifest.chunks, key=lambda c: c.episode).count  # the last is surplus
+    assert prefix_end(manifest, target) is None
+    from rlselect.collect import kept_as_collected
+
+    assert not kept_as_collected(root, manifest, target)  # marked: completed, not kept
+    result = collect(_config(root, target), progress=False)
+    after = verify_dataset(root)
+    end = prefix_end(after, target)
+    assert end is not None and after.episodes == frozenset(range(end)) and result.dropped >= 1
+    clean = collect(replace(_config(tmp_path / "clean", target), workers=1), progress=False)
+    assert read_manifest(tmp_path / "clean").episodes == after.episodes
+    assert clean.transitions == result.transitions
+
+
+def test_an_interrupted_then_resumed_collection_equals_an_uninterrupted_one(tmp_path: Path) -> None:
+    """The interrupted call committed episodes 0, 2 and 3 while 1 ran; the target needs only
+    0 and 1. The resumed call drops 2 and 3 although an earlier call committed them."""
+    root = tmp_path / "ds"
+    collect(replace(_config(root, 40), workers=1), progress=False)
+    counts = {c.episode: c.count for c in read_manifest(root).chunks}
+    _edit_metadata(root, "episode_end")
+    _keep_only(root, {0, 2, 3})
+    target = counts[0] + counts[1]
+    resumed = collect(_config(root, target), progress=False)
+    clean = collect(replace(_config(tmp_path / "clean", target), workers=1), progress=False)
+    assert resumed.dropped == 2 and resumed.new_transitions == counts[1]
+    assert verify_dataset(root).episodes == read_manifest(tmp_path / "clean").episodes == {0, 1}
+    assert resumed.transitions == clean.transitions == target
+    assert read_metadata(root)["episode_end"] == read_metadata(tmp_path / "clean")["episode_end"] == 2
+    a, b = load_transitions(root), load_transitions(tmp_path / "clean")
+    columns = [(*d.obs, *d.next_obs, d.action, d.reward, d.duration, d.terminal) for d in (a, b)]
+    for x, y in zip(*columns, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert {p.name for p in (root / "chunks").iterdir()} == {
+        Path(c.file).name for c in read_manifest(root).chunks
+    }
+
+
+def test_surplus_an_interrupted_call_left_past_a_complete_prefix_is_dropped_without_a_worker(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Stopped after its prefix was complete but before it dropped its surplus (Ctrl-C while
+    the workers are stopped): the rerun drops it, records the end and starts no worker."""
+    root = tmp_path / "ds"
+    collect(replace(_config(root, 40), workers=1), progress=False)
+    counts = {c.episode: c.count for c in read_manifest(root).chunks}
+    _edit_metadata(root, "episode_end")
+    target = counts[0] + counts[1]
+    _no_worker(monkeypatch)
+    again = collect(_config(root, target), progress=False)
+    assert again.dropped == len(counts) - 2 and again.new_transitions == 0
+    assert verify_dataset(root).episodes == {0, 1} and read_metadata(root)["episode_end"] == 2
+    assert {p.name for p in (root / "chunks").iterdir()} == {"ep_0000000.npz", "ep_0000001.npz"}
+
+
+def test_a_smaller_target_after_a_completed_larger_one_drops_nothing(tmp_path: Path) -> None:
+    """The end a completed call reached is recorded (the maximum over calls); episodes below
+    it stay even when a smaller target has to fill a hole (here episode 0, removed by hand)."""
+    root = tmp_path / "ds"
+    collect(_config(root, 40), progress=False)
+    end = read_metadata(root)["episode_end"]
+    assert end == prefix_end(read_manifest(root), 40) and read_manifest(root).episodes == frozenset(
+        range(end)
+    )
+    _keep_only(root, frozenset(range(1, end)))
+    again = collect(_config(root, 10), progress=False)
+    assert again.dropped == 0 and read_manifest(root).episodes == frozenset(range(end))
+    assert read_metadata(root)["episode_end"] == end
+    bigger = collect(_config(root, 80), progress=False)
+    assert read_metadata(root)["episode_end"] == prefix_end(read_manifest(root), 80) == bigger.episodes
+
+
+def test_a_complete_dataset_is_only_read(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """No lock file truncated, no manifest rewritten, no temp file removed: a complete dataset on
+    read-only storage is returned (as root, where chmod does not stop writes, no mtime changes)."""
+    import os
+
+    root = tmp_path / "ds"
+    first = collect(_config(root, 20), progress=False)
+    before = _files(root)
+    _no_worker(monkeypatch)
+    paths = [root, *root.rglob("*")]
+    modes = {p: p.stat().st_mode for p in paths}
+    read_only = os.geteuid() != 0
+    try:
+        if read_only:
+            for p in paths:
+                p.chmod(0o555 if p.is_dir() else 0o444)
+        again = collect(_config(root, 20), progress=False)
+    finally:
+        for p, mode in modes.items():
+            p.chmod(mode)
+    assert (again.transitions, again.episodes, again.new_transitions) == (
+        first.transitions,
+        first.episodes,
+        0,
+    )
+    assert _files(root) == before
+
+
+def test_removing_an_empty_dataset_keeps_its_lock_file(tmp_path: Path) -> None:
+    """The lock file is not unlinked while held: a second collector locks the same file (and is
+    refused) instead of creating a new one and running beside the first."""
+    from rlselect.collect import _directory_lock, _remove_empty_dataset
+
+    root = tmp_path / "ds"
+    root.mkdir()
+    with _directory_lock(root):
+        write_manifest(root, Manifest())
+        write_metadata(root, {"mode": "options"})
+        inode = (root / ".lock").stat().st_ino
+        _remove_empty_dataset(root, remove_dir=False)
+        assert [p.name for p in root.iterdir()] == [".lock"] and (root / ".lock").stat().st_ino == inode
+        with pytest.raises(CollectError, match="being written by another collection"), _directory_lock(root):
+            pass
+
+
+def test_a_lock_taken_on_an_unlinked_lock_file_is_taken_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A collector that opened ``.lock`` just before a failed collection removed the folder it
+    created (lock file included) locks the file now at that path, not the unlinked one."""
+    import builtins
+
+    import rlselect.collect as collect_module
+    from rlselect.collect import _directory_lock
+
+    root = tmp_path / "ds"
+    root.mkdir()
+    (root / ".lock").touch()
+    stale = open(root / ".lock", "a")  # noqa: SIM115 (opened before the removal)
+    (root / ".lock").unlink()
+    (root / ".lock").touch()  # the path now names another file
+    opened: list[Any] = []
+
+    def fake_open(path: Any, *args: Any, **kw: Any) -> Any:
+        opened.append(path)
+        return stale if len(opened) == 1 else builtins.open(path, *args, **kw)
+
+    monkeypatch.setattr(collect_module, "open", fake_open, raising=False)
+    with _directory_lock(root):
+        assert len(opened) == 2 and stale.closed
+        monkeypatch.undo()
+        with pytest.raises(CollectError, match="another collection"), _directory_lock(root):
+            pass
+
+
+def test_the_parent_loop_recomputes_the_prefix_only_when_something_changed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Slow steps: every step is a progress report that wakes the parent; prefix_end (a walk
+    over every chunk) runs on commits and task assignments, not on every wake."""
+    import rlselect.collect as collect_module
+
+    calls = [0]
+    real = collect_module.prefix_end
+
+    def counted(*args: Any, **kw: Any) -> Any:
+        calls[0] += 1
+        return real(*args, **kw)
+
+    monkeypatch.setattr(collect_module, "prefix_end", counted)
+    config = _config(tmp_path / "ds", 12, env_overrides={"step_sleep_s": 0.3})
+    result = collect(config, progress=False)
+    started = result.episodes + result.dropped + config.workers  # at most this many assignments
+    assert calls[0] <= 2 * started + 3, (calls[0], started)
 
 
 def test_episode_tasks_are_deterministic_and_cover_the_vehicle_range() -> None:

@@ -226,3 +226,59 @@ def test_units_stored_without_settings_are_still_reused(tmp_path: Path) -> None:
         _cli_plan(episode_seconds=9.0), out, workers=0, runner=fake_runner, progress=False
     )
     assert report.ran == 0 and len(report.records) == 1
+
+
+def test_overrides_that_give_the_same_environment_reuse_the_stored_units(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The resume check compares the environment the overrides give (``gamma=0.99`` is the
+    default), so both units stored with ``{}`` and with the default spelled out are reused."""
+    out = tmp_path / "eval"
+    assert run_evaluation(_cli_plan(), out, workers=0, runner=fake_runner, progress=False).ran == 1
+    code, printed = _evaluate(
+        capsys, out, "--env", "gamma=0.99", "--env", "traffic.speed_std=" + json.dumps(_default_speed_std())
+    )
+    assert code == 0, printed
+    assert json.loads(printed.strip().splitlines()[-1])["ran"] == 0
+    spelled = tmp_path / "spelled"
+    plan = _cli_plan(env_overrides=(("gamma", 0.99),))
+    assert run_evaluation(plan, spelled, workers=0, runner=fake_runner, progress=False).ran == 1
+    check_resume(_cli_plan(), spelled)
+    with pytest.raises(EvalResumeError, match=r'env_overrides \{"gamma": 0.99\} \(now \{"gamma": 0.9\}\)'):
+        check_resume(_cli_plan(env_overrides=(("gamma", 0.9),)), spelled)
+
+
+def _default_speed_std() -> float:
+    from sim.config import HighwayConfig
+
+    return float(HighwayConfig().traffic.speed_std)
+
+
+def test_units_of_a_checkpoint_that_will_be_trained_further_are_refused_up_front(
+    tmp_path: Path, checkpoints: dict[str, Path]
+) -> None:
+    """``reproduce`` trains a stored model on to more steps before it evaluates: the episodes
+    stored for its checkpoint would be refused only after the training, so they are now."""
+    import shutil
+
+    out = tmp_path / "eval"
+    ckpt = tmp_path / "model.pt"
+    shutil.copy(checkpoints["options"], ckpt)
+    plan = _cli_plan(
+        agents=("greedy", "options"), checkpoints=(("options", (str(ckpt),)),), n_values=(10, 20)
+    )
+    assert run_evaluation(plan, out, workers=0, runner=fake_runner, progress=False).ran == 4
+    check_resume(plan, out)  # nothing changes
+    check_resume(plan, out, trained_further=[str(tmp_path / "other.pt")])
+    with pytest.raises(EvalResumeError) as info:
+        check_resume(plan, out, trained_further=[str(ckpt)])
+    assert str(info.value) == (
+        f"{out} holds 2 evaluated episodes of 1 model that this run trains further (e.g. "
+        f"options/m000/eval_n10_0, of {ckpt}): their checkpoints will change, so the evaluation "
+        f"would refuse them after the training; remove {out} or use another --out"
+    )
+    old = tmp_path / "old"  # units stored before settings were: never compared, so not refused
+    store = UnitStore(old)
+    for unit in plan.units():
+        store.save(unit, fake_runner(unit, plan, {}))
+    check_resume(plan, old, trained_further=[str(ckpt)])

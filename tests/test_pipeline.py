@@ -142,12 +142,25 @@ def test_rollout_labels_and_steady_scenes_reach_their_datasets(
 @pytest.mark.parametrize(
     ("collect", "message"),
     [
-        ({"rollout_horizon": 20.0, "branch_actions": 4}, r"cannot be combined with collect.branch_actions"),
+        (
+            {"rollout_horizon": 20.0, "branch_actions": 4},
+            r"^collect.rollout_horizon > 0 excludes collect.branch_actions > 0, "
+            r"got collect.rollout_horizon 20.0, collect.branch_actions 4$",
+        ),
         ({"rollout_horizon": -1.0}, r"rollout_horizon must be >= 0"),
         ({"steady_fraction": 1.5}, r"steady_fraction must be in \[0, 1\]"),
-        ({"steady_fraction": 0.7, "boxed_fraction": 0.4}, r"boxed_fraction must be in \[0, 1 - steady"),
+        (
+            {"steady_fraction": 0.7, "boxed_fraction": 0.4},
+            r"^collect.boxed_fraction \+ collect.steady_fraction must be <= 1",
+        ),
         ({"steady_episode_duration": -1.0}, r"steady_episode_duration must be > 0"),
-        ({"options_transitions": 0}, r"collect.options_transitions"),
+        (
+            {"options_transitions": 0},
+            r"^collect.options_transitions must be >= 1, got collect.options_transitions 0$",
+        ),
+        ({"options_transitions": 5, "transitions": 0}, r"^collect.transitions must be >= 1"),
+        ({"min_vehicles": -1}, r"^collect.min_vehicles must be >= 0, got collect.min_vehicles -1$"),
+        ({"env": {"traffic": 1}}, r"^collect.env: \{'traffic': 1\} cannot be applied"),
     ],
 )
 def test_bad_collection_settings_are_named(collect: dict[str, Any], message: str) -> None:
@@ -358,7 +371,14 @@ def _with(section: str, **changes: Any) -> dict[str, Any]:
         (_with("evaluate", episode_seconds=-1), r"^evaluate.episode_seconds: must be a finite number > 0"),
         (_with("evaluate", scenarios_per_n=0), r"^evaluate.scenarios_per_n: must be an integer >= 1"),
         (_with("evaluate", env={"bogus": 1}), r"^evaluate.env: env override 'bogus'"),
-        (_with("collect", max_vehicles=-3), r"^collect.max_vehicles must be >= collect.min_vehicles"),
+        (
+            _with("collect", max_vehicles=-3),
+            r"^collect.min_vehicles must be <= collect.max_vehicles, "
+            r"got collect.min_vehicles 0, collect.max_vehicles -3$",
+        ),
+        (_with("train", lr=10**400), r"^train.lr: expected a finite number, got an integer of 401 digits$"),
+        (_with("train", options_value_offset=-(10**400)), r"^train.options_value_offset: expected a finite"),
+        (_with("evaluate", env={"traffic": None}), r"^evaluate.env: \{'traffic': None\} cannot be applied"),
         (_with("collect", env={"bogus": 1}), r"^collect.env: env override 'bogus'"),
         (_with("collect", env={"gamma": 2.0}), r"^collect.env: gamma: must be <= 1"),
         (_with("collect", transitions=True), r"^collect.transitions: expected an integer, got True$"),
@@ -414,6 +434,7 @@ def _reproduce(
     ("config", "message"),
     [
         (_with("train", steps="ten"), "train.steps: expected an integer"),
+        (_with("train", lr=10**400), "train.lr: expected a finite number, got an integer of 401 digits"),
         (_with("evaluate", critical=["bogus"]), "evaluate.critical: unknown critical scenarios"),
         (_with("", name="../../escaped"), "name: '../../escaped' is not a plain directory name"),
         ({}, "config: missing sections ['collect', 'train', 'evaluate']"),
@@ -458,15 +479,18 @@ def test_collect_stage_asks_collect_even_for_a_complete_dataset(
 def test_collect_stage_keeps_a_dataset_made_before_the_prefix_rule(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Episodes 0 and 2 hold the target but not its prefix (collected before session 15): the
-    dataset is kept as it is, not extended under its models, after the settings check."""
+    """Episodes 0 and 2 hold the target but not its prefix, and the metadata has no prefix-rule
+    marker (collected before session 15): ``collect`` keeps the dataset as it is, starting no
+    worker, after the settings check."""
     import rlselect.collect as collect_module
     from rlselect.collect import CollectError
     from rlselect.dataset import write_metadata
     from rlselect.pipeline import collect_config, collect_stage
 
-    seen: list[str] = []
-    monkeypatch.setattr(collect_module, "collect", lambda config, progress=True: seen.append(config.mode))
+    def no_worker(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("a worker was started")
+
+    monkeypatch.setattr(collect_module, "_start_worker", no_worker)
     cfg = config_from_dict(TINY)
     sizes = {}
     for mode in ("options", "highlevel"):
@@ -475,7 +499,6 @@ def test_collect_stage_keeps_a_dataset_made_before_the_prefix_rule(
         write_metadata(root, {"mode": mode, "collect": config.identity()})
         sizes[mode] = 2 * config.transitions - 1
     assert collect_stage(cfg, tmp_path, progress=False) == sizes
-    assert seen == []
     other = config_from_dict({**TINY, "collect": {**TINY["collect"], "seed": 99}})
     with pytest.raises(CollectError, match="other settings"):
         collect_stage(other, tmp_path, progress=False)
@@ -593,3 +616,107 @@ def test_reproduce_refuses_episodes_evaluated_with_other_settings(
     assert code == 2, printed
     assert "episode_seconds 6.0 (now 9.0) in 1 stored unit, e.g. greedy/m000/eval_n10_0" in printed
     assert not (out / "config.json").exists()
+
+
+def _store_models(cfg: Any, out: Path, stage: Any) -> None:
+    """A ``config.json`` in every model directory of ``cfg``, as trained with ``stage``."""
+    from rlselect.pipeline import _train_config, train_jobs
+
+    for job in train_jobs(cfg, out):
+        Path(job.out).mkdir(parents=True, exist_ok=True)
+        config = _train_config(replace(job, stage=stage), 5).to_dict()
+        (Path(job.out) / "config.json").write_text(json.dumps(config))
+
+
+def test_reproduce_trains_stored_models_on_to_more_steps_and_names_other_settings_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], no_stages: None
+) -> None:
+    from rlselect.pipeline import check_resume, train_conflict, train_jobs
+
+    out = tmp_path / "run"
+    three = _learned(_with("train", models=3))
+    cfg = config_from_dict(three)
+    _store_models(cfg, out, replace(cfg.train, steps=20))  # fewer steps: resumed to 30 by train_job
+    assert all(train_conflict(job, 5) is None for job in train_jobs(cfg, out))
+    check_resume(cfg, out)
+    _store_models(cfg, out, replace(cfg.train, steps=20, lr=1e-3))
+    code, printed = _reproduce(capsys, tmp_path, three, "--out", str(out))
+    assert code == 2, printed
+    first = out / "train" / "options" / "seed_0"
+    assert (
+        f"reproduce: error: {out} cannot be resumed with this config: 3 models under {out / 'train'} "
+        f"(e.g. {first}) were trained with other settings (lr): {{'lr': 0.001}} vs {{'lr': 0.0001}}; "
+        "use another --out"
+    ) in printed
+    assert not (out / "config.json").exists()
+
+
+def _record(unit: Any) -> Any:
+    from rlselect.evaluate import EpisodeRecord
+
+    sc = unit.scenario
+    return EpisodeRecord(unit.agent, unit.model, sc.name, sc.kind, sc.n_vehicles, sc.seed, 20.0, 120.0, 6.0,
+                         0, 0, float("inf"), 2.0, 0, 1.0, 6, False, 0.0)  # fmt: skip
+
+
+def test_reproduce_refuses_episodes_of_a_model_it_would_train_further(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], no_stages: None
+) -> None:
+    """Its checkpoint changes with the training, so the evaluation would refuse the stored
+    episodes only after it: refused before any stage."""
+    from rlselect.evaluate import UnitStore, unit_settings
+    from rlselect.pipeline import check_resume, eval_plan, train_jobs
+
+    out = tmp_path / "run"
+    cfg = config_from_dict(_learned(TINY))
+    _store_models(cfg, out, replace(cfg.train, steps=20))
+    (job,) = train_jobs(cfg, out)
+    last = Path(job.out) / "checkpoints" / "last.pt"
+    last.parent.mkdir(parents=True)
+    last.write_bytes(b"the 20-step model")
+    (Path(job.out) / "result.json").write_text(json.dumps({"step": 20}))
+    plan = eval_plan(cfg, {"options": [str(last)]})
+    for unit in plan.units():  # greedy's and the options model's episode
+        UnitStore(out / "eval").save(unit, _record(unit), unit_settings(unit, plan))
+    code, printed = _reproduce(capsys, tmp_path, _learned(TINY), "--out", str(out))
+    assert code == 2, printed
+    held = (
+        f"reproduce: error: {out / 'eval'} holds 1 evaluated episode of 1 model that this run trains further"
+    )
+    assert held in printed and printed.strip().endswith(f"remove {out / 'eval'} or use another --out")
+    assert not (out / "config.json").exists()
+    (Path(job.out) / "result.json").write_text(json.dumps({"step": 30}))  # done: evaluated as stored
+    check_resume(cfg, out)
+
+
+def test_train_job_resumes_a_model_of_the_commit_ordered_rows(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A model trained before session 15 (rows in commit order) is trained on bit-exactly."""
+    import torch
+
+    from rlselect.collect import CollectConfig, collect
+    from rlselect.dataset import Manifest, load_tensors, read_manifest, write_manifest
+    from rlselect.pipeline import TrainJob, TrainStage, _train_config, train_job, value_offset_of
+    from rlselect.trainer import Trainer, commit_order
+
+    root = tmp_path / "data"
+    collect(CollectConfig(out=str(root), transitions=30, workers=1, env_factory="fake_highway_env:make_env"),
+            progress=False)  # fmt: skip
+    manifest = read_manifest(root)
+    write_manifest(
+        root, Manifest(chunks=manifest.chunks[::-1], failed=manifest.failed, schema=manifest.schema)
+    )
+    stage = TrainStage(models=1, steps=20, checkpoint_every=10, options_value_offset="auto")
+    job = TrainJob("options", 0, str(root), str(tmp_path / "run"), stage)
+    data = load_tensors(root, mode="options", gamma=stage.gamma)
+    old = data.index(commit_order([root]))  # the rows the loader read before session 15
+    config = _train_config(job, int(old.obs.gaps.shape[-1]), value_offset_of(job, old))
+    Trainer(config, old, out_dir=Path(job.out)).train(steps=10, progress=False)  # stopped at 10
+    straight = Trainer(config, old)
+    straight.train(progress=False)
+    capsys.readouterr()
+    assert train_job(job)["step"] == 20
+    assert capsys.readouterr().out.startswith("train: note: ")
+    ckpt = torch.load(Path(job.out) / "checkpoints" / "last.pt", weights_only=True)
+    assert all(torch.equal(ckpt["model"][k], v) for k, v in straight.online.state_dict().items())

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import re
+from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -18,8 +20,10 @@ from rlselect.trainer import (
     CheckpointError,
     TrainConfig,
     Trainer,
+    commit_order,
     dead_end_truncations,
     load_checkpoint,
+    resume_trainer,
     shift_change_penalty,
     with_mode,
 )
@@ -416,3 +420,96 @@ def test_data_value_offset_is_the_mean_interval_reward_over_one_minus_gamma() ->
         data_value_offset(data, 0.99, 1.0)
     labels = data._replace(terminal=torch.ones(4, dtype=torch.bool))  # rollout labels: no future
     assert data_value_offset(labels, 0.99, 0.99) == pytest.approx(float(labels.reward.mean()))
+
+
+# ----------------------------------------------------------------------------- the commit order
+
+
+def _write_dataset(root: Path, chunks: Sequence[tuple[int, int]], seed: int) -> None:
+    """A dataset whose manifest lists ``chunks``, (episode index, content) pairs, in that order
+    (commit order); content ``c`` is ``3 + c`` random rows drawn from ``(seed, c)``."""
+    import numpy as np
+
+    from rlselect.dataset import (
+        OBS_DTYPES,
+        OBS_KEYS,
+        Manifest,
+        chunk_schema,
+        commit_chunk,
+        write_chunk,
+        write_manifest,
+        write_metadata,
+    )
+
+    manifest = Manifest()
+    for episode, content in chunks:
+        rows = random_transitions(3 + content, max_vehicles=5, max_gaps=4, seed=1000 * seed + content)
+        arrays = {
+            f"{prefix}/{key}": tensor.numpy().astype(OBS_DTYPES[key])
+            for prefix, obs in (("obs", rows.obs), ("next_obs", rows.next_obs))
+            for key, tensor in zip(OBS_KEYS, obs, strict=True)
+        }
+        arrays |= {"action": rows.action.numpy(), "reward": rows.reward.numpy(),
+                   "duration": rows.duration.numpy(), "terminal": rows.terminal.numpy(),
+                   "truncated": np.zeros(rows.size, dtype=bool)}  # fmt: skip
+        manifest = commit_chunk(manifest, write_chunk(root, episode, content, arrays), chunk_schema(arrays))
+    write_manifest(root, manifest)
+    write_metadata(root, {"mode": "options"})
+
+
+def test_a_checkpoint_of_the_commit_ordered_rows_resumes_bit_exactly(tmp_path: Path) -> None:
+    """Before session 15 the loader read the chunks in commit order, and checkpoints hold the
+    fingerprint of those rows: resuming one continues on them, bit-exactly, with a note."""
+    from rlselect.dataset import load_tensors
+
+    commit = (2, 0, 3, 1)  # the order parallel workers committed episodes 0..3 in
+    roots, before = [tmp_path / "a", tmp_path / "b"], [tmp_path / "a_old", tmp_path / "b_old"]
+    for seed, (root, old_root) in enumerate(zip(roots, before, strict=True)):
+        _write_dataset(root, [(e, e) for e in commit], seed)
+        _write_dataset(old_root, list(enumerate(commit)), seed)  # episode order = that commit order
+    data = load_tensors(roots)  # episode order
+    old = load_tensors(before)  # the rows the loader gave before session 15
+    assert not torch.equal(data.reward, old.reward)
+    order = commit_order(roots)
+    assert torch.equal(data.index(order).reward, old.reward)
+    for a, b in zip(data.index(order).obs, old.obs, strict=True):
+        assert torch.equal(a, b)
+
+    n = 40
+    cfg = TrainConfig(steps=2 * n, lr=1e-3, tau=0.05, log_every=7, checkpoint_every=25, seed=11)
+    straight = Trainer(cfg, old)
+    straight.train(progress=False)
+    run = tmp_path / "run"
+    Trainer(cfg, old, out_dir=run).train(steps=n, progress=False)  # the old run, stopped at n
+
+    def build(rows: TransitionTensors) -> Trainer:
+        return Trainer(cfg, rows, out_dir=run)
+
+    with pytest.raises(CheckpointError, match="other data"):  # what broke
+        build(data).resume()
+    trainer, resumed, note = resume_trainer(build(data), build, data, roots)
+    assert resumed and trainer.step == n
+    assert note is not None and "commit order" in note and str(run / "checkpoints" / "last.pt") in note
+    trainer.train(progress=False)
+    for mine, theirs in ((trainer.online, straight.online), (trainer.target, straight.target)):
+        for a, b in zip(mine.state_dict().values(), theirs.state_dict().values(), strict=True):
+            assert torch.equal(a, b)
+    s_opt, r_opt = straight.optimizer.state_dict()["state"], trainer.optimizer.state_dict()["state"]
+    for key in s_opt:
+        assert torch.equal(s_opt[key]["exp_avg"], r_opt[key]["exp_avg"])
+    # resumed again (its checkpoints keep the commit order's fingerprint), and to more steps
+    more = replace(cfg, steps=2 * n + 5)
+    again = resume_trainer(
+        Trainer(more, data, out_dir=run), lambda r: Trainer(more, r, out_dir=run), data, roots
+    )
+    assert again.resumed and again.note is not None and again.trainer.step == 2 * n
+    # other rows are still refused; a checkpoint of the episode order resumes without a note
+    other = data._replace(reward=data.reward + 1.0)
+    with pytest.raises(CheckpointError, match="other data"):
+        resume_trainer(build(other), build, other, roots)
+    fresh = tmp_path / "fresh"
+    Trainer(cfg, data, out_dir=fresh).train(steps=n, progress=False)
+    plain = resume_trainer(Trainer(cfg, data, out_dir=fresh), build, data, roots)
+    assert plain.resumed and plain.note is None and plain.trainer.step == n
+    bare = resume_trainer(Trainer(cfg, data), build, data, roots)  # no out_dir: nothing to resume
+    assert not bare.resumed and bare.note is None and bare.trainer.step == 0
