@@ -54,7 +54,6 @@ from typing import IO, Any, Protocol, SupportsFloat
 import numpy as np
 from tqdm import tqdm
 
-from rlselect.cli import UsageError, check_output_dir, describe_invalid
 from rlselect.dataset import (
     CHUNK_DIR,
     MANIFEST_NAME,
@@ -75,6 +74,7 @@ from rlselect.dataset import (
     write_manifest,
     write_metadata,
 )
+from rlselect.usage import InvalidSettingError, UsageError, check_output_dir
 
 COLLECT_MODES: tuple[str, ...] = ("options", "highlevel")
 MODE_ALIASES: Mapping[str, str] = MappingProxyType({"high_level": "highlevel", "high-level": "highlevel"})
@@ -93,21 +93,12 @@ CLI_FLAGS: Mapping[str, str] = MappingProxyType(
 """``collect``'s flags whose name is not the :class:`CollectConfig` field's with dashes."""
 
 
-class CollectConfigError(CollectError):
-    """An invalid :class:`CollectConfig` setting or combination of settings.
+class CollectConfigError(InvalidSettingError, CollectError):
+    """An invalid :class:`CollectConfig` setting or combination of settings, worded with
+    ``collect``'s flags by :meth:`command_line_message`."""
 
-    ``requirement`` is a template with a ``{field}`` per setting involved, ``values`` those
-    settings' values; :meth:`command_line_message` words it with ``collect``'s flags.
-    """
-
-    def __init__(self, requirement: str, values: Mapping[str, Any]) -> None:
-        self.requirement = requirement
-        self.values = dict(values)
-        super().__init__(describe_invalid("CollectConfig", requirement, self.values))
-
-    def command_line_message(self) -> str:
-        """The message in terms of ``collect``'s flags (``--min-vehicles`` for ``min_vehicles``)."""
-        return describe_invalid("CollectConfig", self.requirement, self.values, CLI_FLAGS)
+    owner = "CollectConfig"
+    flags = CLI_FLAGS
 
 
 class EnvLike(Protocol):

@@ -243,7 +243,7 @@ def _in_unit(value: float) -> bool:
 
 def _collect_keys(cfg: ExperimentConfig, mode: str) -> dict[str, str]:
     """The config key of each :class:`rlselect.collect.CollectConfig` field of the ``mode``
-    dataset (for ``rlselect.cli.describe_invalid``): ``collect.<field>``, ``collect.env`` for
+    dataset (for ``rlselect.usage.describe_invalid``): ``collect.<field>``, ``collect.env`` for
     the overrides, ``collect.options_transitions`` for the options dataset's target when set."""
     keys = {f.name: f"collect.{f.name}" for f in fields(CollectStage)}
     keys.update(env_overrides="collect.env", workers="workers")
@@ -256,8 +256,8 @@ def _check_collect(cfg: ExperimentConfig) -> None:
     """``ValueError`` for collection settings the datasets' own :class:`rlselect.collect.
     CollectConfig` checks refuse (worded with the config's keys, ``collect.<field>``) or an
     environment ``collect.env`` cannot build."""
-    from rlselect.cli import describe_invalid
     from rlselect.collect import CollectConfigError, CollectError
+    from rlselect.usage import describe_invalid
 
     for mode in DATASET_MODES:  # options first: a setting both share is named by its check
         try:

@@ -741,8 +741,8 @@ def paper_gap_features(data: TransitionTensors) -> TransitionTensors:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``train`` from parsed arguments; prints a JSON summary."""
-    from rlselect.cli import check_output_dir
     from rlselect.dataset import DatasetError, load_tensors, read_metadata
+    from rlselect.usage import check_output_dir
 
     roots = [Path(d) for d in args.data]
     try:

@@ -34,10 +34,10 @@ from typing import Any
 
 import torch
 
-from rlselect.cli import check_output_dir, describe_invalid
 from rlselect.dataset import DatasetError, TransitionTensors, load_tensors
 from rlselect.network import NetworkConfig
 from rlselect.trainer import TrainConfig, Trainer, usable_indices
+from rlselect.usage import InvalidSettingError, check_output_dir
 
 LR_CHOICES: tuple[float, ...] = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
 """Table I: learning rate and tau in [1e-1, 1e-2, ..., 1e-6]."""
@@ -60,18 +60,12 @@ class TuneError(RuntimeError):
     """The tuning cannot run (e.g. its Optuna storage cannot be opened)."""
 
 
-class TuneConfigError(ValueError):
-    """An invalid :class:`TuneConfig` setting: ``requirement`` is a template with a ``{field}`` per
-    setting involved, ``values`` their values (:func:`rlselect.cli.describe_invalid`)."""
+class TuneConfigError(InvalidSettingError):
+    """An invalid :class:`TuneConfig` setting, worded with ``tune``'s flags by
+    :meth:`command_line_message`."""
 
-    def __init__(self, requirement: str, values: Mapping[str, Any]) -> None:
-        self.requirement = requirement
-        self.values = dict(values)
-        super().__init__(describe_invalid("TuneConfig", requirement, self.values))
-
-    def command_line_message(self) -> str:
-        """The message in terms of ``tune``'s flags (``--trials`` for ``n_trials``)."""
-        return describe_invalid("TuneConfig", self.requirement, self.values, CLI_FLAGS)
+    owner = "TuneConfig"
+    flags = CLI_FLAGS
 
 
 @dataclass(frozen=True, slots=True)
@@ -412,7 +406,7 @@ def run(args: argparse.Namespace) -> int:
     except TuneConfigError as exc:
         print(f"tune: error: {exc.command_line_message()}")
         return 2
-    except (TuneError, DatasetError, ValueError) as exc:  # ValueError: rlselect.cli.UsageError, tiny data
+    except (TuneError, DatasetError, ValueError) as exc:  # ValueError: rlselect.usage.UsageError, tiny data
         print(f"tune: error: {exc}")
         return 2
     result = optimize(cfg, study, objective, progress=not args.no_progress)
