@@ -438,11 +438,8 @@ def check_environment(config: CollectConfig) -> None:
     factory = load_factory(config.env_factory)
     if factory is not make_sumo_env:
         return  # another factory's overrides are its own business
-    from sim.config import HighwayConfig
-
-    base = HighwayConfig(mode="high_level" if config.mode == "highlevel" else "options")
     try:
-        apply_overrides(base, config.env_overrides)
+        sumo_env_config(config.mode, config.env_overrides)
     except (TypeError, ValueError, AttributeError) as exc:  # sim.errors.HighwayConfigError is a ValueError
         overrides = ", ".join(f"{k}={v!r}" for k, v in config.env_overrides.items())
         raise CollectError(f"env overrides {overrides}: {exc}") from exc
@@ -540,11 +537,18 @@ def make_sumo_env(mode: str, overrides: Mapping[str, Any]) -> EnvLike:
     import gymnasium
 
     import sim  # noqa: F401  (registers sim/Highway-v0)
+
+    return ScenarioResetEnv(gymnasium.make("sim/Highway-v0", config=sumo_env_config(mode, overrides)))
+
+
+def sumo_env_config(mode: str, overrides: Mapping[str, Any]) -> Any:
+    """The ``sim.config.HighwayConfig`` a dataset of ``mode`` ("options" | "highlevel") is
+    collected with: the mode's defaults with ``overrides`` applied (:func:`apply_overrides`).
+    Starts no simulator."""
     from sim.config import HighwayConfig
 
     config = HighwayConfig(mode="high_level" if mode == "highlevel" else "options")
-    config = apply_overrides(config, overrides)
-    return ScenarioResetEnv(gymnasium.make("sim/Highway-v0", config=config))
+    return apply_overrides(config, overrides)
 
 
 def describe_env(env: Any) -> Any:

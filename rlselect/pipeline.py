@@ -277,11 +277,9 @@ def _check_collect(cfg: ExperimentConfig) -> None:
 
 def collect_env_config(cfg: ExperimentConfig, mode: str) -> Any:
     """The ``sim.HighwayConfig`` that collects the ``mode`` dataset (as ``collect.make_sumo_env``)."""
-    from rlselect.collect import apply_overrides
-    from sim.config import HighwayConfig
+    from rlselect.collect import sumo_env_config
 
-    config = HighwayConfig(mode="high_level" if mode == "highlevel" else "options")
-    return apply_overrides(config, dict(cfg.collect.env))
+    return sumo_env_config(mode, dict(cfg.collect.env))
 
 
 def gap_dim_of(cfg: ExperimentConfig, mode: str) -> int:
