@@ -38,7 +38,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from rlselect.agents import AGENT_KINDS, Agent, make_agent
-from rlselect.dataset import atomic_write
+from rlselect.dataset import atomic_write, sha256_file
 
 # ----------------------------------------------------------------------------- records
 
@@ -405,15 +405,7 @@ class UnitStore:
 def checkpoint_identity(path: str | Path) -> str | None:
     """``sha256:<hex>`` of a checkpoint file; ``None`` when there is no such file (yet)."""
     p = Path(path)
-    if not p.is_file():
-        return None
-    import hashlib
-
-    digest = hashlib.sha256()
-    with p.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return f"sha256:{digest.hexdigest()}"
+    return f"sha256:{sha256_file(p)}" if p.is_file() else None
 
 
 def _json_normal(value: Any) -> Any:
