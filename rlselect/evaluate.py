@@ -1160,16 +1160,26 @@ def load_summary(path: Path) -> Summary:
     return Summary.from_json(data["summary"])
 
 
-def load_records(out_dir: Path) -> list[EpisodeRecord]:
-    """Every stored unit record under ``out_dir/units``."""
-    root = Path(out_dir) / "units"
-    recs = []
-    for p in sorted(root.rglob("*.json")):
+def read_unit_records(out_dir: Path) -> tuple[list[EpisodeRecord], list[tuple[Path, str]]]:
+    """Every stored unit record under ``out_dir/units``, and the unit files that are not a
+    readable episode record, each with the reason."""
+    recs: list[EpisodeRecord] = []
+    bad: list[tuple[Path, str]] = []
+    for p in sorted((Path(out_dir) / "units").rglob("*.json")):
         try:
-            recs.append(EpisodeRecord.from_json(json.loads(p.read_text(encoding="utf-8"))))
-        except (OSError, ValueError, KeyError, TypeError):
-            continue
-    return recs
+            data = json.loads(p.read_text(encoding="utf-8"))
+            if not isinstance(data, Mapping):
+                raise TypeError(f"a JSON {type(data).__name__}, not an object")
+            recs.append(EpisodeRecord.from_json(data))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            text = str(exc).strip().splitlines()
+            bad.append((p, f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__))
+    return recs, bad
+
+
+def load_records(out_dir: Path) -> list[EpisodeRecord]:
+    """Every readable stored unit record under ``out_dir/units`` (:func:`read_unit_records`)."""
+    return read_unit_records(out_dir)[0]
 
 
 def read_episodes_csv(path: Path) -> list[EpisodeRecord]:

@@ -292,19 +292,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Re-aggregate every stored episode of an evaluation directory (``OUT/units``, including
     units copied in from other runs) into its CSV, JSON, figures and report; prints JSON."""
-    from rlselect.evaluate import load_records, write_results
+    from rlselect.evaluate import read_unit_records, write_results
 
     out = Path(args.out)
     if not out.is_dir():
         print(f"report: error: {out} is not a directory")
         return 2
-    unreadable = unreadable_units(out)
+    records, unreadable = read_unit_records(out)
     if unreadable:
         shown = "; ".join(f"{p} ({why})" for p, why in unreadable[:3])
         more = f" and {len(unreadable) - 3} more" if len(unreadable) > 3 else ""
         print(f"report: error: {len(unreadable)} unit file(s) cannot be read: {shown}{more}")
         return 2
-    records = load_records(out)
     if not records:
         print(f"report: error: no stored episodes under {out / 'units'}")
         return 2
@@ -320,24 +319,6 @@ def run(args: argparse.Namespace) -> int:
         written += [str(p) for p in write_figures_and_report(summary, out, context)]
     print(json.dumps({"episodes": len(records), "files": written}))
     return 0
-
-
-def unreadable_units(out_dir: Path) -> list[tuple[Path, str]]:
-    """The unit files under ``out_dir/units`` that are not a readable episode record, each with
-    the reason (:func:`rlselect.evaluate.load_records` skips them silently)."""
-    from rlselect.evaluate import EpisodeRecord
-
-    bad = []
-    for path in sorted((Path(out_dir) / "units").rglob("*.json")):
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-            if not isinstance(data, Mapping):
-                raise TypeError(f"a JSON {type(data).__name__}, not an object")
-            EpisodeRecord.from_json(data)
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
-            text = str(exc).strip().splitlines()
-            bad.append((path, f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__))
-    return bad
 
 
 def previous_plan(out_dir: Path) -> Any:
