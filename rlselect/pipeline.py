@@ -5,8 +5,8 @@
 learned agent, a reduced suite with both critical scenarios; minutes on 2 cores).
 ``python -m rlselect reproduce --config rlselect/configs/paper.json`` runs the paper-scale
 experiment (5e5 transitions per dataset, 10 models x 75K steps per learned agent, the full
-80 + 2 scenario suite); ``rlselect/configs/local.json`` is the reduction that was run on
-this project's 2-core machine (docs/results.md).
+80 + 2 scenario suite); ``rlselect/configs/paper-huber-500k.json`` is the headline run of
+docs/results.md and ``rlselect/configs/rollout-labels.json`` its extension.
 
 Every stage resumes: collection continues its dataset, a model whose ``result.json``
 reports the full step count is not retrained (an interrupted one, or one trained to fewer

@@ -31,16 +31,16 @@ def test_shipped_configs_parse() -> None:
     )
     assert paper.evaluate.n_values == (10, 20, 30, 40, 50, 60, 70, 80)
     assert len(paper.evaluate.critical) == 2 and paper.evaluate.random_runs == 10
-    for name in ("local.json", "demo.json"):
+    for name in ("paper-huber-500k.json", "rollout-labels.json", "demo.json"):
         cfg = load_config(CONFIG_DIR / name)
         assert set(cfg.evaluate.agents) == {"random", "greedy", "sumo", "highlevel", "options"}
         assert len(cfg.evaluate.critical) == 2
 
 
-def test_local_config_trains_each_agent_with_its_tau_and_the_huber_loss() -> None:
+def test_headline_config_trains_each_agent_with_its_tau_and_the_huber_loss() -> None:
     from rlselect.pipeline import TrainJob, _train_config
 
-    stage = load_config(CONFIG_DIR / "local.json").train
+    stage = load_config(CONFIG_DIR / "paper-huber-500k.json").train
     options = _train_config(TrainJob("options", 0, "d", "o", stage), 5)
     highlevel = _train_config(TrainJob("highlevel", 0, "d", "o", stage), 5)
     assert (options.tau, highlevel.tau) == (1e-3, 1e-4)
@@ -51,30 +51,31 @@ def test_local_config_trains_each_agent_with_its_tau_and_the_huber_loss() -> Non
 def test_the_report_names_each_agents_tau() -> None:
     from rlselect.pipeline import _tau_text
 
-    local = load_config(CONFIG_DIR / "local.json").train
+    local = load_config(CONFIG_DIR / "paper-huber-500k.json").train
     assert _tau_text(local) == "tau 0.001 (options) / 0.0001 (high-level)"
     assert _tau_text(load_config(CONFIG_DIR / "paper.json").train) == "tau 0.0001"
 
 
-def test_discount_variant_collects_and_trains_with_one_gamma() -> None:
-    cfg = load_config(CONFIG_DIR / "local-gamma095.json")
-    local = load_config(CONFIG_DIR / "local.json")
-    assert cfg.train.gamma == cfg.collect.env["gamma"] == 0.95
-    assert cfg.evaluate == local.evaluate and cfg.train == replace(local.train, gamma=0.95)
+def _headline_variant(**collect: Any) -> Any:
+    """``paper-huber-500k.json`` with its collect section changed by ``collect``."""
+    raw = json.loads((CONFIG_DIR / "paper-huber-500k.json").read_text())
+    return config_from_dict({**raw, "collect": {**raw["collect"], **collect}})
 
 
-def test_paper_data_variant_changes_only_the_amount_of_data() -> None:
-    cfg = load_config(CONFIG_DIR / "local-500k.json")
-    local = load_config(CONFIG_DIR / "local.json")
-    assert cfg.collect == replace(local.collect, transitions=500_000)
-    assert cfg.train == local.train and cfg.evaluate == local.evaluate
+def test_headline_config_is_table_one_with_the_validation_choices() -> None:
+    cfg = load_config(CONFIG_DIR / "paper-huber-500k.json")
+    paper = load_config(CONFIG_DIR / "paper.json")
+    assert cfg.collect == replace(paper.collect, seed=2)
+    assert cfg.evaluate == paper.evaluate
+    chosen_on_validation = replace(paper.train, tau=1e-3, highlevel_tau=1e-4, loss="huber", huber_delta=1.0)
+    assert cfg.train == replace(chosen_on_validation, models=5)
 
 
 @pytest.mark.parametrize(
     ("name", "changes"),
     [
-        ("local-branch.json", {"branch_actions": 15}),
-        ("local-gbranch.json", {"branch_actions": 15, "greedy_fraction": 0.8}),
+        ("branched", {"branch_actions": 15}),
+        ("near-greedy branched", {"branch_actions": 15, "greedy_fraction": 0.8}),
     ],
 )
 def test_branch_variants_change_only_the_options_data(
@@ -83,8 +84,8 @@ def test_branch_variants_change_only_the_options_data(
     import rlselect.collect as collect_module
     from rlselect.pipeline import collect_stage
 
-    cfg = load_config(CONFIG_DIR / name)
-    local = load_config(CONFIG_DIR / "local.json")
+    cfg = _headline_variant(**changes)
+    local = load_config(CONFIG_DIR / "paper-huber-500k.json")
     assert cfg.collect == replace(local.collect, **changes)
     assert cfg.train == local.train and cfg.evaluate == local.evaluate
     seen: dict[str, tuple[int, float]] = {}
@@ -136,7 +137,8 @@ def test_rollout_labels_and_steady_scenes_reach_their_datasets(
         "20-s rollout return, 25% steady-traffic scenes, 40% boxed steady scenes, "
         "steady scenes in 40-s episodes"
     )
-    assert options_data_description(load_config(CONFIG_DIR / "local.json").collect) == "random option policy"
+    headline = load_config(CONFIG_DIR / "paper-huber-500k.json").collect
+    assert options_data_description(headline) == "random option policy"
 
 
 @pytest.mark.parametrize(
@@ -171,12 +173,17 @@ def test_bad_collection_settings_are_named(collect: dict[str, Any], message: str
 def test_greedy_target_variant_changes_only_the_options_training_and_the_feature() -> None:
     from rlselect.pipeline import TrainJob, _train_config
 
-    cfg = load_config(CONFIG_DIR / "local-gtarget.json")
-    gbranch = load_config(CONFIG_DIR / "local-gbranch.json")
     feature = {"gap_speed_feature": True}
-    assert cfg.collect == replace(gbranch.collect, env=feature)
-    assert cfg.evaluate == replace(gbranch.evaluate, env=feature)
-    assert cfg.train == replace(gbranch.train, options_target_policy="greedy", options_value_offset="auto")
+    raw = json.loads((CONFIG_DIR / "paper-huber-500k.json").read_text())
+    cfg = config_from_dict(
+        {
+            **raw,
+            "collect": {**raw["collect"], "branch_actions": 15, "greedy_fraction": 0.8, "env": feature},
+            "train": {**raw["train"], "options_target_policy": "greedy", "options_value_offset": "auto"},
+            "evaluate": {**raw["evaluate"], "env": feature},
+        }
+    )
+    assert dict(cfg.collect.env) == dict(cfg.evaluate.env) == feature
     options = _train_config(TrainJob("options", 0, "d", "o", cfg.train), 6, value_offset=81.0)
     highlevel = _train_config(TrainJob("highlevel", 0, "d", "o", cfg.train), 6)
     assert (options.target_policy, options.network.value_offset) == ("greedy", 81.0)
@@ -198,13 +205,13 @@ def test_the_options_value_offset_is_read_from_the_data_for_the_options_agent_on
     assert value_offset_of(fixed, data) == 12.5
 
 
-def test_rollout_config_is_session_11s_recipe_in_one_dataset() -> None:
+def test_rollout_config_is_the_extension_in_one_dataset() -> None:
     from rlselect.pipeline import TrainJob, _train_config
 
-    cfg = load_config(CONFIG_DIR / "local-rollout.json")
-    local = load_config(CONFIG_DIR / "local.json")
+    cfg = load_config(CONFIG_DIR / "rollout-labels.json")
+    local = load_config(CONFIG_DIR / "paper-huber-500k.json")
     c = cfg.collect
-    assert (c.target("options"), c.target("highlevel")) == (38_000, local.collect.transitions)
+    assert (c.target("options"), c.target("highlevel")) == (38_000, 145_000)
     assert (c.greedy_fraction, c.rollout_horizon, c.steady_episode_duration) == (0.8, 20.0, 40.0)
     assert 0 < c.steady_fraction < c.boxed_fraction and c.steady_fraction + c.boxed_fraction < 1
     assert dict(c.env) == {"episode_duration": 80.0, "gap_speed_feature": True}
@@ -480,7 +487,7 @@ def test_collect_stage_keeps_a_dataset_made_before_the_prefix_rule(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Episodes 0 and 2 hold the target but not its prefix, and the metadata has no prefix-rule
-    marker (collected before session 15): ``collect`` keeps the dataset as it is, starting no
+    marker (collected before that rule existed): ``collect`` keeps the dataset as it is, starting no
     worker, after the settings check."""
     import rlselect.collect as collect_module
     from rlselect.collect import CollectError
@@ -692,7 +699,7 @@ def test_reproduce_refuses_episodes_of_a_model_it_would_train_further(
 def test_train_job_resumes_a_model_of_the_commit_ordered_rows(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """A model trained before session 15 (rows in commit order) is trained on bit-exactly."""
+    """A model trained before the episode-order loader (rows in commit order) is trained on bit-exactly."""
     import torch
 
     from rlselect.collect import CollectConfig, collect
@@ -710,7 +717,7 @@ def test_train_job_resumes_a_model_of_the_commit_ordered_rows(
     stage = TrainStage(models=1, steps=20, checkpoint_every=10, options_value_offset="auto")
     job = TrainJob("options", 0, str(root), str(tmp_path / "run"), stage)
     data = load_tensors(root, mode="options", gamma=stage.gamma)
-    old = data.index(commit_order([root]))  # the rows the loader read before session 15
+    old = data.index(commit_order([root]))  # the rows the loader read before the episode order
     config = _train_config(job, int(old.obs.gaps.shape[-1]), value_offset_of(job, old))
     Trainer(config, old, out_dir=Path(job.out)).train(steps=10, progress=False)  # stopped at 10
     straight = Trainer(config, old)
