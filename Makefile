@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint typecheck unit bench clean
+.PHONY: demo test lint typecheck unit bench clean peer-venv
 
 # Creates the virtual environment on first use; torch is pinned to the CPU wheel 2.13.0.
 $(STAMP): pyproject.toml
@@ -34,6 +34,14 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_planner.py
 	$(PY) benchmarks/bench_env.py
 	$(PY) benchmarks/bench_train.py
+
+# CommonRoad's reactive planner for benchmarks/bench_commonroad.py, in a venv of its own: it pins
+# commonroad-io<2025 and osqp~=0.6.5 (this project needs osqp>=1.0). The gap planner's core
+# dependencies go in too: the benchmark judges both planners with the drivability checker there.
+peer-venv:
+	$(PYTHON) -m venv .venv-peer
+	.venv-peer/bin/python -m pip install --quiet "commonroad-reactive-planner==2025.1" \
+		casadi qpsolvers daqp filterpy "osqp~=0.6.5"
 
 clean:
 	rm -rf $(VENV) runs .mypy_cache .pytest_cache .ruff_cache
