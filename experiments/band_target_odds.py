@@ -19,8 +19,8 @@ and over all bands together, the share of draws in which the target holds:
 The bands are drawn independently, so "all bands" is close to the product of the per-band
 shares. Only the agents in the CSV count as baselines.
 
-    python experiments/band_target_odds.py docs/data/s12/ext300k_mixbox10_episodes.csv \
-        --scenarios 10 30 100 > docs/data/s13/band_target_odds_ext300k.json
+    python experiments/band_target_odds.py docs/data/rollout-labels-two-datasets/seed300000_episodes.csv \
+        --scenarios 10 30 100 > docs/data/rollout-labels-two-datasets/seed300000_band_target_odds.json
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """What the options models think of the critical scenarios' escape, against the simulator.
 
-A diagnostic of session 10 (``docs/results.md``, "Session 10"), not part of the packages. For
+A diagnostic behind ``docs/results.md`` ("Extension"), not part of the packages. For
 the first decisions of each critical scenario (driven by greedy, which never escapes) it
 prints every proposal's q under each model beside its ``--horizon``-second rollout return in
 the simulator (the label ``collect --rollout-horizon`` would store): does a model see the
@@ -8,8 +8,8 @@ advantage of leaving greedy's gap where there is one?
 
 Usage (repo root, the project's venv)::
 
-    python experiments/critical_values.py --models runs/s10/rollout20 --speed-feature \
-        --out runs/s10/critical_values.json
+    python experiments/critical_values.py --models runs/rollout-labels/train/options \
+        --out docs/data/rollout-labels/test_critical_values.json
 """
 
 from __future__ import annotations

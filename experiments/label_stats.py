@@ -10,7 +10,8 @@ of an episode is re-derived from its index with ``rlselect.collect.episode_task`
 of decisions, how often greedy's gap has the best label, and quantiles of "best label minus
 greedy's label" [reward units; one unit over 20 s is about 1.5 m/s of average speed].
 
-    python experiments/label_stats.py runs/s11/data/mix20 > docs/data/s11/mix20_label_stats.json
+    python experiments/label_stats.py runs/rollout-labels/data/options \
+        > docs/data/rollout-labels/label_stats.json
 """
 
 from __future__ import annotations

@@ -7,10 +7,10 @@ with every other label by scenario, as the report's ``paired.csv`` does
 (:func:`rlselect.evaluate.aggregate`). Output: one JSON object.
 
     python experiments/paired_runs.py --reference one_config \\
-        --take one_config=runs/s14/opt/eval/episodes.csv:options \\
-        --take two_datasets=docs/data/s12/test_mixbox10_episodes.csv:options \\
-        --take greedy=docs/data/s12/test_mixbox10_episodes.csv:greedy \\
-        --figures docs/figures/s14_example_
+        --take one_config=docs/data/rollout-labels/test_episodes.csv:options \\
+        --take two_datasets=docs/data/rollout-labels-two-datasets/test_episodes.csv:options \\
+        --take greedy=docs/data/rollout-labels/test_episodes.csv:greedy \\
+        --figures runs/example_
 
 With ``--figures PREFIX`` it also draws the report's two figures of the takes (the reference
 as the options agent).

@@ -1,6 +1,6 @@
 """How much better than greedy can a choice among the proposals be? A simulator oracle.
 
-A diagnostic of session 10 (``docs/results.md``, "Session 10"), not part of the packages. At
+A diagnostic behind ``docs/decisions.md`` (rollout labels), not part of the packages. At
 every decision the oracle tries every proposed gap from a snapshot of the simulation, follows
 it and then the greedy agent for ``horizon`` seconds (or to the episode's end), and takes the
 gap with the highest discounted return; ties within ``tolerance`` go to greedy's gap.
@@ -10,12 +10,12 @@ greedy with the same restores (at every decision with a choice of gaps), the ref
 compare the oracle with. That is
 one step of policy improvement over greedy with exact (simulated) values: the headroom that a
 learned options agent could at best reach by leaving greedy's gap. The same rollouts are the
-labels of ``collect --rollout-horizon`` (the rollout-labelled data of session 10).
+labels of ``collect --rollout-horizon``.
 
 Usage (repo root, the project's venv)::
 
-    python experiments/rollout_oracle.py run --out runs/s10/oracle.jsonl --horizon 20 --workers 2
-    python experiments/selection_rules.py summary runs/s10/oracle.jsonl
+    python experiments/rollout_oracle.py run --out runs/oracle/oracle.jsonl --horizon 20 --workers 2
+    python experiments/selection_rules.py summary runs/oracle/oracle.jsonl
 
 Records are the JSON lines of ``selection_rules.py`` (rule ``oracle:H``), appended per episode.
 """

@@ -1,6 +1,6 @@
 """Decision rules over an ensemble of trained options models, on the validation suite.
 
-A diagnostic of session 4 (``docs/results.md``, "Session 4"), not part of the packages: does
+A diagnostic behind ``docs/decisions.md`` (ensembles), not part of the packages: does
 the options agent lose to greedy because one model's q is noisy (an ensemble would fix it) or
 because every model shares the same bias (it would not)? Each rule sees the q of every model
 (shape (M, A)) and the greedy agent's choice:
@@ -16,24 +16,24 @@ rule               action
 ``unanimous:<m>``  greedy's gap unless every model prefers a over g by more than m
 ``margin:<m>``     greedy's gap unless the mean advantage over g exceeds m
 ``lanes:<rule>``   ``<rule>`` among at most one gap per lane: the one greedy would take in that
-                   lane (session 5: fewer candidates, less of the argmax's winner's curse)
+                   lane (fewer candidates, less of the argmax's winner's curse)
 =================  ============================================================================
 
-``--models A B ...`` joins the models of several directories into one ensemble (session 7:
+``--models A B ...`` joins the models of several directories into one ensemble (e.g.
 models trained on different datasets, whose errors are less alike than those of seeds on one).
 
 Usage (repo root, the project's venv)::
 
-    python experiments/selection_rules.py run --models runs/s3/final/options_huber \
-        --out runs/s4/rules.jsonl --rules greedy mean anchor:1 unanimous:0
-    python experiments/selection_rules.py summary runs/s4/rules.jsonl
+    python experiments/selection_rules.py run --models runs/paper-huber-500k/train/options \
+        --out runs/rules/rules.jsonl --rules greedy mean anchor:1 unanimous:0
+    python experiments/selection_rules.py summary runs/rules/rules.jsonl
 
-``--anchor-models DIR`` (session 5) makes the anchor of ``anchor:``, ``unanimous:`` and ``margin:``
+``--anchor-models DIR`` makes the anchor of ``anchor:``, ``unanimous:`` and ``margin:``
 the argmax of the mean q of another ensemble (e.g. models trained with another discount) in
 place of greedy's gap; the records name the rule ``<rule>|anchor=<DIR name>``.
 
 ``--suite test`` runs the rules on the evaluation's test suite (seed 100000, 10 scenarios per
-n, both critical; session 7) instead of the validation suite; keep its records in their own
+n, both critical) instead of the validation suite; keep its records in their own
 file. ``--weights target`` acts with each checkpoint's target network (the soft, Polyak-averaged
 copy of the online weights) instead of the online network. ``run`` appends one JSON line per
 episode (so an interrupted run keeps what it did and a rerun only adds); ``summary`` prints
@@ -161,7 +161,7 @@ class EnsembleRuleAgent:
 
 
 def validation_plan(env_overrides: tuple[tuple[str, Any], ...] = ()) -> EvalPlan:
-    """The validation suite of sessions 3-4: seed 200000, 6 scenarios per n, both critical."""
+    """The validation suite: seed 200000, 6 scenarios per n, both critical."""
     return EvalPlan(suite_seed=200_000, scenarios_per_n=6, env_overrides=env_overrides)
 
 

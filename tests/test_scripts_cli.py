@@ -54,18 +54,6 @@ ERROR_CASES: dict[str, tuple[str, list[str], str]] = {
         ["{tmp}/no_speed_feature"],
         "lacks the planned-speed gap feature",
     ),
-    "duration_bias-missing-data": (
-        X + "duration_bias.py",
-        ["--data", "{tmp}/missing", "--a", "{tmp}/models", "--b", "{tmp}/models"],
-        "--data",
-    ),
-    "plot_variants-missing-spec": (X + "plot_variants.py", ["--spec", "{tmp}/missing.json"], "--spec"),
-    "plot_variants-malformed-spec": (X + "plot_variants.py", ["--spec", "{tmp}/malformed.json"], "not JSON"),
-    "plot_variants-missing-records": (
-        X + "plot_variants.py",
-        ["--out", "{tmp}/figure.png", "--variant", "label|{tmp}/missing.jsonl|m0"],
-        "no such records file",
-    ),
     "selection_rules-run-bad-rule": (
         X + "selection_rules.py",
         ["run", "--models", "{tmp}/models", "--out", "{tmp}/rules.jsonl", "--rules", "greedy", "m1"],
@@ -101,11 +89,6 @@ ERROR_CASES: dict[str, tuple[str, list[str], str]] = {
         ["--models", "{tmp}/models", "--out", "{tmp}/out.json", "--decisions", "0"],
         "--decisions must be >= 1",
     ),
-    "greedy_margin-missing-models": (
-        X + "greedy_margin.py",
-        ["--out", "{tmp}/eval", "--margin", "0.1", "--models", "{tmp}/missing"],
-        "not an existing directory",
-    ),
     "paired_runs-missing-csv": (
         X + "paired_runs.py",
         ["--reference", "a", "--take", "a={tmp}/missing.csv:options"],
@@ -116,26 +99,12 @@ ERROR_CASES: dict[str, tuple[str, list[str], str]] = {
         ["run", "--out", "{tmp}/oracle.jsonl", "--workers", "0"],
         "--workers must be >= 1",
     ),
-    "trace_deviations-missing-models": (
-        X + "trace_deviations.py",
-        [
-            "--models",
-            "{tmp}/missing",
-            "--rule",
-            "greedy",
-            "--scenario",
-            "eval_n40_2",
-            "--out",
-            "{tmp}/t.jsonl",
-        ],
-        "not an existing directory",
-    ),
 }
 
 
 def _write_fixture_files(tmp: Path) -> None:
     """The inputs the cases name: a CSV, an empty folder, a dataset whose gaps have the paper's 5
-    features (no planned speed), a models folder, a malformed JSON spec and JSON-lines file."""
+    features (no planned speed), a models folder, a malformed JSON-lines file."""
     from rlselect.dataset import (
         EpisodeBuffer,
         Manifest,
@@ -164,7 +133,6 @@ def _write_fixture_files(tmp: Path) -> None:
     checkpoint = tmp / "models" / "seed_0" / "checkpoints" / "last.pt"
     checkpoint.parent.mkdir(parents=True)
     checkpoint.write_bytes(b"")
-    (tmp / "malformed.json").write_text('{"out": "x.png", "variants": [')
     record = '{"rule": "greedy", "scenario": "eval_n10_0", "kind": "random", "n": 10, "avg_speed": 25.0, '
     (tmp / "malformed.jsonl").write_text(record + '"lane_changes": 1}\n{"rule": \n')
 
