@@ -120,7 +120,7 @@ def test_lateral_infeasibility_certificate_agrees_with_the_solver() -> None:
     from gapplanner.qp import lateral_infeasible
 
     planner = Planner(PlannerConfig(lane_change_delays=(0.0, 1.0, 2.0)), StraightRoad(3, 3.2))
-    lat = planner._lat
+    lat = planner._lateral.qp
     rng = np.random.default_rng(5)
     keys = [k for k in lat.reduced if k is not None]
     certified = 0
@@ -128,13 +128,13 @@ def test_lateral_infeasibility_certificate_agrees_with_the_solver() -> None:
         x0 = np.array([4.8 + rng.uniform(-1.0, 1.0), rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5)])
         k = keys[int(rng.integers(len(keys)))]
         target = float(rng.choice([1.6, 4.8, 8.0]))
-        U, _, valid = planner._lateral_jerks(x0[None], np.array([target]), [k])
+        U, _, valid = planner._lateral.lateral_jerks(x0[None], np.array([target]), [k])
         accel = lat.maps.Fa @ x0 + lat.maps.Ma @ U[0]
-        # _lateral_jerks itself uses the certificate: re-solve without it for the reference.
+        # lateral_jerks itself uses the certificate: re-solve without it for the reference.
         red = lat.reduced[k]
         a_p = (lat.maps.Fa @ x0 + lat.maps.Ma @ (red.X @ np.append(x0, target)))[1 : red.n_rows + 1]
         amax = planner.config.max_lat_accel
-        sol = planner._lat_solvers[k].solve(np.zeros(red.H.shape[0]), -amax - a_p, amax - a_p)
+        sol = planner._lateral.solvers[k].solve(np.zeros(red.H.shape[0]), -amax - a_p, amax - a_p)
         feasible = sol.solved or np.abs(a_p).max() <= amax
         infeasible = lateral_infeasible(red, x0, target)
         certified += infeasible

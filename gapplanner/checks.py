@@ -1,0 +1,220 @@
+"""Stage 4's checks of a planning cycle: every candidate trajectory against every constraint.
+
+Independent of what a solver reports, each candidate's states are recomputed from its jerks
+and checked against the acceleration and speed limits and its safe-distance and ttc rows
+(:meth:`CandidateChecks.violation`), its time-to-collision and time headway against its
+relevant vehicles (:meth:`CandidateChecks.safety`, paper, "Trajectory Planning") and its body
+against every vehicle it could reach (:func:`collision_obstacles`, :meth:`CandidateChecks.collides`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from gapplanner._numerics import BoolArray, IntArray, filled, rowwise
+from gapplanner.config import PlannerConfig
+from gapplanner.prediction import predict_constant_velocity
+from gapplanner.qp import IntegratorMaps
+from gapplanner.records import FloatArray
+from gapplanner.road import Road
+from gapplanner.safety import body_conflicts, unchecked_ttc_thw
+from gapplanner.validation import Scene
+
+if TYPE_CHECKING:
+    from gapplanner.candidates import LongitudinalProblems
+
+# Verdict codes of a candidate; a gap reports the largest code among its candidates.
+OK, LATERAL, INFEASIBLE, SOLVER, CONSTRAINT, THW, TTC, COLLISION = range(8)
+REASONS = ("", "lateral", "infeasible", "solver", "constraint", "thw", "ttc", "collision")
+"""The reason string of each verdict code."""
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Obstacles:
+    """The vehicles of one collision check (see :func:`collision_obstacles`)."""
+
+    index: IntArray
+    """(m,) their rows in the scene."""
+    pred: FloatArray
+    """(m, K) predicted centres at the check's times [m]."""
+    d: FloatArray
+    """(m, K) predicted lateral offsets [m]."""
+    length: FloatArray
+    """(m,) [m]."""
+    width: FloatArray
+    """(m,) [m]."""
+
+    @staticmethod
+    def none(k: int) -> Obstacles:
+        """No obstacle, for ``k`` check times."""
+        empty = np.zeros(0)
+        return Obstacles(np.zeros(0, dtype=np.int64), np.zeros((0, k)), np.zeros((0, k)), empty, empty)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Roles:
+    """The relevant vehicles of a cycle's candidates for the ttc/thw checks (``m`` vehicles,
+    ``R`` roles, ``C`` candidates)."""
+
+    pred: FloatArray
+    """Predicted centres on knots 1..N, (m+1, N) [m]; the last row is the 'no vehicle' sentinel."""
+    speed: FloatArray
+    """(m+1,) [m/s]."""
+    length: FloatArray
+    """(m+1,) [m]."""
+    index: IntArray
+    """(R, C) row into ``pred`` of each applying role (current-lane leader, target leader,
+    target follower)."""
+    mask: BoolArray
+    """(R, C, N) knots at which each role applies to each candidate."""
+
+
+def collision_obstacles(scene: Scene, t: FloatArray, config: PlannerConfig, road: Road) -> Obstacles:
+    """The vehicles the collision check covers, predicted at times ``t`` (K,) [s] from now:
+    longitudinally at constant velocity, laterally with their ``lat_speed`` for at most
+    ``lateral_prediction_horizon`` (clipped to the road).
+
+    Every object is covered except (a) a follower: its centre is behind the ego's and its
+    body overlaps the ego's laterally now (its distance is its own responsibility, as in
+    :meth:`~gapplanner.candidates.CandidateBuilder.build`), (b) one already inside the clearance
+    box now (nothing the ego plans can change that; the leader rows deal with a vehicle ahead)
+    and (c) one that cannot come near the ego's reachable positions within ``t`` (speed in
+    [0, max_speed], acceleration within the limits).
+    """
+    cfg = config
+    ego = scene.ego
+    if not scene.objects:
+        return Obstacles.none(t.shape[0])
+    half_l = 0.5 * (scene.length + ego.length) + cfg.clearance_lon
+    half_w = 0.5 * (scene.width + ego.width) + cfg.clearance_lat
+    lat_now = np.abs(scene.d - ego.d)
+    lon_now = np.abs(scene.s - ego.s)
+    follower = (scene.s < ego.s) & (lat_now < 0.5 * (scene.width + ego.width))
+    inside = (lon_now < half_l) & (lat_now < half_w)
+    pred = predict_constant_velocity(scene.s, scene.speed, t)
+    t_lat = np.minimum(t, cfg.lateral_prediction_horizon)
+    road_width = road.n_lanes * road.lane_width
+    d_pred = np.clip(scene.d[:, None] + scene.lat_speed[:, None] * t_lat[None, :], 0.0, road_width)
+    s_lo = ego.s + np.maximum(ego.speed * t - 0.5 * cfg.max_decel * t * t, 0.0)
+    s_hi = ego.s + np.minimum(ego.speed * t + 0.5 * cfg.max_accel * t * t, cfg.max_speed * t)
+    reach = half_l[:, None]
+    near = ((pred > s_lo[None, :] - reach) & (pred < s_hi[None, :] + reach)).any(axis=1)
+    idx = np.flatnonzero(near & ~follower & ~inside)
+    return Obstacles(idx, pred[idx], d_pred[idx], scene.length[idx], scene.width[idx])
+
+
+class CandidateChecks:
+    """The solver-independent checks of longitudinal candidates (``C`` candidates, knots 1..N).
+
+    Args:
+        config: the planner parameters.
+        maps: the longitudinal integrator maps (:attr:`gapplanner.qp.LongitudinalQP.maps`).
+    """
+
+    def __init__(self, config: PlannerConfig, maps: IntegratorMaps) -> None:
+        self.config = config
+        self._n = config.n_steps
+        m = maps
+        # Rows of the knots 1..N, transposed for (C, N) = (C, N_u) @ (N_u, N) products.
+        # Stacked [s | v | a] maps: (N_u, 3N) and (3, 3N), one product per batch of candidates.
+        self._M_T = np.ascontiguousarray(np.concatenate([m.Mp[1:], m.Mv[1:], m.Ma[1:]]).T)
+        self._F_T = np.ascontiguousarray(np.concatenate([m.Fp[1:], m.Fv[1:], m.Fa[1:]]).T)
+
+    def states(self, U: FloatArray, x0: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(C, N) positions, speeds, accelerations at knots 1..N for jerks ``U`` (C, N) from the
+        ego state ``x0`` (3,)."""
+        n = self._n
+        sva = (x0 @ self._F_T)[None, :] + rowwise(U, self._M_T)
+        s, v, a = sva[:, :n], sva[:, n : 2 * n], sva[:, 2 * n :]
+        return s, v, a
+
+    def violation(
+        self,
+        s: FloatArray,
+        v: FloatArray,
+        a: FloatArray,
+        pr: LongitudinalProblems,
+        rows: IntArray | slice,
+        open_below: bool = False,
+    ) -> FloatArray:
+        """Largest violation of any row of candidates ``rows``, (C,) [m, m/s, m/s^2].
+
+        Recomputed from the states, independent of what a solver reports. ``open_below``: every
+        lower bound (``follow_lower``, ``ttc_lower``) is ``-inf``, so their terms (``-inf``) are
+        left out; the maximum is the same.
+        """
+        cfg = self.config
+        viol = np.maximum(a - cfg.max_accel, -cfg.max_decel - a)
+        viol = np.maximum(viol, np.maximum(v - cfg.max_speed, -v))
+        viol = np.maximum(viol, s + cfg.time_headway * v - pr.lead_upper[rows])
+        st = s + cfg.min_ttc * v
+        if open_below:
+            viol = np.maximum(viol, st - pr.ttc_upper[rows])
+        else:
+            viol = np.maximum(viol, pr.follow_lower[rows] - s)
+            viol = np.maximum(viol, np.maximum(st - pr.ttc_upper[rows], pr.ttc_lower[rows] - st))
+        return np.asarray(viol.max(axis=1))
+
+    @staticmethod
+    def safety(
+        roles: Roles, ego_length: float, rows: IntArray, s: FloatArray, v: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Minimum ttc and thw (C,) [s] of candidates ``rows`` (their states ``s``, ``v`` (C, N))
+        against their relevant vehicles.
+
+        The relevant roles (current-lane leader, target leader, target follower) that apply to
+        any candidate of the cycle are stacked on a leading axis and evaluated in one vectorised
+        call, each at its knots (a role that never applies would only add ``inf``).
+        """
+        if roles.index.shape[0] == 0:
+            none = filled(rows.shape[0], np.inf)
+            return none, none.copy()
+        ref = roles.index[:, rows]  # (R, C)
+        mask = roles.mask[:, rows]
+        ttc, thw = unchecked_ttc_thw(
+            s[None],
+            v[None],
+            ego_length,
+            roles.pred[ref],
+            roles.speed[ref][..., None],
+            roles.length[ref][..., None],
+        )
+        return (
+            np.where(mask, ttc, np.inf).min(axis=(0, 2)),
+            np.where(mask, thw, np.inf).min(axis=(0, 2)),
+        )
+
+    def lon_cost(self, U: FloatArray, v: FloatArray, s: FloatArray, s_target: FloatArray) -> FloatArray:
+        """Weighted (jerk, speed, gap fit) terms (3, C) of jerks ``U``, speeds ``v``, positions
+        ``s`` (C, N) and targets ``s_target`` (C,) [m]."""
+        w = self.config.weights
+        out = np.empty((3, U.shape[0]))
+        out[0] = w.lon_jerk * np.einsum("ij,ij->i", U, U)
+        dv = v - self.config.desired_speed
+        out[1] = w.speed * np.einsum("ij,ij->i", dv, dv)
+        ds = s[:, -1] - s_target
+        out[2] = w.gap_fit * (ds * ds)
+        return out
+
+    def collides(
+        self, scene: Scene, obs: Obstacles, s: FloatArray, d: FloatArray, per_object: bool = False
+    ) -> BoolArray:
+        """Paths with centres ``s``, offsets ``d`` (C, K) that enter an obstacle's box: (C,), or
+        (C, m) per obstacle with ``per_object``."""
+        cfg = self.config
+        hit = body_conflicts(
+            s,
+            d,
+            scene.ego.length,
+            scene.ego.width,
+            obs.pred,
+            obs.d,
+            obs.length,
+            obs.width,
+            cfg.clearance_lon,
+            cfg.clearance_lat,
+        )
+        return hit if per_object else np.asarray(hit.any(axis=1))

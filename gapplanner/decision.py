@@ -1,0 +1,300 @@
+"""Stage 4 of a planning cycle: decide every longitudinal candidate exactly and cheaply.
+
+Infeasibility pre-checks (relaxations that never reject a feasible candidate), the
+unconstrained minimiser (optimal whenever it satisfies every constraint), the QP solver for
+the rest, branch and bound over the candidates of a gap (a candidate whose unconstrained cost
+already exceeds the gap's best is skipped), the independent checks of
+:mod:`gapplanner.checks`; a gap is reachable iff one of its candidates passes, and its cheapest
+passing candidate is its best trajectory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gapplanner._numerics import SHORTCUT_TOLERANCE, IntArray, filled, filled_int, safe_solve
+from gapplanner.assembly import gap_plans
+from gapplanner.candidates import Cycle
+from gapplanner.checks import (
+    COLLISION,
+    CONSTRAINT,
+    INFEASIBLE,
+    LATERAL,
+    OK,
+    SOLVER,
+    THW,
+    TTC,
+    CandidateChecks,
+)
+from gapplanner.config import PlannerConfig
+from gapplanner.prediction import planning_grid
+from gapplanner.qp import LongitudinalQP
+from gapplanner.records import GapPlan
+from gapplanner.solvers import QPSolver
+
+INFEASIBLE_STATUS = frozenset({"infeasible", "primal infeasible"})
+"""Solver statuses that mean the candidate's QP has no solution."""
+
+
+class CandidateDecider:
+    """Decides the candidates of a :class:`~gapplanner.candidates.Cycle`.
+
+    Args:
+        config: the planner parameters.
+        lon: the longitudinal QP.
+        solver: its solver (set up once with the constant ``(H, A)``).
+        checks: the candidate checks.
+    """
+
+    def __init__(
+        self, config: PlannerConfig, lon: LongitudinalQP, solver: QPSolver, checks: CandidateChecks
+    ) -> None:
+        cfg = self.config = config
+        self._lon = lon
+        self._solver = solver
+        self._checks = checks
+        n = self._n = cfg.n_steps
+        self._t = planning_grid(cfg.horizon, cfg.dt)
+        """Knot times (N+1,) [s]."""
+        self._t1 = self._t[1:]
+        # Reachable-set relaxation for the exact pre-check: a(t) between the knot bounds.
+        self._half_t2 = 0.5 * self._t1**2
+        self._lon_lower = np.concatenate([np.full(n, -cfg.max_decel), np.zeros(n), np.full(3 * n, -np.inf)])
+        self._lon_upper = np.concatenate(
+            [np.full(n, cfg.max_accel), np.full(n, cfg.max_speed), np.full(3 * n, np.inf)]
+        )
+
+    def decide_one(self, cyc: Cycle) -> GapPlan | None:
+        """:meth:`decide` of a cycle with one gap and one candidate (the own gap's keep lane,
+        :meth:`~gapplanner.candidates.CandidateBuilder.build_keep`), without the batch
+        bookkeeping: the same checks, solve and numbers, in the same order. ``None`` when the
+        candidate's cost bound is not finite (the branch and bound's corner cases are left to
+        :meth:`decide`)."""
+        cfg, lon = self.config, self._lon
+        pr = cyc.problems
+        x0 = pr.x0
+        upper = pr.lead_upper
+        gap = cyc.gaps[0]
+        inf = np.inf
+        open_below = cyc.open_below
+        if not open_below or pr.s_target.shape[0] != 1:
+            return None
+        if not bool(cyc.prof_ok[0]):
+            return GapPlan(gap, False, None, None, inf, inf, None, "lateral", None)
+        a_lo = min(x0[2], -cfg.max_decel)
+        s_min = x0[0] + x0[1] * self._t1 + a_lo * self._half_t2
+        if bool((upper < s_min[None, :]).any()):
+            return GapPlan(gap, False, None, None, inf, inf, None, "infeasible", None)
+        p_base = np.array([x0[0], x0[1], x0[2], pr.v_des, 0.0])
+        u_base = lon.x_unc @ p_base
+        U = u_base[None, :] + pr.s_target[:, None] * lon.x_unc[:, 4][None, :]
+        s, v, a = self._checks.states(U, x0)
+        viol = self._checks.violation(s, v, a, pr, slice(None), True)
+        lon_terms = self._checks.lon_cost(U, v, s, pr.s_target)
+        if not float(viol[0]) <= SHORTCUT_TOLERANCE:  # to the solver
+            bound = cyc.lat_cost[pr.profile_index] + lon_terms.sum(axis=0)
+            if not float(bound[0]) < inf:
+                return None
+            n = self._n
+            off = lon.B @ x0
+            lo_r = self._lon_lower - off
+            up_r = self._lon_upper - off
+            q_base = lon.G @ p_base
+            q_tgt = lon.G[:, 4]
+            up_r[2 * n : 3 * n] = upper[0] - off[2 * n : 3 * n]
+            lo_r[3 * n : 4 * n] = pr.follow_lower[0] - off[3 * n : 4 * n]
+            up_r[4 * n :] = pr.ttc_upper[0] - off[4 * n :]
+            lo_r[4 * n :] = pr.ttc_lower[0] - off[4 * n :]
+            sol = safe_solve(self._solver, q_base + pr.s_target[0] * q_tgt, lo_r, up_r)
+            if not (sol.solved and sol.x is not None):
+                reason = "infeasible" if sol.status in INFEASIBLE_STATUS else "solver"
+                return GapPlan(gap, False, None, None, inf, inf, None, reason, None)
+            U[0] = sol.x
+            s, v, a = self._checks.states(U, x0)
+            viol = self._checks.violation(s, v, a, pr, slice(None), True)
+            lon_terms = self._checks.lon_cost(U, v, s, pr.s_target)
+        rows = np.zeros(1, dtype=np.int64)
+        ttc_r, thw_r = self._checks.safety(cyc.roles, cyc.scene.ego.length, rows, s, v)
+        cost = cyc.lat_cost[pr.profile_index] + lon_terms.sum(axis=0)
+        vio, ttc, thw = float(viol[0]), float(ttc_r[0]), float(thw_r[0])
+        if vio > cfg.feasibility_tolerance:
+            reason = "constraint"
+        elif ttc < cfg.min_ttc:
+            reason = "ttc"
+        elif thw < cfg.min_thw:
+            reason = "thw"
+        elif not float(cost[0]) < inf:
+            reason = "infeasible"
+        elif (
+            cyc.obstacles.index.shape[0] and self._checks.collides(cyc.scene, cyc.obstacles, s, cyc.prof_d)[0]
+        ):
+            reason = "collision"
+        else:
+            best = rows
+            verdict = rows.copy()  # OK
+            return gap_plans(cyc, self._t, best, verdict, lon_terms, ttc_r, thw_r, U, s, v, a)[0]
+        return GapPlan(gap, False, None, None, inf, inf, None, reason, None)
+
+    def decide(
+        self, cyc: Cycle, *, with_stats: bool = True
+    ) -> tuple[tuple[GapPlan, ...], int, dict[str, float]]:
+        """Verdicts and records of every gap of the cycle, the solver calls and (unless
+        ``with_stats`` is false: an empty dict) the cycle's statistics."""
+        cfg, lon = self.config, self._lon
+        pr = cyc.problems
+        C = pr.s_target.shape[0]
+        n_gaps = len(cyc.gaps)
+        x0 = pr.x0
+        lower, upper = pr.follow_lower, pr.lead_upper
+        verdict = filled_int(C, OK)
+        prof_ok, lat_cost = cyc.prof_ok, cyc.lat_cost
+        verdict[~prof_ok[pr.profile_index]] = LATERAL
+
+        # Exact infeasibility pre-checks (relaxations, never reject a feasible candidate):
+        # s_k <= s_k + h v_k (v_k >= 0) and a(t) between min(a0,-dmax) and max(a0,amax).
+        a_hi = max(x0[2], cfg.max_accel)
+        a_lo = min(x0[2], -cfg.max_decel)
+        s_min = x0[0] + x0[1] * self._t1 + a_lo * self._half_t2
+        open_below = cyc.open_below
+        if open_below:  # lower bounds all -inf: only the leader side can be unreachable
+            impossible = (upper < s_min[None, :]).any(axis=1)
+        else:
+            s_max = x0[0] + x0[1] * self._t1 + a_hi * self._half_t2
+            impossible = (
+                (lower > upper).any(axis=1)
+                | (pr.ttc_lower > pr.ttc_upper).any(axis=1)
+                | (lower > s_max[None, :]).any(axis=1)
+                | (upper < s_min[None, :]).any(axis=1)
+            )
+        verdict[(verdict == OK) & impossible] = INFEASIBLE
+        live = verdict == OK
+
+        # Unconstrained minimisers of all candidates at once: u* = x_unc @ p (rank-1 in s_target).
+        p_base = np.array([x0[0], x0[1], x0[2], pr.v_des, 0.0])
+        u_base = lon.x_unc @ p_base
+        U = u_base[None, :] + pr.s_target[:, None] * lon.x_unc[:, 4][None, :]
+        s, v, a = self._checks.states(U, x0)
+        viol = self._checks.violation(s, v, a, pr, slice(None), open_below)
+        shortcut = live & (viol <= SHORTCUT_TOLERANCE)
+        # Weighted (jerk, speed, gap fit) terms (3, C) and violations (C,) of the current U of
+        # each candidate: computed once per U (the shortcut rows keep theirs, solved rows are
+        # refreshed after their solve) and reused by the checks and the records.
+        lon_terms = self._checks.lon_cost(U, v, s, pr.s_target)
+        lon_lb = lon_terms.sum(axis=0)
+        bound = lat_cost[pr.profile_index] + lon_lb  # exact lower bound of each candidate's cost
+
+        ttc_all = filled(C, np.inf)
+        thw_all = filled(C, np.inf)
+        best = filled_int(n_gaps, -1)
+        best_cost = filled(n_gaps, np.inf)
+        tol = cfg.feasibility_tolerance
+
+        def evaluate(rows: IntArray) -> None:
+            if rows.shape[0] == 0:
+                return
+            vio = viol[rows]
+            ttc_r, thw_r = self._checks.safety(cyc.roles, cyc.scene.ego.length, rows, s[rows], v[rows])
+            ttc_all[rows] = ttc_r
+            thw_all[rows] = thw_r
+            cost = lat_cost[pr.profile_index[rows]] + lon_terms[:, rows].sum(axis=0)
+            code = np.where(
+                vio > tol,
+                CONSTRAINT,
+                np.where(ttc_r < cfg.min_ttc, TTC, np.where(thw_r < cfg.min_thw, THW, OK)),
+            )
+            if cyc.obstacles.index.shape[0]:
+                hit = self._checks.collides(
+                    cyc.scene, cyc.obstacles, s[rows], cyc.prof_d[pr.profile_index[rows]]
+                )
+                code = np.where((code == OK) & hit, COLLISION, code)
+            verdict[rows] = code
+            for r, c_ok, cst in zip(rows.tolist(), (code == OK).tolist(), cost.tolist(), strict=True):
+                gi = pr.gap_index[r]
+                if c_ok and cst < best_cost[gi]:
+                    best_cost[gi] = cst
+                    best[gi] = r
+
+        # Remaining live candidates go to the solver, cheapest lower bound first per gap;
+        # a candidate whose lower bound is not below its gap's best so far is skipped.
+        pending: dict[int, list[int]] = {}
+        for r in np.flatnonzero(live & ~shortcut)[
+            np.argsort(bound[live & ~shortcut], kind="stable")
+        ].tolist():
+            pending.setdefault(int(pr.gap_index[r]), []).append(r)
+        n_solves = sum(p.n_solves for p in cyc.profiles)
+        n_lon_solves = 0
+        n_pruned = 0
+        if pending:  # the solver's vectors, only when something reaches the solver
+            off = lon.B @ x0
+            base_lo = self._lon_lower - off
+            base_up = self._lon_upper - off
+            q_base = lon.G @ p_base
+            q_tgt = lon.G[:, 4]
+        n = self._n
+        # Round 0 is evaluated together with the shortcut candidates; its picks are bounded by
+        # the shortcut costs only provisionally (they may still fail ttc/thw), so nothing is
+        # discarded before the real best costs are known.
+        first_round = True
+        provisional = filled(n_gaps, np.inf)
+        sc_rows = np.flatnonzero(shortcut)
+        if sc_rows.size:
+            np.minimum.at(provisional, pr.gap_index[sc_rows], bound[sc_rows])
+        while pending or first_round:
+            picks: list[int] = []
+            for gi in list(pending):
+                queue = pending[gi]
+                if first_round:
+                    if bound[queue[0]] < provisional[gi]:
+                        picks.append(queue.pop(0))
+                    if not queue:
+                        del pending[gi]
+                    continue
+                while queue and bound[queue[0]] >= best_cost[gi]:
+                    queue.pop(0)
+                    n_pruned += 1
+                if not queue:
+                    del pending[gi]
+                    continue
+                picks.append(queue.pop(0))
+            if not picks and not first_round:
+                break
+            solved: list[int] = []
+            for r in picks:
+                lo_r = base_lo.copy()
+                up_r = base_up.copy()
+                up_r[2 * n : 3 * n] = upper[r] - off[2 * n : 3 * n]
+                lo_r[3 * n : 4 * n] = lower[r] - off[3 * n : 4 * n]
+                up_r[4 * n :] = pr.ttc_upper[r] - off[4 * n :]
+                lo_r[4 * n :] = pr.ttc_lower[r] - off[4 * n :]
+                sol = safe_solve(self._solver, q_base + pr.s_target[r] * q_tgt, lo_r, up_r)
+                n_lon_solves += 1
+                if sol.solved and sol.x is not None:
+                    U[r] = sol.x
+                    solved.append(r)
+                else:
+                    verdict[r] = INFEASIBLE if sol.status in INFEASIBLE_STATUS else SOLVER
+            rows = np.array(solved, dtype=np.int64)
+            if rows.size:
+                U_r = U[rows]
+                s_r, v_r, a_r = self._checks.states(U_r, x0)
+                s[rows], v[rows], a[rows] = s_r, v_r, a_r
+                viol[rows] = self._checks.violation(s_r, v_r, a_r, pr, rows, open_below)
+                lon_terms[:, rows] = self._checks.lon_cost(U_r, v_r, s_r, pr.s_target[rows])
+            if first_round:
+                rows = np.concatenate([sc_rows, rows])
+                first_round = False
+            evaluate(rows)
+
+        plans = gap_plans(cyc, self._t, best, verdict, lon_terms, ttc_all, thw_all, U, s, v, a)
+        if not with_stats:
+            return plans, n_solves + n_lon_solves, {}
+        stats = {
+            "n_gaps": float(n_gaps),
+            "n_candidates": float(C),
+            "n_prechecked_infeasible": float(np.count_nonzero(impossible & (verdict != LATERAL))),
+            "n_shortcut": float(np.count_nonzero(shortcut)),
+            "n_lon_solves": float(n_lon_solves),
+            "n_lat_solves": float(n_solves),
+            "n_pruned": float(n_pruned),
+        }
+        return plans, n_solves + n_lon_solves, stats
