@@ -16,8 +16,10 @@ The ego is either
   following, SL2015 lane changing with lcKeepRight 0, lcCooperative 0, eager and assertive
   speed-gain changes; overtaking on the right allowed by --lanechange.overtake-right).
 
-Ground truth comes from one context subscription around the ego (positions, speeds, sizes
-and headings of every vehicle within ``sensor.range`` + margin) per step: no per-vehicle calls.
+Ground truth comes from one context subscription around the ego (positions, speeds and
+headings of every vehicle within ``sensor.range`` + margin) per step, evaluated by SUMO inside
+the step and fetched with one call; a vehicle's length and width are read once, when it first
+enters the context range, and cached for the episode: no per-vehicle calls in the steady state.
 Collisions are detected by SUMO (``--collision.action warn``: nothing is teleported or
 removed, ``--time-to-teleport -1``) and, as a second check, by the overlap of the ego's and
 each vehicle's footprint; either ends the episode.
@@ -47,7 +49,8 @@ from sim.traffic import EGO_ID, EgoPlacement, VehiclePlacement, insert_vehicles
 
 EgoMode = Literal["planner", "sumo"]
 
-_VARS = (tc.VAR_POSITION, tc.VAR_SPEED, tc.VAR_LENGTH, tc.VAR_WIDTH, tc.VAR_ANGLE)
+_VARS = (tc.VAR_POSITION, tc.VAR_SPEED, tc.VAR_ANGLE)
+"""Per-step variables of the context subscription (sizes are read once per vehicle)."""
 _EGO_VARS = (tc.VAR_ACCELERATION, tc.VAR_SPEED_LAT)
 EGO_LENGTH = 5.0
 """Ego length [m]."""
@@ -116,6 +119,8 @@ class HighwayWorld:
         self._objects: tuple[ObjectState, ...] = ()
         self._prev_d: dict[str, float] = {}
         """Lateral offsets of the last read, for the objects' lateral speeds [m]."""
+        self._sizes: dict[str, tuple[float, float]] = {}
+        """(length, width) [m] of every vehicle seen in this SUMO run, by id."""
         self._ctx_range = config.sensor.range + 20.0
         self._saves = 0
         self._dt = config.step_length
@@ -233,6 +238,7 @@ class HighwayWorld:
         assert self.scenario is not None
         rt = self.runtime
         rt.start(self.sumo_args(self.scenario.seed, begin), self.scenario.name, self.scenario.seed)
+        self._sizes = {}
         insert_vehicles(rt, self.network, vehicles)
         front = ego.s + 0.5 * EGO_LENGTH
         vtype = EGO_TYPE_ID if self.ego_mode == "planner" else EGO_IDM_TYPE_ID
@@ -309,21 +315,26 @@ class HighwayWorld:
         self._prev_d = {o.id: float(o.d) for o in self._objects if o.d is not None}
 
     def _read(self) -> None:
+        """Ground truth after a step, from the context subscription's results."""
         rt = self.runtime
         res = rt.call(libsumo.vehicle.getContextSubscriptionResults, EGO_ID)
         if EGO_ID not in res:
             raise self._ego_lost()
         y0 = self.network.y_right_edge
+        sizes, prev_d = self._sizes, self._prev_d
+        new_d: dict[str, float] = {}
         objects: list[ObjectState] = []
         ego_vals = None
+        pos_var, speed_var, angle_var = tc.VAR_POSITION, tc.VAR_SPEED, tc.VAR_ANGLE
         for vid, vals in res.items():
-            (x, y), speed, length, width, angle = (
-                vals[tc.VAR_POSITION],
-                vals[tc.VAR_SPEED],
-                vals[tc.VAR_LENGTH],
-                vals[tc.VAR_WIDTH],
-                vals[tc.VAR_ANGLE],
-            )
+            (x, y), speed, angle = vals[pos_var], vals[speed_var], vals[angle_var]
+            size = sizes.get(vid)
+            if size is None:
+                size = sizes[vid] = (
+                    float(rt.call(libsumo.vehicle.getLength, vid)),
+                    float(rt.call(libsumo.vehicle.getWidth, vid)),
+                )
+            length, width = size
             # position = front bumper centre; heading from the navigational angle (90 = +x).
             theta = math.radians(90.0 - angle)
             half = 0.5 * length
@@ -332,8 +343,9 @@ class HighwayWorld:
                 ego_vals = (s, d, speed)
                 continue
             # Lateral speed from the last read (0 for a vehicle seen for the first time).
-            prev = self._prev_d.get(vid)
+            prev = prev_d.get(vid)
             lat_speed = 0.0 if prev is None else (d - prev) / self._dt
+            new_d[vid] = d
             objects.append(
                 ObjectState(
                     id=vid, s=s, speed=max(speed, 0.0), length=length, width=width, d=d, lat_speed=lat_speed
@@ -341,7 +353,7 @@ class HighwayWorld:
             )
         assert ego_vals is not None
         self._objects = tuple(objects)
-        self._prev_d = {o.id: float(o.d) for o in objects if o.d is not None}
+        self._prev_d = new_d
         s, d, speed = ego_vals
         e = self._ego
         if self.ego_mode == "planner":
