@@ -13,7 +13,12 @@ per kind of gap (keep lane, keep lane at rest on the lane centre, lane change).
 Run on one core::
 
     OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \\
-        taskset -c 1 .venv/bin/python benchmarks/bench_planner.py
+        taskset -c 1 .venv/bin/python benchmarks/bench_planner.py [--quick]
+
+The top-level ``cycle_ms_median_80`` (thread-CPU median of ``plan()`` at 80 vehicles [ms]) and
+``speedup_vs_naive_80`` (the naive baseline's cycle time over ``plan()``'s on the same scenes)
+summarise the run; ``planner_package`` says which ``gapplanner`` was timed (``PYTHONPATH``
+selects another checkout, e.g. an older commit's worktree, for a before/after comparison).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import time
 
 import numpy as np
 
+import gapplanner
 from gapplanner import EgoState, ObjectState, Planner, PlannerConfig, StraightRoad
 from gapplanner.planner import LateralProfile, LongitudinalProblems
 
@@ -240,7 +246,12 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[10, 40, 80])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile", action="store_true", help="cProfile the 80-vehicle cycle")
+    parser.add_argument(
+        "--quick", action="store_true", help="a short run: 8 scenes per size, 5 repeats, 1 naive scene"
+    )
     args = parser.parse_args()
+    if args.quick:
+        args.scenes, args.repeats, args.naive_scenes = min(args.scenes, 8), min(args.repeats, 5), 1
     if args.scenes < 1:
         parser.error(f"--scenes must be >= 1, got {args.scenes}")
     if args.repeats < 1:
@@ -259,10 +270,19 @@ def main() -> None:
     # Immediate lane changes only (lane_change_delays=(0.0,)): what the delays cost and gain.
     immediate_planner = Planner(PlannerConfig(lane_change_delays=(0.0,)), road)
     out: dict[str, object] = {
+        "cycle_ms_median_80": None,
+        "speedup_vs_naive_80": None,
+        "cycle_ms_median_80_is": "thread-CPU median of plan() at 80 vehicles [ms] (sizes.80.daqp_cpu)",
+        "speedup_vs_naive_80_is": "naive cycle (one Opti/IPOPT per QP) / plan(), same scenes, 80 vehicles",
         "command": "python benchmarks/bench_planner.py "
         + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k not in ("profile", "sizes")
-        ),
+            f"--{k.replace('_', '-')} {v}"
+            for k, v in vars(args).items()
+            if k not in ("profile", "sizes", "quick")
+        )
+        + " --sizes "
+        + " ".join(map(str, args.sizes)),
+        "planner_package": os.path.dirname(gapplanner.__file__),
         "python": platform.python_version(),
         "machine": platform.processor() or platform.machine(),
         "threads": {
@@ -334,6 +354,11 @@ def main() -> None:
             },
         }
     out["sizes"] = sizes
+    if "80" in sizes:
+        at_80 = sizes["80"]
+        assert isinstance(at_80, dict)
+        out["cycle_ms_median_80"] = at_80["daqp_cpu"]["median_ms"]
+        out["speedup_vs_naive_80"] = at_80["naive"]["speedup"]
     print(json.dumps(out, indent=1))
     if args.profile:
         import cProfile
