@@ -32,6 +32,15 @@ class CostWeights:
             object.__setattr__(self, f.name, plain(w))
 
 
+STEERING_LIMIT = 1.066
+"""Maximum front-wheel steering angle of CommonRoad's vehicle type 2 (BMW 320i), ``steering.max``
+in ``vehiclemodels/parameters/parameters_vehicle2.yaml`` [rad]."""
+WHEELBASE = 1.1561957064 + 1.4227170936
+"""Wheelbase ``a + b`` (centre of gravity to front and rear axle) of the same vehicle [m]."""
+DEFAULT_MAX_CURVATURE = math.tan(STEERING_LIMIT) / WHEELBASE
+"""Steering limit of the kinematic single-track model, ``tan(delta_max) / l_wb`` ~ 0.705 [1/m]
+(a turning radius of 1.42 m at the rear axle)."""
+
 _NOT_NUMBERS = frozenset({"lane_change_durations", "lane_change_delays", "solver", "weights"})
 """The fields of :class:`PlannerConfig` that are not plain numbers."""
 
@@ -60,7 +69,11 @@ class PlannerConfig:
     max_decel: float = 5.0
     """Maximum longitudinal deceleration (positive number) [m/s^2]."""
     max_lat_accel: float = 1.5
-    """Maximum absolute lateral acceleration [m/s^2]."""
+    """Maximum absolute lateral acceleration [m/s^2]; on a curved road it bounds the acceleration
+    normal to the road, ``kappa speed^2 (1 - kappa d) + lat_accel`` (see docs/geometry.md)."""
+    max_curvature: float = DEFAULT_MAX_CURVATURE
+    """Steering limit: maximum absolute curvature of the driven path [1/m]
+    (:data:`DEFAULT_MAX_CURVATURE`, a BMW 320i)."""
     min_distance: float = 2.0
     """Standstill part d0 of the safe distance d0 + time_headway * speed [m]."""
     time_headway: float = 0.6
@@ -118,6 +131,7 @@ class PlannerConfig:
             "max_accel",
             "max_decel",
             "max_lat_accel",
+            "max_curvature",
             "sensor_range",
         )
         for name in positive:

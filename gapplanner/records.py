@@ -10,12 +10,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gapplanner._checks import is_int, is_real
 from gapplanner.errors import PlannerInputError
+
+if TYPE_CHECKING:
+    from gapplanner.frenet import CartesianTrajectory
+    from gapplanner.road import Road
 
 FloatArray = NDArray[np.float64]
 
@@ -263,6 +268,8 @@ class PlanResult:
     """Manoeuvre candidates evaluated in this cycle."""
     stats: dict[str, float] = field(default_factory=dict)
     """Free-form timing/diagnostic figures."""
+    road: Road | None = None
+    """The road the plan was made on (for :meth:`cartesian`); ``None`` if not recorded."""
 
     @property
     def reachable(self) -> tuple[GapPlan, ...]:
@@ -296,3 +303,26 @@ class PlanResult:
         if plan is None or plan.trajectory is None:
             return self.fallback
         return plan.trajectory
+
+    def cartesian(self, trajectory: Trajectory) -> CartesianTrajectory:
+        """``trajectory`` (one of this result's) in the plane of :attr:`road`: t, x, y, heading,
+        curvature, speed, accel, each (N+1,) (see :mod:`gapplanner.frenet`).
+
+        Raises:
+            PlannerInputError: ``field="road"`` when no road was recorded or it has no reference
+                path, or naming the array of ``trajectory`` that is inconsistent.
+        """
+        if self.road is None:
+            raise PlannerInputError("road", "this PlanResult records no road to convert with")
+        from gapplanner.frenet import trajectory_to_cartesian  # scipy.interpolate only when needed
+
+        return trajectory_to_cartesian(self.road, trajectory)
+
+    def cartesian_to(self, gap_id: GapId) -> CartesianTrajectory:
+        """:meth:`cartesian` of :meth:`trajectory_to` ``gap_id`` (the fallback when that gap is
+        absent or unreachable).
+
+        Raises:
+            PlannerInputError: ``gap_id`` is not a well-formed :class:`GapId`, or as :meth:`cartesian`.
+        """
+        return self.cartesian(self.trajectory_to(gap_id))

@@ -4,21 +4,28 @@
 positive to the left. Lanes are numbered from the right: 0 is the rightmost lane
 (the paper's "right, middle, left" = 0, 1, 2).
 
-The planner only talks to the :class:`Road` protocol, so a curved reference line can be
-added later without touching the planning code.
+The planner only talks to the :class:`Road` protocol. :class:`StraightRoad` is the ``kappa = 0``
+case of the geometric interface that :class:`gapplanner.curved_road.CurvedRoad` implements for
+curved roads (``reference``, ``is_straight``, ``curvature``, ``lane_exists``,
+``lane_boundary_obstacles``); docs/geometry.md describes the frames.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gapplanner._checks import is_int, is_real, plain
 from gapplanner.errors import PlannerConfigError
+
+if TYPE_CHECKING:
+    from gapplanner.records import ObjectState
+    from gapplanner.reference_path import ReferencePath
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -113,6 +120,33 @@ class StraightRoad:
     def width(self) -> float:
         """Total road width [m]."""
         return self.n_lanes * self.lane_width
+
+    @property
+    def is_straight(self) -> bool:
+        """Always True: the reference line is straight."""
+        return True
+
+    @property
+    def reference(self) -> ReferencePath:
+        """The right road edge as a path: the unbounded straight line along +x from (0, 0), so
+        ``x = s`` and ``y = d``."""
+        from gapplanner.reference_path import ReferencePath  # scipy.interpolate only when needed
+
+        return ReferencePath.straight()
+
+    def curvature(self, s: FloatArray) -> FloatArray:
+        """Curvature of the reference at ``s`` (any shape) [m]: zeros of that shape [1/m]."""
+        return np.zeros(np.shape(s))
+
+    def lane_exists(self, lane: int, s: float) -> bool:
+        """Whether ``lane`` exists at ``s`` [m]: every lane runs the whole road."""
+        return self.is_lane(lane)
+
+    def lane_boundary_obstacles(
+        self, s_min: float, s_max: float, around: Sequence[object] = ()
+    ) -> list[ObjectState]:
+        """No lane starts or ends on a straight road: always ``[]``."""
+        return []
 
 
 def lane_of_many(road: Road, d: FloatArray) -> IntArray:
