@@ -12,7 +12,10 @@ jerk-minimising, safety-checked trajectory to each, and reports which gaps are r
 
 The Kalman tracker (``Detection``, ``TrackerConfig``, ``KalmanTracker``, ``Track``) is exported
 too, imported on first use: filterpy and scipy.stats take about as long to import as the
-planner itself.
+planner itself. So are the curved-road geometry (``ReferencePath``, ``CurvedRoad``,
+``CartesianState``, ``CartesianTrajectory``, ``FrenetState``, ``cartesian_to_frenet``,
+``frenet_to_cartesian``, ``trajectory_to_cartesian``, ``curvature_feasible``; scipy.interpolate),
+see docs/geometry.md.
 """
 
 from typing import TYPE_CHECKING
@@ -41,26 +44,57 @@ from gapplanner.solvers import QPSolution, QPSolver, available_solvers, make_sol
 from gapplanner.validation import Scene, objects_from_arrays, validate_inputs
 
 if TYPE_CHECKING:
+    from gapplanner.curvature import curvature_feasible
+    from gapplanner.curved_road import CurvedRoad
+    from gapplanner.frenet import (
+        CartesianState,
+        CartesianTrajectory,
+        FrenetState,
+        cartesian_to_frenet,
+        frenet_to_cartesian,
+        trajectory_to_cartesian,
+    )
+    from gapplanner.reference_path import ReferencePath
     from gapplanner.tracking import Detection, KalmanTracker, Track, TrackerConfig
 
 _TRACKING_NAMES = ("Detection", "KalmanTracker", "Track", "TrackerConfig")
+_GEOMETRY_MODULES = {
+    "CartesianState": "frenet",
+    "CartesianTrajectory": "frenet",
+    "FrenetState": "frenet",
+    "cartesian_to_frenet": "frenet",
+    "frenet_to_cartesian": "frenet",
+    "trajectory_to_cartesian": "frenet",
+    "curvature_feasible": "curvature",
+    "CurvedRoad": "curved_road",
+    "ReferencePath": "reference_path",
+}
+"""Public geometry names and the submodule each is imported from on first use."""
 
 
 def __getattr__(name: str) -> object:
-    """The tracker's public names, imported from :mod:`gapplanner.tracking` on first use."""
+    """The tracker's and the geometry's public names, imported from their modules on first use."""
     if name in _TRACKING_NAMES:
         from gapplanner import tracking
 
         return getattr(tracking, name)
+    if name in _GEOMETRY_MODULES:
+        import importlib
+
+        return getattr(importlib.import_module(f"gapplanner.{_GEOMETRY_MODULES[name]}"), name)
     raise AttributeError(f"module 'gapplanner' has no attribute {name!r}")
 
 
 __all__ = [
     "GAP_FEATURE_NAMES",
+    "CartesianState",
+    "CartesianTrajectory",
     "CostTerms",
     "CostWeights",
+    "CurvedRoad",
     "Detection",
     "EgoState",
+    "FrenetState",
     "Gap",
     "GapFeatures",
     "GapId",
@@ -76,6 +110,7 @@ __all__ = [
     "PlannerInputError",
     "QPSolution",
     "QPSolver",
+    "ReferencePath",
     "Road",
     "Scene",
     "StraightRoad",
@@ -85,12 +120,16 @@ __all__ = [
     "available_solvers",
     "braking_trajectory",
     "candidate_lanes",
+    "cartesian_to_frenet",
     "current_gap_id",
+    "curvature_feasible",
     "enumerate_gaps",
+    "frenet_to_cartesian",
     "make_solver",
     "objects_from_arrays",
     "planning_grid",
     "predict_constant_velocity",
+    "trajectory_to_cartesian",
     "ttc_thw",
     "validate_inputs",
 ]
