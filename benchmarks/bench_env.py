@@ -1,149 +1,308 @@
 """Benchmark of the SUMO highway environment; prints ONE JSON object.
 
-* ``planner_in_loop``: options mode with a random policy (the paper's data collection) on
-  seeded scenes of 10, 40 and 80 vehicles: simulated seconds per wall second, decisions
-  (transitions) per second, SUMO steps per second;
-* ``plain_sumo``: the same scenes stepped by SUMO alone (SUMO-driven ego, no planner, no
-  observation): simulated seconds per wall second; ``ratio`` = planner-in-loop / plain;
-* ``critical_scenarios``: time to the 1000 m goal of the paper's two critical scenes for a
-  stay-in-gap agent, the long-term strategy of the paper and the SUMO (IDM) ego;
-* ``collection``: random-policy collection on the training distribution (0..70 vehicles)
-  with 1 and with 2 worker processes run side by side, and the projected wall time for
-  5e5 transitions with 2 workers (measured, and from the workers' CPU time as if each had a
-  free core: the 2-core machine is shared with other jobs).
+Top-level figures, each against its baseline measured in the same run:
 
-Every rate is also given per CPU second of the measuring process (``*_cpu_s``): on a shared
-machine wall-clock rates fall with the load, CPU-time rates much less.
+* ``env_ratio_80``: simulated seconds per wall second of the environment with the planner in
+  the loop (options mode, random policy: the paper's data collection) divided by the same for
+  *plain SUMO* on the same 80-vehicle scenes, the two measured back to back, scene by scene,
+  in one process. Plain SUMO = :class:`sim.world.HighwayWorld` stepping SUMO with the
+  SUMO-driven (IDM) ego: SUMO's step, the context-subscription read and the collision check;
+  no planner, no ego control, no observation (``plain_sumo_definition``).
+  ``env_ratio_80_cpu`` is the same ratio from CPU time (less sensitive to a shared machine).
+* ``speedup_2_vs_1``: transitions per second of a real collection
+  (:func:`rlselect.collect.collect`, default ``CollectConfig``: options mode, random policy,
+  0..70 vehicles) with 2 workers over the same with 1 worker, into temporary directories.
+* ``projected_hours_5e5_transitions_2_workers``: 5e5 transitions at the 2-worker run's
+  throughput (wall time including the workers' start-up), linear in transitions
+  (``projection`` says from how many); ``..._2_free_cores`` is the projection from the CPU
+  time the collection's processes used, as if each worker had a core of its own.
 
-Run: ``.venv/bin/python benchmarks/bench_env.py`` (about 1.5 minutes on 2 cores; ``--help``
-for the options, whose defaults are the run above).
+Details: ``planner_in_loop`` and ``plain_sumo`` for every ``--sizes`` count, ``profile_80``
+(one 80-vehicle episode split into time in the planner, in libsumo calls and in ``sim``'s
+own Python, plus cProfile's top functions), ``collection`` and ``critical_scenarios`` (time to
+the 1000 m goal of the paper's two critical scenes for three scripted agents).
+
+Run: ``.venv/bin/python benchmarks/bench_env.py`` (about 2 minutes on 2 free cores; ``--help``
+for the options, whose defaults are that run; ``--transitions 50000`` for the full-size
+collection measurement).
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import multiprocessing as mp
+import os
 import platform
+import pstats
+import tempfile
+import threading
 import time
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 SIM_SECONDS = 40.0
 """Simulated time per measured episode [s]."""
-SCENES = (0, 1)
-"""Scene seeds per vehicle count."""
+SCENES = 2
+"""Scenes (seeds 1000 + 0..N-1) per vehicle count."""
 SIZES = (10, 40, 80)
 """Vehicle counts of the planner-in-loop and plain-SUMO scenes."""
-COLLECTION_SECONDS = 20.0
-"""Wall time of each collection run (1 worker, then 2) [s]."""
+TRANSITIONS = 2000
+"""Transitions of the 2-worker collection run (the issue's full size: 50000)."""
+TARGET_TRANSITIONS = 500_000
+"""The dataset size of the projection."""
+PLAIN_SUMO_DEFINITION = (
+    "sim.world.HighwayWorld(HighwayConfig(mode='sumo')).step() on the same scenes "
+    "(sim.scenarios.random(n, 1000 + i)) with the SUMO-driven (IDM) ego: SUMO's step, the "
+    "context-subscription read and the collision check; no planner, no ego control, no observation"
+)
 
 
-def _planner_in_loop(
-    n: int, sim_seconds: float = SIM_SECONDS, scenes: tuple[int, ...] = SCENES
-) -> dict[str, float]:
+def _random_episode(env: Any, scenario: Any, rng: np.random.Generator) -> dict[str, Any]:
+    """One options-mode episode with uniform random choices; its last info."""
+    obs, info = env.reset(options={"scenario": scenario})
+    done = False
+    decisions = 0
+    while not done:
+        action = int(rng.choice(np.flatnonzero(obs["action_mask"])))
+        obs, _, terminated, truncated, info = env.step(action)
+        decisions += 1
+        done = terminated or truncated
+    info["decisions"] = decisions
+    return info
+
+
+def _env_vs_plain(n: int, sim_seconds: float, scenes: int) -> dict[str, dict[str, float]]:
+    """Planner in the loop and plain SUMO on the same scenes, alternating scene by scene."""
+    from sim.config import HighwayConfig
+    from sim.env import HighwayEnv
+    from sim.scenarios import random
+    from sim.world import HighwayWorld
+
+    env = HighwayEnv(HighwayConfig(episode_duration=sim_seconds))
+    world = HighwayWorld(HighwayConfig(mode="sumo", episode_duration=sim_seconds))
+    n_steps = round(sim_seconds / world.config.step_length)
+    loop = {"sim": 0.0, "wall": 0.0, "cpu": 0.0, "decisions": 0.0, "steps": 0.0}
+    plain = {"sim": 0.0, "wall": 0.0, "cpu": 0.0}
+    for seed in range(scenes):
+        scenario = random(n, 1000 + seed)
+        world.reset(scenario, ego_mode="sumo")
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(n_steps):
+            world.step()
+        plain["wall"] += time.perf_counter() - t0
+        plain["cpu"] += time.process_time() - c0
+        plain["sim"] += world.time
+        world.close()  # libsumo runs one simulation per process
+        t0, c0 = time.perf_counter(), time.process_time()
+        info = _random_episode(env, scenario, np.random.default_rng(seed))
+        loop["wall"] += time.perf_counter() - t0
+        loop["cpu"] += time.process_time() - c0
+        loop["sim"] += info["time"]
+        loop["decisions"] += info["decisions"]
+        loop["steps"] += round(info["time"] / env.config.step_length)
+        env.close()
+    env.world.cleanup()
+    world.cleanup()
+    return {
+        "planner_in_loop": {
+            "sim_s_per_wall_s": loop["sim"] / loop["wall"],
+            "sim_s_per_cpu_s": loop["sim"] / loop["cpu"],
+            "decisions_per_s": loop["decisions"] / loop["wall"],
+            "steps_per_s": loop["steps"] / loop["wall"],
+            "ms_cpu_per_step": 1e3 * loop["cpu"] / loop["steps"],
+            "mean_option_s": loop["sim"] / loop["decisions"],
+        },
+        "plain_sumo": {
+            "sim_s_per_wall_s": plain["sim"] / plain["wall"],
+            "sim_s_per_cpu_s": plain["sim"] / plain["cpu"],
+            "ms_cpu_per_step": 1e3 * plain["cpu"] * world.config.step_length / plain["sim"],
+        },
+    }
+
+
+def _timed(fn: Callable[..., Any], totals: dict[str, float], key: str) -> Callable[..., Any]:
+    """``fn`` that adds its CPU time to ``totals[key]`` [s]."""
+
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        c0 = time.process_time()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            totals[key] += time.process_time() - c0
+
+    return wrapper
+
+
+def _profile(n: int, sim_seconds: float, seed: int = 0, top: int = 12) -> dict[str, Any]:
+    """One ``n``-vehicle episode split by CPU time into the planner (``plan``, ``plan_gap``,
+    ``conflicts``), libsumo calls (every call through ``SumoRuntime.call``, the step included)
+    and the rest (``sim``'s own Python: reads, actuation, sensor, metrics, observations), then
+    the same episode under cProfile (top functions by own time)."""
     from sim.config import HighwayConfig
     from sim.env import HighwayEnv
     from sim.scenarios import random
 
     env = HighwayEnv(HighwayConfig(episode_duration=sim_seconds))
-    sim_time = wall = cpu = 0.0
-    decisions = steps = 0
-    for seed in scenes:
-        rng = np.random.default_rng(seed)
-        obs, _ = env.reset(options={"scenario": random(n, 1000 + seed)})
-        t0, c0 = time.perf_counter(), time.process_time()
-        done = False
-        while not done:
-            a = int(rng.choice(np.flatnonzero(obs["action_mask"])))
-            obs, _, term, trunc, info = env.step(a)
-            decisions += 1
-            done = term or trunc
-        wall += time.perf_counter() - t0
-        cpu += time.process_time() - c0
-        sim_time += info["time"]
-        steps += round(info["time"] / env.config.step_length)
+    scenario = random(n, 1000 + seed)
+    totals = {"planner": 0.0, "libsumo": 0.0, "libsumo_step": 0.0}
+    runtime = env.world.runtime
+    call = runtime.call
+
+    def sumo_call(fn: Callable[..., Any], *args: object) -> Any:
+        c0 = time.process_time()
+        try:
+            return call(fn, *args)
+        finally:
+            dt = time.process_time() - c0
+            totals["libsumo"] += dt
+            if getattr(fn, "__name__", "") == "simulationStep":
+                totals["libsumo_step"] += dt
+
+    _random_episode(env, random(n, 999), np.random.default_rng(seed))  # warm-up
+    planner = env.planner
+    originals = {name: getattr(planner, name) for name in ("plan", "plan_gap", "conflicts")}
+    for name, fn in originals.items():
+        setattr(planner, name, _timed(fn, totals, "planner"))
+    runtime.call = sumo_call  # type: ignore[method-assign]
+    c0 = time.process_time()
+    info = _random_episode(env, scenario, np.random.default_rng(seed))
+    cpu = time.process_time() - c0
+    for name, fn in originals.items():
+        setattr(planner, name, fn)
+    runtime.call = call  # type: ignore[method-assign]
+    steps = round(info["time"] / env.config.step_length)
+    rest = cpu - totals["planner"] - totals["libsumo"]
+    profiler = cProfile.Profile(time.process_time)
+    profiler.enable()
+    _random_episode(env, scenario, np.random.default_rng(seed))
+    profiler.disable()
     env.close()
+    env.world.cleanup()
+    stats = pstats.Stats(profiler)
+    rows = sorted(stats.stats.items(), key=lambda item: -item[1][2])[:top]  # type: ignore[attr-defined]
     return {
-        "sim_s_per_wall_s": sim_time / wall,
-        "decisions_per_s": decisions / wall,
-        "steps_per_s": steps / wall,
-        "sim_s_per_cpu_s": sim_time / cpu,
-        "decisions_per_cpu_s": decisions / cpu,
-        "mean_option_s": sim_time / decisions,
+        "vehicles": n,
+        "steps": steps,
+        "decisions": info["decisions"],
+        "ms_cpu_per_step": {
+            "total": 1e3 * cpu / steps,
+            "planner": 1e3 * totals["planner"] / steps,
+            "libsumo": 1e3 * totals["libsumo"] / steps,
+            "libsumo_simulation_step": 1e3 * totals["libsumo_step"] / steps,
+            "sim_python": 1e3 * rest / steps,
+        },
+        "share": {
+            "planner": totals["planner"] / cpu,
+            "libsumo": totals["libsumo"] / cpu,
+            "sim_python": rest / cpu,
+        },
+        "cprofile_top_own_time": [
+            {
+                "function": f"{Path(file).name}:{line}({name})",
+                "calls": int(calls),
+                "own_s": round(own, 4),
+                "cumulative_s": round(cumulative, 4),
+            }
+            for (file, line, name), (_, calls, own, cumulative, _) in rows
+        ],
     }
 
 
-def _plain_sumo(
-    n: int, sim_seconds: float = SIM_SECONDS, scenes: tuple[int, ...] = SCENES
-) -> dict[str, float]:
-    from sim.config import HighwayConfig
-    from sim.scenarios import random
-    from sim.world import HighwayWorld
+class _CpuSampler:
+    """CPU time [s] of this process and all its descendants, sampled every ``period`` seconds
+    (a descendant that lives shorter than a period is missed)."""
 
-    world = HighwayWorld(HighwayConfig(mode="sumo", episode_duration=sim_seconds))
-    sim_time = wall = cpu = 0.0
-    n_steps = round(sim_seconds / world.config.step_length)
-    for seed in scenes:
-        world.reset(random(n, 1000 + seed), ego_mode="sumo")
-        t0, c0 = time.perf_counter(), time.process_time()
-        for _ in range(n_steps):
-            world.step()
-        wall += time.perf_counter() - t0
-        cpu += time.process_time() - c0
-        sim_time += world.time
-    world.cleanup()
-    return {"sim_s_per_wall_s": sim_time / wall, "sim_s_per_cpu_s": sim_time / cpu}
+    def __init__(self, period: float = 0.5) -> None:
+        import psutil
 
+        self._psutil = psutil
+        self._me = psutil.Process()
+        self._period = period
+        self._seen: dict[int, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        t = self._me.cpu_times()
+        self._own0 = t.user + t.system
 
-def _collect(args: tuple[int, float]) -> tuple[int, float, float, float]:
-    """Worker: random-policy collection for ``seconds`` of wall time;
-    (transitions, wall s, sim s, cpu s)."""
-    worker, seconds = args
-    from sim.config import HighwayConfig
-    from sim.env import HighwayEnv
+    def _sample(self) -> None:
+        for child in self._me.children(recursive=True):
+            try:
+                t = child.cpu_times()
+            except (self._psutil.NoSuchProcess, self._psutil.AccessDenied):
+                continue
+            self._seen[child.pid] = t.user + t.system
 
-    env = HighwayEnv(HighwayConfig(episode_duration=60.0))
-    rng = np.random.default_rng(worker)
-    transitions, sim_time = 0, 0.0
-    t0, c0 = time.perf_counter(), time.process_time()
-    episode = 0
-    while time.perf_counter() - t0 < seconds:
-        obs, _ = env.reset(seed=10_000 * worker + episode)
-        episode += 1
-        done = False
-        while not done and time.perf_counter() - t0 < seconds:
-            a = int(rng.choice(np.flatnonzero(obs["action_mask"])))
-            obs, _, term, trunc, info = env.step(a)
-            transitions += 1
-            sim_time += info["duration"]
-            done = term or trunc
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    env.close()
-    return transitions, wall, sim_time, cpu
+    def _run(self) -> None:
+        while not self._stop.wait(self._period):
+            self._sample()
+
+    def __enter__(self) -> _CpuSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    @property
+    def cpu_s(self) -> float:
+        """CPU time used so far by this process (since the start) and its descendants."""
+        t = self._me.cpu_times()
+        return t.user + t.system - self._own0 + sum(self._seen.values())
 
 
-def _collection(seconds: float) -> dict[str, Any]:
-    ctx = mp.get_context("spawn")
-    out: dict[str, Any] = {}
-    for workers in (1, 2):
-        with ctx.Pool(workers) as pool:
-            res = pool.map(_collect, [(w, seconds) for w in range(workers)])
-        rate = sum(r[0] / r[1] for r in res)
-        out[f"workers_{workers}"] = {
-            "transitions_per_s": rate,
-            "sim_s_per_wall_s": sum(r[2] / r[1] for r in res),
-            "transitions_per_cpu_s_per_worker": sum(r[0] for r in res) / sum(r[3] for r in res),
-            "cpu_share": sum(r[3] for r in res) / sum(r[1] for r in res),
-        }
-    rate2 = out["workers_2"]["transitions_per_s"]
-    out["speedup_2_vs_1"] = rate2 / out["workers_1"]["transitions_per_s"]
-    out["projected_hours_5e5_transitions_2_workers"] = 5e5 / rate2 / 3600.0
-    # The same projection if both workers had a whole core each (the machine is shared).
-    per_cpu = out["workers_2"]["transitions_per_cpu_s_per_worker"]
-    out["projected_hours_5e5_transitions_2_free_cores"] = 5e5 / (2.0 * per_cpu) / 3600.0
-    return out
+def _collect_once(workers: int, transitions: int, root: str) -> dict[str, float]:
+    from rlselect.collect import CollectConfig, collect
+
+    load0 = os.getloadavg()[0]
+    with _CpuSampler() as sampler:
+        result = collect(
+            CollectConfig(
+                out=str(Path(root) / f"workers_{workers}"), transitions=transitions, workers=workers
+            ),
+            progress=False,
+        )
+    cpu = sampler.cpu_s
+    return {
+        "transitions": result.new_transitions,
+        "episodes": result.episodes,
+        "failed": result.failed,
+        "wall_s": result.wall_s,
+        "startup_s": result.startup_s,
+        "transitions_per_s": result.new_transitions / result.wall_s,
+        "transitions_per_s_after_startup": result.new_transitions / (result.wall_s - result.startup_s),
+        "cpu_s": cpu,
+        "transitions_per_cpu_s": result.new_transitions / cpu,
+        "cpu_share_of_2_cores": cpu / (2.0 * result.wall_s),
+        "load_average_1min_before": load0,
+        "load_average_1min_after": os.getloadavg()[0],
+    }
+
+
+def _collection(transitions: int, baseline_transitions: int) -> dict[str, Any]:
+    """1-worker then 2-worker collection into temporary directories."""
+    with tempfile.TemporaryDirectory(prefix="bench-env-collect-") as root:
+        one = _collect_once(1, baseline_transitions, root)
+        two = _collect_once(2, transitions, root)
+    hours = TARGET_TRANSITIONS / two["transitions_per_s"] / 3600.0
+    free = TARGET_TRANSITIONS / (2.0 * two["transitions_per_cpu_s"]) / 3600.0
+    return {
+        "workers_1": one,
+        "workers_2": two,
+        "speedup_2_vs_1": two["transitions_per_s"] / one["transitions_per_s"],
+        "projected_hours_5e5_transitions_2_workers": hours,
+        "projected_hours_5e5_transitions_2_free_cores": free,
+        "projection": (
+            f"linear in transitions from a measured run of {int(two['transitions'])} transitions "
+            "(2 workers, wall time including worker start-up); free cores: from the CPU time of "
+            "the collecting process and its descendants, as if each worker had a core of its own"
+        ),
+    }
 
 
 def _critical() -> dict[str, Any]:
@@ -196,18 +355,30 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--scenes",
         type=int,
-        default=len(SCENES),
-        help="scenes (seeds 0..N-1) per vehicle count (%(default)s)",
+        default=SCENES,
+        help="scenes (seeds 1000 + 0..N-1) per vehicle count (%(default)s)",
     )
     parser.add_argument(
-        "--sizes", type=int, nargs="+", default=list(SIZES), metavar="N", help="vehicle counts (%(default)s)"
+        "--sizes",
+        type=int,
+        nargs="+",
+        default=list(SIZES),
+        metavar="N",
+        help="vehicle counts, 80 among them (%(default)s)",
     )
     parser.add_argument(
-        "--collection-seconds",
-        type=float,
-        default=COLLECTION_SECONDS,
-        help="wall time of each collection run [s] (%(default)s)",
+        "--transitions",
+        type=int,
+        default=TRANSITIONS,
+        help="transitions of the 2-worker collection run (%(default)s; the full-size measurement: 50000)",
     )
+    parser.add_argument(
+        "--baseline-transitions",
+        type=int,
+        default=None,
+        help="transitions of the 1-worker collection run (default: --transitions)",
+    )
+    parser.add_argument("--no-critical", action="store_true", help="skip the critical scenarios")
     args = parser.parse_args(argv)
     if not args.sim_seconds > 0:
         parser.error(f"--sim-seconds must be > 0, got {args.sim_seconds}")
@@ -215,37 +386,56 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error(f"--scenes must be >= 1, got {args.scenes}")
     if min(args.sizes) < 0:
         parser.error(f"--sizes must be >= 0 vehicles, got {args.sizes}")
-    if not args.collection_seconds > 0:
-        parser.error(f"--collection-seconds must be > 0, got {args.collection_seconds}")
+    if 80 not in args.sizes:
+        parser.error(f"--sizes must include 80 (env_ratio_80), got {args.sizes}")
+    if args.transitions < 1:
+        parser.error(f"--transitions must be >= 1, got {args.transitions}")
+    if args.baseline_transitions is None:
+        args.baseline_transitions = args.transitions
+    if args.baseline_transitions < 1:
+        parser.error(f"--baseline-transitions must be >= 1, got {args.baseline_transitions}")
     return args
 
 
 def main() -> None:
     args = parse_args()
-    scenes = tuple(range(args.scenes))
-    t_start = time.perf_counter()
-    result: dict[str, Any] = {
-        "machine": {"python": platform.python_version(), "cpus": mp.cpu_count()},
-        "sim_seconds_per_episode": args.sim_seconds,
-        "scenes_per_count": len(scenes),
-        "planner_in_loop": {},
-        "plain_sumo": {},
-        "ratio_planner_vs_plain": {},
-        "ratio_planner_vs_plain_cpu": {},
-    }
-    for n in args.sizes:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(1) as pool:  # a fresh process per measurement: one libsumo each
-            loop = pool.apply(_planner_in_loop, (n, args.sim_seconds, scenes))
-            plain = pool.apply(_plain_sumo, (n, args.sim_seconds, scenes))
-        result["planner_in_loop"][str(n)] = loop
-        result["plain_sumo"][str(n)] = plain
-        result["ratio_planner_vs_plain"][str(n)] = loop["sim_s_per_wall_s"] / plain["sim_s_per_wall_s"]
-        result["ratio_planner_vs_plain_cpu"][str(n)] = loop["sim_s_per_cpu_s"] / plain["sim_s_per_cpu_s"]
-    result["collection"] = _collection(seconds=args.collection_seconds)
+    t_start, load_start = time.perf_counter(), os.getloadavg()[0]
     ctx = mp.get_context("spawn")
+    details: dict[str, Any] = {"planner_in_loop": {}, "plain_sumo": {}, "ratio": {}, "ratio_cpu": {}}
+    for n in args.sizes:
+        with ctx.Pool(1) as pool:  # a fresh process per count: one libsumo each
+            res = pool.apply(_env_vs_plain, (n, args.sim_seconds, args.scenes))
+        loop, plain = res["planner_in_loop"], res["plain_sumo"]
+        details["planner_in_loop"][str(n)] = loop
+        details["plain_sumo"][str(n)] = plain
+        details["ratio"][str(n)] = loop["sim_s_per_wall_s"] / plain["sim_s_per_wall_s"]
+        details["ratio_cpu"][str(n)] = loop["sim_s_per_cpu_s"] / plain["sim_s_per_cpu_s"]
     with ctx.Pool(1) as pool:
-        result["critical_scenarios"] = pool.apply(_critical)
+        details["profile_80"] = pool.apply(_profile, (80, args.sim_seconds))
+    collection = _collection(args.transitions, args.baseline_transitions)
+    result: dict[str, Any] = {
+        "env_ratio_80": details["ratio"]["80"],
+        "env_ratio_80_cpu": details["ratio_cpu"]["80"],
+        "speedup_2_vs_1": collection["speedup_2_vs_1"],
+        "projected_hours_5e5_transitions_2_workers": collection["projected_hours_5e5_transitions_2_workers"],
+        "projected_hours_5e5_transitions_2_free_cores": collection[
+            "projected_hours_5e5_transitions_2_free_cores"
+        ],
+        "projection": collection["projection"],
+        "plain_sumo_definition": PLAIN_SUMO_DEFINITION,
+        "machine": {
+            "python": platform.python_version(),
+            "cpus": mp.cpu_count(),
+            "load_average_1min_at_start": load_start,
+        },
+        "sim_seconds_per_episode": args.sim_seconds,
+        "scenes_per_count": args.scenes,
+        **details,
+        "collection": collection,
+    }
+    if not args.no_critical:
+        with ctx.Pool(1) as pool:
+            result["critical_scenarios"] = pool.apply(_critical)
     result["benchmark_wall_s"] = time.perf_counter() - t_start
     print(json.dumps(result, indent=2, sort_keys=False))
 
