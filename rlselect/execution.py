@@ -99,8 +99,8 @@ def ray_session(execution: Execution) -> Iterator[Any]:
         return
     address = execution.cluster_address()
     common: dict[str, Any] = {"log_to_driver": False, "logging_level": "ERROR"}
-    if address is None:
-        ray.init(num_cpus=execution.workers, include_dashboard=False, **common)
+    if address is None:  # "local": a new instance, never one that `ray start` left on this machine
+        ray.init(address="local", num_cpus=execution.workers, include_dashboard=False, **common)
     else:
         ray.init(address=address, **common)
     try:

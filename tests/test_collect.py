@@ -1,7 +1,9 @@
-"""Parallel collection with a test double env: resume, SIGKILLed workers, failures, policies.
+"""Collection in process (``workers=0``) with a test double env: resume, the prefix rule,
+failures, policies, branches, rollout labels.
 
-``fake_highway_env`` (tests/) stands in for ``sim/Highway-v0``; the real-SUMO smoke run is
-marked ``sumo``.
+``fake_highway_env`` (tests/) stands in for ``sim/Highway-v0``; the real-SUMO runs are marked
+``sumo``. Collection on Ray (actors, crashes, a killed driver, a 2-node cluster):
+``tests/test_collect_ray.py``.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ FAKE = "fake_highway_env:make_env"
 
 
 def _config(out: Path, n: int, **kw: Any) -> CollectConfig:
-    return CollectConfig(out=str(out), transitions=n, workers=2, env_factory=FAKE, **kw)
+    return CollectConfig(out=str(out), transitions=n, workers=0, env_factory=FAKE, **kw)
 
 
 def _single_episode(config: CollectConfig, index: int, tmp: Path) -> dict[str, np.ndarray]:
@@ -103,28 +105,6 @@ def test_resume_skips_committed_episodes(tmp_path: Path) -> None:
         collect(_config(root, 80, seed=1), progress=False)
 
 
-def test_same_command_same_dataset_whatever_the_workers_timing(tmp_path: Path) -> None:
-    """Episode 1 is slow, so two workers commit 2, 3, ... before it and cross the target
-    without it; the dataset still ends at the episode prefix a single worker gives."""
-    base = _config(tmp_path / "one", 12)
-    slow = {"slow_episode_seed": episode_task(base, 1).seed, "slow_episode_sleep_s": 1.0}
-    one = collect(replace(base, workers=1), progress=False)
-    two = collect(_config(tmp_path / "two", 12, env_overrides=slow), progress=False)
-    assert two.dropped >= 1  # the second worker ran past the prefix while episode 1 ran
-    first, second = read_manifest(tmp_path / "one"), verify_dataset(tmp_path / "two")
-    assert first.episodes == second.episodes == frozenset(range(len(first.chunks)))
-    assert one.transitions == two.transitions == first.total
-    listed = {Path(c.file).name for c in second.chunks}
-    unlisted = {p.name for p in (tmp_path / "two" / "chunks").iterdir()} - listed
-    assert len(unlisted) <= 1  # dropped files are deleted; a worker stopped after writing
-    # its chunk but before the commit may leave one file that no manifest lists
-    a, b = load_transitions(tmp_path / "one"), load_transitions(tmp_path / "two")
-    for x, y in zip(a.obs, b.obs, strict=True):
-        np.testing.assert_array_equal(x, y)
-    np.testing.assert_array_equal(a.action, b.action)
-    np.testing.assert_array_equal(a.reward, b.reward)
-
-
 @given(
     counts=st.lists(st.integers(0, 5), min_size=1, max_size=12),
     target=st.integers(1, 20),
@@ -160,26 +140,6 @@ def test_a_smaller_target_keeps_what_earlier_runs_committed(tmp_path: Path) -> N
     assert read_manifest(root).total == big.transitions
 
 
-def test_sigkilled_worker_loses_nothing_and_episode_is_redone(tmp_path: Path) -> None:
-    root = tmp_path / "ds"
-    flag = tmp_path / "killed"
-    base = _config(root, 50)
-    victim = episode_task(base, 3)
-    overrides = {"kill_episode_seed": victim.seed, "kill_flag": str(flag), "step_sleep_s": 0.01}
-    config = _config(root, 50, env_overrides=overrides)
-    result = collect(config, progress=False)
-    assert flag.exists()  # the worker really died (SIGKILL at step 2 of episode 3)
-    assert result.worker_restarts == 1 and result.failed == 0
-    manifest = verify_dataset(root)
-    assert 3 in manifest.episodes
-    # the redone episode is exactly what its seed produces
-    record = next(c for c in manifest.chunks if c.episode == 3)
-    alone = _single_episode(config, 3, tmp_path / "alone")
-    for key, value in read_chunk(root, record).items():
-        np.testing.assert_array_equal(value, alone[key])
-    assert not list((root / "chunks").glob(".*.tmp"))
-
-
 def test_failing_episode_is_retried_then_recorded(tmp_path: Path) -> None:
     root = tmp_path / "ds"
     base = _config(root, 30)
@@ -193,7 +153,7 @@ def test_failing_episode_is_retried_then_recorded(tmp_path: Path) -> None:
 
 
 def test_unimportable_factory_is_a_clear_error(tmp_path: Path) -> None:
-    """Checked in the parent, before any worker starts or the dataset directory is made."""
+    """Checked in the driver, before any simulator starts or the dataset directory is made."""
     for spec, message in (("nope_mod:make", "cannot be imported"), ("rlselect.collect:COLLECT_MODES",
                           "is a tuple, not a function")):  # fmt: skip
         config = CollectConfig(out=str(tmp_path / "ds"), transitions=5, workers=1, env_factory=spec)
@@ -206,13 +166,13 @@ def test_sumo_env_overrides_are_checked_before_anything_starts(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """With the default SUMO factory the overrides are checked against ``HighwayConfig`` in the
-    parent: no worker (no SUMO), no dataset directory."""
+    driver: no simulator (no SUMO, no Ray), no dataset directory."""
     import rlselect.collect as collect_module
 
-    def no_worker(*args: Any) -> Any:
-        raise AssertionError("a worker was started")
+    def no_simulator(*args: Any, **kw: Any) -> Any:
+        raise AssertionError("a simulator was started")
 
-    monkeypatch.setattr(collect_module, "_start_worker", no_worker)
+    monkeypatch.setattr(collect_module, "make_pool", no_simulator)
     root = tmp_path / "ds"
     for overrides, message in (
         ({"bogus_key": 3}, "'bogus_key': HighwayConfig has no such field"),
@@ -232,7 +192,7 @@ def test_env_that_cannot_start_is_a_start_up_error_not_a_failed_episode(tmp_path
         CollectError, match=r"start-up: the env factory .* raised RuntimeError: fake simulator"
     ) as info:
         collect(config, progress=False)
-    assert "exit code" not in str(info.value)  # the worker exited cleanly; the reason is the exception
+    assert "dying" not in str(info.value)  # the simulator did not die; the reason is the exception
     assert not (tmp_path / "ds").exists()  # no episode was blamed, no empty dataset is left behind
     existing = tmp_path / "mine"
     existing.mkdir()
@@ -243,18 +203,18 @@ def test_env_that_cannot_start_is_a_start_up_error_not_a_failed_episode(tmp_path
     assert existing.is_dir() and [p.name for p in existing.iterdir()] == [".lock"]
 
 
-def test_a_complete_dataset_starts_no_worker(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A dataset that holds its episode prefix is checked and returned: no worker, no simulator."""
+def test_a_complete_dataset_starts_no_simulator(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A dataset that holds its episode prefix is checked and returned: no Ray, no simulator."""
     import rlselect.collect as collect_module
 
     root = tmp_path / "ds"
     first = collect(_config(root, 20), progress=False)
     before = read_manifest(root)
 
-    def no_worker(*args: Any) -> Any:
-        raise AssertionError("a worker was started")
+    def no_simulator(*args: Any, **kw: Any) -> Any:
+        raise AssertionError("a simulator was started")
 
-    monkeypatch.setattr(collect_module, "_start_worker", no_worker)
+    monkeypatch.setattr(collect_module, "make_pool", no_simulator)
     again = collect(_config(root, 20), progress=False)
     assert again.new_transitions == 0 and again.worker_restarts == 0
     assert (again.transitions, again.episodes) == (first.transitions, first.episodes)
@@ -263,17 +223,17 @@ def test_a_complete_dataset_starts_no_worker(tmp_path: Path, monkeypatch: pytest
     assert smaller.new_transitions == 0 and smaller.transitions == first.transitions
     with pytest.raises(CollectError, match="seed"):  # the identity is still checked
         collect(_config(root, 20, seed=1), progress=False)
-    with pytest.raises(AssertionError, match="a worker was started"):  # a larger target needs workers
+    with pytest.raises(AssertionError, match="a simulator was started"):  # a larger target needs simulators
         collect(_config(root, first.transitions + 50), progress=False)
 
 
-def _no_worker(monkeypatch: pytest.MonkeyPatch) -> None:
+def _no_simulator(monkeypatch: pytest.MonkeyPatch) -> None:
     import rlselect.collect as collect_module
 
-    def no_worker(*args: Any) -> Any:
-        raise AssertionError("a worker was started")
+    def no_simulator(*args: Any, **kw: Any) -> Any:
+        raise AssertionError("a simulator was started")
 
-    monkeypatch.setattr(collect_module, "_start_worker", no_worker)
+    monkeypatch.setattr(collect_module, "make_pool", no_simulator)
 
 
 def _files(root: Path) -> dict[str, int]:
@@ -302,9 +262,9 @@ def _keep_only(root: Path, keep: Any) -> Manifest:
 def test_a_dataset_collected_before_the_prefix_rule_is_kept_as_it_is(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Like session 14's high-level data (episode 2484 but not 2483): no marker, a hole below
-    the prefix end, the target held. Rerunning its command adds nothing, starts no worker and
-    writes nothing (the API and the CLI); its settings are still checked."""
+    """Like a high-level dataset made before the rule (episode 2484 but not 2483): no marker, a
+    hole below the prefix end, the target held. Rerunning its command adds nothing, starts no
+    simulator and writes nothing (the API and the CLI); its settings are still checked."""
     import argparse
 
     from rlselect.collect import add_arguments, run
@@ -316,7 +276,7 @@ def test_a_dataset_collected_before_the_prefix_rule_is_kept_as_it_is(
     target = manifest.total
     assert prefix_end(manifest, target) is None
     before = _files(root)
-    _no_worker(monkeypatch)
+    _no_simulator(monkeypatch)
     result = collect(_config(root, target), progress=False)
     assert (result.new_transitions, result.transitions, result.dropped) == (0, target, 0)
     assert read_manifest(root) == manifest and _files(root) == before
@@ -351,7 +311,7 @@ def test_an_interrupted_new_dataset_past_its_target_is_completed_not_kept(tmp_pa
     after = verify_dataset(root)
     end = prefix_end(after, target)
     assert end is not None and after.episodes == frozenset(range(end)) and result.dropped >= 1
-    clean = collect(replace(_config(tmp_path / "clean", target), workers=1), progress=False)
+    clean = collect(replace(_config(tmp_path / "clean", target), workers=0), progress=False)
     assert read_manifest(tmp_path / "clean").episodes == after.episodes
     assert clean.transitions == result.transitions
 
@@ -360,13 +320,13 @@ def test_an_interrupted_then_resumed_collection_equals_an_uninterrupted_one(tmp_
     """The interrupted call committed episodes 0, 2 and 3 while 1 ran; the target needs only
     0 and 1. The resumed call drops 2 and 3 although an earlier call committed them."""
     root = tmp_path / "ds"
-    collect(replace(_config(root, 40), workers=1), progress=False)
+    collect(replace(_config(root, 40), workers=0), progress=False)
     counts = {c.episode: c.count for c in read_manifest(root).chunks}
     _edit_metadata(root, "episode_end")
     _keep_only(root, {0, 2, 3})
     target = counts[0] + counts[1]
     resumed = collect(_config(root, target), progress=False)
-    clean = collect(replace(_config(tmp_path / "clean", target), workers=1), progress=False)
+    clean = collect(replace(_config(tmp_path / "clean", target), workers=0), progress=False)
     assert resumed.dropped == 2 and resumed.new_transitions == counts[1]
     assert verify_dataset(root).episodes == read_manifest(tmp_path / "clean").episodes == {0, 1}
     assert resumed.transitions == clean.transitions == target
@@ -380,17 +340,17 @@ def test_an_interrupted_then_resumed_collection_equals_an_uninterrupted_one(tmp_
     }
 
 
-def test_surplus_an_interrupted_call_left_past_a_complete_prefix_is_dropped_without_a_worker(
+def test_surplus_an_interrupted_call_left_past_a_complete_prefix_is_dropped_without_a_simulator(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Stopped after its prefix was complete but before it dropped its surplus (Ctrl-C while
-    the workers are stopped): the rerun drops it, records the end and starts no worker."""
+    the simulators are stopped): the rerun drops it, records the end and starts no simulator."""
     root = tmp_path / "ds"
-    collect(replace(_config(root, 40), workers=1), progress=False)
+    collect(replace(_config(root, 40), workers=0), progress=False)
     counts = {c.episode: c.count for c in read_manifest(root).chunks}
     _edit_metadata(root, "episode_end")
     target = counts[0] + counts[1]
-    _no_worker(monkeypatch)
+    _no_simulator(monkeypatch)
     again = collect(_config(root, target), progress=False)
     assert again.dropped == len(counts) - 2 and again.new_transitions == 0
     assert verify_dataset(root).episodes == {0, 1} and read_metadata(root)["episode_end"] == 2
@@ -422,7 +382,7 @@ def test_a_complete_dataset_is_only_read(tmp_path: Path, monkeypatch: pytest.Mon
     root = tmp_path / "ds"
     first = collect(_config(root, 20), progress=False)
     before = _files(root)
-    _no_worker(monkeypatch)
+    _no_simulator(monkeypatch)
     paths = [root, *root.rglob("*")]
     modes = {p: p.stat().st_mode for p in paths}
     read_only = os.geteuid() != 0
@@ -445,17 +405,17 @@ def test_a_complete_dataset_is_only_read(tmp_path: Path, monkeypatch: pytest.Mon
 def test_removing_an_empty_dataset_keeps_its_lock_file(tmp_path: Path) -> None:
     """The lock file is not unlinked while held: a second collector locks the same file (and is
     refused) instead of creating a new one and running beside the first."""
-    from rlselect.collect import _directory_lock, _remove_empty_dataset
+    from rlselect.collection_store import directory_lock, remove_empty_dataset
 
     root = tmp_path / "ds"
     root.mkdir()
-    with _directory_lock(root):
+    with directory_lock(root):
         write_manifest(root, Manifest())
         write_metadata(root, {"mode": "options"})
         inode = (root / ".lock").stat().st_ino
-        _remove_empty_dataset(root, remove_dir=False)
+        remove_empty_dataset(root, remove_dir=False)
         assert [p.name for p in root.iterdir()] == [".lock"] and (root / ".lock").stat().st_ino == inode
-        with pytest.raises(CollectError, match="being written by another collection"), _directory_lock(root):
+        with pytest.raises(CollectError, match="being written by another collection"), directory_lock(root):
             pass
 
 
@@ -466,8 +426,8 @@ def test_a_lock_taken_on_an_unlinked_lock_file_is_taken_again(
     created (lock file included) locks the file now at that path, not the unlinked one."""
     import builtins
 
-    import rlselect.collect as collect_module
-    from rlselect.collect import _directory_lock
+    import rlselect.collection_store as store_module
+    from rlselect.collection_store import directory_lock
 
     root = tmp_path / "ds"
     root.mkdir()
@@ -481,32 +441,32 @@ def test_a_lock_taken_on_an_unlinked_lock_file_is_taken_again(
         opened.append(path)
         return stale if len(opened) == 1 else builtins.open(path, *args, **kw)
 
-    monkeypatch.setattr(collect_module, "open", fake_open, raising=False)
-    with _directory_lock(root):
+    monkeypatch.setattr(store_module, "open", fake_open, raising=False)
+    with directory_lock(root):
         assert len(opened) == 2 and stale.closed
         monkeypatch.undo()
-        with pytest.raises(CollectError, match="another collection"), _directory_lock(root):
+        with pytest.raises(CollectError, match="another collection"), directory_lock(root):
             pass
 
 
 def test_the_parent_loop_recomputes_the_prefix_only_when_something_changed(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Slow steps: every step is a progress report that wakes the parent; prefix_end (a walk
-    over every chunk) runs on commits and task assignments, not on every wake."""
-    import rlselect.collect as collect_module
+    """Every decision is a progress report that refreshes the driver's bar; prefix_end (a walk
+    over every chunk) runs on commits and task assignments, not on every refresh."""
+    import rlselect.collection_store as store_module
 
     calls = [0]
-    real = collect_module.prefix_end
+    real = store_module.prefix_end
 
     def counted(*args: Any, **kw: Any) -> Any:
         calls[0] += 1
         return real(*args, **kw)
 
-    monkeypatch.setattr(collect_module, "prefix_end", counted)
-    config = _config(tmp_path / "ds", 12, env_overrides={"step_sleep_s": 0.3})
-    result = collect(config, progress=False)
-    started = result.episodes + result.dropped + config.workers  # at most this many assignments
+    monkeypatch.setattr(store_module, "prefix_end", counted)
+    config = _config(tmp_path / "ds", 40)
+    result = collect(config, progress=True)
+    started = result.episodes + result.dropped + 1  # at most this many assignments
     assert calls[0] <= 2 * started + 3, (calls[0], started)
 
 
@@ -633,12 +593,12 @@ def test_one_dataset_mixes_random_open_and_boxed_scenes_with_their_own_time_limi
     assert scenario.episode_duration == 40.0 and scenario.name == f"boxed_s{boxed.seed}"
 
 
-def test_a_session_11_boxed_dataset_resumes_under_the_new_field_names(tmp_path: Path) -> None:
+def test_a_steady_boxed_dataset_resumes_under_the_new_field_names(tmp_path: Path) -> None:
     root = tmp_path / "ds"
     collect(_config(root, 20, boxed_fraction=1.0), progress=False)
     meta_path = root / "metadata.json"
     meta = json.loads(meta_path.read_text())
-    # What session 11 stored: steady_boxed with the fraction under steady_fraction.
+    # What the first boxed datasets stored: steady_boxed with the fraction under steady_fraction.
     legacy = {
         k: v for k, v in meta["collect"].items() if k not in ("boxed_fraction", "steady_episode_duration")
     }
@@ -863,13 +823,3 @@ def test_real_sumo_rollout_labels(tmp_path: Path, scene: str) -> None:
     assert (arrays["reward"] > 0.0).all()
     if not random_scene:  # the scene's vehicles (2-8; boxed: 3-9), not 40 random ones, are around the ego
         assert 2 <= int(arrays["obs/vehicles_mask"][0].sum()) <= 9
-
-
-def test_stalled_worker_is_killed_and_its_episode_redone(tmp_path: Path) -> None:
-    root = tmp_path / "ds"
-    victim = episode_task(_config(root, 300), 2)
-    overrides = {"hang_episode_seed": victim.seed, "hang_flag": str(tmp_path / "hung"), "step_sleep_s": 0.01}
-    result = collect(_config(root, 300, env_overrides=overrides, stall_timeout_s=1.5), progress=False)
-    assert (tmp_path / "hung").exists()
-    assert result.worker_restarts == 1 and result.failed == 0
-    assert 2 in verify_dataset(root).episodes
