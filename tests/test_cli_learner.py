@@ -162,7 +162,7 @@ def test_train_joins_several_datasets_of_one_mode(tmp_path: Path, capsys: pytest
 def test_train_resumes_a_checkpoint_of_the_commit_ordered_rows(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """A run trained before session 15 (the loader read chunks in commit order) resumes on its
+    """A run trained before the episode-order loader (it read chunks in commit order) resumes on its
     own rows: one note line, and the same weights as an uninterrupted run on them."""
     import torch
 

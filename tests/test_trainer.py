@@ -458,7 +458,7 @@ def _write_dataset(root: Path, chunks: Sequence[tuple[int, int]], seed: int) -> 
 
 
 def test_a_checkpoint_of_the_commit_ordered_rows_resumes_bit_exactly(tmp_path: Path) -> None:
-    """Before session 15 the loader read the chunks in commit order, and checkpoints hold the
+    """Before the episode-order loader, chunks were read in commit order, and checkpoints hold the
     fingerprint of those rows: resuming one continues on them, bit-exactly, with a note."""
     from rlselect.dataset import load_tensors
 
@@ -468,7 +468,7 @@ def test_a_checkpoint_of_the_commit_ordered_rows_resumes_bit_exactly(tmp_path: P
         _write_dataset(root, [(e, e) for e in commit], seed)
         _write_dataset(old_root, list(enumerate(commit)), seed)  # episode order = that commit order
     data = load_tensors(roots)  # episode order
-    old = load_tensors(before)  # the rows the loader gave before session 15
+    old = load_tensors(before)  # the rows the loader gave before the episode order
     assert not torch.equal(data.reward, old.reward)
     order = commit_order(roots)
     assert torch.equal(data.index(order).reward, old.reward)
