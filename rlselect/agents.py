@@ -29,21 +29,34 @@ stays in its gap because a change costs the reward's action-change penalty.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gapplanner.records import GAP_FEATURE_NAMES, GapPlan
+from rlselect.agent_kinds import AGENT_KINDS, AGENT_LABELS, GREEDY_TIE_TOLERANCE_MPS, AgentKind
+
+__all__ = [
+    "AGENT_KINDS",
+    "AGENT_LABELS",
+    "GREEDY_TIE_TOLERANCE_MPS",
+    "Agent",
+    "AgentKind",
+    "GreedyAgent",
+    "QAgent",
+    "RandomAgent",
+    "SumoAgent",
+    "load_learned_agent",
+    "make_agent",
+    "masked_argmax",
+    "trajectory_speed_score",
+    "valid_actions",
+]
 
 Obs = Mapping[str, NDArray[Any]]
 """One (unbatched) observation dictionary."""
-
-GREEDY_TIE_TOLERANCE_MPS = 0.05
-"""Default tie tolerance of :class:`GreedyAgent` [m/s]."""
 
 _ASSOC = GAP_FEATURE_NAMES.index("association")
 _REL_LANE = GAP_FEATURE_NAMES.index("rel_lane")
@@ -60,42 +73,6 @@ class Agent(Protocol):
     def act(self, obs: Obs, info: Mapping[str, Any]) -> int:
         """The action for ``obs``: an index with ``obs["action_mask"][index] == 1``."""
         ...
-
-
-@dataclass(frozen=True, slots=True)
-class AgentKind:
-    """What the harness needs to know about an agent type."""
-
-    name: str
-    env_mode: str
-    """``options``, ``high_level`` or ``sumo``: the environment mode it is evaluated in."""
-    learned: bool
-    """True for agents loaded from a trained checkpoint (one per model seed)."""
-    stochastic: bool
-    """True when repeated runs differ (the random agent): evaluated for several run seeds."""
-
-
-AGENT_KINDS: Mapping[str, AgentKind] = MappingProxyType(
-    {
-        "random": AgentKind("random", "options", learned=False, stochastic=True),
-        "greedy": AgentKind("greedy", "options", learned=False, stochastic=False),
-        "sumo": AgentKind("sumo", "sumo", learned=False, stochastic=False),
-        "highlevel": AgentKind("highlevel", "high_level", learned=True, stochastic=False),
-        "options": AgentKind("options", "options", learned=True, stochastic=False),
-    }
-)
-"""The five agents of the paper, in the order of its figures."""
-
-AGENT_LABELS: Mapping[str, str] = MappingProxyType(
-    {
-        "random": "Random",
-        "greedy": "Greedy",
-        "sumo": "SUMO (IDM)",
-        "highlevel": "High-level DQN",
-        "options": "AQL-MAP options",
-    }
-)
-"""Human-readable names for tables and plots."""
 
 
 def valid_actions(obs: Obs) -> NDArray[np.int64]:

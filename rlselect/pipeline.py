@@ -35,8 +35,8 @@ from pathlib import Path
 from types import UnionType
 from typing import Any, Union, get_args, get_origin, get_type_hints
 
-from rlselect.agents import AGENT_KINDS, AGENT_LABELS
-from rlselect.evaluate import is_finite_number, is_int
+from rlselect.agent_kinds import AGENT_KINDS, AGENT_LABELS
+from rlselect.eval_checks import is_finite_number, is_int
 
 LEARNED: tuple[str, ...] = ("highlevel", "options")
 """The learned agents; also the dataset / network modes (rlselect.network.MODES)."""
@@ -102,7 +102,7 @@ class TrainStage:
     lr: float = 1e-4
     tau: float = 1e-4
     highlevel_tau: float | None = None
-    """tau of the high-level agent (None: ``tau``); session 3 chose 1e-3 / 1e-4 on validation."""
+    """tau of the high-level agent (None: ``tau``); validation (docs/results.md) chose 1e-3 / 1e-4."""
     loss: str = "mse"
     """"mse" or "huber" (``rlselect.trainer.LOSSES``); the paper names none."""
     huber_delta: float = 1.0
@@ -358,7 +358,7 @@ def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
         )
     _check_options_training(cfg)
     _check_train(cfg)
-    from rlselect.evaluate import check_plan
+    from rlselect.eval_checks import check_plan
 
     check_plan(eval_plan(cfg, {}), label=eval_label, checkpoints=False)  # PlanError: a ValueError
     return cfg
@@ -654,7 +654,7 @@ def check_resume(cfg: ExperimentConfig, out: Path) -> None:
     one clause (:func:`train_conflicts`)."""
     from rlselect.collect import kept_as_collected, prefix_end
     from rlselect.dataset import DatasetError, read_manifest
-    from rlselect.evaluate import check_resume as check_eval_resume
+    from rlselect.eval_checks import check_resume as check_eval_resume
 
     problems: list[str] = []
     jobs = train_jobs(cfg, out)
@@ -765,7 +765,7 @@ def train_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str, l
 
 def eval_plan(cfg: ExperimentConfig, checkpoints: Mapping[str, Sequence[str]]) -> Any:
     """The :class:`rlselect.evaluate.EvalPlan` of ``cfg`` with the trained checkpoints."""
-    from rlselect.evaluate import EvalPlan
+    from rlselect.eval_plan import EvalPlan
 
     e = cfg.evaluate
     return EvalPlan(
@@ -823,24 +823,42 @@ def _train_facts(out: Path, checkpoints: Mapping[str, Sequence[str]]) -> dict[st
         if steps:
             facts[f"{AGENT_LABELS[mode]} models"] = (
                 f"{len(paths)} (seeds differ), {min(steps)} gradient steps each"
-                + (f", {sum(rates) / len(rates):.0f} steps/s on average (last session)" if any(rates) else "")
+                + (f", {sum(rates) / len(rates):.0f} steps/s on average (last run)" if any(rates) else "")
             )
     return facts
 
 
 def run_pipeline(
-    cfg: ExperimentConfig, out: Path, progress: bool = True, config_path: str = ""
+    cfg: ExperimentConfig,
+    out: Path,
+    progress: bool = True,
+    config_path: str = "",
+    address: str | None = None,
 ) -> PipelineResult:
     """Run (or resume) every stage of ``cfg`` in ``out``; returns the report's path.
 
+    Collection and evaluation run on one Ray (:func:`rlselect.execution.ray_session`, which
+    both stages join) with ``cfg.workers`` simulators: the cluster at ``address`` (or
+    ``RAY_ADDRESS``), else an embedded local Ray started once for the run.
     :func:`check_resume` first: :class:`ResumeError` / ``EvalResumeError`` when ``out`` holds
     data, models or episodes made with other settings (nothing is written then)."""
-    from rlselect.evaluate import run_evaluation, write_results
+    from rlselect.execution import Execution, ray_session
+
+    out = Path(out)
+    check_resume(cfg, out)  # before anything in OUT is written, and before Ray starts
+    with ray_session(Execution(workers=cfg.workers, address=address)):
+        return _run_stages(cfg, out, progress, config_path, address)
+
+
+def _run_stages(
+    cfg: ExperimentConfig, out: Path, progress: bool, config_path: str, address: str | None
+) -> PipelineResult:
+    """The stages of :func:`run_pipeline`, its resume checks made."""
+    from rlselect.eval_summary import write_results
+    from rlselect.evaluate import run_evaluation
     from rlselect.plots import write_plots
     from rlselect.report import ReportContext, write_report
 
-    out = Path(out)
-    check_resume(cfg, out)  # before anything in OUT is written
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(cfg.to_json(), indent=1), encoding="utf-8")
     t0 = time.perf_counter()
@@ -854,7 +872,7 @@ def run_pipeline(
     t = time.perf_counter()
     plan = eval_plan(cfg, checkpoints)
     eval_dir = out / "eval"
-    report = run_evaluation(plan, eval_dir, workers=cfg.workers, progress=progress)
+    report = run_evaluation(plan, eval_dir, workers=cfg.workers, address=address, progress=progress)
     if report.failed:
         raise RuntimeError(f"{len(report.failed)} evaluation episodes failed, e.g. {report.failed[0][1]}")
     summary, files = write_results(report.records, eval_dir, plan, extra={"config": cfg.to_json()})
@@ -908,6 +926,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--workers", type=int, default=None, help="override the config's worker count")
     parser.add_argument(
+        "--address",
+        default=None,
+        help="collect and evaluate on the Ray cluster at this address (default: $RAY_ADDRESS, else an "
+        "embedded local Ray with the config's workers)",
+    )
+    parser.add_argument(
         "--agents",
         default=None,
         help="comma-separated agents to run instead of the config's evaluate.agents (e.g. "
@@ -941,11 +965,17 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from rlselect.collect import CollectError
     from rlselect.dataset import DatasetError
-    from rlselect.evaluate import EvalResumeError
+    from rlselect.eval_checks import EvalResumeError
 
     out = Path(args.out) if args.out else Path("runs") / cfg.name
     try:
-        result = run_pipeline(cfg, out, progress=not args.no_progress, config_path=str(args.config))
+        result = run_pipeline(
+            cfg,
+            out,
+            progress=not args.no_progress,
+            config_path=str(args.config),
+            address=getattr(args, "address", None),
+        )
     except (ResumeError, EvalResumeError, CollectError, DatasetError) as exc:  # OUT it cannot resume
         print(f"{command}: error: {exc}")
         return 2

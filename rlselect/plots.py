@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from rlselect.agents import AGENT_LABELS
-from rlselect.evaluate import Summary
+from rlselect.agent_kinds import AGENT_LABELS
+from rlselect.eval_summary import Summary
 
 AGENT_COLORS: Mapping[str, str] = MappingProxyType(
     {

@@ -1,6 +1,6 @@
 """Markdown report of an evaluation: the results tables and the figures.
 
-:func:`render_report` turns a :class:`rlselect.evaluate.Summary` into Markdown: the average
+:func:`render_report` turns a :class:`rlselect.eval_summary.Summary` into Markdown: the average
 speed per number of vehicles for every agent (mean +- std over models/runs), the critical
 scenarios (speed, duration, solved), collisions / lane changes / planner fallbacks, the
 figures (relative links) and a list of facts about the run (dataset sizes, training steps,
@@ -19,8 +19,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from rlselect.agents import AGENT_LABELS
-from rlselect.evaluate import ALL_DENSITIES, Summary
+from rlselect.agent_kinds import AGENT_LABELS
+from rlselect.eval_records import read_unit_records
+from rlselect.eval_summary import ALL_DENSITIES, Summary, write_results
 
 PAPER_ORDER: tuple[str, ...] = ("random", "sumo", "greedy", "highlevel", "options")
 """The paper's ordering of average speeds, slowest first (high-level <= options)."""
@@ -292,8 +293,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Re-aggregate every stored episode of an evaluation directory (``OUT/units``, including
     units copied in from other runs) into its CSV, JSON, figures and report; prints JSON."""
-    from rlselect.evaluate import read_unit_records, write_results
-
     out = Path(args.out)
     if not out.is_dir():
         print(f"report: error: {out} is not a directory")

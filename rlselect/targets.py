@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 
 from gapplanner.records import GAP_FEATURE_NAMES
-from rlselect.agents import GREEDY_TIE_TOLERANCE_MPS
+from rlselect.agent_kinds import GREEDY_TIE_TOLERANCE_MPS
 from rlselect.batch import ObsTensors, TransitionTensors
 from rlselect.network import PLANNED_SPEED_COLUMN, QNetwork
 

@@ -16,9 +16,15 @@ Objectives (``--objective``), both maximised:
   on a held-out 10 % of the transitions. It measures how well the network fits the data, not
   how well it drives, so use it for smoke runs and for ranking the learning rate / tau only.
 
-``--storage`` takes any Optuna storage URL (``sqlite:///study.db``, ``postgresql://...``):
-several processes or machines running ``python -m rlselect tune`` with the same
-``--storage`` and ``--study-name`` share one study (``load_if_exists``).
+Trials run as Ray tasks (:mod:`rlselect.execution`): ``--workers N`` trials at once on an
+embedded local Ray, ``--address`` (or ``RAY_ADDRESS``) on a cluster, ``--workers 0`` one after
+the other in this process. Every trial task opens the study's storage by its URL and runs one
+trial (:func:`run_trial`); the ``HyperbandPruner`` reads the other trials' intermediate values
+from that storage, so it prunes across workers. ``--storage`` takes any Optuna RDB URL; the
+default is ``sqlite:///OUT/optuna.db`` (one machine; sqlite waits up to
+:data:`SQLITE_TIMEOUT_S` for a lock), ``postgresql://user:pass@host/db`` serves a cluster.
+Several ``python -m rlselect tune`` jobs with the same ``--storage`` and ``--study-name``
+share one study (``load_if_exists``).
 """
 
 from __future__ import annotations
@@ -26,7 +32,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from collections.abc import Callable, Mapping
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from types import MappingProxyType
@@ -35,6 +42,7 @@ from typing import Any
 import torch
 
 from rlselect.dataset import DatasetError, TransitionTensors, load_tensors
+from rlselect.execution import Execution, ExecutionConfigError, add_execution_arguments, ray_session
 from rlselect.network import NetworkConfig
 from rlselect.trainer import TrainConfig, Trainer, usable_indices
 from rlselect.usage import InvalidSettingError, check_output_dir
@@ -54,6 +62,13 @@ CLI_FLAGS: Mapping[str, str] = MappingProxyType(
     {"n_trials": "--trials", "dataset": "--data", "out_dir": "--out"}
 )
 """``tune``'s flags whose name is not the :class:`TuneConfig` field's with dashes."""
+SQLITE_TIMEOUT_S = 30.0
+"""How long an sqlite storage waits for another process's lock [s] before it fails."""
+DEFAULT_STORAGE_FILE = "optuna.db"
+"""The sqlite file in ``out_dir`` that holds the study when no ``storage`` is given."""
+TRIAL_RETRIES = 1
+"""Ray's ``max_retries`` of a trial task whose worker died (the rerun is a new trial; the
+dead one stays ``RUNNING`` in the study)."""
 
 
 class TuneError(RuntimeError):
@@ -79,14 +94,15 @@ class TuneConfig:
     mode: str = "options"
     """``options`` or ``highlevel``: which network the dataset trains."""
     n_trials: int = 20
-    """Trials run by this process."""
+    """Trials this job runs (in this process, or as Ray tasks)."""
     steps: int = 75_000
     """Step budget of a trial that is never pruned (Hyperband's max resource)."""
     reports: int = 5
     """Intermediate evaluations per trial (Hyperband's rungs live on these)."""
     objective: str = "eval"
     storage: str | None = None
-    """Optuna storage URL; None = in-memory (single process)."""
+    """Optuna RDB storage URL (``sqlite:///...``, ``postgresql://...``); None: an sqlite file
+    ``out_dir/optuna.db`` (:func:`storage_url`)."""
     study_name: str = "aql-map"
     seed: int = 0
     """Sampler seed (combined with the trial number for the training seed)."""
@@ -139,6 +155,10 @@ class TuneResult:
     n_pruned: int
     best_value: float | None
     best_params: dict[str, Any]
+    n_failed: int = 0
+    """Trials in the study that raised (state ``FAIL``)."""
+    errors: tuple[str, ...] = ()
+    """The first line of the error of every trial task of this job that failed (on Ray)."""
 
 
 def suggest(trial: Any) -> dict[str, Any]:
@@ -210,7 +230,8 @@ def bellman_error(trainer: Trainer, data: TransitionTensors, batch: int = 4096) 
 
 def evaluate_checkpoint_speed(checkpoint: Path, cfg: TuneConfig, work_dir: Path) -> float:
     """Mean average speed [m/s] of the checkpoint's agent on ``cfg.eval_scenarios`` (SUMO, in process)."""
-    from rlselect.evaluate import EvalPlan, EvalUnit, ScenarioRef, run_unit_in_sim
+    from rlselect.eval_episode import run_unit_in_sim
+    from rlselect.eval_plan import EvalPlan, EvalUnit, ScenarioRef
 
     agent = "options" if cfg.mode == "options" else "highlevel"
     plan = EvalPlan(agents=(agent,), episode_seconds=cfg.eval_seconds, critical=())
@@ -263,27 +284,59 @@ def make_objective(cfg: TuneConfig, data: TransitionTensors) -> Callable[[Any], 
     return objective
 
 
+def storage_url(cfg: TuneConfig) -> str:
+    """The study's storage URL: ``cfg.storage``, else ``sqlite:///<out_dir>/optuna.db``. An sqlite
+    file path is made absolute, so that every worker process opens the same file."""
+    url = cfg.storage if cfg.storage is not None else f"sqlite:///{Path(cfg.out_dir) / DEFAULT_STORAGE_FILE}"
+    prefix = "sqlite:///"
+    if url.startswith(prefix) and url[len(prefix) :] not in ("", ":memory:"):
+        return prefix + str(Path(url[len(prefix) :]).expanduser().absolute())
+    return url
+
+
 def open_storage(cfg: TuneConfig) -> Any:
-    """The Optuna storage of ``cfg.storage`` (None: in-memory, made by the study).
+    """The Optuna storage of :func:`storage_url` (an sqlite one waits :data:`SQLITE_TIMEOUT_S`
+    for a lock; the default one's directory is created).
 
     Raises :class:`TuneError` naming the URL if it cannot be opened (a malformed URL, an
     unknown dialect, a missing driver, an unreachable database).
     """
-    if cfg.storage is None:
-        return None
     import optuna
 
+    url = storage_url(cfg)
+    engine: dict[str, Any] = {}
+    if url.startswith("sqlite"):
+        engine["connect_args"] = {"timeout": SQLITE_TIMEOUT_S}
+    if cfg.storage is None:
+        Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
     try:
-        return optuna.storages.get_storage(cfg.storage)
+        return optuna.storages.get_storage(optuna.storages.RDBStorage(url, engine_kwargs=engine))
     except Exception as exc:  # sqlalchemy's ArgumentError, NoSuchModuleError, OperationalError, ...
         text = str(exc).strip().splitlines()
         reason = f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
-        raise TuneError(f"Optuna storage {cfg.storage!r} cannot be opened ({reason})") from exc
+        raise TuneError(f"Optuna storage {url!r} cannot be opened ({reason})") from exc
 
 
 def load_data(cfg: TuneConfig) -> TransitionTensors:
     """The dataset of ``cfg`` (its mode and discount checked); :class:`DatasetError` otherwise."""
     return load_tensors(Path(cfg.dataset), mode=cfg.mode, gamma=cfg.gamma)
+
+
+def make_pruner(cfg: TuneConfig) -> Any:
+    """The study's ``HyperbandPruner``: resource = gradient steps, one rung per report."""
+    import optuna
+
+    return optuna.pruners.HyperbandPruner(
+        min_resource=max(1, cfg.steps // cfg.reports),
+        max_resource=cfg.steps,
+        reduction_factor=cfg.reduction_factor,
+    )
+
+
+def trial_sampler_seed(cfg: TuneConfig, index: int) -> int:
+    """Seed of the ``RandomSampler`` of the ``index``-th trial of a study (0: the first trial of
+    the study's first job): a joining job or a trial task never replays another's draws."""
+    return cfg.seed if index == 0 else cfg.seed * 1_000_003 + index
 
 
 def prepare_study(
@@ -297,51 +350,138 @@ def prepare_study(
     """
     import optuna
 
+    objective = make_objective(cfg, data)
     if storage is None:
         storage = open_storage(cfg)
-    objective = make_objective(cfg, data)
     Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
-    pruner = optuna.pruners.HyperbandPruner(
-        min_resource=max(1, cfg.steps // cfg.reports),
-        max_resource=cfg.steps,
-        reduction_factor=cfg.reduction_factor,
-    )
     study = optuna.create_study(
         study_name=cfg.study_name,
         storage=storage,
         load_if_exists=True,
         direction="maximize",
         sampler=optuna.samplers.RandomSampler(seed=cfg.seed),
-        pruner=pruner,
+        pruner=make_pruner(cfg),
     )
-    if cfg.storage is not None and study.trials:
+    if study.trials:
         # A job joining a shared study must not replay the draws of the jobs before it.
         study = optuna.load_study(
             study_name=cfg.study_name,
             storage=storage,
-            sampler=optuna.samplers.RandomSampler(seed=cfg.seed * 1_000_003 + len(study.trials)),
-            pruner=pruner,
+            sampler=optuna.samplers.RandomSampler(seed=trial_sampler_seed(cfg, len(study.trials))),
+            pruner=make_pruner(cfg),
         )
     study.set_user_attr("tune_config", json.loads(json.dumps(asdict(cfg), default=str)))
     return study, objective
 
 
-def run_tuning(cfg: TuneConfig, data: TransitionTensors | None = None, progress: bool = False) -> TuneResult:
-    """Create or join the study of ``cfg`` and run ``cfg.n_trials`` trials in this process."""
+def run_trial(cfg: TuneConfig, data: TransitionTensors, sampler_seed: int) -> None:
+    """One trial of the study of ``cfg``, opened by its storage URL: the body of a Ray task.
+
+    The trial draws its hyper-parameters with a ``RandomSampler`` seeded by ``sampler_seed``
+    and reports to the study's ``HyperbandPruner``, which prunes on every trial in the storage.
+    An objective that raises marks the trial ``FAIL`` and raises here.
+    """
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.load_study(
+        study_name=cfg.study_name,
+        storage=open_storage(cfg),
+        sampler=optuna.samplers.RandomSampler(seed=sampler_seed),
+        pruner=make_pruner(cfg),
+    )
+    study.optimize(make_objective(cfg, data), n_trials=1)
+
+
+def for_workers(cfg: TuneConfig) -> TuneConfig:
+    """``cfg`` with the paths a worker process opens made absolute (its working directory may
+    be another): the trials' ``out_dir`` and the storage URL."""
+    return replace(cfg, out_dir=str(Path(cfg.out_dir).absolute()), storage=storage_url(cfg))
+
+
+def _run_trials_on_ray(ray: Any, cfg: TuneConfig, data: TransitionTensors, first: int, workers: int,
+                       progress: bool) -> list[str]:  # fmt: skip
+    """``cfg.n_trials`` trial tasks (:func:`run_trial`), at most ``workers`` at once; the error
+    text of every trial task that failed. ``first``: trials in the study before this job."""
+    from tqdm import tqdm
+
+    task = ray.remote(num_cpus=1, max_retries=TRIAL_RETRIES)(run_trial)
+    shared = for_workers(cfg)
+    data_ref = ray.put(data)
+    todo = deque(range(cfg.n_trials))
+    in_flight: list[Any] = []
+    errors: list[str] = []
+    with tqdm(total=cfg.n_trials, desc="tune", unit="trial", disable=not progress, dynamic_ncols=True) as bar:
+        try:
+            while todo or in_flight:
+                while todo and len(in_flight) < workers:
+                    in_flight.append(
+                        task.remote(shared, data_ref, trial_sampler_seed(cfg, first + todo.popleft()))
+                    )
+                (ref,), _ = ray.wait(in_flight, num_returns=1)
+                in_flight.remove(ref)
+                try:
+                    ray.get(ref)
+                except ray.exceptions.RayError as exc:
+                    lines = [line for line in str(exc).strip().splitlines() if line.strip()]
+                    errors.append(
+                        f"{type(exc).__name__}: {lines[-1].strip()}" if lines else type(exc).__name__
+                    )
+                bar.update(1)
+        finally:
+            for ref in in_flight:
+                ray.cancel(ref, force=True)
+    return errors
+
+
+def run_tuning(
+    cfg: TuneConfig,
+    data: TransitionTensors | None = None,
+    progress: bool = False,
+    execution: Execution | None = None,
+) -> TuneResult:
+    """Create or join the study of ``cfg`` and run ``cfg.n_trials`` trials; ``execution``
+    (default: in this process) says where (:func:`optimize`)."""
     if data is None:
         data = load_data(cfg)
     study, objective = prepare_study(cfg, data)
-    return optimize(cfg, study, objective, progress)
+    return optimize(cfg, study, objective, progress, execution=execution, data=data)
 
 
 def optimize(
-    cfg: TuneConfig, study: Any, objective: Callable[[Any], float], progress: bool = False
+    cfg: TuneConfig,
+    study: Any,
+    objective: Callable[[Any], float],
+    progress: bool = False,
+    execution: Execution | None = None,
+    data: TransitionTensors | None = None,
 ) -> TuneResult:
     """Run ``cfg.n_trials`` trials of :func:`prepare_study`'s ``study`` and ``objective``; writes
-    ``out_dir/tune_result.json``."""
+    ``out_dir/tune_result.json``.
+
+    In process (``execution`` None or ``workers`` 0) the trials run one after the other and an
+    objective's exception propagates. On Ray every trial is a task on ``data`` (required
+    there) that opens the storage by its URL; a trial that raises is counted in
+    :attr:`TuneResult.n_failed` and the others go on.
+    """
     import optuna
 
-    study.optimize(objective, n_trials=cfg.n_trials, show_progress_bar=progress)
+    errors: list[str] = []
+    if execution is None or execution.in_process:
+        study.optimize(objective, n_trials=cfg.n_trials, show_progress_bar=progress)
+    else:
+        if data is None:
+            raise ValueError("optimize: trials on Ray need the data")
+        with ray_session(execution) as ray:
+            errors = _run_trials_on_ray(ray, cfg, data, len(study.trials), execution.workers, progress)
+        study = optuna.load_study(study_name=cfg.study_name, storage=open_storage(cfg))
+    return write_result(cfg, study, errors)
+
+
+def write_result(cfg: TuneConfig, study: Any, errors: Sequence[str] = ()) -> TuneResult:
+    """The :class:`TuneResult` of ``study``, also written to ``out_dir/tune_result.json``."""
+    import optuna
+
     states = [t.state for t in study.trials]
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     best = max(complete, key=lambda t: t.value if t.value is not None else -math.inf, default=None)
@@ -352,6 +492,8 @@ def optimize(
         n_pruned=sum(1 for s in states if s == optuna.trial.TrialState.PRUNED),
         best_value=None if best is None else best.value,
         best_params={} if best is None else dict(best.params),
+        n_failed=sum(1 for s in states if s == optuna.trial.TrialState.FAIL),
+        errors=tuple(errors),
     )
     (Path(cfg.out_dir) / "tune_result.json").write_text(json.dumps(asdict(result), indent=1, default=str))
     return result
@@ -363,14 +505,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="dataset directory")
     parser.add_argument("--out", required=True, help="directory for the trials' training runs")
     parser.add_argument("--mode", choices=("options", "highlevel"), default=d.mode)
-    parser.add_argument("--trials", type=int, default=d.n_trials, help="trials run by this process")
+    parser.add_argument("--trials", type=int, default=d.n_trials, help="trials this job runs")
     parser.add_argument("--steps", type=int, default=d.steps, help="max gradient steps of a trial")
     parser.add_argument("--reports", type=int, default=d.reports, help="intermediate values per trial")
     parser.add_argument("--objective", choices=OBJECTIVES, default=d.objective)
-    parser.add_argument("--storage", default=None, help="Optuna storage URL, e.g. sqlite:///study.db")
+    parser.add_argument(
+        "--storage",
+        default=None,
+        help=f"Optuna RDB storage URL (default sqlite:///OUT/{DEFAULT_STORAGE_FILE}; a cluster: postgresql://...)",
+    )
     parser.add_argument("--study-name", default=d.study_name)
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--eval-seconds", type=float, default=d.eval_seconds)
+    add_execution_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -400,15 +547,19 @@ def run(args: argparse.Namespace) -> int:
     """``python -m rlselect tune`` from parsed arguments (the CLI registry's entry point)."""
     try:
         cfg = config_from_args(args)
+        execution = Execution(workers=args.workers, address=getattr(args, "address", None))
         check_output_dir(cfg.out_dir)
-        storage = open_storage(cfg)  # before the (slow) data load
-        study, objective = prepare_study(cfg, load_data(cfg), storage)
-    except TuneConfigError as exc:
+        storage = open_storage(cfg) if cfg.storage is not None else None  # a given URL: before the data
+        data = load_data(cfg)
+        study, objective = prepare_study(cfg, data, storage)
+    except (TuneConfigError, ExecutionConfigError) as exc:
         print(f"tune: error: {exc.command_line_message()}")
         return 2
     except (TuneError, DatasetError, ValueError) as exc:  # ValueError: rlselect.usage.UsageError, tiny data
         print(f"tune: error: {exc}")
         return 2
-    result = optimize(cfg, study, objective, progress=not args.no_progress)
+    result = optimize(cfg, study, objective, progress=not args.no_progress, execution=execution, data=data)
     print(json.dumps(asdict(result), indent=1, default=str))
-    return 0
+    for error in result.errors:
+        print(f"tune: a trial failed: {error}")
+    return 1 if result.errors else 0

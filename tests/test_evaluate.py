@@ -1,4 +1,4 @@
-"""Evaluation harness: units, parallel workers, resume, aggregation, CSV / JSON / PNG outputs."""
+"""Evaluation harness: units, resume, aggregation, CSV / JSON / PNG outputs (Ray: test_evaluate_ray.py)."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ BASE = {"random": 20.0, "sumo": 22.0, "greedy": 23.0, "highlevel": 25.0, "option
 
 
 def fake_runner(unit: EvalUnit, plan: EvalPlan, cache: dict[str, Any]) -> EpisodeRecord:
-    """A deterministic stand-in for SUMO (module level: spawn workers import it)."""
+    """A deterministic stand-in for SUMO (module level: Ray workers import it)."""
     crash_marker = dict(plan.env_overrides).get("crash_marker")
     if crash_marker and unit.key == "greedy/m000/eval_n10_0" and not Path(crash_marker).exists():
         Path(crash_marker).write_text("crashed once")
@@ -99,12 +99,12 @@ def test_plan_units_cover_every_agent_model_and_scenario() -> None:
     assert len(full.scenarios()) == 82  # the paper's 80 + 2 critical
 
 
-def test_parallel_evaluation_resumes_and_survives_a_dead_worker(tmp_path: Path) -> None:
+def test_in_process_evaluation_resumes_from_its_stored_units(tmp_path: Path) -> None:
+    """``--workers 0``; on Ray: tests/test_evaluate_ray.py."""
     out = tmp_path / "eval"
-    plan = _plan(env_overrides=(("crash_marker", str(tmp_path / "crashed")),))
-    report = run_evaluation(plan, out, workers=2, runner=fake_runner, progress=False)
+    plan = _plan()
+    report = run_evaluation(plan, out, workers=0, runner=fake_runner, progress=False)
     assert report.failed == ()
-    assert (tmp_path / "crashed").exists(), "the scripted worker crash did happen"
     assert len(report.records) == len(plan.units()) == report.ran
     store = UnitStore(out)
     victims = plan.units()[:3]
@@ -204,7 +204,7 @@ def test_report_cli_reaggregates_stored_units(tmp_path: Path, capsys: pytest.Cap
 def test_aggregate_counts_collisions_and_critical_solutions() -> None:
     plan = _plan(agents=("greedy", "options"))
     recs = [fake_runner(u, plan, {}) for u in plan.units()]
-    recs[0] = EpisodeRecord(**{**recs[0].to_json(), "collisions": 1, "min_ttc": 0.5})  # type: ignore[arg-type]
+    recs[0] = EpisodeRecord(**{**recs[0].to_json(), "collisions": 1, "min_ttc": 0.5})
     summary = aggregate(recs)
     greedy = next(t for t in summary.totals if t.agent == "greedy")
     assert greedy.collisions == 1 and greedy.min_ttc == 0.5
@@ -277,9 +277,7 @@ def test_claim_checks_report_a_violated_ordering_and_a_second_solver() -> None:
         solved = r.kind == "critical" and r.agent in ("options", "random")
         collisions = 1 if r.agent == "options" and r.scenario == "eval_n10_0" else 0
         recs.append(
-            EpisodeRecord(
-                **{**r.to_json(), "avg_speed": speed, "solved": solved, "collisions": collisions}  # type: ignore[arg-type]
-            )
+            EpisodeRecord(**{**r.to_json(), "avg_speed": speed, "solved": solved, "collisions": collisions})
         )
     checks = {c: h for c, h, _ in claim_checks(aggregate(recs))}
     assert checks, "no claims were checked"
@@ -302,7 +300,7 @@ def _episode(agent: str, model: int, scenario: str, n: int, speed: float) -> Epi
 @pytest.mark.parametrize(
     ("speeds", "holds"),
     [
-        ({"greedy": 24.27, "sumo": 23.35, "options": 24.23}, False),  # session 14's run without high-level
+        ({"greedy": 24.27, "sumo": 23.35, "options": 24.23}, False),  # a measured run without high-level
         ({"greedy": 24.27, "sumo": 23.35, "options": 24.30}, True),
         ({"greedy": 24.0, "highlevel": 24.1, "options": 24.1}, True),  # the tie the paper allows
         ({"greedy": 24.0, "highlevel": 24.2, "options": 24.1}, False),
