@@ -8,6 +8,24 @@ from dataclasses import dataclass, fields
 from gapplanner._checks import is_real, plain
 from gapplanner.errors import PlannerConfigError
 
+MAX_SPEED = 100.0
+"""Plausibility limit of every speed (ego, objects, longitudinal and lateral, the configured
+speeds) [m/s]: 360 km/h, beyond any motorway vehicle; larger values get a typed error."""
+MAX_ACCEL = 30.0
+"""Plausibility limit of every acceleration magnitude (ego, configured limits) [m/s^2]: ~3 g."""
+MAX_VEHICLE_SIZE = 30.0
+"""Plausibility limit of the ego's length and width and of an object's width [m] (a road train
+is ~25 m long)."""
+MAX_OBJECT_LENGTH = 1000.0
+"""Plausibility limit of an object's length [m]: long static obstacles (a closed lane stretch,
+road works) are objects too."""
+MAX_HORIZON = 60.0
+"""Plausibility limit of the planning horizon [s]."""
+MAX_SENSOR_RANGE = 10_000.0
+"""Plausibility limit of the sensor range [m]."""
+MAX_WEIGHT = 1.0e6
+"""Plausibility limit of a cost weight [-]: beyond it the QPs are needlessly ill-conditioned."""
+
 
 @dataclass(frozen=True, slots=True)
 class CostWeights:
@@ -27,8 +45,10 @@ class CostWeights:
     def __post_init__(self) -> None:
         for f in fields(self):
             w = getattr(self, f.name)
-            if not (is_real(w) and math.isfinite(w) and w >= 0.0):
-                raise PlannerConfigError(f"weights.{f.name}", f"must be a finite number >= 0, got {w!r}")
+            if not (is_real(w) and math.isfinite(w) and 0.0 <= w <= MAX_WEIGHT):
+                raise PlannerConfigError(
+                    f"weights.{f.name}", f"must be a finite number in [0, {MAX_WEIGHT:g}], got {w!r}"
+                )
             object.__setattr__(self, f.name, plain(w))
 
 
@@ -150,6 +170,17 @@ class PlannerConfig:
         ):
             if getattr(self, name) < 0.0:
                 raise PlannerConfigError(name, f"must be >= 0, got {getattr(self, name)!r}")
+        for names, limit, unit in (
+            (("desired_speed", "max_speed"), MAX_SPEED, "m/s"),
+            (("max_accel", "max_decel", "max_lat_accel"), MAX_ACCEL, "m/s^2"),
+            (("horizon",), MAX_HORIZON, "s"),
+            (("sensor_range",), MAX_SENSOR_RANGE, "m"),
+        ):
+            for name in names:
+                if getattr(self, name) > limit:
+                    raise PlannerConfigError(
+                        name, f"{getattr(self, name)!r} {unit} is beyond the plausible {limit:g} {unit}"
+                    )
         steps = self.horizon / self.dt
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 2:
             raise PlannerConfigError(

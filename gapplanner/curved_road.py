@@ -24,10 +24,8 @@ from gapplanner._checks import is_int, is_real, plain
 from gapplanner.errors import PlannerConfigError, PlannerInputError
 from gapplanner.records import EgoState, ObjectState
 from gapplanner.reference_path import ReferencePath
-from gapplanner.road import BoolArray, FloatArray, IntArray, StraightRoad
+from gapplanner.road import MAX_LANE_WIDTH, BoolArray, FloatArray, IntArray, StraightRoad
 
-MAX_LANE_WIDTH = 20.0
-"""Largest accepted lane width [m]."""
 MIN_RADIUS_MARGIN = 0.9
 """The road's whole width must stay within this fraction of the smallest left-turn radius (so
 ``1 - kappa d >= 0.1`` on the road and every point of it projects uniquely)."""
@@ -57,7 +55,7 @@ class CurvedRoad:
                 "road.reference", f"must be a ReferencePath, got {type(self.reference).__name__}"
             )
         w = self.lane_width
-        if not (is_real(w) and math.isfinite(w) and 0.0 < w <= MAX_LANE_WIDTH):
+        if not (is_real(w) and 0.0 < w <= MAX_LANE_WIDTH):
             raise PlannerConfigError(
                 "road.lane_width", f"must be a number in (0, {MAX_LANE_WIDTH:g}] m, got {w!r}"
             )

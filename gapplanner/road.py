@@ -12,7 +12,6 @@ curved roads (``reference``, ``is_straight``, ``curvature``, ``lane_exists``,
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
@@ -26,6 +25,9 @@ from gapplanner.errors import PlannerConfigError
 if TYPE_CHECKING:
     from gapplanner.records import ObjectState
     from gapplanner.reference_path import ReferencePath
+
+MAX_LANE_WIDTH = 20.0
+"""Plausibility limit of a lane width [m]."""
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -71,9 +73,9 @@ class StraightRoad:
     def __post_init__(self) -> None:
         if not is_int(self.n_lanes) or self.n_lanes < 1:
             raise PlannerConfigError("road.n_lanes", f"must be a positive int, got {self.n_lanes!r}")
-        if not (is_real(self.lane_width) and math.isfinite(self.lane_width) and self.lane_width > 0.0):
+        if not (is_real(self.lane_width) and 0.0 < self.lane_width <= MAX_LANE_WIDTH):
             raise PlannerConfigError(
-                "road.lane_width", f"must be a finite number > 0, got {self.lane_width!r}"
+                "road.lane_width", f"must be a number in (0, {MAX_LANE_WIDTH:g}] m, got {self.lane_width!r}"
             )
         object.__setattr__(self, "n_lanes", int(self.n_lanes))
         object.__setattr__(self, "lane_width", plain(self.lane_width))  # numpy scalar -> float

@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import operator
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import chain
@@ -19,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gapplanner._checks import is_int, is_real, plain
+from gapplanner.config import MAX_ACCEL, MAX_OBJECT_LENGTH, MAX_SPEED, MAX_VEHICLE_SIZE
 from gapplanner.errors import PlannerInputError
 from gapplanner.records import EgoState, FloatArray, ObjectState, Trajectory
 from gapplanner.road import Road, StraightRoad, lane_of_many, overlap_matrix
@@ -40,8 +40,19 @@ LANE_SLACK = 1e-6
 (lane width + its width) / 2`` plus this rounding slack [m]. So a vehicle in the middle of a
 lane change (centre up to half its width beyond the lane boundary) keeps its lane; one whose
 body lies wholly in another lane is rejected (it would bound gaps in both)."""
-_ABS_LIMITS = np.array([[MAX_ABS_S], [sys.float_info.max], [sys.float_info.max], [sys.float_info.max]])
-"""Upper limits of |(s, speed, length, width)|, (4, 1): the range of s, and finiteness."""
+_ABS_LIMITS = np.array([[MAX_ABS_S], [MAX_SPEED], [MAX_OBJECT_LENGTH], [MAX_VEHICLE_SIZE]])
+"""Upper limits of |(s, speed, length, width)|, (4, 1): the range of s and the plausibility
+limits (:mod:`gapplanner.config`); NaN and inf fail them too."""
+_ABS_LIMIT_UNITS = ("m", "m/s", "m", "m")
+_EGO_LIMITS = (
+    ("speed", MAX_SPEED, "m/s"),
+    ("lat_speed", MAX_SPEED, "m/s"),
+    ("accel", MAX_ACCEL, "m/s^2"),
+    ("lat_accel", MAX_ACCEL, "m/s^2"),
+    ("length", MAX_VEHICLE_SIZE, "m"),
+    ("width", MAX_VEHICLE_SIZE, "m"),
+)
+"""Plausibility limits of the ego's |field|: (name, limit, unit)."""
 _ABS_LIMITS.setflags(write=False)
 
 
@@ -83,7 +94,10 @@ def checked_ego(ego: EgoState) -> EgoState:
 
     Raises:
         PlannerInputError: naming the field: not a finite real number (bools and strings are
-            not numbers), ``speed < 0``, ``length``/``width <= 0``, ``|s| > MAX_ABS_S``.
+            not numbers), ``speed < 0``, ``length``/``width <= 0``, ``|s| > MAX_ABS_S``, a
+            magnitude beyond its plausibility limit (``|speed|``, ``|lat_speed|`` >
+            ``MAX_SPEED``; ``|accel|``, ``|lat_accel|`` > ``MAX_ACCEL``; ``length``, ``width`` >
+            ``MAX_VEHICLE_SIZE``).
     """
     if not isinstance(ego, EgoState):
         raise PlannerInputError("ego", f"must be an EgoState, got {type(ego).__name__}")
@@ -103,6 +117,11 @@ def checked_ego(ego: EgoState) -> EgoState:
         raise PlannerInputError("ego.length" if ego.length <= 0 else "ego.width", "must be > 0")
     if abs(ego.s) > MAX_ABS_S:
         raise PlannerInputError("ego.s", f"{ego.s!r} m is outside the coordinate range +-{MAX_ABS_S:g} m")
+    for name, limit, unit in _EGO_LIMITS:
+        if abs(getattr(ego, name)) > limit:
+            raise PlannerInputError(
+                f"ego.{name}", f"{getattr(ego, name)!r} {unit} is beyond the plausible +-{limit:g} {unit}"
+            )
     if exotic:  # numpy scalars: plain floats, so no float32 arithmetic leaks into the plan
         ego = dataclasses.replace(ego, **{name: float(getattr(ego, name)) for name in _EGO_FIELDS})
     return ego
@@ -253,7 +272,9 @@ def validate_inputs(
 
     Raises :class:`PlannerInputError` naming the field for values that are not finite real
     numbers (bools and strings are not numbers; numpy scalars are), negative speeds,
-    non-positive sizes, ``|s| > MAX_ABS_S``, unknown lanes, a ``lane`` that the body at ``d``
+    non-positive sizes, ``|s| > MAX_ABS_S``, magnitudes beyond the plausibility limits of
+    :mod:`gapplanner.config` (speeds ``MAX_SPEED``, object lengths ``MAX_OBJECT_LENGTH``, widths
+    ``MAX_VEHICLE_SIZE``; the ego as :func:`checked_ego`), unknown lanes, a ``lane`` that the body at ``d``
     does not overlap (when both are given), duplicate ids and overlapping vehicles (ego
     included), and for a ``road`` that is not a :class:`Road` or a ``occupancy_margin`` [m]
     that is not a finite number >= 0.
@@ -299,7 +320,10 @@ def validate_inputs(
         value = float(full[k, i])
         if not math.isfinite(value):
             raise PlannerInputError(where, "must be finite")
-        raise PlannerInputError(where, f"{value!r} m is outside the coordinate range +-{MAX_ABS_S:g} m")
+        if k == 0:
+            raise PlannerInputError(where, f"{value!r} m is outside the coordinate range +-{MAX_ABS_S:g} m")
+        limit, unit = float(_ABS_LIMITS[k, 0]), _ABS_LIMIT_UNITS[k]
+        raise PlannerInputError(where, f"{value!r} {unit} is beyond the plausible {limit:g} {unit}")
     s, speed, length, width = full[0, :n], full[1, :n], full[2, :n], full[3, :n]
     # One pass for speed >= 0, length > 0, width > 0 (x > 0 iff x >= the smallest subnormal);
     # on a failure, the per-field loop names the first bad object of the first bad field.
@@ -370,11 +394,15 @@ def _plain_objects(objs: tuple[ObjectState, ...]) -> tuple[ObjectState, ...]:
 
 def _lateral_speeds(values: Sequence[object]) -> FloatArray:
     """The objects' ``lat_speed`` (real numbers) as an array (n,) [m/s]; names the first
-    non-finite one."""
+    non-finite one or the first beyond ``+-MAX_SPEED``."""
     lat_speed = np.array(values, dtype=np.float64)
-    if not np.isfinite(lat_speed).all():
-        i = int(np.flatnonzero(~np.isfinite(lat_speed))[0])
-        raise PlannerInputError(f"objects[{i}].lat_speed", "must be finite")
+    if not (np.abs(lat_speed) <= MAX_SPEED).all():
+        i = int(np.flatnonzero(~(np.abs(lat_speed) <= MAX_SPEED))[0])
+        if not math.isfinite(lat_speed[i]):
+            raise PlannerInputError(f"objects[{i}].lat_speed", "must be finite")
+        raise PlannerInputError(
+            f"objects[{i}].lat_speed", f"{lat_speed[i]!r} m/s is beyond the plausible +-{MAX_SPEED:g} m/s"
+        )
     return lat_speed
 
 
