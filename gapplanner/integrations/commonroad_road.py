@@ -1,0 +1,373 @@
+"""The lanelet network along the ego's route as the planner's road, and what the planner
+perceives of a CommonRoad scenario at one time step.
+
+Road (an approximation): the route is the chain of lanelets from the ego's lanelet along
+successors towards the goal (one predecessor chain behind it); its centre line, moved right by
+``(k + 1/2) w`` (``k`` same-direction lanelets to the right of the ego's lanelet, ``w`` the
+median lanelet width of the chain), is the reference line: the right edge of lane 0. Lane ``j``
+exists along a chain lanelet when that lanelet has a same-direction neighbour ``j - k`` lanes to
+its side; where it does not, :func:`perceive` adds a virtual standing obstacle closing it. Lanes
+right of the ego lanelet's rightmost neighbour (a ramp that starts later) are not represented.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gapplanner.errors import PlannerInputError
+from gapplanner.integrations.commonroad_vehicle import VehicleParameters
+from gapplanner.records import EgoState, ObjectState
+from gapplanner.reference_path import ReferencePath
+from gapplanner.road import StraightRoad
+
+FloatArray = NDArray[np.float64]
+
+BEHIND = 100.0
+"""Route length kept behind the ego's lanelet, so vehicles behind it are seen [m]."""
+AHEAD = 400.0
+"""Route length added past the goal lanelet (or past the ego without a goal position) [m]."""
+
+
+class CommonRoadInputError(PlannerInputError):
+    """A CommonRoad scenario or planning problem the adapter cannot drive (``field`` names it)."""
+
+
+@dataclass(frozen=True, slots=True)
+class RouteRoad:
+    """The planner's road along the ego's route."""
+
+    reference: ReferencePath
+    """Right edge of lane 0: ``s`` runs along it, ``d`` is the offset to its left [m]."""
+    road: StraightRoad
+    """Lanes of equal width in the (s, d) frame, 0 the rightmost."""
+    lane_extents: tuple[tuple[tuple[float, float], ...], ...]
+    """Per lane, the ``s`` intervals where it exists [m]."""
+    lanelet_ids: tuple[int, ...]
+    """The route's lanelet chain (the ego's lane), in driving order."""
+    ego_lane: int
+    """Lane of the ego lanelet."""
+    goal_lanes: tuple[int, ...]
+    """Lanes of the goal position; empty without one."""
+    goal_s: float | None
+    """``s`` of the goal position's centre [m]; ``None`` without one."""
+
+    def lane_exists(self, lane: int, s: float) -> bool:
+        """Whether ``lane`` exists at ``s`` [m]."""
+        return any(a <= s <= b for a, b in self.lane_extents[lane])
+
+
+def only_problem(problems: Any) -> Any:
+    if hasattr(problems, "planning_problem_dict"):
+        values = list(problems.planning_problem_dict.values())
+        if not values:
+            raise CommonRoadInputError("planning_problem", "the planning problem set is empty")
+        return values[0]
+    if problems is None or not hasattr(problems, "initial_state"):
+        raise CommonRoadInputError("planning_problem", f"must be a PlanningProblem(Set), got {problems!r}")
+    return problems
+
+
+def _shape_centre(shape: Any) -> FloatArray | None:
+    """Centre of a goal shape (polygon, rectangle, circle or group), ``None`` without one."""
+    if shape is None:
+        return None
+    if hasattr(shape, "shapes"):
+        centres = [c for c in (_shape_centre(s) for s in shape.shapes) if c is not None]
+        return np.mean(centres, axis=0) if centres else None
+    if hasattr(shape, "vertices"):
+        v = np.asarray(shape.vertices, dtype=np.float64)
+        if v.shape[0] > 1 and np.allclose(v[0], v[-1]):
+            v = v[:-1]
+        return np.asarray(v.mean(axis=0))
+    centre = shape.center
+    if hasattr(centre, "x"):
+        return np.array([float(centre.x), float(centre.y)])
+    return np.asarray(centre, dtype=np.float64)
+
+
+def _goal_centre(problem: Any) -> FloatArray | None:
+    for state in problem.goal.state_list:
+        if getattr(state, "position", None) is not None:
+            return _shape_centre(state.position)
+    return None
+
+
+def _neighbours(network: Any, lanelet: Any, side: str) -> list[Any]:
+    """Same-direction lanelets to ``side`` ("left"/"right") of ``lanelet``, nearest first."""
+    out: list[Any] = []
+    current = lanelet
+    while True:
+        adj = getattr(current, f"adj_{side}")
+        if adj is None or not getattr(current, f"adj_{side}_same_direction"):
+            return out
+        current = network.find_lanelet_by_id(adj)
+        if current is None:
+            return out
+        out.append(current)
+
+
+def _route_ids(network: Any, start: Any, goal_xy: FloatArray | None) -> list[int]:
+    """The lanelet chain from ``start`` along successors: towards the goal's lane (or one of its
+    neighbours) when one is reachable, then on for :data:`AHEAD` m; behind it one predecessor
+    chain of :data:`BEHIND` m."""
+    targets: set[int] = set()
+    if goal_xy is not None:
+        for lid in network.find_lanelet_by_position([goal_xy])[0]:
+            lanelet = network.find_lanelet_by_id(lid)
+            targets.add(lid)
+            targets.update(
+                n.lanelet_id for side in ("left", "right") for n in _neighbours(network, lanelet, side)
+            )
+
+    def search(lid: int, depth: int, seen: frozenset[int]) -> list[int] | None:
+        if lid in targets:
+            return [lid]
+        if depth > 40:
+            return None
+        for nxt in network.find_lanelet_by_id(lid).successor:
+            if nxt not in seen:
+                path = search(nxt, depth + 1, seen | {nxt})
+                if path is not None:
+                    return [lid, *path]
+        return None
+
+    chain = search(start.lanelet_id, 0, frozenset({start.lanelet_id})) if targets else None
+    chain = chain or [start.lanelet_id]
+    run = 0.0
+    while network.find_lanelet_by_id(chain[-1]).successor and run < AHEAD:
+        nxt = network.find_lanelet_by_id(chain[-1]).successor[0]
+        if nxt in chain:
+            break
+        chain.append(nxt)
+        run += _polyline_length(network.find_lanelet_by_id(nxt).center_vertices)
+    back = 0.0
+    while network.find_lanelet_by_id(chain[0]).predecessor and back < BEHIND:
+        prev = network.find_lanelet_by_id(chain[0]).predecessor[0]
+        if prev in chain:
+            break
+        chain.insert(0, prev)
+        back += _polyline_length(network.find_lanelet_by_id(prev).center_vertices)
+    return chain
+
+
+def _polyline_length(xy: Any) -> float:
+    p = np.asarray(xy, dtype=np.float64)
+    return float(np.hypot(*np.diff(p, axis=0).T).sum())
+
+
+def _start_lanelet(network: Any, position: FloatArray, orientation: float) -> Any:
+    found = network.find_lanelet_by_position([position])[0]
+    if not found:
+        raise CommonRoadInputError(
+            "planning_problem.initial_state.position", f"{position.tolist()} lies on no lanelet"
+        )
+    for lid in found:
+        lanelet = network.find_lanelet_by_id(lid)
+        c = np.asarray(lanelet.center_vertices, dtype=np.float64)
+        i = int(np.argmin(np.sum((c - position) ** 2, axis=1)))
+        j = min(i + 1, c.shape[0] - 1)
+        i = j - 1
+        direction = math.atan2(float(c[j, 1] - c[i, 1]), float(c[j, 0] - c[i, 0]))
+        if math.cos(direction - orientation) > 0.0:
+            return lanelet
+    raise CommonRoadInputError(
+        "lanelet_network",
+        f"no lanelet at the ego position {position.tolist()} runs along its heading {orientation:.3f} rad",
+    )
+
+
+def build_route_road(scenario: Any, planning_problem: Any) -> RouteRoad:
+    """The planner's road along the ego's route (module docstring).
+
+    Raises:
+        CommonRoadInputError: no planning problem, the ego on no lanelet, no lanelet along the
+            ego's heading.
+    """
+    problem = only_problem(planning_problem)
+    network = scenario.lanelet_network
+    init = problem.initial_state
+    position = np.asarray(init.position, dtype=np.float64)
+    start = _start_lanelet(network, position, float(init.orientation))
+    goal_xy = _goal_centre(problem)
+    chain = _route_ids(network, start, goal_xy)
+    lanelets = [network.find_lanelet_by_id(lid) for lid in chain]
+    widths = [
+        float(np.median(np.hypot(*(np.asarray(ll.left_vertices) - np.asarray(ll.right_vertices)).T)))
+        for ll in lanelets
+    ]
+    lane_width = float(np.median(widths))
+    right_of_ego = len(_neighbours(network, start, "right"))
+    centre = np.concatenate(
+        [np.asarray(ll.center_vertices, dtype=np.float64)[(1 if i else 0) :] for i, ll in enumerate(lanelets)]
+    )
+    keep = np.concatenate([[True], np.hypot(*np.diff(centre, axis=0).T) > 1e-6])
+    centre = centre[keep]
+    centre_path = ReferencePath.from_polyline(centre, resample_step=1.0)
+    offset = (right_of_ego + 0.5) * lane_width
+    knots = np.linspace(0.0, centre_path.length, max(2, math.ceil(centre_path.length) + 1))
+    reference = ReferencePath.from_polyline(centre_path.to_cartesian(knots, -offset), resample_step=1.0)
+    # Lane extents along the chain.
+    n_lanes = right_of_ego + 1
+    per_lanelet: list[tuple[float, float, set[int]]] = []
+    s0 = 0.0
+    for ll in lanelets:
+        length = _polyline_length(ll.center_vertices)
+        rights, lefts = len(_neighbours(network, ll, "right")), len(_neighbours(network, ll, "left"))
+        lanes = {j for j in range(right_of_ego - rights, right_of_ego + lefts + 1) if j >= 0}
+        n_lanes = max(n_lanes, right_of_ego + lefts + 1)
+        per_lanelet.append((s0, s0 + length, lanes))
+        s0 += length
+    scale = reference.length / max(s0, 1e-9)  # lanelet lengths vs the offset line's arc length
+    extents: list[tuple[tuple[float, float], ...]] = []
+    for lane in range(n_lanes):
+        intervals: list[list[float]] = []
+        for a, b, lanes in per_lanelet:
+            if lane not in lanes:
+                continue
+            if intervals and abs(intervals[-1][1] - a * scale) < 1e-6:
+                intervals[-1][1] = b * scale
+            else:
+                intervals.append([a * scale, b * scale])
+        extents.append(tuple((a, b) for a, b in intervals))
+    road = StraightRoad(n_lanes=n_lanes, lane_width=lane_width)
+    goal_lanes: tuple[int, ...] = ()
+    goal_s: float | None = None
+    if goal_xy is not None:
+        gs, gd = reference.project(goal_xy[None, :])
+        goal_s = float(gs[0])
+        lane = road.lane_of(float(gd[0]))
+        goal_lanes = (lane,) if lane >= 0 else ()
+    return RouteRoad(
+        reference=reference,
+        road=road,
+        lane_extents=tuple(extents),
+        lanelet_ids=tuple(chain),
+        ego_lane=right_of_ego,
+        goal_lanes=goal_lanes,
+        goal_s=goal_s,
+    )
+
+
+def perceive(
+    scenario: Any, route: RouteRoad, time_step: int, ego_s: float, sensor_range: float
+) -> list[ObjectState]:
+    """The obstacles the planner sees at ``time_step``: their state at that step only (never
+    their recorded future; speed and heading from the displacement since the previous step, as a
+    tracker estimates them, the recorded velocity at an obstacle's first step), within
+    ``sensor_range`` [m] of ``ego_s`` along the road, on the route's lanes and moving along it,
+    projected onto the road frame; plus virtual standing obstacles closing the lanes where they
+    do not exist.
+
+    Raises:
+        CommonRoadInputError: an obstacle without a rectangular shape (``length``/``width``).
+    """
+    objects: list[ObjectState] = []
+    dt = float(scenario.dt)
+    w, n = route.road.lane_width, route.road.n_lanes
+    candidates = []
+    for obstacle in [*scenario.dynamic_obstacles, *scenario.static_obstacles]:
+        state = (
+            obstacle.state_at_time(time_step) if hasattr(obstacle, "prediction") else obstacle.initial_state
+        )
+        if state is None or getattr(state, "position", None) is None:
+            continue
+        shape = obstacle.obstacle_shape
+        if shape is None or not (hasattr(shape, "length") and hasattr(shape, "width")):
+            raise CommonRoadInputError(
+                f"obstacle {obstacle.obstacle_id}.obstacle_shape", f"must be a rectangle, got {shape!r}"
+            )
+        candidates.append((obstacle, state, shape))
+    if not candidates:
+        return _closures(route, ego_s, sensor_range)
+    xy = np.array([np.asarray(st.position, dtype=np.float64) for _, st, _ in candidates])
+    s_all, d_all = route.reference.project(xy)
+    heading = route.reference.heading(s_all)
+    for (obstacle, state, shape), s, d, h in zip(candidates, s_all, d_all, heading, strict=True):
+        if abs(s - ego_s) > sensor_range or not (-0.5 * w <= d <= (n + 0.5) * w):
+            continue
+        d = min(max(float(d), 0.01), n * w - 0.01)  # a centre on the shoulder: on the edge lane
+        if not (0.0 <= s <= route.reference.length):
+            continue
+        v, rel = _motion(obstacle, state, time_step, dt, float(h))
+        if math.cos(rel) <= 0.0 and v > 0.5:  # oncoming traffic
+            continue
+        objects.append(
+            ObjectState(
+                id=str(obstacle.obstacle_id),
+                s=float(s),
+                d=float(d),
+                speed=max(0.0, v * math.cos(rel)),
+                lat_speed=v * math.sin(rel),
+                length=float(shape.length),
+                width=float(shape.width),
+            )
+        )
+    return objects + _closures(route, ego_s, sensor_range)
+
+
+def _motion(obstacle: Any, state: Any, time_step: int, dt: float, road_heading: float) -> tuple[float, float]:
+    """(speed [m/s], heading relative to the road [rad]) of an obstacle at ``time_step``."""
+    previous = obstacle.state_at_time(time_step - 1) if hasattr(obstacle, "prediction") else None
+    if previous is not None and getattr(previous, "position", None) is not None:
+        delta = np.asarray(state.position, dtype=np.float64) - np.asarray(previous.position, dtype=np.float64)
+        speed = float(np.hypot(*delta)) / dt
+        if speed > 0.1:
+            return speed, math.atan2(float(delta[1]), float(delta[0])) - road_heading
+    v = float(getattr(state, "velocity", 0.0) or 0.0)
+    return v, float(getattr(state, "orientation", road_heading) or 0.0) - road_heading
+
+
+def _closures(route: RouteRoad, ego_s: float, sensor_range: float) -> list[ObjectState]:
+    """Standing virtual obstacles on every lane stretch that does not exist within the range."""
+    lo, hi = ego_s - sensor_range, ego_s + sensor_range
+    out: list[ObjectState] = []
+    for lane, intervals in enumerate(route.lane_extents):
+        gaps: list[tuple[float, float]] = []
+        cursor = lo
+        for a, b in sorted(intervals):
+            if a > cursor:
+                gaps.append((cursor, min(a, hi)))
+            cursor = max(cursor, b)
+        if cursor < hi:
+            gaps.append((cursor, hi))
+        for i, (a, b) in enumerate(gaps):
+            if b - a < 0.5:
+                continue
+            out.append(
+                ObjectState(
+                    id=f"closed-lane-{lane}-{i}",
+                    s=0.5 * (a + b),
+                    d=route.road.lane_center(lane),
+                    speed=0.0,
+                    length=b - a,
+                    width=0.9 * route.road.lane_width,
+                )
+            )
+    return out
+
+
+def ego_state(
+    route: RouteRoad,
+    centre_xy: FloatArray,
+    orientation: float,
+    velocity: float,
+    accel: float,
+    params: VehicleParameters,
+) -> EgoState:
+    """The ego in the road frame from its Cartesian centre state."""
+    s, d = route.reference.project(np.asarray(centre_xy, dtype=np.float64)[None, :])
+    rel = orientation - float(route.reference.heading(s)[0])
+    return EgoState(
+        s=float(s[0]),
+        d=float(d[0]),
+        speed=max(0.0, velocity * math.cos(rel)),
+        lat_speed=velocity * math.sin(rel),
+        accel=accel * math.cos(rel),
+        length=params.length,
+        width=params.width,
+    )
