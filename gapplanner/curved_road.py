@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gapplanner._checks import is_int, is_real, plain
+from gapplanner.config import MAX_OBJECT_LENGTH
 from gapplanner.errors import PlannerConfigError, PlannerInputError
 from gapplanner.records import EgoState, ObjectState
 from gapplanner.reference_path import ReferencePath
@@ -168,8 +169,9 @@ class CurvedRoad:
         One obstacle per closed stretch, at most two per lane: ``"road:lane<i>:before"`` covers
         ``[s_min, start)`` and ``"road:lane<i>:after"`` covers ``(end, s_max]`` (stable ids, so gap
         identities persist between cycles). Each is a stopped body as wide as the lane, centred
-        on it. Pass the sensor window (``ego.s -+ sensor_range``: the planner only sees objects
-        whose centre lies in it) and, in ``around``, the ego and the objects: an obstacle is
+        on it, at most ``MAX_OBJECT_LENGTH`` long (the part next to where the lane exists). Pass
+        the sensor window (``ego.s -+ sensor_range``: the planner only sees objects whose centre
+        lies in it) and, in ``around``, the ego and the objects: an obstacle is
         trimmed back to end :data:`OBSTACLE_GAP` before any of their bodies that overlaps the
         lane, so the planner's overlap check never refuses the scene.
 
@@ -199,13 +201,13 @@ class CurvedRoad:
                 blocking = (rear < hi) & (front > lo_window)
                 if blocking.any():
                     hi = min(hi, float(rear[blocking].min()) - OBSTACLE_GAP)
-                out.extend(self._obstacle(lane, "before", lo_window, hi))
+                out.extend(self._obstacle(lane, "before", max(lo_window, hi - MAX_OBJECT_LENGTH), hi))
             if end < hi_window:  # closed after the lane ends: [lo, hi_window]
                 lo = max(end, lo_window)
                 blocking = (front > lo) & (rear < hi_window)
                 if blocking.any():
                     lo = max(lo, float(front[blocking].max()) + OBSTACLE_GAP)
-                out.extend(self._obstacle(lane, "after", lo, hi_window))
+                out.extend(self._obstacle(lane, "after", lo, min(hi_window, lo + MAX_OBJECT_LENGTH)))
         return out
 
     def _obstacle(self, lane: int, where: str, lo: float, hi: float) -> list[ObjectState]:
