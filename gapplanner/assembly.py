@@ -19,6 +19,7 @@ from gapplanner.records import CostTerms, FloatArray, GapPlan, Trajectory
 def gap_plans(
     cyc: Cycle,
     t: FloatArray,
+    rows: IntArray,
     best: IntArray,
     verdict: IntArray,
     lon_terms: FloatArray,
@@ -29,15 +30,16 @@ def gap_plans(
     v: FloatArray,
     a: FloatArray,
 ) -> tuple[GapPlan, ...]:
-    """One :class:`GapPlan` per gap of ``cyc`` (``G`` gaps, ``C`` candidates, knot times ``t``
-    (N+1,) [s]).
+    """One :class:`GapPlan` per gap of ``cyc`` (``G`` gaps, ``C`` candidates of which ``L`` were
+    decided beyond the pre-checks, knot times ``t`` (N+1,) [s]).
 
     Args:
-        best: (G,) each gap's best candidate, -1 where none passed.
+        rows: (L,) the candidate of each row of the per-row arrays below.
+        best: (G,) each gap's best row, -1 where none passed.
         verdict: (C,) verdict code of each candidate (:mod:`gapplanner.checks`).
-        lon_terms: (3, C) weighted longitudinal cost terms (jerk, speed, gap fit).
-        ttc_all, thw_all: (C,) min ttc / thw [s].
-        U: (C, N) jerks [m/s^3]; ``s``, ``v``, ``a``: (C, N) states at knots 1..N.
+        lon_terms: (3, L) weighted longitudinal cost terms (jerk, speed, gap fit).
+        ttc_all, thw_all: (L,) min ttc / thw [s].
+        U: (L, N) jerks [m/s^3]; ``s``, ``v``, ``a``: (L, N) states at knots 1..N.
     """
     pr = cyc.problems
     x0 = pr.x0
@@ -51,6 +53,7 @@ def gap_plans(
     has[pr.gap_index] = True
     has_candidate = has.tolist()
     plans: list[GapPlan] = []
+    lat = cyc.profiles
     n1 = t.shape[0]
     inf = np.inf
     for gap, r, blocked, has_cand, code in zip(
@@ -65,7 +68,7 @@ def gap_plans(
                 reason = REASONS[code] or "infeasible"
             plans.append(GapPlan(gap, False, None, None, inf, inf, None, reason, None))
             continue
-        prof = cyc.profiles[int(pr.profile_index[r])]
+        i = int(pr.profile_index[rows[r]])
         sva = np.empty((3, n1))  # (s, speed, accel) at knots 0..N, one buffer
         sva[:, 0] = x0
         sva[0, 1:] = s[r]
@@ -74,19 +77,19 @@ def gap_plans(
         traj = Trajectory(
             t=t,
             s=sva[0],
-            d=prof.d,
+            d=lat.d[i],
             speed=sva[1],
             accel=sva[2],
             jerk=U[r].copy(),
-            lat_speed=prof.lat_speed,
-            lat_accel=prof.lat_accel,
-            lat_jerk=prof.lat_jerk,
+            lat_speed=lat.lat_speed[i],
+            lat_accel=lat.lat_accel[i],
+            lat_jerk=lat.lat_jerk[i],
         )
         cost = CostTerms(
             lon_jerk=float(lon_terms[0, r]),
-            lat_jerk=prof.cost_jerk,
+            lat_jerk=float(lat.cost_jerk[i]),
             speed=float(lon_terms[1, r]),
-            lane_center=prof.cost_lane,
+            lane_center=float(lat.cost_lane[i]),
             gap_fit=float(lon_terms[2, r]),
         )
         plans.append(
@@ -97,8 +100,8 @@ def gap_plans(
                 cost=cost,
                 min_ttc=float(ttc_all[r]),
                 min_thw=float(thw_all[r]),
-                lane_change_duration=prof.duration,
-                lane_change_delay=prof.delay,
+                lane_change_duration=lat.duration[i],
+                lane_change_delay=lat.delay[i],
             )
         )
     return tuple(plans)

@@ -15,8 +15,7 @@ import numpy as np
 from gapplanner._numerics import BoolArray, IntArray, filled_int
 from gapplanner.checks import Obstacles, Roles, collision_obstacles
 from gapplanner.config import PlannerConfig
-from gapplanner.gaps import current_gap_id
-from gapplanner.lateral import LateralPlanner, LateralProfile
+from gapplanner.lateral import LateralPlanner, LateralProfiles
 from gapplanner.prediction import planning_grid, predict_constant_velocity
 from gapplanner.qp import LongitudinalQP
 from gapplanner.records import FloatArray, Gap, ObjectState
@@ -60,7 +59,8 @@ class Cycle:
 
     scene: Scene
     gaps: tuple[Gap, ...]
-    profiles: tuple[LateralProfile, ...]
+    profiles: LateralProfiles
+    """The cycle's ``P`` lateral profiles."""
     prof_ok: BoolArray
     """(P,) validity of each profile."""
     lat_cost: FloatArray
@@ -79,9 +79,10 @@ class Cycle:
 
 
 def own_gap(scene: Scene, gaps: tuple[Gap, ...]) -> Gap | None:
-    """The gap on the ego lane that contains the ego's centre."""
-    current = current_gap_id(scene, gaps)
-    return next((g for g in gaps if g.id == current), None)
+    """The gap on the ego lane that contains the ego's centre: the record of ``gaps`` whose
+    identity :func:`~gapplanner.gaps.current_gap_id` names (gap identities are unique)."""
+    ego_lane, ego_s = scene.ego_lane, scene.ego.s
+    return next((g for g in gaps if g.lane == ego_lane and g.rear_s <= ego_s <= g.front_s), None)
 
 
 class CandidateBuilder:
@@ -111,7 +112,7 @@ class CandidateBuilder:
         cfg, lon = self.config, self._lon
         ego = scene.ego
         n = self._n
-        profiles, _, prof_ok, lat_cost = self._lateral.profiles(ego, scene.ego_lane, ())
+        profiles = self._lateral.profiles(ego, scene.ego_lane, ())
         leader = own.leader
         n_obj = 0 if leader is None else 1
         h, d0, L, T_ttc = cfg.time_headway, cfg.min_distance, ego.length, cfg.min_ttc
@@ -154,9 +155,9 @@ class CandidateBuilder:
         return Cycle(
             scene=scene,
             gaps=(own,),
-            profiles=tuple(profiles),
-            prof_ok=prof_ok,
-            lat_cost=lat_cost,
+            profiles=profiles,
+            prof_ok=profiles.ok,
+            lat_cost=profiles.cost,
             problems=problems,
             blocked=np.zeros(1, dtype=np.bool_),
             roles=Roles(
@@ -167,7 +168,7 @@ class CandidateBuilder:
                 mask=np.ones((n_obj, 1, n), dtype=np.bool_),
             ),
             obstacles=collision_obstacles(scene, self._t1, cfg, self.road),
-            prof_d=profiles[0].d[None, 1:],
+            prof_d=profiles.d[:, 1:],
             open_below=True,
         )
 
@@ -180,20 +181,21 @@ class CandidateBuilder:
         follower's responsibility, and braking stays bounded by ``max_decel`` anyway. Lane
         change -> the current lane's leader while the ego occupies its lane, the target gap's
         leader and follower from the knot it enters the target lane (the ego cuts in ahead of
-        that follower, so keeping its safe distance is the ego's duty).
+        that follower, so keeping its safe distance is the ego's duty). ``own`` is the record of
+        ``gaps`` itself when the own gap is among them (:func:`own_gap`).
         """
         cfg, lon = self.config, self._lon
         ego = scene.ego
-        current = None if own is None else own.id
         ego_lane = scene.ego_lane
         lanes = sorted({g.lane for g in gaps if g.lane != ego_lane})
-        profiles, occ_all, prof_ok, lat_cost = self._lateral.profiles(ego, ego_lane, lanes)
+        profiles = self._lateral.profiles(ego, ego_lane, lanes)
+        occ_all = profiles.occupies
         # A lane change without a valid lateral profile gets no candidate (its gap reports
         # "lateral" when no other manoeuvre is left; any other verdict ranks above it anyway).
         lane_profiles: dict[int, list[int]] = {}
-        for i, prof in enumerate(profiles[1:], start=1):
-            if prof.ok:
-                lane_profiles.setdefault(prof.target_lane, []).append(i)
+        for i, (ok, lane) in enumerate(zip(profiles.ok.tolist(), profiles.target_lane, strict=True)):
+            if ok and i:
+                lane_profiles.setdefault(lane, []).append(i)
 
         # Only the vehicles bounding a gap (and the current-lane leader) are ever relevant: they
         # get compact rows 0..m-1 (first come, first served); row m is the "no vehicle" sentinel.
@@ -218,9 +220,10 @@ class CandidateBuilder:
         for gi, g in enumerate(gaps):
             g_lead[gi] = row(g.leader)
             # Keep lane (the own gap): the follower is not a relevant vehicle (see build's doc).
-            g_fol[gi] = row(None if g.id == current else g.follower)
+            # (Gap identities are unique within a cycle, so the own gap is ``own`` itself.)
+            g_fol[gi] = row(None if g is own else g.follower)
             if g.lane == ego_lane:
-                if g.id == current:
+                if g is own:
                     cand_gap.append(gi)
                     cand_prof.append(0)
                 else:
@@ -233,8 +236,8 @@ class CandidateBuilder:
         c_prof = np.array(cand_prof, dtype=np.int64)
         n_obj = len(slot)
         sentinel = n_obj
-        ids = scene.ids
-        used = np.array([ids.index(oid) for oid in slot], dtype=np.int64)
+        position = {oid: i for i, oid in enumerate(scene.ids)}
+        used = np.array([position[oid] for oid in slot], dtype=np.int64)
         g_lead[g_lead < 0] = sentinel
         g_fol[g_fol < 0] = sentinel
         if cur_leader < 0:
@@ -318,12 +321,12 @@ class CandidateBuilder:
         return Cycle(
             scene=scene,
             gaps=gaps,
-            profiles=tuple(profiles),
-            prof_ok=prof_ok,
-            lat_cost=lat_cost,
+            profiles=profiles,
+            prof_ok=profiles.ok,
+            lat_cost=profiles.cost,
             problems=problems,
             blocked=blocked,
             roles=Roles(pred=pred, speed=speed, length=length, index=role_idx, mask=role_mask),
             obstacles=collision_obstacles(scene, self._t1, cfg, self.road),
-            prof_d=np.stack([prof.d[1:] for prof in profiles]),
+            prof_d=profiles.d[:, 1:],
         )

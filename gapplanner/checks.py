@@ -94,16 +94,27 @@ def collision_obstacles(scene: Scene, t: FloatArray, config: PlannerConfig, road
     lon_now = np.abs(scene.s - ego.s)
     follower = (scene.s < ego.s) & (lat_now < 0.5 * (scene.width + ego.width))
     inside = (lon_now < half_l) & (lat_now < half_w)
-    pred = predict_constant_velocity(scene.s, scene.speed, t)
-    t_lat = np.minimum(t, cfg.lateral_prediction_horizon)
-    road_width = road.n_lanes * road.lane_width
-    d_pred = np.clip(scene.d[:, None] + scene.lat_speed[:, None] * t_lat[None, :], 0.0, road_width)
     s_lo = ego.s + np.maximum(ego.speed * t - 0.5 * cfg.max_decel * t * t, 0.0)
     s_hi = ego.s + np.minimum(ego.speed * t + 0.5 * cfg.max_accel * t * t, cfg.max_speed * t)
-    reach = half_l[:, None]
+    # Necessary condition of (c) on the (n,) arrays first: speeds are >= 0, so an object's
+    # predicted centre runs from s + v t_0 to s + v t_K; only the candidates it leaves (a metre of
+    # slack against rounding) get the exact (m, K) test below, which decides as before.
+    reach_all = half_l + 1.0
+    maybe = (
+        (scene.s + scene.speed * t[-1] > s_lo.min() - reach_all)
+        & (scene.s + scene.speed * t[0] < s_hi.max() + reach_all)
+        & ~follower
+        & ~inside
+    )
+    cand = np.flatnonzero(maybe)
+    pred = predict_constant_velocity(scene.s[cand], scene.speed[cand], t)
+    reach = half_l[cand, None]
     near = ((pred > s_lo[None, :] - reach) & (pred < s_hi[None, :] + reach)).any(axis=1)
-    idx = np.flatnonzero(near & ~follower & ~inside)
-    return Obstacles(idx, pred[idx], d_pred[idx], scene.length[idx], scene.width[idx])
+    idx = cand[near]
+    t_lat = np.minimum(t, cfg.lateral_prediction_horizon)
+    road_width = road.n_lanes * road.lane_width
+    d_pred = np.clip(scene.d[idx, None] + scene.lat_speed[idx, None] * t_lat[None, :], 0.0, road_width)
+    return Obstacles(idx, pred[near], d_pred, scene.length[idx], scene.width[idx])
 
 
 class CandidateChecks:

@@ -132,7 +132,7 @@ class CandidateDecider:
         else:
             best = rows
             verdict = rows.copy()  # OK
-            return gap_plans(cyc, self._t, best, verdict, lon_terms, ttc_r, thw_r, U, s, v, a)[0]
+            return gap_plans(cyc, self._t, rows, best, verdict, lon_terms, ttc_r, thw_r, U, s, v, a)[0]
         return GapPlan(gap, False, None, None, inf, inf, None, reason, None)
 
     def decide(
@@ -167,61 +167,66 @@ class CandidateDecider:
                 | (upper < s_min[None, :]).any(axis=1)
             )
         verdict[(verdict == OK) & impossible] = INFEASIBLE
-        live = verdict == OK
+        # Everything below works on the live candidates only (``L`` rows, local index j, candidate
+        # ``rows[j]``): every per-candidate number is computed row by row, so it is the same as
+        # on all candidates.
+        rows = np.flatnonzero(verdict == OK)
+        L = rows.shape[0]
+        gap_of = pr.gap_index[rows].tolist()
 
         # Unconstrained minimisers of all candidates at once: u* = x_unc @ p (rank-1 in s_target).
         p_base = np.array([x0[0], x0[1], x0[2], pr.v_des, 0.0])
         u_base = lon.x_unc @ p_base
-        U = u_base[None, :] + pr.s_target[:, None] * lon.x_unc[:, 4][None, :]
+        s_target = pr.s_target[rows]
+        U = u_base[None, :] + s_target[:, None] * lon.x_unc[:, 4][None, :]
         s, v, a = self._checks.states(U, x0)
-        viol = self._checks.violation(s, v, a, pr, slice(None), open_below)
-        shortcut = live & (viol <= SHORTCUT_TOLERANCE)
-        # Weighted (jerk, speed, gap fit) terms (3, C) and violations (C,) of the current U of
+        viol = self._checks.violation(s, v, a, pr, rows, open_below)
+        shortcut = viol <= SHORTCUT_TOLERANCE
+        # Weighted (jerk, speed, gap fit) terms (3, L) and violations (L,) of the current U of
         # each candidate: computed once per U (the shortcut rows keep theirs, solved rows are
         # refreshed after their solve) and reused by the checks and the records.
-        lon_terms = self._checks.lon_cost(U, v, s, pr.s_target)
+        lon_terms = self._checks.lon_cost(U, v, s, s_target)
         lon_lb = lon_terms.sum(axis=0)
-        bound = lat_cost[pr.profile_index] + lon_lb  # exact lower bound of each candidate's cost
+        prof_of = pr.profile_index[rows]
+        bound = lat_cost[prof_of] + lon_lb  # exact lower bound of each candidate's cost
 
-        ttc_all = filled(C, np.inf)
-        thw_all = filled(C, np.inf)
+        ttc_all = filled(L, np.inf)
+        thw_all = filled(L, np.inf)
         best = filled_int(n_gaps, -1)
         best_cost = filled(n_gaps, np.inf)
         tol = cfg.feasibility_tolerance
 
-        def evaluate(rows: IntArray) -> None:
-            if rows.shape[0] == 0:
+        def evaluate(local: IntArray) -> None:
+            if local.shape[0] == 0:
                 return
-            vio = viol[rows]
-            ttc_r, thw_r = self._checks.safety(cyc.roles, cyc.scene.ego.length, rows, s[rows], v[rows])
-            ttc_all[rows] = ttc_r
-            thw_all[rows] = thw_r
-            cost = lat_cost[pr.profile_index[rows]] + lon_terms[:, rows].sum(axis=0)
+            cand = rows[local]
+            vio = viol[local]
+            ttc_r, thw_r = self._checks.safety(cyc.roles, cyc.scene.ego.length, cand, s[local], v[local])
+            ttc_all[local] = ttc_r
+            thw_all[local] = thw_r
+            cost = lat_cost[prof_of[local]] + lon_terms[:, local].sum(axis=0)
             code = np.where(
                 vio > tol,
                 CONSTRAINT,
                 np.where(ttc_r < cfg.min_ttc, TTC, np.where(thw_r < cfg.min_thw, THW, OK)),
             )
             if cyc.obstacles.index.shape[0]:
-                hit = self._checks.collides(
-                    cyc.scene, cyc.obstacles, s[rows], cyc.prof_d[pr.profile_index[rows]]
-                )
+                hit = self._checks.collides(cyc.scene, cyc.obstacles, s[local], cyc.prof_d[prof_of[local]])
                 code = np.where((code == OK) & hit, COLLISION, code)
-            verdict[rows] = code
-            for r, c_ok, cst in zip(rows.tolist(), (code == OK).tolist(), cost.tolist(), strict=True):
-                gi = pr.gap_index[r]
+            verdict[cand] = code
+            for j, c_ok, cst in zip(local.tolist(), (code == OK).tolist(), cost.tolist(), strict=True):
+                gi = gap_of[j]
                 if c_ok and cst < best_cost[gi]:
                     best_cost[gi] = cst
-                    best[gi] = r
+                    best[gi] = j
 
         # Remaining live candidates go to the solver, cheapest lower bound first per gap;
         # a candidate whose lower bound is not below its gap's best so far is skipped.
         pending: dict[int, list[int]] = {}
-        for r in np.flatnonzero(live & ~shortcut)[
-            np.argsort(bound[live & ~shortcut], kind="stable")
-        ].tolist():
-            pending.setdefault(int(pr.gap_index[r]), []).append(r)
-        n_solves = sum(p.n_solves for p in cyc.profiles)
+        to_solve = np.flatnonzero(~shortcut)
+        for j in to_solve[np.argsort(bound[to_solve], kind="stable")].tolist():
+            pending.setdefault(gap_of[j], []).append(j)
+        n_solves = int(cyc.profiles.n_solves.sum())
         n_lon_solves = 0
         n_pruned = 0
         if pending:  # the solver's vectors, only when something reaches the solver
@@ -238,7 +243,7 @@ class CandidateDecider:
         provisional = filled(n_gaps, np.inf)
         sc_rows = np.flatnonzero(shortcut)
         if sc_rows.size:
-            np.minimum.at(provisional, pr.gap_index[sc_rows], bound[sc_rows])
+            np.minimum.at(provisional, pr.gap_index[rows[sc_rows]], bound[sc_rows])
         while pending or first_round:
             picks: list[int] = []
             for gi in list(pending):
@@ -259,7 +264,8 @@ class CandidateDecider:
             if not picks and not first_round:
                 break
             solved: list[int] = []
-            for r in picks:
+            for j in picks:
+                r = int(rows[j])
                 lo_r = base_lo.copy()
                 up_r = base_up.copy()
                 up_r[2 * n : 3 * n] = upper[r] - off[2 * n : 3 * n]
@@ -269,23 +275,23 @@ class CandidateDecider:
                 sol = safe_solve(self._solver, q_base + pr.s_target[r] * q_tgt, lo_r, up_r)
                 n_lon_solves += 1
                 if sol.solved and sol.x is not None:
-                    U[r] = sol.x
-                    solved.append(r)
+                    U[j] = sol.x
+                    solved.append(j)
                 else:
                     verdict[r] = INFEASIBLE if sol.status in INFEASIBLE_STATUS else SOLVER
-            rows = np.array(solved, dtype=np.int64)
-            if rows.size:
-                U_r = U[rows]
+            local = np.array(solved, dtype=np.int64)
+            if local.size:
+                U_r = U[local]
                 s_r, v_r, a_r = self._checks.states(U_r, x0)
-                s[rows], v[rows], a[rows] = s_r, v_r, a_r
-                viol[rows] = self._checks.violation(s_r, v_r, a_r, pr, rows, open_below)
-                lon_terms[:, rows] = self._checks.lon_cost(U_r, v_r, s_r, pr.s_target[rows])
+                s[local], v[local], a[local] = s_r, v_r, a_r
+                viol[local] = self._checks.violation(s_r, v_r, a_r, pr, rows[local], open_below)
+                lon_terms[:, local] = self._checks.lon_cost(U_r, v_r, s_r, s_target[local])
             if first_round:
-                rows = np.concatenate([sc_rows, rows])
+                local = np.concatenate([sc_rows, local])
                 first_round = False
-            evaluate(rows)
+            evaluate(local)
 
-        plans = gap_plans(cyc, self._t, best, verdict, lon_terms, ttc_all, thw_all, U, s, v, a)
+        plans = gap_plans(cyc, self._t, rows, best, verdict, lon_terms, ttc_all, thw_all, U, s, v, a)
         if not with_stats:
             return plans, n_solves + n_lon_solves, {}
         stats = {

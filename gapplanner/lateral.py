@@ -104,14 +104,60 @@ class _LatLayout:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class KeepLane:
-    """The keep-lane profile of one lateral state, as :meth:`LateralPlanner.profiles` returns it
-    (one profile: occupancy (1, n_lanes, N+1), validity (1,), lateral cost (1,))."""
+class LateralProfiles:
+    """The ``P`` lateral profiles of a cycle as arrays (:meth:`LateralPlanner.profiles`); row
+    ``i`` is :meth:`profile` ``(i)``, made only where a record needs it."""
 
-    profile: LateralProfile
-    occ: BoolArray
+    target_lane: tuple[int, ...]
+    duration: tuple[float | None, ...]
+    """Lane-change durations [s]; ``None`` for keep lane."""
+    delay: tuple[float | None, ...]
+    """Start delays [s]; ``None`` for keep lane."""
     ok: BoolArray
+    """(P,) the profile exists and satisfies the lateral limits."""
+    d: FloatArray
+    """(P, N+1) lateral offsets [m]."""
+    lat_speed: FloatArray
+    """(P, N+1) [m/s]."""
+    lat_accel: FloatArray
+    """(P, N+1) [m/s^2]."""
+    lat_jerk: FloatArray
+    """(P, N) [m/s^3]."""
+    cost_jerk: FloatArray
+    """(P,) weighted lateral jerk terms."""
+    cost_lane: FloatArray
+    """(P,) weighted lane-centre terms."""
     cost: FloatArray
+    """(P,) ``cost_jerk + cost_lane``."""
+    occupies: BoolArray
+    """(P, n_lanes, N+1): the ego body overlaps lane j at knot k by more than the margin (all
+    False for a profile that is not ok)."""
+    n_solves: IntArray
+    """(P,) QPs each profile handed to the solver this cycle (see :class:`LateralProfile`)."""
+
+    def __len__(self) -> int:
+        return len(self.target_lane)
+
+    def profile(self, i: int) -> LateralProfile:
+        """Profile ``i`` as a record."""
+        return LateralProfile(
+            target_lane=self.target_lane[i],
+            duration=self.duration[i],
+            delay=self.delay[i],
+            ok=bool(self.ok[i]),
+            d=self.d[i],
+            lat_speed=self.lat_speed[i],
+            lat_accel=self.lat_accel[i],
+            lat_jerk=self.lat_jerk[i],
+            cost_jerk=float(self.cost_jerk[i]),
+            cost_lane=float(self.cost_lane[i]),
+            occupies=self.occupies[i],
+            n_solves=int(self.n_solves[i]),
+        )
+
+    def records(self) -> tuple[LateralProfile, ...]:
+        """Every profile as a record."""
+        return tuple(self.profile(i) for i in range(len(self)))
 
 
 class LateralPlanner:
@@ -206,8 +252,8 @@ class LateralPlanner:
         # following the own gap): the profile depends only on (lane, ego width), so it is
         # planned once here for the default ego width, by the same code as any other cycle.
         self._rest_width: float = EgoState(s=0.0, d=0.0, speed=0.0).width
-        self._keep_at_rest: tuple[KeepLane, ...] = tuple(
-            self._keep_lane_profile(np.array([centres[j], 0.0, 0.0]), j, float(self._rest_width))
+        self._keep_at_rest: tuple[LateralProfiles, ...] = tuple(
+            self._plan_lateral(np.array([centres[j], 0.0, 0.0]), j, (), float(self._rest_width))
             for j in range(self.road.n_lanes)
         )
 
@@ -279,13 +325,8 @@ class LateralPlanner:
                 valid[i] = False
         return U, n_solves, valid
 
-    def profiles(
-        self, ego: EgoState, ego_lane: int, lanes: Sequence[int]
-    ) -> tuple[list[LateralProfile], BoolArray, BoolArray, FloatArray]:
+    def profiles(self, ego: EgoState, ego_lane: int, lanes: Sequence[int]) -> LateralProfiles:
         """Keep lane (index 0), then every (delay, duration) lane change to each of ``lanes``.
-
-        Returns the P profiles and, as arrays, their occupancy (P, n_lanes, N+1), validity (P,)
-        and lateral cost (P,) (jerk + lane-centre terms).
 
         Immediate lane changes start from the measured lateral state. A delayed one is the hold
         (the jerk-optimal return to the current-lane centre at rest by the delay knot, under the
@@ -297,16 +338,15 @@ class LateralPlanner:
         if not lanes and at_rest:
             centre = self.road.lane_center(ego_lane)
             if ego.d == centre and math.copysign(1.0, ego.d) == math.copysign(1.0, centre):
-                rest = self._keep_at_rest[ego_lane]
-                return [rest.profile], rest.occ, rest.ok, rest.cost
+                return self._keep_at_rest[ego_lane]
         x0 = np.array([ego.d, ego.lat_speed, ego.lat_accel])
         if not lanes:
             keep = self._keep_lane_closed_form(x0, ego_lane, ego.width)
             if keep is not None:
-                return [keep.profile], keep.occ, keep.ok, keep.cost
+                return keep
         return self._plan_lateral(x0, ego_lane, lanes, ego.width)
 
-    def _keep_lane_closed_form(self, x0: FloatArray, ego_lane: int, width: float) -> KeepLane | None:
+    def _keep_lane_closed_form(self, x0: FloatArray, ego_lane: int, width: float) -> LateralProfiles | None:
         """Keep lane alone from ``x0`` (3,) when its closed-form minimiser is within the lateral
         acceleration limit (``None`` otherwise: :meth:`_plan_lateral` decides).
 
@@ -331,24 +371,23 @@ class LateralPlanner:
         c_jerk = w.lat_jerk * np.einsum("ij,ij->i", U, U)
         c_lane = w.lane_center * np.sum((D[:, 1:] - np.array([centre])[:, None]) ** 2, axis=1)
         occ = self._occupancy(D, width)
-        ok_0 = bool(ok[0])
-        if not ok_0:
+        if not bool(ok[0]):
             occ[:] = False
-        profile = LateralProfile(
-            target_lane=ego_lane,
-            duration=None,
-            delay=None,
-            ok=ok_0,
-            d=D[0],
-            lat_speed=DV[0],
-            lat_accel=DA[0],
-            lat_jerk=U[0],
-            cost_jerk=float(c_jerk[0]),
-            cost_lane=float(c_lane[0]),
-            occupies=occ[0],
-            n_solves=0,
+        return LateralProfiles(
+            target_lane=(ego_lane,),
+            duration=(None,),
+            delay=(None,),
+            ok=ok,
+            d=D,
+            lat_speed=DV,
+            lat_accel=DA,
+            lat_jerk=U,
+            cost_jerk=c_jerk,
+            cost_lane=c_lane,
+            cost=c_jerk + c_lane,
+            occupies=occ,
+            n_solves=np.zeros(1, dtype=np.int64),
         )
-        return KeepLane(profile, occ, ok, c_jerk + c_lane)
 
     def _lat_layout(self, ego_lane: int, lanes: tuple[int, ...]) -> _LatLayout:
         """How the profiles of :meth:`_plan_lateral` are put together for an ego on ``ego_lane``
@@ -412,14 +451,9 @@ class LateralPlanner:
         targets_arr.setflags(write=False)
         return _LatLayout(tuple(keys), targets_arr, *arrays, tuple(lanes_of), tuple(durations), tuple(delays))
 
-    def _keep_lane_profile(self, x0: FloatArray, ego_lane: int, width: float) -> KeepLane:
-        """Keep lane alone from the lateral state ``x0`` (d, d', d'') (3,) [m, m/s, m/s^2]."""
-        profiles, occ, ok, cost = self._plan_lateral(x0, ego_lane, (), width)
-        return KeepLane(profiles[0], occ, ok, cost)
-
     def _plan_lateral(
         self, x0: FloatArray, ego_lane: int, lanes: Sequence[int], width: float
-    ) -> tuple[list[LateralProfile], BoolArray, BoolArray, FloatArray]:
+    ) -> LateralProfiles:
         """:meth:`profiles` from the lateral state ``x0`` (3,) of an ego ``width`` [m] wide."""
         cfg = self.config
         n = self._n
@@ -432,8 +466,6 @@ class LateralPlanner:
         valid = valid_direct[lay.src] & lay.rest_ok
         n_solves = np.where(lay.count, solves_direct[lay.src], 0)
         tgt = lay.tgt
-        lanes_of, durations, delays = lay.lanes_of, lay.durations, lay.delays
-        n_prof = tgt.shape[0]
         K = n + 1
         DDA = (x0 @ self._lat_F_T)[None, :] + rowwise(U, self._lat_M_T)
         D, DV, DA = DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
@@ -447,25 +479,21 @@ class LateralPlanner:
         c_lane = w.lane_center * np.sum((D[:, 1:] - tgt[:, None]) ** 2, axis=1)
         occ = self._occupancy(D, width)  # (P, n_lanes, N+1)
         occ[~ok] = False
-        ok_l, c_jerk_l, c_lane_l, solves_l = ok.tolist(), c_jerk.tolist(), c_lane.tolist(), n_solves.tolist()
-        profiles = [
-            LateralProfile(
-                target_lane=lanes_of[i],
-                duration=durations[i],
-                delay=delays[i],
-                ok=ok_l[i],
-                d=D[i],
-                lat_speed=DV[i],
-                lat_accel=DA[i],
-                lat_jerk=U[i],
-                cost_jerk=c_jerk_l[i],
-                cost_lane=c_lane_l[i],
-                occupies=occ[i],
-                n_solves=solves_l[i],
-            )
-            for i in range(n_prof)
-        ]
-        return profiles, occ, ok, c_jerk + c_lane
+        return LateralProfiles(
+            target_lane=lay.lanes_of,
+            duration=lay.durations,
+            delay=lay.delays,
+            ok=ok,
+            d=D,
+            lat_speed=DV,
+            lat_accel=DA,
+            lat_jerk=U,
+            cost_jerk=c_jerk,
+            cost_lane=c_lane,
+            cost=c_jerk + c_lane,
+            occupies=occ,
+            n_solves=n_solves,
+        )
 
     def _occupancy(self, d: FloatArray, width: float) -> BoolArray:
         """(P, n_lanes, K) for offsets ``d`` (P, K): the body [d - w/2, d + w/2] overlaps

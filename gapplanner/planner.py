@@ -173,7 +173,7 @@ class Planner:
         scene = validate_inputs(ego, objects, self.road, self.config.lane_occupancy_margin)
         gaps = enumerate_gaps(scene, self.road, self.config, None)
         cycle = self._builder.build(scene, gaps, own_gap(scene, gaps))
-        return cycle.problems, cycle.profiles, gaps
+        return cycle.problems, cycle.profiles.records(), gaps
 
     # ------------------------------------------------------------------ the cycle
 
