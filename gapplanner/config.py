@@ -58,7 +58,7 @@ in ``vehiclemodels/parameters/parameters_vehicle2.yaml`` [rad]."""
 WHEELBASE = 1.1561957064 + 1.4227170936
 """Wheelbase ``a + b`` (centre of gravity to front and rear axle) of the same vehicle [m]."""
 DEFAULT_MAX_CURVATURE = math.tan(STEERING_LIMIT) / WHEELBASE
-"""Steering limit of the kinematic single-track model, ``tan(delta_max) / l_wb`` ~ 0.705 [1/m]
+"""Steering limit of the kinematic single-track model, ``tan(delta_max) / l_wb`` ~ 0.702 [1/m]
 (a turning radius of 1.42 m at the rear axle)."""
 
 _NOT_NUMBERS = frozenset({"lane_change_durations", "lane_change_delays", "solver", "weights"})
