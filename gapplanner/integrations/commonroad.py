@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from gapplanner.config import PlannerConfig
 from gapplanner.errors import PlannerInputError
 from gapplanner.integrations.commonroad_road import (
+    CommonRoadInputError,
     RouteRoad,
     build_route_road,
     ego_state,
@@ -44,6 +45,21 @@ from gapplanner.integrations.commonroad_vehicle import (
 )
 from gapplanner.planner import Planner
 from gapplanner.records import EgoState, GapId, ObjectState, PlanResult, Trajectory
+
+__all__ = [
+    "BMW_320I",
+    "CommonRoadInputError",
+    "DriveConfig",
+    "DrivenRun",
+    "DrivenState",
+    "GreedySelector",
+    "RouteRoad",
+    "Selector",
+    "build_route_road",
+    "desired_speed",
+    "drive",
+    "perceive",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -106,7 +122,8 @@ class DrivenRun:
     cycle_s: tuple[float, ...]
     """Wall time of every planning cycle (perception, ``plan``, gap choice) [s]."""
     status: str
-    """"goal" (a state is in the goal region), or "max_seconds"."""
+    """"goal" (a state is in the goal region), "collision" (a perceived vehicle overlaps the
+    ego: the run stops) or "max_seconds"."""
     route: RouteRoad
     vehicle_type_id: int
     plans: tuple[tuple[int, PlanResult, GapId | None], ...] = field(default=())

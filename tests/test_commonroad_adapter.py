@@ -1,0 +1,312 @@
+"""The CommonRoad adapter: road building, perception, the KS ego, the closed loop and the checks.
+
+The scenarios are in ``tests/data/commonroad/`` (README there). The drivability checker's
+verdicts need ``commonroad-io<2026`` (``CheckerUnavailableError`` otherwise): those tests run it
+in ``.venv-peer`` (``make peer-venv``) when that environment exists, and are skipped otherwise.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import json
+import math
+import subprocess
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("commonroad")
+
+from commonroad.common.file_reader import CommonRoadFileReader
+
+from gapplanner.integrations.commonroad import (
+    CommonRoadInputError,
+    DriveConfig,
+    GreedySelector,
+    build_route_road,
+    desired_speed,
+    drive,
+    perceive,
+)
+from gapplanner.integrations.commonroad_check import (
+    CheckerUnavailableError,
+    check_solution,
+    solution_from_states,
+    write_solution,
+)
+from gapplanner.integrations.commonroad_vehicle import (
+    PlannedPath,
+    rear_state,
+    track_step,
+    vehicle_parameters,
+)
+from gapplanner.records import Trajectory
+from gapplanner.reference_path import ReferencePath
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "tests" / "data" / "commonroad"
+EXID = DATA / "DEU_AachenBrand-1_431052_T-1127.cr.xml"
+HIGHD = DATA / "DEU_LocationAUpper26-1_261805_T-1880.cr.xml"
+PEER_PYTHON = ROOT / ".venv-peer" / "bin" / "python"
+CHECK_MODULE = "gapplanner.integrations.commonroad_check"
+
+
+def _open(path: Path) -> tuple[object, object]:
+    return CommonRoadFileReader(str(path)).open()
+
+
+def _problem(problems: object) -> object:
+    return next(iter(problems.planning_problem_dict.values()))  # type: ignore[attr-defined]
+
+
+def test_highd_road_is_three_straight_lanes_with_the_ego_on_its_lanelet() -> None:
+    scenario, problems = _open(HIGHD)
+    route = build_route_road(scenario, problems)
+    assert route.road.n_lanes == 3
+    assert route.road.lane_width == pytest.approx(3.8, abs=0.15)
+    assert all(ext == ((0.0, pytest.approx(route.reference.length)),) for ext in route.lane_extents)
+    init = _problem(problems).initial_state  # type: ignore[attr-defined]
+    s, d = route.reference.project(np.asarray(init.position)[None, :])
+    # the ego's lanelet holds the centre of the ego's lane
+    assert route.road.lane_of(float(d[0])) == route.ego_lane
+    assert abs(float(d[0]) - route.road.lane_center(route.ego_lane)) < 0.5 * route.road.lane_width
+    # the goal lies ahead on a lane of the road
+    assert route.goal_s is not None and route.goal_s > float(s[0])
+    assert len(route.goal_lanes) == 1
+
+
+def test_exid_route_follows_successors_from_the_ego_lanelet_to_the_goal() -> None:
+    scenario, problems = _open(EXID)
+    route = build_route_road(scenario, problems)
+    network = scenario.lanelet_network  # type: ignore[attr-defined]
+    ids = route.lanelet_ids
+    for a, b in itertools.pairwise(ids):
+        assert b in network.find_lanelet_by_id(a).successor
+    init = _problem(problems).initial_state  # type: ignore[attr-defined]
+    assert set(network.find_lanelet_by_position([init.position])[0]) & set(ids)
+    assert not route.reference.is_straight  # a curved carriageway
+
+
+def test_perception_sees_only_the_current_step_within_range() -> None:
+    scenario, problems = _open(HIGHD)
+    route = build_route_road(scenario, problems)
+    ego_s = 150.0
+    objects = perceive(scenario, route, 10, ego_s, 60.0)
+    recorded = [o for o in objects if not o.id.startswith("closed")]
+    assert recorded
+    for obj in recorded:
+        obstacle = scenario.obstacle_by_id(int(obj.id))  # type: ignore[attr-defined]
+        now = obstacle.state_at_time(10)
+        s, _ = route.reference.project(np.asarray(now.position)[None, :])
+        assert obj.s == pytest.approx(float(s[0]))
+        assert abs(obj.s - ego_s) <= 60.0
+        # speed from the displacement since step 9, not the recorded future
+        before = obstacle.state_at_time(9)
+        if before is not None:
+            step = float(np.hypot(*(np.asarray(now.position) - np.asarray(before.position))))
+            assert math.hypot(obj.speed, obj.lat_speed) == pytest.approx(step / scenario.dt, rel=1e-6)  # type: ignore[attr-defined]
+        assert obj.length == pytest.approx(obstacle.obstacle_shape.length)
+    # a vehicle that enters later is not seen yet
+    late = [o for o in scenario.dynamic_obstacles if o.initial_state.time_step > 10]  # type: ignore[attr-defined]
+    assert late and not ({str(o.obstacle_id) for o in late} & {o.id for o in recorded})
+
+
+def test_bad_inputs_raise_typed_errors_naming_them() -> None:
+    scenario, problems = _open(HIGHD)
+    problem = _problem(problems)
+    with pytest.raises(CommonRoadInputError, match="planning_problem"):
+        build_route_road(scenario, None)
+    off_road = copy.deepcopy(problem)
+    off_road.initial_state.position = np.array([100.0, 500.0])  # type: ignore[attr-defined]
+    with pytest.raises(CommonRoadInputError, match=r"initial_state\.position"):
+        build_route_road(scenario, off_road)
+    backwards = copy.deepcopy(problem)
+    backwards.initial_state.orientation = 0.0  # type: ignore[attr-defined]  # the lanes run towards -x
+    with pytest.raises(CommonRoadInputError, match="lanelet_network"):
+        build_route_road(scenario, backwards)
+    route = build_route_road(scenario, problem)
+    shapeless = copy.deepcopy(scenario)
+    shapeless.dynamic_obstacles[0]._obstacle_shape = None  # type: ignore[attr-defined]
+    step = shapeless.dynamic_obstacles[0].initial_state.time_step  # type: ignore[attr-defined]
+    with pytest.raises(CommonRoadInputError, match="obstacle_shape"):
+        perceive(shapeless, route, step, 0.0, 1000.0)
+
+
+def test_ks_ego_tracks_a_straight_plan_at_constant_speed() -> None:
+    params, model = vehicle_parameters(2)
+    reference = ReferencePath.straight(500.0)
+    t = np.arange(16, dtype=np.float64) * 0.2
+    plan = Trajectory(
+        t=t,
+        s=10.0 + 20.0 * t,
+        d=np.full(16, 2.0),
+        speed=np.full(16, 20.0),
+        accel=np.zeros(16),
+        jerk=np.zeros(15),
+        lat_speed=np.zeros(16),
+        lat_accel=np.zeros(16),
+        lat_jerk=np.zeros(15),
+    )
+    path = PlannedPath.from_trajectory(plan, reference, 0.0, params.rear)
+    x = rear_state(np.array([10.0, 2.0]), 0.0, 20.0, params.rear)
+    for k in range(20):
+        x, accel = track_step(x, path, 0.1 * k, 0.1, params, model)
+        assert accel == pytest.approx(0.0, abs=1e-9)
+    # 2 s at 20 m/s on the line y = 2
+    assert x[0] + params.rear == pytest.approx(50.0, abs=1e-6)
+    assert x[1] == pytest.approx(2.0, abs=1e-9)
+    assert x[2] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_desired_speed_is_the_top_of_the_goal_velocity_interval() -> None:
+    _, problems = _open(EXID)
+    problem = _problem(problems)
+    interval = problem.goal.state_list[0].velocity  # type: ignore[attr-defined]
+    assert desired_speed(problem) == pytest.approx(interval.end - 1.0)
+
+
+@pytest.fixture(scope="module")
+def exid_run() -> tuple[object, object, object]:
+    scenario, problems = _open(EXID)
+    run = drive(scenario, problems, config=DriveConfig(max_seconds=6.0))
+    return scenario, problems, run
+
+
+def test_closed_loop_reaches_the_exid_goal_with_a_state_every_step(exid_run: tuple) -> None:
+    _, problems, run = exid_run
+    assert run.status == "goal"
+    steps = [s.time_step for s in run.states]
+    assert steps == list(range(steps[0], steps[0] + len(steps)))
+    init = _problem(problems).initial_state  # type: ignore[attr-defined]
+    first = run.states[0]
+    assert (first.x, first.y, first.velocity) == (init.position[0], init.position[1], init.velocity)
+    # one cycle per replanning period of 0.2 s (the exiD step) until the goal
+    assert len(run.cycle_s) == len(run.states) - 1
+    assert _problem(problems).goal.is_reached  # type: ignore[attr-defined]
+
+
+def test_custom_selector_is_called_every_cycle_and_none_drives_the_fallback() -> None:
+    scenario, problems = _open(EXID)
+    calls: list[int] = []
+
+    def always_fallback(result: object) -> None:
+        calls.append(len(result.reachable))  # type: ignore[attr-defined]
+        return None
+
+    run = drive(scenario, problems, selector=always_fallback, config=DriveConfig(max_seconds=1.0))
+    assert len(calls) == len(run.cycle_s) == 5
+    # the fallback brakes: the speed falls
+    assert run.states[-1].velocity < run.states[0].velocity
+
+
+def test_greedy_selector_prefers_goal_lanes_then_speed() -> None:
+    scenario, problems = _open(EXID)
+    run = drive(scenario, problems, config=DriveConfig(max_seconds=0.4, keep_plans=True))
+    _, result, choice = run.plans[0]
+    speeds = {
+        g.gap.id: float(np.mean(g.trajectory.speed)) for g in result.reachable if g.trajectory is not None
+    }
+    assert speeds
+    # without goal lanes: the fastest reachable gap
+    picked = GreedySelector()(result)
+    assert picked is not None and speeds[picked] >= max(speeds.values()) - 0.05
+    # the run's selector: the fastest of the goal lanes' reachable gaps
+    in_goal = {gid: v for gid, v in speeds.items() if gid.lane in run.route.goal_lanes}
+    assert in_goal and choice in in_goal
+    assert in_goal[choice] >= max(in_goal.values()) - 0.05
+    # nothing reachable: no gap
+    assert GreedySelector()(replace(result, gaps=())) is None
+
+
+def test_solution_is_written_as_commonroad_xml(exid_run: tuple, tmp_path: Path) -> None:
+    from commonroad.common.solution import CommonRoadSolutionReader, VehicleModel, VehicleType
+
+    scenario, problems, run = exid_run
+    problem_id = next(iter(problems.planning_problem_dict))
+    solution = solution_from_states(scenario, problem_id, run.as_json()["states"])
+    write_solution(solution, str(tmp_path), "run.xml")
+    back = CommonRoadSolutionReader.open(str(tmp_path / "run.xml")).planning_problem_solutions[0]
+    assert back.vehicle_model == VehicleModel.KS and back.vehicle_type == VehicleType.BMW_320i
+    assert len(back.trajectory.state_list) == len(run.states)
+    assert back.trajectory.state_list[-1].velocity == pytest.approx(run.states[-1].velocity)
+
+
+def _checker_works() -> bool:
+    try:
+        from gapplanner.integrations.commonroad_check import _checker
+
+        _checker()
+        return True
+    except CheckerUnavailableError:
+        return False
+
+
+def _peer_check(scenario: Path, run_file: Path, *extra: str) -> dict[str, object]:
+    out = subprocess.run(
+        [
+            str(PEER_PYTHON),
+            "-m",
+            "gapplanner.integrations.commonroad_check",
+            str(scenario),
+            str(run_file),
+            *extra,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    result: dict[str, object] = json.loads(out.stdout.strip().splitlines()[-1])
+    return result
+
+
+needs_checker = pytest.mark.skipif(
+    not (_checker_works() or PEER_PYTHON.exists()),
+    reason="the drivability checker needs commonroad-io<2026 (make peer-venv)",
+)
+
+
+@needs_checker
+def test_drivability_checker_accepts_the_reference_and_our_exid_run(exid_run: tuple, tmp_path: Path) -> None:
+    scenario, problems, run = exid_run
+    if _checker_works():
+        problem_id = next(iter(problems.planning_problem_dict))
+        report = check_solution(
+            scenario, problems, solution_from_states(scenario, problem_id, run.as_json()["states"])
+        )
+        assert report.success, report.messages
+        return
+    reference = _peer_check(
+        EXID, EXID.with_name(EXID.name.replace(".cr.xml", ".solution.xml")), "--reference"
+    )
+    assert reference["success"] is True
+    run_file = tmp_path / "run.json"
+    run_file.write_text(json.dumps(run.as_json()))
+    ours = _peer_check(EXID, run_file)
+    assert ours == {
+        **ours,
+        "collision_free": True,
+        "road_compliant": True,
+        "feasible": True,
+        "goal_reached": True,
+    }
+    assert ours["success"] is True
+
+
+@needs_checker
+def test_drivability_checker_flags_a_run_that_leaves_the_road(exid_run: tuple, tmp_path: Path) -> None:
+    _, _, run = exid_run
+    record = run.as_json()
+    for i, state in enumerate(record["states"][1:], start=1):
+        state["y"] += 0.5 * i  # drifts sideways off the carriageway, infeasibly fast
+    run_file = tmp_path / "bad.json"
+    run_file.write_text(json.dumps(record))
+    if _checker_works():
+        pytest.skip("covered by the in-process check")
+    report = _peer_check(EXID, run_file)
+    assert report["success"] is False
+    assert report["feasible"] is False
