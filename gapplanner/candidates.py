@@ -249,11 +249,11 @@ class CandidateBuilder:
         # micrometre against rounding).
         h, d0, L, T_ttc = cfg.time_headway, cfg.min_distance, ego.length, cfg.min_ttc
         pred = np.zeros((n_obj + 1, self._n))
-        pred[:n_obj] = predict_constant_velocity(scene.s[used], scene.speed[used], self._t1)
         speed = np.zeros(n_obj + 1)
-        speed[:n_obj] = scene.speed[used]
+        speed[:n_obj] = scene.speed.take(used)
+        pred[:n_obj] = predict_constant_velocity(scene.s.take(used), speed[:n_obj], self._t1)
         length = np.zeros(n_obj + 1)
-        length[:n_obj] = scene.length[used]
+        length[:n_obj] = scene.length.take(used)
         half_len = (0.5 * (length + L))[:, None]
         bounds = np.empty((4, n_obj + 1, self._n))
         bounds[0] = pred - half_len - d0
@@ -267,8 +267,8 @@ class CandidateBuilder:
         # Gap target point at T: the free-driving end position clipped into the gap's safe
         # interval [follower bound, leader bound - h * v_leader] at the last knot.
         # (The own gap has no relevant follower, so its rear end is open: -inf.)
-        lo_T = bounds[1, g_fol, -1]
-        hi_T = bounds[0, g_lead, -1] - h * speed[g_lead]
+        lo_T = bounds[1, :, -1].take(g_fol)
+        hi_T = bounds[0, :, -1].take(g_lead) - h * speed.take(g_lead)
         free_T = float(lon.free_end @ p_base)
         g_target = np.minimum(np.maximum(free_T, lo_T), hi_T)
         squeezed = lo_T > hi_T  # both finite: the gap is too short at T, aim at its middle
@@ -284,12 +284,12 @@ class CandidateBuilder:
         mask_tfol = ~keep & mask_tgt
         mask_cur = ~keep & occ[c_prof, ego_lane] if n_c else np.zeros((0, self._n), np.bool_)
         cur_idx = filled_int(n_c, cur_leader)
-        lead_idx = g_lead[c_gap]
-        fol_idx = g_fol[c_gap]
+        lead_idx = g_lead.take(c_gap)
+        fol_idx = g_fol.take(c_gap)
         inf = np.inf
-        lead_b = bounds[0::2, lead_idx]  # (2, C, N): safe distance, ttc
-        cur_b = bounds[0::2, cur_idx]
-        fol_b = bounds[1::2, fol_idx]
+        lead_b = bounds[0::2].take(lead_idx, axis=1)  # (2, C, N): safe distance, ttc
+        cur_b = bounds[0::2, cur_leader, None, :]  # (2, 1, N): the same vehicle for every candidate
+        fol_b = bounds[1::2].take(fol_idx, axis=1)
         upper2 = np.minimum(np.where(mask_cur, cur_b, inf), np.where(mask_tgt, lead_b, inf))
         lower2 = np.where(mask_tfol, fol_b, -inf)
         upper, t_upper = upper2[0], upper2[1]
@@ -297,7 +297,7 @@ class CandidateBuilder:
         problems = LongitudinalProblems(
             x0=x0,
             v_des=cfg.desired_speed,
-            s_target=g_target[c_gap],
+            s_target=g_target.take(c_gap),
             lead_upper=upper,
             follow_lower=lower,
             ttc_upper=t_upper,

@@ -20,7 +20,7 @@ from gapplanner.prediction import predict_constant_velocity
 from gapplanner.qp import IntegratorMaps
 from gapplanner.records import FloatArray
 from gapplanner.road import Road
-from gapplanner.safety import body_conflicts, unchecked_ttc_thw
+from gapplanner.safety import body_conflicts, unchecked_masked_min_ttc_thw
 from gapplanner.validation import Scene
 
 if TYPE_CHECKING:
@@ -158,16 +158,25 @@ class CandidateChecks:
         left out; the maximum is the same.
         """
         cfg = self.config
-        viol = np.maximum(a - cfg.max_accel, -cfg.max_decel - a)
-        viol = np.maximum(viol, np.maximum(v - cfg.max_speed, -v))
-        viol = np.maximum(viol, s + cfg.time_headway * v - pr.lead_upper[rows])
+        mx = np.maximum
+        if isinstance(rows, slice):
+            lead_upper, ttc_upper = pr.lead_upper[rows], pr.ttc_upper[rows]
+        else:  # take: the rows of fancy indexing, at less overhead
+            lead_upper, ttc_upper = pr.lead_upper.take(rows, axis=0), pr.ttc_upper.take(rows, axis=0)
+        viol = mx(a - cfg.max_accel, -cfg.max_decel - a)
+        viol = mx(viol, mx(v - cfg.max_speed, -v))
+        viol = mx(viol, s + cfg.time_headway * v - lead_upper)
         st = s + cfg.min_ttc * v
         if open_below:
-            viol = np.maximum(viol, st - pr.ttc_upper[rows])
+            viol = mx(viol, st - ttc_upper)
         else:
-            viol = np.maximum(viol, pr.follow_lower[rows] - s)
-            viol = np.maximum(viol, np.maximum(st - pr.ttc_upper[rows], pr.ttc_lower[rows] - st))
-        return np.asarray(viol.max(axis=1))
+            if isinstance(rows, slice):
+                follow_lower, ttc_lower = pr.follow_lower[rows], pr.ttc_lower[rows]
+            else:
+                follow_lower, ttc_lower = pr.follow_lower.take(rows, axis=0), pr.ttc_lower.take(rows, axis=0)
+            viol = mx(viol, follow_lower - s)
+            viol = mx(viol, mx(st - ttc_upper, ttc_lower - st))
+        return np.maximum.reduce(viol, axis=1)
 
     @staticmethod
     def safety(
@@ -183,19 +192,16 @@ class CandidateChecks:
         if roles.index.shape[0] == 0:
             none = filled(rows.shape[0], np.inf)
             return none, none.copy()
-        ref = roles.index[:, rows]  # (R, C)
-        mask = roles.mask[:, rows]
-        ttc, thw = unchecked_ttc_thw(
+        ref = roles.index.take(rows, axis=1)  # (R, C)
+        return unchecked_masked_min_ttc_thw(
             s[None],
             v[None],
             ego_length,
-            roles.pred[ref],
-            roles.speed[ref][..., None],
-            roles.length[ref][..., None],
-        )
-        return (
-            np.where(mask, ttc, np.inf).min(axis=(0, 2)),
-            np.where(mask, thw, np.inf).min(axis=(0, 2)),
+            roles.pred.take(ref, axis=0),
+            roles.speed.take(ref)[..., None],
+            roles.length.take(ref)[..., None],
+            roles.mask.take(rows, axis=1),
+            (0, 2),
         )
 
     def lon_cost(self, U: FloatArray, v: FloatArray, s: FloatArray, s_target: FloatArray) -> FloatArray:

@@ -148,7 +148,7 @@ class CandidateDecider:
         lower, upper = pr.follow_lower, pr.lead_upper
         verdict = filled_int(C, OK)
         prof_ok, lat_cost = cyc.prof_ok, cyc.lat_cost
-        verdict[~prof_ok[pr.profile_index]] = LATERAL
+        verdict[~prof_ok.take(pr.profile_index)] = LATERAL
 
         # Exact infeasibility pre-checks (relaxations, never reject a feasible candidate):
         # s_k <= s_k + h v_k (v_k >= 0) and a(t) between min(a0,-dmax) and max(a0,amax).
@@ -170,14 +170,14 @@ class CandidateDecider:
         # Everything below works on the live candidates only (``L`` rows, local index j, candidate
         # ``rows[j]``): every per-candidate number is computed row by row, so it is the same as
         # on all candidates.
-        rows = np.flatnonzero(verdict == OK)
+        rows = (verdict == OK).nonzero()[0]
         L = rows.shape[0]
-        gap_of = pr.gap_index[rows].tolist()
+        gap_of = pr.gap_index.take(rows).tolist()
 
         # Unconstrained minimisers of all candidates at once: u* = x_unc @ p (rank-1 in s_target).
         p_base = np.array([x0[0], x0[1], x0[2], pr.v_des, 0.0])
         u_base = lon.x_unc @ p_base
-        s_target = pr.s_target[rows]
+        s_target = pr.s_target.take(rows)
         U = u_base[None, :] + s_target[:, None] * lon.x_unc[:, 4][None, :]
         s, v, a = self._checks.states(U, x0)
         viol = self._checks.violation(s, v, a, pr, rows, open_below)
@@ -187,8 +187,8 @@ class CandidateDecider:
         # refreshed after their solve) and reused by the checks and the records.
         lon_terms = self._checks.lon_cost(U, v, s, s_target)
         lon_lb = lon_terms.sum(axis=0)
-        prof_of = pr.profile_index[rows]
-        bound = lat_cost[prof_of] + lon_lb  # exact lower bound of each candidate's cost
+        prof_of = pr.profile_index.take(rows)
+        bound = lat_cost.take(prof_of) + lon_lb  # exact lower bound of each candidate's cost
 
         ttc_all = filled(L, np.inf)
         thw_all = filled(L, np.inf)
@@ -199,19 +199,23 @@ class CandidateDecider:
         def evaluate(local: IntArray) -> None:
             if local.shape[0] == 0:
                 return
-            cand = rows[local]
-            vio = viol[local]
-            ttc_r, thw_r = self._checks.safety(cyc.roles, cyc.scene.ego.length, cand, s[local], v[local])
+            cand = rows.take(local)
+            vio = viol.take(local)
+            s_l = s.take(local, axis=0)
+            prof_l = prof_of.take(local)
+            ttc_r, thw_r = self._checks.safety(
+                cyc.roles, cyc.scene.ego.length, cand, s_l, v.take(local, axis=0)
+            )
             ttc_all[local] = ttc_r
             thw_all[local] = thw_r
-            cost = lat_cost[prof_of[local]] + lon_terms[:, local].sum(axis=0)
+            cost = lat_cost.take(prof_l) + lon_terms.take(local, axis=1).sum(axis=0)
             code = np.where(
                 vio > tol,
                 CONSTRAINT,
                 np.where(ttc_r < cfg.min_ttc, TTC, np.where(thw_r < cfg.min_thw, THW, OK)),
             )
             if cyc.obstacles.index.shape[0]:
-                hit = self._checks.collides(cyc.scene, cyc.obstacles, s[local], cyc.prof_d[prof_of[local]])
+                hit = self._checks.collides(cyc.scene, cyc.obstacles, s_l, cyc.prof_d.take(prof_l, axis=0))
                 code = np.where((code == OK) & hit, COLLISION, code)
             verdict[cand] = code
             for j, c_ok, cst in zip(local.tolist(), (code == OK).tolist(), cost.tolist(), strict=True):
@@ -223,7 +227,7 @@ class CandidateDecider:
         # Remaining live candidates go to the solver, cheapest lower bound first per gap;
         # a candidate whose lower bound is not below its gap's best so far is skipped.
         pending: dict[int, list[int]] = {}
-        to_solve = np.flatnonzero(~shortcut)
+        to_solve = (~shortcut).nonzero()[0]
         for j in to_solve[np.argsort(bound[to_solve], kind="stable")].tolist():
             pending.setdefault(gap_of[j], []).append(j)
         n_solves = int(cyc.profiles.n_solves.sum())
@@ -241,9 +245,9 @@ class CandidateDecider:
         # discarded before the real best costs are known.
         first_round = True
         provisional = filled(n_gaps, np.inf)
-        sc_rows = np.flatnonzero(shortcut)
+        sc_rows = shortcut.nonzero()[0]
         if sc_rows.size:
-            np.minimum.at(provisional, pr.gap_index[rows[sc_rows]], bound[sc_rows])
+            np.minimum.at(provisional, pr.gap_index.take(rows.take(sc_rows)), bound.take(sc_rows))
         while pending or first_round:
             picks: list[int] = []
             for gi in list(pending):
@@ -281,11 +285,11 @@ class CandidateDecider:
                     verdict[r] = INFEASIBLE if sol.status in INFEASIBLE_STATUS else SOLVER
             local = np.array(solved, dtype=np.int64)
             if local.size:
-                U_r = U[local]
+                U_r = U.take(local, axis=0)
                 s_r, v_r, a_r = self._checks.states(U_r, x0)
                 s[local], v[local], a[local] = s_r, v_r, a_r
-                viol[local] = self._checks.violation(s_r, v_r, a_r, pr, rows[local], open_below)
-                lon_terms[:, local] = self._checks.lon_cost(U_r, v_r, s_r, s_target[local])
+                viol[local] = self._checks.violation(s_r, v_r, a_r, pr, rows.take(local), open_below)
+                lon_terms[:, local] = self._checks.lon_cost(U_r, v_r, s_r, s_target.take(local))
             if first_round:
                 local = np.concatenate([sc_rows, local])
                 first_round = False

@@ -302,9 +302,8 @@ class LateralPlanner:
         n_solves = np.zeros(n_p, dtype=np.int64)
         valid = valid_keys.copy()
         amax = self.config.max_lat_accel
-        for i in np.flatnonzero(
-            valid & (np.abs(A_all[:, 1:]).max(axis=1) > amax + SHORTCUT_TOLERANCE)
-        ).tolist():
+        over = valid & (np.maximum.reduce(np.abs(A_all[:, 1:]), axis=1) > amax + SHORTCUT_TOLERANCE)
+        for i in over.nonzero()[0].tolist():
             red = lat.reduced[keys[i]]
             x0_i = x0 if x0.ndim == 1 else x0[i]
             if lateral_infeasible(red, x0_i, float(targets[i])):  # exact, no solver needed
@@ -462,21 +461,21 @@ class LateralPlanner:
             lay = self._lat_layout(ego_lane, tuple(lanes))
         U_direct, solves_direct, valid_direct = self.lateral_jerks(x0, lay.targets, lay.keys)
         # Assemble the profiles from the direct rows and the precomputed lane changes from rest.
-        U = np.where(lay.take, U_direct[lay.src], lay.template)
-        valid = valid_direct[lay.src] & lay.rest_ok
-        n_solves = np.where(lay.count, solves_direct[lay.src], 0)
+        U = np.where(lay.take, U_direct.take(lay.src, axis=0), lay.template)
+        valid = valid_direct.take(lay.src) & lay.rest_ok
+        n_solves = np.where(lay.count, solves_direct.take(lay.src), 0)
         tgt = lay.tgt
         K = n + 1
         DDA = (x0 @ self._lat_F_T)[None, :] + rowwise(U, self._lat_M_T)
         D, DV, DA = DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
         tol = cfg.feasibility_tolerance
-        ok = valid & (np.abs(DA[:, 1:]).max(axis=1) <= cfg.max_lat_accel + tol)
+        ok = valid & (np.maximum.reduce(np.abs(DA[:, 1:]), axis=1) <= cfg.max_lat_accel + tol)
         if lanes or tol < 0.0:  # keep lane alone has no end knot (end_err would be 0)
             end_err = np.where(lay.after_end, np.abs(D - tgt[:, None]), 0.0)
-            ok &= end_err.max(axis=1) <= tol
+            ok &= np.maximum.reduce(end_err, axis=1) <= tol
         w = cfg.weights
         c_jerk = w.lat_jerk * np.einsum("ij,ij->i", U, U)
-        c_lane = w.lane_center * np.sum((D[:, 1:] - tgt[:, None]) ** 2, axis=1)
+        c_lane = w.lane_center * np.add.reduce((D[:, 1:] - tgt[:, None]) ** 2, axis=1)
         occ = self._occupancy(D, width)  # (P, n_lanes, N+1)
         occ[~ok] = False
         return LateralProfiles(

@@ -95,6 +95,33 @@ def unchecked_ttc_thw(
     return ttc, thw
 
 
+def unchecked_masked_min_ttc_thw(
+    host_s: FloatArray,
+    host_v: FloatArray,
+    host_length: float,
+    ref_s: FloatArray,
+    ref_v: FloatArray,
+    ref_length: FloatArray,
+    mask: BoolArray,
+    axis: int | tuple[int, ...],
+) -> tuple[FloatArray, FloatArray]:
+    """The minima over ``axis`` of :func:`unchecked_ttc_thw` where ``mask`` (the broadcast shape)
+    is true, ``inf`` where it is nowhere: the same values (the same operations on the entries
+    that count), without a floating-point error state to switch (no division by zero is done)."""
+    delta = ref_s - host_s
+    gap = np.abs(delta) - 0.5 * (host_length + ref_length)
+    host_behind = delta > 0.0
+    v_f = np.where(host_behind, host_v, ref_v)
+    v_l = np.where(host_behind, ref_v, host_v)
+    free = gap > 0.0
+    counted = mask & free
+    start = np.where(mask & ~free, 0.0, np.inf)  # no gap: 0; masked out or nothing closing: inf
+    closing = v_f - v_l
+    ttc = np.divide(gap, closing, out=start.copy(), where=counted & (closing > 0.0))
+    thw = np.divide(gap, v_f, out=start, where=counted & (v_f > 0.0))
+    return np.minimum.reduce(ttc, axis=axis), np.minimum.reduce(thw, axis=axis)
+
+
 def masked_min(values: FloatArray, mask: FloatArray, axis: int = -1) -> FloatArray:
     """Minimum of ``values`` over ``axis`` where ``mask`` is true; ``inf`` where nothing is."""
     return np.min(np.where(mask, values, np.inf), axis=axis)

@@ -61,3 +61,26 @@ def test_fallback_from_high_speed_reaches_standstill_if_the_horizon_allows() -> 
     assert traj.speed[-1] == 0.0 and traj.accel[-1] == 0.0
     # Stopping distance close to v^2 / (2 a) plus the ramp.
     assert 20.0**2 / (2 * cfg.max_decel) < traj.s[-1] < 20.0**2 / (2 * cfg.max_decel) + 20.0 * 0.5
+
+
+def test_masked_min_ttc_thw_equals_the_masked_minimum_of_ttc_thw() -> None:
+    """The planner's fused form gives exactly the masked minima of :func:`unchecked_ttc_thw`."""
+    from gapplanner.safety import unchecked_masked_min_ttc_thw, unchecked_ttc_thw
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        R, C, N = (int(x) for x in rng.integers(1, 5, size=3))
+        host_s = rng.uniform(-30.0, 30.0, size=(1, C, N))
+        host_v = rng.choice([0.0, 10.0, 20.0, 30.0], size=(1, C, N))
+        ref_s = rng.uniform(-30.0, 30.0, size=(R, C, N))
+        ref_v = rng.choice([0.0, 10.0, 20.0], size=(R, C, 1))
+        ref_len = rng.choice([4.0, 12.0], size=(R, C, 1))
+        mask = rng.uniform(size=(R, C, N)) < 0.6
+        ttc, thw = unchecked_ttc_thw(host_s, host_v, 5.0, ref_s, ref_v, ref_len)
+        want_ttc = np.where(mask, ttc, np.inf).min(axis=(0, 2))
+        want_thw = np.where(mask, thw, np.inf).min(axis=(0, 2))
+        got_ttc, got_thw = unchecked_masked_min_ttc_thw(
+            host_s, host_v, 5.0, ref_s, ref_v, ref_len, mask, (0, 2)
+        )
+        np.testing.assert_array_equal(got_ttc, want_ttc)
+        np.testing.assert_array_equal(got_thw, want_thw)
