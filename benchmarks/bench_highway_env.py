@@ -100,10 +100,10 @@ def _finite_or_none(value: Any) -> Any:
     return value
 
 
-def _commit() -> str:
+def _git(*args: str) -> str:
+    """Output of ``git args`` (a short commit), ``"unknown"`` outside a checkout."""
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()  # fmt: skip
+        return subprocess.run(["git", *args], capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
@@ -152,7 +152,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     seeds = set(range(args.seed, args.seed + episodes))
     runs = [r for r in runs if r.seed in seeds]
     meta = {
-        "commit": _commit(),
+        "commit": _git("rev-parse", "--short", "HEAD"),
+        "driver_commit": _git("log", "-1", "--format=%h", "--", "gapplanner/integrations"),
         "seeds": [args.seed, args.seed + episodes - 1],
         "quick": bool(args.quick),
         "policy_frequency_hz": 15,
