@@ -153,7 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     runs = [r for r in runs if r.seed in seeds]
     meta = {
         "commit": _git("rev-parse", "--short", "HEAD"),
-        "driver_commit": _git("log", "-1", "--format=%h", "--", "gapplanner/integrations"),
+        "driver_commit": _git("log", "-1", "--format=%h", "--", "gapplanner/integrations/highway_env*"),
         "seeds": [args.seed, args.seed + episodes - 1],
         "quick": bool(args.quick),
         "policy_frequency_hz": 15,
