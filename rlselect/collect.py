@@ -322,20 +322,12 @@ class _Collection:
         self.bar.refresh()
 
 
-def _start(pool: SimulatorPool, state: _Collection) -> None:
-    """Build every simulator's environment; a failing one is tried again (:meth:`_Collection.fatal`)."""
-    for slot in range(pool.size):
-        while True:
-            outcome = pool.start(slot)
-            if not outcome.fatal:
-                break
-            state.fatal(outcome.fatal)
-    state.failures_in_a_row = 0
-
-
-def _run(pool: SimulatorPool, state: _Collection) -> None:
-    """Hand out tasks and commit results until the prefix is complete."""
+def _run(pool: SimulatorPool, state: _Collection) -> float:
+    """Hand out tasks and commit results until the prefix is complete; returns the time at
+    which every simulator had started once [s, ``time.perf_counter``]."""
     assigned: dict[int, EpisodeTask] = {}
+    started: set[int] = set()
+    all_started = 0.0
     while state.prefix.end(state.manifest) is None:
         for slot in pool.idle():
             if not state.retry:  # no new episode once the prefix is sure with the running ones
@@ -345,8 +337,17 @@ def _run(pool: SimulatorPool, state: _Collection) -> None:
             assigned[slot] = state.next_task()
             pool.submit(slot, assigned[slot])
         for slot, result in pool.wait(WAIT_S):
-            state.finish(assigned.pop(slot), result)
+            if result.index >= 0:
+                state.finish(assigned.pop(slot), result)
+            elif isinstance(result, EpisodeOutcome) and result.fatal:
+                pool.restart(slot)
+                state.fatal(result.fatal)
+            else:
+                started.add(slot)
+                if len(started) == pool.size and not all_started:
+                    all_started = time.perf_counter()
         state.show(pool.running())
+    return all_started
 
 
 def _collect_locked(config: CollectConfig, root: Path, progress: bool, t0: float) -> CollectResult:
@@ -361,9 +362,7 @@ def _collect_locked(config: CollectConfig, root: Path, progress: bool, t0: float
             with ray_session(Execution(config.workers, config.address)) as ray:
                 pool = make_pool(config, ray, on_progress=lambda n: state.show({-1: n}))
                 try:
-                    _start(pool, state)
-                    startup_s = time.perf_counter() - t0
-                    _run(pool, state)
+                    startup_s = max(_run(pool, state) - t0, 0.0)
                 finally:
                     pool.close()  # busy simulators are killed, possibly while writing a chunk
     finally:

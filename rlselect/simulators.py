@@ -180,23 +180,28 @@ class SimulatorDied:
 
 
 Finished = EpisodeOutcome | SimulatorDied
-"""What a pool's ``wait`` reports for a slot's task."""
+"""What a pool's ``wait`` reports for a slot: a task's outcome or its simulator's death, or
+a (re)start's outcome (``index`` -1)."""
 
 
 class SimulatorPool(Protocol):
-    """What the driver's loop needs of its simulators (:class:`RayPool`, :class:`InProcessPool`)."""
+    """What the driver's loop needs of its simulators (:class:`RayPool`, :class:`InProcessPool`).
+
+    Every simulator starts (builds its environment) on its own; :meth:`wait` reports each start
+    as an :class:`EpisodeOutcome` with ``index`` -1, and a slot takes tasks once it started.
+    """
 
     @property
     def size(self) -> int:
         """Number of simulators (slots)."""
         ...
 
-    def start(self, slot: int) -> EpisodeOutcome:
-        """Build slot ``slot``'s environment; ``fatal`` is set on failure."""
+    def restart(self, slot: int) -> None:
+        """Try to start slot ``slot`` again (after a start that reported ``fatal``)."""
         ...
 
     def idle(self) -> list[int]:
-        """The slots without a task."""
+        """The started slots without a task."""
         ...
 
     def running(self) -> dict[int, int]:
@@ -208,7 +213,7 @@ class SimulatorPool(Protocol):
         ...
 
     def wait(self, timeout_s: float) -> list[tuple[int, Finished]]:
-        """The tasks that finished within about ``timeout_s`` [s], by slot."""
+        """The starts and tasks that finished within about ``timeout_s`` [s], by slot."""
         ...
 
     def close(self) -> None:
@@ -219,6 +224,8 @@ class SimulatorPool(Protocol):
 @dataclass(slots=True)
 class _Slot:
     actor: Any
+    started: bool = False
+    start_ref: Any = None
     task: EpisodeTask | None = None
     run_ref: Any = None
     poll_ref: Any = None
@@ -228,12 +235,17 @@ class _Slot:
     transitions: int = 0
     kill_reason: str = ""
     pid: int = 0
-    node_id: str = ""
 
 
 @dataclass(slots=True)
 class RayPool:
-    """``size`` simulators as Ray actors (see the module docstring)."""
+    """``size`` simulators as Ray actors (see the module docstring).
+
+    A slot takes tasks only after its actor answered :meth:`EpisodeRunner.start`; the start is
+    sent with ``max_task_retries=-1``, so after a death it waits for Ray's restart of the actor
+    (a task sent to a restarting actor would fail at once without running, and count against
+    its episode).
+    """
 
     ray: Any
     """The ``ray`` module (initialised)."""
@@ -253,21 +265,18 @@ class RayPool:
         self.slots = [
             _Slot(actor=remote.options(scheduling_strategy="SPREAD").remote(*args)) for _ in range(self.size)
         ]
+        for slot in range(self.size):
+            self.restart(slot)
 
-    def start(self, slot: int) -> EpisodeOutcome:
-        """Build slot ``slot``'s environment; its outcome (``fatal`` set on failure)."""
-        try:
-            outcome: EpisodeOutcome = self.ray.get(
-                self.slots[slot].actor.start.options(concurrency_group="episode").remote()
-            )
-        except self.ray.exceptions.RayActorError as exc:
-            return EpisodeOutcome(index=-1, fatal=f"the simulator died at start-up: {_first_line(exc)}")
-        self.slots[slot].pid, self.slots[slot].node_id = outcome.pid, outcome.node_id
-        return outcome
+    def restart(self, slot: int) -> None:
+        """Send slot ``slot``'s actor a start (retried by Ray until the actor is alive)."""
+        s = self.slots[slot]
+        s.started = False
+        s.start_ref = s.actor.start.options(concurrency_group="episode", max_task_retries=-1).remote()
 
     def idle(self) -> list[int]:
-        """The slots without a task."""
-        return [i for i, s in enumerate(self.slots) if s.task is None]
+        """The started slots without a task."""
+        return [i for i, s in enumerate(self.slots) if s.started and s.task is None]
 
     def running(self) -> dict[int, int]:
         """Transitions of each running episode so far, by episode index."""
@@ -281,10 +290,10 @@ class RayPool:
         s.run_ref = s.actor.run.options(concurrency_group="episode").remote(task)
 
     def wait(self, timeout_s: float) -> list[tuple[int, Finished]]:
-        """Wait up to ``timeout_s`` for tasks to finish; their slots become idle. Meanwhile polls
-        the busy simulators' progress and kills one silent for ``stall_timeout_s``."""
+        """Wait up to ``timeout_s`` for starts and tasks to finish. Meanwhile polls the busy
+        simulators' progress and kills one silent for ``stall_timeout_s``."""
         self._poll()
-        refs = [r for s in self.slots for r in (s.run_ref, s.poll_ref) if r is not None]
+        refs = [r for s in self.slots for r in (s.start_ref, s.run_ref, s.poll_ref) if r is not None]
         if not refs:
             return []
         ready, _ = self.ray.wait(refs, num_returns=1, timeout=timeout_s)
@@ -295,8 +304,10 @@ class RayPool:
         for i, s in enumerate(self.slots):
             if s.poll_ref is not None and s.poll_ref in done:
                 self._progress(s)
+            if s.start_ref is not None and s.start_ref in done:
+                finished.append((i, self._started(s)))
             if s.run_ref is not None and s.run_ref in done:
-                finished.append((i, self._finish(s)))
+                finished.append((i, self._finish(i)))
         self._kill_stalled()
         return finished
 
@@ -311,22 +322,34 @@ class RayPool:
         try:
             progress: Progress = self.ray.get(ref)
         except self.ray.exceptions.RayError:
-            return  # the run's own reference reports the death
+            return  # the run's own reference reports a death
         if s.task is not None and progress.index == s.task.index:
             s.transitions = progress.transitions
             s.last_heard = max(s.last_heard, time.monotonic() - progress.idle_s)
 
-    def _finish(self, s: _Slot) -> Finished:
+    def _started(self, s: _Slot) -> EpisodeOutcome:
+        ref, s.start_ref = s.start_ref, None
+        try:
+            outcome: EpisodeOutcome = self.ray.get(ref)
+        except self.ray.exceptions.RayError as exc:
+            return EpisodeOutcome(index=-1, fatal=f"the simulator died at start-up: {_first_line(exc)}")
+        s.started, s.pid = not outcome.fatal, outcome.pid
+        return outcome
+
+    def _finish(self, slot: int) -> Finished:
+        s = self.slots[slot]
         ref, task = s.run_ref, s.task
         assert task is not None
         s.run_ref, s.task, s.transitions = None, None, 0
         try:
             outcome: EpisodeOutcome = self.ray.get(ref)
         except self.ray.exceptions.RayActorError as exc:
-            return SimulatorDied(task.index, s.kill_reason or f"the simulator died: {_first_line(exc)}")
+            self.restart(slot)
+            return SimulatorDied(
+                task.index, s.kill_reason or f"simulator {s.pid or '?'} died ({_first_line(exc)})"
+            )
         except self.ray.exceptions.RayError as exc:  # e.g. a result that cannot be deserialised
             return EpisodeOutcome(index=task.index, error=str(exc))
-        s.pid, s.node_id = outcome.pid, outcome.node_id
         return outcome
 
     def _kill_stalled(self) -> None:
@@ -340,7 +363,7 @@ class RayPool:
     def close(self) -> None:
         """Kill every simulator (the running episodes are not needed) and wait until their
         tasks have failed, so that none writes into the dataset afterwards."""
-        pending = [s.run_ref for s in self.slots if s.run_ref is not None]
+        pending = [r for s in self.slots for r in (s.start_ref, s.run_ref) if r is not None]
         for s in self.slots:
             with contextlib.suppress(Exception):
                 self.ray.kill(s.actor, no_restart=True)
@@ -348,31 +371,32 @@ class RayPool:
             with contextlib.suppress(Exception):
                 self.ray.wait(pending, num_returns=len(pending), timeout=STOP_WAIT_S)
         for s in self.slots:
-            s.task = s.run_ref = s.poll_ref = None
+            s.task = s.run_ref = s.poll_ref = s.start_ref = None
 
 
 @dataclass(slots=True)
 class InProcessPool:
-    """One simulator in the driver's process (``--workers 0``); :meth:`wait` runs the task."""
+    """One simulator in the driver's process (``--workers 0``); :meth:`wait` runs the start or
+    the task."""
 
     config: CollectConfig
     on_progress: Callable[[int], None] | None = None
     """Called with the running episode's transitions after every decision."""
     runner: EpisodeRunner | None = None
+    started: bool = False
     task: EpisodeTask | None = None
     size: int = 1
 
     def __post_init__(self) -> None:
         self.runner = EpisodeRunner(_config_json(self.config), self.config.out)
 
-    def start(self, slot: int) -> EpisodeOutcome:
-        """Build the environment."""
-        assert self.runner is not None
-        return self.runner.start()
+    def restart(self, slot: int) -> None:
+        """Start again at the next :meth:`wait`."""
+        self.started = False
 
     def idle(self) -> list[int]:
-        """``[0]`` without a task, else ``[]``."""
-        return [0] if self.task is None else []
+        """``[0]`` when started and without a task, else ``[]``."""
+        return [0] if self.started and self.task is None else []
 
     def running(self) -> dict[int, int]:
         """Nothing runs between calls of :meth:`wait`."""
@@ -383,8 +407,14 @@ class InProcessPool:
         self.task = task
 
     def wait(self, timeout_s: float) -> list[tuple[int, Finished]]:
-        """Run the kept task to its end (``timeout_s`` is not used)."""
-        if self.task is None or self.runner is None:
+        """Build the environment if not started, else run the kept task to its end
+        (``timeout_s`` is not used)."""
+        assert self.runner is not None
+        if not self.started:
+            outcome = self.runner.start()
+            self.started = not outcome.fatal
+            return [(0, outcome)]
+        if self.task is None:
             return []
         task, self.task = self.task, None
         return [(0, self.runner.run(task, self.on_progress))]
