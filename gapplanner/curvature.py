@@ -55,8 +55,7 @@ def curvature_profile(
     [m/s^2]) on ``road`` (a road with a ``reference`` path, or a path); no input checks."""
     arrays = [np.asarray(a, dtype=np.float64) for a in (s, s_dot, s_ddot, d, d_dot, d_ddot)]
     motion = frame_motion(reference_of(road), *arrays)
-    _, curvature, _ = motion.heading_curvature_accel()
-    return CurvatureProfile(motion.a_n, curvature, motion.clearance)
+    return CurvatureProfile(motion.a_n, motion.curvature(), motion.clearance)
 
 
 def curvature_feasible(

@@ -35,7 +35,7 @@ from gapplanner.errors import PlannerInputError
 
 if TYPE_CHECKING:
     from gapplanner.records import Trajectory
-    from gapplanner.reference_path import ReferencePath
+    from gapplanner.reference_path import PathPoints, ReferencePath
 
 FloatArray = NDArray[np.float64]
 
@@ -118,12 +118,10 @@ CARTESIAN_COLUMNS: tuple[str, ...] = ("t", "x", "y", "heading", "curvature", "sp
 class FrameMotion(NamedTuple):
     """Velocity and acceleration of Frenet motions in the path frame at ``s`` (all shape ``S``)."""
 
-    position: FloatArray
-    """Points, shape ``S + (2,)`` [m]."""
-    path_heading: FloatArray
-    """Heading of the path at ``s`` [rad]."""
-    path_curvature: FloatArray
-    """Curvature of the path at ``s`` [1/m]."""
+    path: PathPoints
+    """The path's geometry at ``s``."""
+    d: FloatArray
+    """Lateral offsets [m]."""
     clearance: FloatArray
     """``1 - kappa d`` [-]."""
     v_t: FloatArray
@@ -136,24 +134,37 @@ class FrameMotion(NamedTuple):
     """Acceleration along the path normal [m/s^2]: ``kappa s_dot^2 (1 - kappa d) + d_ddot``."""
 
     @property
+    def position(self) -> FloatArray:
+        """Cartesian points ``r(s) + d n(s)``, shape ``S + (2,)`` [m]."""
+        return np.asarray(self.path.position + self.d[..., None] * self.path.normal)
+
+    @property
     def speed(self) -> FloatArray:
         """Cartesian speed [m/s]."""
         return np.asarray(np.hypot(self.v_t, self.v_n))
 
-    def heading_curvature_accel(self) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Heading [rad] (in (-pi, pi]), path curvature [1/m] and tangential acceleration [m/s^2]."""
+    def heading(self) -> FloatArray:
+        """Direction of motion [rad] in [-pi, pi); the path's below ``STOPPED_SPEED``."""
+        moving = self.speed >= STOPPED_SPEED
+        relative = np.where(moving, np.arctan2(self.v_n, self.v_t), 0.0)
+        return np.asarray(np.remainder(self.path.heading + relative + np.pi, 2.0 * np.pi) - np.pi)
+
+    def curvature(self) -> FloatArray:
+        """Curvature of the driven path ``(v_t a_n - v_n a_t) / v^3`` [1/m]; the lane line's
+        ``kappa / (1 - kappa d)`` below ``STOPPED_SPEED``."""
         speed = self.speed
         moving = speed >= STOPPED_SPEED
         v = np.where(moving, speed, 1.0)
-        relative = np.where(moving, np.arctan2(self.v_n, self.v_t), 0.0)
-        heading = np.angle(np.exp(1j * (self.path_heading + relative)))
-        curvature = np.where(
-            moving,
-            (self.v_t * self.a_n - self.v_n * self.a_t) / v**3,
-            self.path_curvature / self.clearance,
-        )
-        accel = np.where(moving, (self.v_t * self.a_t + self.v_n * self.a_n) / v, self.a_t)
-        return np.asarray(heading), np.asarray(curvature), np.asarray(accel)
+        with np.errstate(divide="ignore", invalid="ignore"):  # clearance 0 is rejected by callers
+            lane_line = self.path.curvature / self.clearance
+        return np.asarray(np.where(moving, (self.v_t * self.a_n - self.v_n * self.a_t) / v**3, lane_line))
+
+    def accel(self) -> FloatArray:
+        """Tangential acceleration ``(v . a) / v`` [m/s^2]; ``a_t`` below ``STOPPED_SPEED``."""
+        speed = self.speed
+        moving = speed >= STOPPED_SPEED
+        v = np.where(moving, speed, 1.0)
+        return np.asarray(np.where(moving, (self.v_t * self.a_t + self.v_n * self.a_n) / v, self.a_t))
 
 
 def reference_of(road_or_path: object) -> ReferencePath:
@@ -191,8 +202,7 @@ def frame_motion(
     v_t = s_dot * clearance
     a_t = s_ddot * clearance - kappa_rate * s_dot**2 * d - 2.0 * kappa * s_dot * d_dot
     a_n = kappa * s_dot**2 * clearance + d_ddot
-    position = pts.position + d[..., None] * pts.normal
-    return FrameMotion(position, pts.heading, kappa, clearance, v_t, np.asarray(d_dot), a_t, a_n)
+    return FrameMotion(pts, d, clearance, v_t, np.asarray(d_dot), a_t, a_n)
 
 
 def frenet_to_cartesian(
@@ -220,15 +230,16 @@ def frenet_to_cartesian(
         raise PlannerInputError(
             "d", f"lies at or beyond the centre of curvature (1 - kappa d < {MIN_CLEARANCE:g})"
         )
-    heading, curvature, accel = motion.heading_curvature_accel()
+    heading = motion.heading()
+    position = motion.position
     return CartesianTrajectory(
         t=arrays[0],
-        x=np.ascontiguousarray(motion.position[..., 0]),
-        y=np.ascontiguousarray(motion.position[..., 1]),
+        x=np.ascontiguousarray(position[..., 0]),
+        y=np.ascontiguousarray(position[..., 1]),
         heading=np.unwrap(heading, axis=-1) if heading.ndim else heading,
-        curvature=curvature,
+        curvature=motion.curvature(),
         speed=motion.speed,
-        accel=accel,
+        accel=motion.accel(),
     )
 
 

@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.interpolate import BSpline, CubicSpline, make_interp_spline, make_smoothing_spline
+from scipy.interpolate import BSpline, CubicSpline, PPoly, make_interp_spline, make_smoothing_spline
 from scipy.spatial import cKDTree
 
 from gapplanner._checks import is_real
@@ -91,10 +91,12 @@ class ReferencePath:
     """Knot points, shape (k, 2) [m]."""
     unbounded: bool = False
     """Only for a straight line of two knots: it extends to infinite length both ways."""
-    _spline: BSpline | None = field(init=False, repr=False)
+    _pieces: tuple[PPoly, ...] = field(init=False, repr=False)
+    """The spline and its first three derivatives in piecewise polynomial form (empty for a line)."""
     _line: tuple[float, float, float, float] | None = field(init=False, repr=False)
     _ends: tuple[FloatArray, FloatArray, FloatArray, FloatArray] = field(init=False, repr=False)
     _samples_s: FloatArray = field(init=False, repr=False)
+    _samples_xy: FloatArray = field(init=False, repr=False)
     _tree: cKDTree | None = field(init=False, repr=False)
     _curvature_range: tuple[float, float] = field(init=False, repr=False)
 
@@ -122,18 +124,22 @@ class ReferencePath:
                 raise PlannerInputError("knots_xy", "the two knots of a straight line coincide")
             line = (float(xy[0, 0]), float(xy[0, 1]), float(chord[0]) / norm, float(chord[1]) / norm)
             object.__setattr__(self, "_line", line)
-            object.__setattr__(self, "_spline", None)
+            object.__setattr__(self, "_pieces", ())
             object.__setattr__(self, "_tree", None)
             object.__setattr__(self, "_samples_s", s)
+            object.__setattr__(self, "_samples_xy", xy)
             object.__setattr__(self, "_curvature_range", (0.0, 0.0))
             tangent = np.array([line[2], line[3]])
             object.__setattr__(self, "_ends", (xy[0], tangent, xy[1], tangent))
             return
         degree = min(SPLINE_DEGREE, s.shape[0] - 1)
         spline = make_interp_spline(s, xy, k=degree)
+        # Piecewise polynomial form (evaluates ~3x faster than the B-spline), per coordinate.
+        xy_pieces = [PPoly.from_spline(BSpline(spline.t, spline.c[:, j], spline.k)) for j in range(2)]
+        curve = PPoly(np.stack([piece.c for piece in xy_pieces], axis=-1), xy_pieces[0].x)
         object.__setattr__(self, "_line", None)
-        object.__setattr__(self, "_spline", spline)
-        first, last = spline(s[[0, -1]], 1)
+        object.__setattr__(self, "_pieces", (curve, *(curve.derivative(nu) for nu in (1, 2, 3))))
+        first, last = self._derivatives(s[[0, -1]])[1]
         object.__setattr__(
             self,
             "_ends",
@@ -143,9 +149,11 @@ class ReferencePath:
         samples = np.concatenate([s, 0.5 * (s[1:] + s[:-1])])
         samples.sort()
         object.__setattr__(self, "_samples_s", samples)
-        object.__setattr__(self, "_tree", cKDTree(spline(samples)))
+        samples_xy = self._derivatives(samples)[0]
+        object.__setattr__(self, "_samples_xy", samples_xy)
+        object.__setattr__(self, "_tree", cKDTree(samples_xy))
         dense = np.linspace(0.0, float(s[-1]), 8 * s.shape[0])
-        kappa = self._spline_curvature(dense)
+        kappa = self.points(dense).curvature
         object.__setattr__(self, "_curvature_range", (float(kappa.min()), float(kappa.max())))
 
     # ------------------------------------------------------------------ construction
@@ -254,12 +262,9 @@ class ReferencePath:
             tangent = np.broadcast_to(np.array([c, sn]), (*s_arr.shape, 2))
             zeros = np.zeros(s_arr.shape)
             return PathPoints(position, tangent, zeros, zeros.copy())
-        assert self._spline is not None
         length = float(self.knots_s[-1])
         inside = np.clip(s_arr, 0.0, length)
-        d1 = self._spline(inside, 1)
-        d2 = self._spline(inside, 2)
-        d3 = self._spline(inside, 3)
+        position, d1, d2, d3 = self._derivatives(inside)
         speed = np.hypot(d1[..., 0], d1[..., 1])
         cross12 = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
         cross13 = d1[..., 0] * d3[..., 1] - d1[..., 1] * d3[..., 0]
@@ -268,7 +273,6 @@ class ReferencePath:
         # d kappa / ds = (d kappa / du) / |r'|, kappa = cross(r', r'') / |r'|^3.
         curvature_rate = (cross13 * speed**2 - 3.0 * cross12 * dot12) / speed**6
         tangent = d1 / speed[..., None]
-        position = np.asarray(self._spline(inside), dtype=np.float64)
         before, after = s_arr < 0.0, s_arr > length
         if before.any() or after.any():
             start, t_start, end, t_end = self._ends
@@ -335,24 +339,23 @@ class ReferencePath:
 
     # ------------------------------------------------------------------ internals
 
-    def _spline_curvature(self, s: FloatArray) -> FloatArray:
-        assert self._spline is not None
-        d1, d2 = self._spline(s, 1), self._spline(s, 2)
-        return np.asarray(
-            (d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]) / np.hypot(d1[..., 0], d1[..., 1]) ** 3
-        )
+    def _derivatives(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The spline and its first three derivatives at ``s`` (shape ``S``, inside [0, length]),
+        each ``S + (2,)``."""
+        r, r1, r2, r3 = (np.asarray(piece(s), dtype=np.float64) for piece in self._pieces)
+        return r, r1, r2, r3
 
     def _seed(self, p: FloatArray) -> FloatArray:
         """Arc length of the nearest point of the chords next to the nearest sample, (m,)."""
-        assert self._tree is not None and self._spline is not None
-        samples = self._samples_s
+        assert self._tree is not None
+        samples, samples_xy = self._samples_s, self._samples_xy
         _, nearest = self._tree.query(p)
         nearest = np.asarray(nearest, dtype=np.int64)
         best_s = np.zeros(p.shape[0])
         best_dist = np.full(p.shape[0], np.inf)
         for lo_offset in (-1, 0):
             lo = np.clip(nearest + lo_offset, 0, samples.shape[0] - 2)
-            a, b = self._spline(samples[lo]), self._spline(samples[lo + 1])
+            a, b = samples_xy[lo], samples_xy[lo + 1]
             ab = b - a
             w = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
             foot = a + w[:, None] * ab
@@ -364,11 +367,10 @@ class ReferencePath:
 
     def _newton_projection(self, p: FloatArray, s: FloatArray) -> FloatArray:
         """Newton's method on g(s) = (r(s) - p) . r'(s) from ``s`` (m,), kept in [0, length]."""
-        assert self._spline is not None
         length = float(self.knots_s[-1])
         max_step = float(np.diff(self._samples_s).max())
         for _ in range(_NEWTON_ITERATIONS):
-            r, r1, r2 = self._spline(s), self._spline(s, 1), self._spline(s, 2)
+            r, r1, r2, _ = self._derivatives(s)
             e = r - p
             g = np.einsum("ij,ij->i", e, r1)
             speed2 = np.einsum("ij,ij->i", r1, r1)
