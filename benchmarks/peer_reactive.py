@@ -8,10 +8,11 @@ them) and the wall time of every planning cycle. It judges nothing: the benchmar
 states with the same checker code as our planner's.
 
 The loop is the package's own example (``run_planner.py``): the route planner's shortest
-reference path (smoothed by the package's default coordinate system), default sampling and
-cost function, a replan every ``--replan-period`` s, the ego following the last optimal
-trajectory in between, until the goal is reached, the planner finds no trajectory, or
-``--max-seconds`` have been driven::
+reference path (continued straight past its ends, smoothed by the package's default
+coordinate system), default sampling and cost function, one worker, a replan every
+``--replan-period`` s, the ego following the last optimal trajectory in between, until the
+goal is reached, the planner finds no trajectory or fails (``status``), or ``--max-seconds``
+have been driven::
 
     .venv-peer/bin/python benchmarks/peer_reactive.py \\
         --scenario ../shared/commonroad/highD/DEU_LocationAUpper26-1_263008_T-3083.cr.xml
@@ -45,6 +46,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def _extended(reference: Any, ahead: float = 200.0, behind: float = 50.0) -> Any:
+    """The route's reference polyline (n, 2) continued straight past both ends [m], so that
+    samples near the end of a short route stay in the curvilinear projection domain."""
+    import numpy as np
+
+    path = np.asarray(reference, dtype=np.float64)
+    head = path[-1] - path[-2]
+    tail = path[1] - path[0]
+    head, tail = head / np.linalg.norm(head), tail / np.linalg.norm(tail)
+    after = path[-1] + np.outer(np.arange(1.0, ahead + 1.0, 1.0), head)
+    before = path[0] - np.outer(np.arange(behind, 0.0, -1.0), tail)
+    return np.concatenate([before, path, after])
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Drive the scenario with the reactive planner; the record described in the module docstring."""
     from commonroad.common.file_reader import CommonRoadFileReader
@@ -75,7 +90,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     config.planning_problem_set = problems
     logging.getLogger("RP_LOGGER").setLevel(logging.WARNING)
 
-    reference = create_initial_ref_path(scenario.lanelet_network, problem)
+    reference = _extended(create_initial_ref_path(scenario.lanelet_network, problem))
     planner = ReactivePlanner(config)
     planner.set_reference_path(coordinate_system=create_coordinate_system(reference))
     planner.record_state_and_input(planner.x_0)
@@ -95,7 +110,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if offset == 0:
             planner.set_desired_velocity(current_speed=planner.x_0.velocity)
             start = time.perf_counter()
-            optimal = planner.plan()
+            try:
+                optimal = planner.plan()
+            except Exception as error:  # e.g. a sample outside the curvilinear projection domain
+                cycle_s.append(time.perf_counter() - start)
+                status = f"planner_error: {type(error).__name__}"
+                break
             cycle_s.append(time.perf_counter() - start)
             if not optimal:
                 status = "no_trajectory"
