@@ -36,6 +36,7 @@ import multiprocessing as mp
 import os
 import platform
 import pstats
+import sys
 import tempfile
 import threading
 import time
@@ -284,11 +285,19 @@ def _collect_once(workers: int, transitions: int, root: str) -> dict[str, float]
     }
 
 
-def _collection(transitions: int, baseline_transitions: int) -> dict[str, Any]:
-    """1-worker then 2-worker collection into temporary directories."""
-    with tempfile.TemporaryDirectory(prefix="bench-env-collect-") as root:
-        one = _collect_once(1, baseline_transitions, root)
-        two = _collect_once(2, transitions, root)
+def _note(what: str, value: Any) -> None:
+    """A finished phase's figures on stderr (a run cut short keeps what it measured)."""
+    print(f"bench_env {what}: {json.dumps(value)}", file=sys.stderr, flush=True)
+
+
+def _collection(transitions: int, baseline_transitions: int, root: str | None) -> dict[str, Any]:
+    """1-worker then 2-worker collection into ``root``/workers_<n> (temporary if ``None``)."""
+    with tempfile.TemporaryDirectory(prefix="bench-env-collect-") as tmp:
+        folder = root if root is not None else tmp
+        one = _collect_once(1, baseline_transitions, folder)
+        _note("collection workers_1", one)
+        two = _collect_once(2, transitions, folder)
+        _note("collection workers_2", two)
     hours = TARGET_TRANSITIONS / two["transitions_per_s"] / 3600.0
     free = TARGET_TRANSITIONS / (2.0 * two["transitions_per_cpu_s"]) / 3600.0
     return {
@@ -378,6 +387,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help="transitions of the 1-worker collection run (default: --transitions)",
     )
+    parser.add_argument(
+        "--collect-dir",
+        default=None,
+        help="empty or missing folder for the collection runs' datasets, kept (default: a temporary one)",
+    )
     parser.add_argument("--no-critical", action="store_true", help="skip the critical scenarios")
     args = parser.parse_args(argv)
     if not args.sim_seconds > 0:
@@ -394,6 +408,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.baseline_transitions = args.transitions
     if args.baseline_transitions < 1:
         parser.error(f"--baseline-transitions must be >= 1, got {args.baseline_transitions}")
+    if (
+        args.collect_dir is not None
+        and Path(args.collect_dir).exists()
+        and any(Path(args.collect_dir).iterdir())
+    ):
+        parser.error(f"--collect-dir must be an empty or missing folder, got {args.collect_dir}")
     return args
 
 
@@ -410,9 +430,11 @@ def main() -> None:
         details["plain_sumo"][str(n)] = plain
         details["ratio"][str(n)] = loop["sim_s_per_wall_s"] / plain["sim_s_per_wall_s"]
         details["ratio_cpu"][str(n)] = loop["sim_s_per_cpu_s"] / plain["sim_s_per_cpu_s"]
+        _note(f"env vs plain SUMO, {n} vehicles", res)
     with ctx.Pool(1) as pool:
         details["profile_80"] = pool.apply(_profile, (80, args.sim_seconds))
-    collection = _collection(args.transitions, args.baseline_transitions)
+    _note("profile_80", details["profile_80"]["ms_cpu_per_step"])
+    collection = _collection(args.transitions, args.baseline_transitions, args.collect_dir)
     result: dict[str, Any] = {
         "env_ratio_80": details["ratio"]["80"],
         "env_ratio_80_cpu": details["ratio_cpu"]["80"],
