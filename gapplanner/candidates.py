@@ -314,7 +314,7 @@ class CandidateBuilder:
                 (lead_idx, mask_tgt & (lead_idx != sentinel)[:, None]),
                 (fol_idx, mask_tfol & (fol_idx != sentinel)[:, None]),
             )
-            if mask.any()
+            if np.logical_or.reduce(mask, axis=None)
         ]
         role_idx = np.array([idx for idx, _ in roles], dtype=np.int64).reshape(len(roles), n_c)
         role_mask = np.array([mask for _, mask in roles], dtype=np.bool_).reshape(len(roles), n_c, self._n)

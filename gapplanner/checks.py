@@ -101,20 +101,21 @@ def collision_obstacles(scene: Scene, t: FloatArray, config: PlannerConfig, road
     # slack against rounding) get the exact (m, K) test below, which decides as before.
     reach_all = half_l + 1.0
     maybe = (
-        (scene.s + scene.speed * t[-1] > s_lo.min() - reach_all)
-        & (scene.s + scene.speed * t[0] < s_hi.max() + reach_all)
+        (scene.s + scene.speed * t[-1] > np.minimum.reduce(s_lo) - reach_all)
+        & (scene.s + scene.speed * t[0] < np.maximum.reduce(s_hi) + reach_all)
         & ~follower
         & ~inside
     )
-    cand = np.flatnonzero(maybe)
+    cand = maybe.nonzero()[0]
     pred = predict_constant_velocity(scene.s[cand], scene.speed[cand], t)
     reach = half_l[cand, None]
-    near = ((pred > s_lo[None, :] - reach) & (pred < s_hi[None, :] + reach)).any(axis=1)
+    near = np.logical_or.reduce((pred > s_lo[None, :] - reach) & (pred < s_hi[None, :] + reach), axis=1)
     idx = cand[near]
     t_lat = np.minimum(t, cfg.lateral_prediction_horizon)
     road_width = road.n_lanes * road.lane_width
-    d_pred = np.clip(scene.d[idx, None] + scene.lat_speed[idx, None] * t_lat[None, :], 0.0, road_width)
-    return Obstacles(idx, pred[near], d_pred, scene.length[idx], scene.width[idx])
+    d_free = scene.d.take(idx)[:, None] + scene.lat_speed.take(idx)[:, None] * t_lat[None, :]
+    d_pred = np.minimum(np.maximum(d_free, 0.0), road_width)  # np.clip, at less overhead
+    return Obstacles(idx, pred[near], d_pred, scene.length.take(idx), scene.width.take(idx))
 
 
 class CandidateChecks:
@@ -234,4 +235,4 @@ class CandidateChecks:
             cfg.clearance_lon,
             cfg.clearance_lat,
         )
-        return hit if per_object else np.asarray(hit.any(axis=1))
+        return hit if per_object else np.logical_or.reduce(hit, axis=1)

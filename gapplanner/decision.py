@@ -83,7 +83,7 @@ class CandidateDecider:
             return GapPlan(gap, False, None, None, inf, inf, None, "lateral", None)
         a_lo = min(x0[2], -cfg.max_decel)
         s_min = x0[0] + x0[1] * self._t1 + a_lo * self._half_t2
-        if bool((upper < s_min[None, :]).any()):
+        if bool(np.logical_or.reduce(upper < s_min[None, :], axis=None)):
             return GapPlan(gap, False, None, None, inf, inf, None, "infeasible", None)
         p_base = np.array([x0[0], x0[1], x0[2], pr.v_des, 0.0])
         u_base = lon.x_unc @ p_base
@@ -157,14 +157,14 @@ class CandidateDecider:
         s_min = x0[0] + x0[1] * self._t1 + a_lo * self._half_t2
         open_below = cyc.open_below
         if open_below:  # lower bounds all -inf: only the leader side can be unreachable
-            impossible = (upper < s_min[None, :]).any(axis=1)
+            impossible = np.logical_or.reduce(upper < s_min[None, :], axis=1)
         else:
             s_max = x0[0] + x0[1] * self._t1 + a_hi * self._half_t2
             impossible = (
-                (lower > upper).any(axis=1)
-                | (pr.ttc_lower > pr.ttc_upper).any(axis=1)
-                | (lower > s_max[None, :]).any(axis=1)
-                | (upper < s_min[None, :]).any(axis=1)
+                np.logical_or.reduce(lower > upper, axis=1)
+                | np.logical_or.reduce(pr.ttc_lower > pr.ttc_upper, axis=1)
+                | np.logical_or.reduce(lower > s_max[None, :], axis=1)
+                | np.logical_or.reduce(upper < s_min[None, :], axis=1)
             )
         verdict[(verdict == OK) & impossible] = INFEASIBLE
         # Everything below works on the live candidates only (``L`` rows, local index j, candidate
@@ -228,7 +228,7 @@ class CandidateDecider:
         # a candidate whose lower bound is not below its gap's best so far is skipped.
         pending: dict[int, list[int]] = {}
         to_solve = (~shortcut).nonzero()[0]
-        for j in to_solve[np.argsort(bound[to_solve], kind="stable")].tolist():
+        for j in to_solve.take(bound.take(to_solve).argsort(kind="stable")).tolist():
             pending.setdefault(gap_of[j], []).append(j)
         n_solves = int(cyc.profiles.n_solves.sum())
         n_lon_solves = 0

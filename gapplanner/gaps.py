@@ -56,7 +56,7 @@ def _features(
         (speed - ego.speed) / config.desired_speed,
         gap_id.lane - scene.ego_lane,
         (front_s - rear_s) / sr,
-        0 if gap_id == previous_gap else 1,
+        0 if previous_gap is not None and gap_id == previous_gap else 1,
     )
 
 
@@ -99,20 +99,34 @@ def enumerate_gaps(
     rear_all, front_all = (scene.s + half).tolist(), (scene.s - half).tolist()
     objects = scene.objects
     gaps: list[Gap] = []
-    for lane in _candidate_lanes(scene.ego_lane, road):
+    # The features of _features, inlined (the same expressions): one Gap per loop iteration.
+    ego_s, ego_speed, v_des, ego_lane = ego.s, ego.speed, config.desired_speed, scene.ego_lane
+    for lane in _candidate_lanes(ego_lane, road):
         if lanes is not None and lane not in lanes:
             continue
-        idx = np.flatnonzero(visible & scene.in_lane[:, lane])
-        order = idx[np.argsort(scene.s[idx], kind="stable")].tolist()
+        idx = (visible & scene.in_lane[:, lane]).nonzero()[0]
+        order = idx.take(scene.s.take(idx).argsort(kind="stable")).tolist()
         members: list[ObjectState | None] = [None, *(objects[i] for i in order), None]
         rears = [lo, *(rear_all[i] for i in order)]  # follower front bumpers
         fronts = [*(front_all[i] for i in order), hi]  # leader rear bumpers
+        rel_lane = lane - ego_lane
         for k in range(len(order) + 1):
             follower, leader = members[k], members[k + 1]
             rear_s, front_s = rears[k], fronts[k]
             if front_s - rear_s <= 0.0:
                 continue
-            gaps.append(_gap(scene, config, lane, leader, follower, rear_s, front_s, previous_gap))
+            gap_id = GapId(
+                lane, None if leader is None else leader.id, None if follower is None else follower.id
+            )
+            speed = v_des if leader is None else leader.speed
+            features = GapFeatures(
+                (0.5 * (rear_s + front_s) - ego_s) / sr,
+                (speed - ego_speed) / v_des,
+                rel_lane,
+                (front_s - rear_s) / sr,
+                0 if previous_gap is not None and gap_id == previous_gap else 1,
+            )
+            gaps.append(Gap(gap_id, lane, rear_s, front_s, speed, leader, follower, features))
     return tuple(gaps)
 
 
@@ -143,8 +157,8 @@ def own_and_chosen_gap(
         return _gap(scene, config, lane, leader, follower, rear_s, front_s, gap_id)
 
     for lane in dict.fromkeys((ego_lane, gap_id.lane)):
-        idx = np.flatnonzero(visible & scene.in_lane[:, lane])
-        order = idx[np.argsort(scene.s[idx], kind="stable")].tolist()
+        idx = (visible & scene.in_lane[:, lane]).nonzero()[0]
+        order = idx.take(scene.s.take(idx).argsort(kind="stable")).tolist()
         rears = [lo, *(rear_all[i] for i in order)]  # follower front bumpers
         fronts = [*(front_all[i] for i in order), hi]  # leader rear bumpers
         ids: list[str | None] = [None, *(objects[i].id for i in order), None]

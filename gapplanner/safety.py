@@ -164,4 +164,4 @@ def body_conflicts(
         np.abs(obj_d[None, :, :] - ego_d[:, None, :])
         < (0.5 * (obj_width + ego_width) + clearance_lat)[None, :, None]
     )
-    return np.asarray((lon & lat).any(axis=2))
+    return np.logical_or.reduce(lon & lat, axis=2)
