@@ -257,3 +257,27 @@ def test_greedy_gap_prefers_the_fastest_reachable_gap() -> None:
     choice = greedy_gap(result)
     assert choice is not None and choice.lane != 1  # an open neighbour lane beats the slow leader
     assert greedy_gap(planner.plan(ego, [slow])) == choice
+
+
+def test_the_selector_hook_chooses_the_gap() -> None:
+    """A selector that always keeps the own lane is asked at every decision and keeps the ego in it."""
+    from gapplanner import PlanResult
+
+    calls: list[int] = []
+
+    def own_lane(result: PlanResult) -> GapId | None:
+        calls.append(result.ego_lane)
+        own = [p for p in result.reachable if p.gap.lane == result.ego_lane]
+        return own[0].gap.id if own else None
+
+    env = make_env(vehicles_count=20, duration=3.0)
+    env.reset(seed=3)
+    driver = PlannerDriver(selector=own_lane)
+    driver.reset(env)
+    lane = env.unwrapped.vehicle.lane_index
+    while True:
+        _, _, terminated, truncated, _ = env.step(driver.act(env))
+        assert env.unwrapped.vehicle.lane_index == lane
+        if terminated or truncated:
+            break
+    assert len(calls) >= 3 and set(calls) == {HighwayFrame().planner_lane(lane[2])}
