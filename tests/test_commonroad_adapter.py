@@ -26,6 +26,7 @@ from gapplanner.integrations.commonroad import (
     CommonRoadInputError,
     DriveConfig,
     GreedySelector,
+    ObstacleTable,
     build_route_road,
     desired_speed,
     drive,
@@ -94,7 +95,8 @@ def test_perception_sees_only_the_current_step_within_range() -> None:
     scenario, problems = _open(HIGHD)
     route = build_route_road(scenario, problems)
     ego_s = 150.0
-    objects = perceive(scenario, route, 10, ego_s, 60.0)
+    ego_xy = route.reference.to_cartesian(np.array([ego_s]), np.array([route.road.lane_center(1)]))[0]
+    objects = perceive(ObstacleTable.from_scenario(scenario), route, 10, ego_xy, ego_s, 60.0)
     recorded = [o for o in objects if not o.id.startswith("closed")]
     assert recorded
     for obj in recorded:
@@ -127,12 +129,10 @@ def test_bad_inputs_raise_typed_errors_naming_them() -> None:
     backwards.initial_state.orientation = 0.0  # type: ignore[attr-defined]  # the lanes run towards -x
     with pytest.raises(CommonRoadInputError, match="lanelet_network"):
         build_route_road(scenario, backwards)
-    route = build_route_road(scenario, problem)
     shapeless = copy.deepcopy(scenario)
     shapeless.dynamic_obstacles[0]._obstacle_shape = None  # type: ignore[attr-defined]
-    step = shapeless.dynamic_obstacles[0].initial_state.time_step  # type: ignore[attr-defined]
     with pytest.raises(CommonRoadInputError, match="obstacle_shape"):
-        perceive(shapeless, route, step, 0.0, 1000.0)
+        ObstacleTable.from_scenario(shapeless)
 
 
 def test_ks_ego_tracks_a_straight_plan_at_constant_speed() -> None:

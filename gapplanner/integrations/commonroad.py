@@ -30,6 +30,7 @@ from gapplanner.config import PlannerConfig
 from gapplanner.errors import PlannerInputError
 from gapplanner.integrations.commonroad_road import (
     CommonRoadInputError,
+    ObstacleTable,
     RouteRoad,
     build_route_road,
     ego_state,
@@ -53,6 +54,7 @@ __all__ = [
     "DrivenRun",
     "DrivenState",
     "GreedySelector",
+    "ObstacleTable",
     "RouteRoad",
     "Selector",
     "build_route_road",
@@ -248,6 +250,7 @@ def drive(
     config = config or DriveConfig()
     problem = only_problem(planning_problem)
     route = build_route_road(scenario, problem)
+    table = ObstacleTable.from_scenario(scenario)
     params, model = vehicle_parameters(config.vehicle_type_id)
     init = problem.initial_state
     v0 = float(init.velocity)
@@ -289,7 +292,7 @@ def drive(
             start = time.perf_counter()
             centre = centre_of(x, params.rear)
             ego = ego_state(route, centre, float(x[4]), float(x[3]), accel, params)
-            objects = perceive(scenario, route, k, ego.s, config.sensor_range)
+            objects = perceive(table, route, k, centre, ego.s, config.sensor_range)
             result = _plan(planner, ego, objects, previous)
             if result is None:  # a recorded vehicle drove into the ego
                 cycles.append(time.perf_counter() - start)

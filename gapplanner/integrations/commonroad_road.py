@@ -253,73 +253,142 @@ def build_route_road(scenario: Any, planning_problem: Any) -> RouteRoad:
     )
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class ObstacleTable:
+    """The scenario's obstacles as arrays indexed by time step, read once per run so that
+    perception at one step is a few array lookups. :func:`perceive` reads rows ``k`` and
+    ``k - 1`` only; nothing else of the recording reaches the planner."""
+
+    ids: tuple[str, ...]
+    """Obstacle ids, shape (m,)."""
+    length: FloatArray
+    """Body lengths, shape (m,) [m]."""
+    width: FloatArray
+    """Body widths, shape (m,) [m]."""
+    first_step: int
+    """Time step of row 0."""
+    position: FloatArray
+    """Centre positions, shape (T, m, 2) [m]; NaN where an obstacle is not recorded."""
+    velocity: FloatArray
+    """Recorded speeds, shape (T, m) [m/s]; NaN where not recorded."""
+    orientation: FloatArray
+    """Recorded yaw, shape (T, m) [rad]; NaN where not recorded."""
+    dt: float
+    """Scenario time step [s]."""
+
+    @classmethod
+    def from_scenario(cls, scenario: Any) -> ObstacleTable:
+        """Every dynamic and static obstacle of ``scenario``.
+
+        Raises:
+            CommonRoadInputError: an obstacle without a rectangular shape (``length``/``width``).
+        """
+        obstacles = [*scenario.dynamic_obstacles, *scenario.static_obstacles]
+        for obstacle in obstacles:
+            shape = obstacle.obstacle_shape
+            if shape is None or not (hasattr(shape, "length") and hasattr(shape, "width")):
+                raise CommonRoadInputError(
+                    f"obstacle {obstacle.obstacle_id}.obstacle_shape", f"must be a rectangle, got {shape!r}"
+                )
+        rows: dict[int, list[tuple[int, Any]]] = {}
+        for j, obstacle in enumerate(obstacles):
+            states = [obstacle.initial_state]
+            prediction = getattr(obstacle, "prediction", None)
+            if prediction is not None and hasattr(prediction, "trajectory"):
+                states += list(prediction.trajectory.state_list)
+            for state in states:
+                if getattr(state, "position", None) is not None:
+                    rows.setdefault(int(state.time_step), []).append((j, state))
+        first = min(rows) if rows else 0
+        last = max(rows) if rows else 0
+        m, steps = len(obstacles), last - first + 1
+        position = np.full((steps, m, 2), np.nan)
+        velocity = np.full((steps, m), np.nan)
+        orientation = np.full((steps, m), np.nan)
+        for k, entries in rows.items():
+            for j, state in entries:
+                position[k - first, j] = np.asarray(state.position, dtype=np.float64)
+                velocity[k - first, j] = float(getattr(state, "velocity", 0.0) or 0.0)
+                orientation[k - first, j] = float(getattr(state, "orientation", 0.0) or 0.0)
+        # a static obstacle stands at its place at every step
+        for j, obstacle in enumerate(obstacles):
+            if getattr(obstacle, "prediction", None) is None and steps:
+                position[:, j] = np.asarray(obstacle.initial_state.position, dtype=np.float64)
+                velocity[:, j] = 0.0
+                orientation[:, j] = float(getattr(obstacle.initial_state, "orientation", 0.0) or 0.0)
+        return cls(
+            ids=tuple(str(o.obstacle_id) for o in obstacles),
+            length=np.array([float(o.obstacle_shape.length) for o in obstacles]),
+            width=np.array([float(o.obstacle_shape.width) for o in obstacles]),
+            first_step=first,
+            position=position,
+            velocity=velocity,
+            orientation=orientation,
+            dt=float(scenario.dt),
+        )
+
+    def row(self, time_step: int) -> int | None:
+        """Row of ``time_step``, ``None`` outside the recording."""
+        r = time_step - self.first_step
+        return r if 0 <= r < self.position.shape[0] else None
+
+
 def perceive(
-    scenario: Any, route: RouteRoad, time_step: int, ego_s: float, sensor_range: float
+    table: ObstacleTable,
+    route: RouteRoad,
+    time_step: int,
+    ego_xy: FloatArray,
+    ego_s: float,
+    sensor_range: float,
 ) -> list[ObjectState]:
     """The obstacles the planner sees at ``time_step``: their state at that step only (never
     their recorded future; speed and heading from the displacement since the previous step, as a
-    tracker estimates them, the recorded velocity at an obstacle's first step), within
-    ``sensor_range`` [m] of ``ego_s`` along the road, on the route's lanes and moving along it,
-    projected onto the road frame; plus virtual standing obstacles closing the lanes where they
-    do not exist.
-
-    Raises:
-        CommonRoadInputError: an obstacle without a rectangular shape (``length``/``width``).
+    tracker estimates them, the recorded velocity and yaw at an obstacle's first step), within
+    ``sensor_range`` [m] of the ego (at ``ego_xy`` (2,), ``ego_s`` along the road), on the
+    route's lanes and moving along it, projected onto the road frame; plus virtual standing
+    obstacles closing the lanes where they do not exist.
     """
-    objects: list[ObjectState] = []
-    dt = float(scenario.dt)
-    w, n = route.road.lane_width, route.road.n_lanes
-    candidates = []
-    for obstacle in [*scenario.dynamic_obstacles, *scenario.static_obstacles]:
-        state = (
-            obstacle.state_at_time(time_step) if hasattr(obstacle, "prediction") else obstacle.initial_state
-        )
-        if state is None or getattr(state, "position", None) is None:
-            continue
-        shape = obstacle.obstacle_shape
-        if shape is None or not (hasattr(shape, "length") and hasattr(shape, "width")):
-            raise CommonRoadInputError(
-                f"obstacle {obstacle.obstacle_id}.obstacle_shape", f"must be a rectangle, got {shape!r}"
-            )
-        candidates.append((obstacle, state, shape))
-    if not candidates:
-        return _closures(route, ego_s, sensor_range)
-    xy = np.array([np.asarray(st.position, dtype=np.float64) for _, st, _ in candidates])
-    s_all, d_all = route.reference.project(xy)
+    closures = _closures(route, ego_s, sensor_range)
+    r = table.row(time_step)
+    if r is None or not table.ids:
+        return closures
+    now = table.position[r]
+    alive = np.isfinite(now[:, 0]) & (np.hypot(*(now - ego_xy).T) <= sensor_range + 20.0)
+    idx = np.flatnonzero(alive)
+    if idx.size == 0:
+        return closures
+    s_all, d_all = route.reference.project(now[idx])
     heading = route.reference.heading(s_all)
-    for (obstacle, state, shape), s, d, h in zip(candidates, s_all, d_all, heading, strict=True):
+    previous = table.position[r - 1, idx] if r > 0 else np.full((idx.size, 2), np.nan)
+    delta = now[idx] - previous
+    moved = np.hypot(*delta.T) / table.dt
+    tracked = np.isfinite(moved) & (moved > 0.1)
+    speed = np.where(tracked, moved, table.velocity[r, idx])
+    yaw = np.where(tracked, np.arctan2(delta[:, 1], delta[:, 0]), table.orientation[r, idx])
+    rel = yaw - heading
+    w, n = route.road.lane_width, route.road.n_lanes
+    objects: list[ObjectState] = []
+    for i, j in enumerate(idx):
+        s, d = float(s_all[i]), float(d_all[i])
         if abs(s - ego_s) > sensor_range or not (-0.5 * w <= d <= (n + 0.5) * w):
             continue
-        d = min(max(float(d), 0.01), n * w - 0.01)  # a centre on the shoulder: on the edge lane
         if not (0.0 <= s <= route.reference.length):
             continue
-        v, rel = _motion(obstacle, state, time_step, dt, float(h))
-        if math.cos(rel) <= 0.0 and v > 0.5:  # oncoming traffic
+        v, c = float(speed[i]), math.cos(float(rel[i]))
+        if c <= 0.0 and v > 0.5:  # oncoming traffic
             continue
         objects.append(
             ObjectState(
-                id=str(obstacle.obstacle_id),
-                s=float(s),
-                d=float(d),
-                speed=max(0.0, v * math.cos(rel)),
-                lat_speed=v * math.sin(rel),
-                length=float(shape.length),
-                width=float(shape.width),
+                id=table.ids[j],
+                s=s,
+                d=min(max(d, 0.01), n * w - 0.01),  # a centre on the shoulder: on the edge lane
+                speed=max(0.0, v * c),
+                lat_speed=v * math.sin(float(rel[i])),
+                length=float(table.length[j]),
+                width=float(table.width[j]),
             )
         )
-    return objects + _closures(route, ego_s, sensor_range)
-
-
-def _motion(obstacle: Any, state: Any, time_step: int, dt: float, road_heading: float) -> tuple[float, float]:
-    """(speed [m/s], heading relative to the road [rad]) of an obstacle at ``time_step``."""
-    previous = obstacle.state_at_time(time_step - 1) if hasattr(obstacle, "prediction") else None
-    if previous is not None and getattr(previous, "position", None) is not None:
-        delta = np.asarray(state.position, dtype=np.float64) - np.asarray(previous.position, dtype=np.float64)
-        speed = float(np.hypot(*delta)) / dt
-        if speed > 0.1:
-            return speed, math.atan2(float(delta[1]), float(delta[0])) - road_heading
-    v = float(getattr(state, "velocity", 0.0) or 0.0)
-    return v, float(getattr(state, "orientation", road_heading) or 0.0) - road_heading
+    return objects + closures
 
 
 def _closures(route: RouteRoad, ego_s: float, sensor_range: float) -> list[ObjectState]:
