@@ -194,20 +194,21 @@ def _first_overlap(
     n = s.shape[0]
     if n < 2:
         return None
-    order = np.argsort(s, kind="stable")
-    ss = s[order]
-    stop = np.searchsorted(ss, ss + length.max(), side="left")
+    # ndarray methods and ufunc reductions: numpy's Python wrappers cost more than the work here.
+    order = s.argsort(kind="stable")
+    ss = s.take(order)
+    stop = ss.searchsorted(ss + np.maximum.reduce(length), side="left")
     counts = stop - np.arange(1, n + 1)  # sorted successors of each body within the window
-    total = int(counts.sum())
+    total = int(np.add.reduce(counts))
     if total == 0:
         return None
-    first = np.repeat(np.arange(n), counts)
-    second = first + 1 + np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
-    a, b = order[first], order[second]
-    hit = (np.abs(s[a] - s[b]) < 0.5 * (length[a] + length[b])) & (
-        np.abs(d[a] - d[b]) < 0.5 * (width[a] + width[b])
+    first = np.arange(n).repeat(counts)
+    second = first + 1 + np.arange(total) - (counts.cumsum() - counts).repeat(counts)
+    a, b = order.take(first), order.take(second)
+    hit = (np.abs(s.take(a) - s.take(b)) < 0.5 * (length.take(a) + length.take(b))) & (
+        np.abs(d.take(a) - d.take(b)) < 0.5 * (width.take(a) + width.take(b))
     )
-    if not hit.any():
+    if not np.logical_or.reduce(hit):
         return None
     lo, hi = np.minimum(a[hit], b[hit]), np.maximum(a[hit], b[hit])
     k = int(np.argmin(lo * n + hi))
@@ -240,7 +241,7 @@ def _object_lanes(
         d = np.array(ds, dtype=np.float64)
         lane_of_d = lane_of_many(road, np.where(np.isfinite(d), d, -1.0))
         bad = lane_of_d < 0
-        if bad.any():
+        if np.logical_or.reduce(bad):
             i = int(np.argmax(bad))
             _object_lane(i, objs[i], road)  # raises the error of object i
         return lane_of_d, d
@@ -314,7 +315,7 @@ def validate_inputs(
     full = np.array([(*columns[k], getattr(ego, f)) for k, f in enumerate(_OBJECT_FIELDS)], dtype=np.float64)
     # Finite (|x| <= the largest float; NaN fails), and |s| within the coordinate range.
     in_range = np.abs(full[:, :n]) <= _ABS_LIMITS
-    if not in_range.all():
+    if not np.logical_and.reduce(in_range, axis=None):
         i, k = np.argwhere(~in_range.T)[0]
         where = f"objects[{i}].{_OBJECT_FIELDS[k]}"
         value = float(full[k, i])
@@ -327,7 +328,7 @@ def validate_inputs(
     s, speed, length, width = full[0, :n], full[1, :n], full[2, :n], full[3, :n]
     # One pass for speed >= 0, length > 0, width > 0 (x > 0 iff x >= the smallest subnormal);
     # on a failure, the per-field loop names the first bad object of the first bad field.
-    if (full[1:, :n] < _POSITIVE_LIMITS).any():
+    if np.logical_or.reduce(full[1:, :n] < _POSITIVE_LIMITS, axis=None):
         _check_signs(speed, length, width)
     ids = tuple(columns[6])
     if set(map(type, ids)) - {str} or len(id_set := set(ids)) != n or "" in id_set:
