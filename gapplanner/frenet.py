@@ -296,8 +296,11 @@ def cartesian_to_frenet_arrays(
     d_ddot)``, each of shape ``S``.
 
     Raises:
-        PlannerInputError: ``state`` when a point lies at or beyond the centre of curvature.
+        PlannerInputError: naming the argument that is not a finite numeric array of ``x``'s
+            shape, or ``state`` when a point lies at or beyond the centre of curvature.
     """
+    names = ("x", "y", "heading", "speed", "accel", "curvature")
+    x, y, heading, speed, accel, curvature = _checked_arrays(names, (x, y, heading, speed, accel, curvature))
     s, d = path.project(np.stack((x, y), axis=-1))
     pts = path.points(s)
     kappa, kappa_rate = pts.curvature, pts.curvature_rate
@@ -327,7 +330,7 @@ def _checked_arrays(names: tuple[str, ...], values: tuple[ArrayLike, ...]) -> li
             raise PlannerInputError(name, f"must be an array of numbers, got dtype {raw.dtype}")
         arr = raw.astype(np.float64)
         if out and arr.shape != out[0].shape:
-            raise PlannerInputError(name, f"must have shape {out[0].shape} like t, got {arr.shape}")
+            raise PlannerInputError(name, f"must have shape {out[0].shape} like {names[0]}, got {arr.shape}")
         if not np.isfinite(arr).all():
             raise PlannerInputError(name, "must be finite")
         out.append(arr)

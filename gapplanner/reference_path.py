@@ -47,6 +47,10 @@ one point [-]."""
 COLLINEAR_TOLERANCE = 1e-9
 """A polyline whose points deviate from its end-to-end chord by at most this times its length,
 in order along it, is an exact straight line [-]."""
+ARC_LENGTH_TOLERANCE = 0.25
+"""A polyline whose resampled spline has ``||dr/ds| - 1|`` above this somewhere is refused: it
+folds back on itself or turns too sharply for the resampling step (a fold gives ~1, a 1 m
+zigzag 0.6, smooth curves < 1e-8, 5 cm of noise on 1 m spacing 0.12) [-]."""
 MAX_COORDINATE = 1.0e9
 """Largest accepted ``|x|``, ``|y|`` of a polyline point [m] (the planner's range of ``s``)."""
 _NEWTON_ITERATIONS = 30
@@ -198,7 +202,8 @@ class ReferencePath:
 
         Raises:
             PlannerInputError: naming ``xy`` (shape, non-finite or out-of-range values, fewer
-                than two distinct points), ``resample_step`` or ``smoothing``.
+                than two distinct points, a polyline that folds back on itself or turns too
+                sharply for ``resample_step``), ``resample_step`` or ``smoothing``.
         """
         points = _checked_polyline(xy)
         if not (is_real(resample_step) and math.isfinite(resample_step) and resample_step > 0.0):
@@ -226,8 +231,17 @@ class ReferencePath:
         n_knots = max(math.ceil(total / float(resample_step)), SPLINE_DEGREE) + 1
         targets = np.linspace(0.0, total, n_knots)
         u_at = _invert_arc_length(curve, grid, cumulative, targets)
-        knots_xy = np.asarray(curve(u_at), dtype=np.float64)
-        return cls(targets, knots_xy)
+        path = cls(targets, np.asarray(curve(u_at), dtype=np.float64))
+        dense = np.linspace(0.0, total, 8 * n_knots)
+        stretch = float(np.abs(np.hypot(*path._derivatives(dense)[1].T) - 1.0).max())
+        if not (stretch <= ARC_LENGTH_TOLERANCE and np.isfinite(path.curvature_range).all()):
+            raise PlannerInputError(
+                "xy",
+                f"the polyline folds back on itself or turns too sharply for resample_step = "
+                f"{resample_step!r} m (|dr/ds| is off by {stretch:.2g}): use a smaller resample_step "
+                "or smoothing",
+            )
+        return path
 
     # ------------------------------------------------------------------ evaluation
 

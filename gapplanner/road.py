@@ -23,7 +23,7 @@ from gapplanner._checks import is_int, is_real, plain
 from gapplanner.errors import PlannerConfigError
 
 if TYPE_CHECKING:
-    from gapplanner.records import ObjectState
+    from gapplanner.records import EgoState, ObjectState
     from gapplanner.reference_path import ReferencePath
 
 MAX_LANE_WIDTH = 20.0
@@ -58,6 +58,36 @@ class Road(Protocol):
 
     def lanes_overlapped(self, d: float, width: float, margin: float = 0.0) -> tuple[int, ...]:
         """Lanes that a body of ``width`` [m] centred at ``d`` overlaps by more than ``margin``."""
+        ...
+
+
+@runtime_checkable
+class RoadGeometry(Protocol):
+    """The geometric questions of a road beyond :class:`Road` (docs/geometry.md):
+    :class:`StraightRoad` and :class:`gapplanner.curved_road.CurvedRoad` answer them."""
+
+    @property
+    def reference(self) -> ReferencePath:
+        """The right edge of lane 0 as a path; ``s`` is its arc length [m]."""
+        ...
+
+    @property
+    def is_straight(self) -> bool:
+        """Whether the reference is a straight line (curvature 0 everywhere)."""
+        ...
+
+    def curvature(self, s: FloatArray) -> FloatArray:
+        """Curvature of the reference at ``s`` (any shape) [m]: same shape [1/m]."""
+        ...
+
+    def lane_exists(self, lane: int, s: float) -> bool:
+        """Whether ``lane`` exists at ``s`` [m]."""
+        ...
+
+    def lane_boundary_obstacles(
+        self, s_min: float, s_max: float, around: Sequence[EgoState | ObjectState] = ()
+    ) -> list[ObjectState]:
+        """Static virtual obstacles closing the lanes where they do not exist in [s_min, s_max] [m]."""
         ...
 
 
@@ -145,7 +175,7 @@ class StraightRoad:
         return self.is_lane(lane)
 
     def lane_boundary_obstacles(
-        self, s_min: float, s_max: float, around: Sequence[object] = ()
+        self, s_min: float, s_max: float, around: Sequence[EgoState | ObjectState] = ()
     ) -> list[ObjectState]:
         """No lane starts or ends on a straight road: always ``[]``."""
         return []

@@ -23,8 +23,9 @@ from gapplanner import (
     Road,
     StraightRoad,
 )
-from gapplanner.config import MAX_OBJECT_LENGTH
+from gapplanner.config import MAX_ACCEL, MAX_OBJECT_LENGTH
 from gapplanner.curved_road import OBSTACLE_GAP
+from gapplanner.road import RoadGeometry
 
 W = 3.2
 
@@ -42,8 +43,8 @@ RAMP = CurvedRoad(CURVE.reference, W, ((100.0, 300.0), (-math.inf, math.inf), (-
 
 
 def test_it_is_a_road_with_the_straight_roads_lane_arithmetic() -> None:
-    for road in (CURVE, FLAT, RAMP):
-        assert isinstance(road, Road)
+    for road in (CURVE, FLAT, RAMP, STRAIGHT):
+        assert isinstance(road, Road) and isinstance(road, RoadGeometry)
         assert road.n_lanes == 3 and road.lane_width == W and road.width == 3 * W
         assert [road.lane_center(i) for i in range(3)] == [STRAIGHT.lane_center(i) for i in range(3)]
 
@@ -215,3 +216,29 @@ def test_bad_obstacle_windows_get_a_typed_error(args: tuple[object, ...], field:
     with pytest.raises(PlannerInputError) as err:
         RAMP.lane_boundary_obstacles(*args)  # type: ignore[arg-type]
     assert err.value.field == field
+
+
+CURVE_PLANNER = Planner(road=CURVE)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.floats(0.0, 560.0),
+    st.floats(0.5, 9.1),
+    st.floats(0.0, 40.0),
+    st.floats(-MAX_ACCEL, MAX_ACCEL),
+    st.lists(st.tuples(st.floats(-80.0, 80.0), st.floats(0.0, 40.0), st.integers(0, 2)), max_size=4),
+)
+def test_every_plan_on_a_curve_has_a_finite_cartesian_form(
+    s: float, d: float, speed: float, accel: float, others: list[tuple[float, float, int]]
+) -> None:
+    ego = EgoState(s=s, d=d, speed=speed, accel=accel)
+    objects = [ObjectState(f"o{i}", s=s + ds, speed=v, lane=lane) for i, (ds, v, lane) in enumerate(others)]
+    try:
+        result = dataclasses.replace(CURVE_PLANNER.plan(ego, objects), road=CURVE)
+    except PlannerInputError as err:  # overlapping bodies
+        assert "overlaps" in err.message
+        return
+    trajectories = [result.fallback, *(g.trajectory for g in result.gaps if g.trajectory is not None)]
+    for trajectory in trajectories:
+        assert np.isfinite(result.cartesian(trajectory).as_array()).all()

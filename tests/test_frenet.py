@@ -24,7 +24,7 @@ from gapplanner import (
     frenet_to_cartesian,
     trajectory_to_cartesian,
 )
-from gapplanner.frenet import CARTESIAN_COLUMNS, STOPPED_SPEED
+from gapplanner.frenet import CARTESIAN_COLUMNS, STOPPED_SPEED, cartesian_to_frenet_arrays
 
 R = 100.0
 
@@ -241,3 +241,27 @@ def test_bad_arguments_get_a_typed_error(call: object, field: str) -> None:
     with pytest.raises(PlannerInputError) as err:
         call()  # type: ignore[operator]
     assert err.value.field == field
+
+
+def test_the_vectorised_inverse_matches_the_scalar_one() -> None:
+    s = np.array([30.0, 120.0, 200.0])
+    xy = CLOTHOID.to_cartesian(s, np.array([1.0, -2.0, 4.0]))
+    heading = CLOTHOID.heading(s) + np.array([0.1, -0.05, 0.0])
+    speed, accel, curvature = (
+        np.array([20.0, 5.0, 33.0]),
+        np.array([1.0, -2.0, 0.0]),
+        np.array([0.0, 0.01, -0.002]),
+    )
+    arrays = cartesian_to_frenet_arrays(CLOTHOID, xy[:, 0], xy[:, 1], heading, speed, accel, curvature)
+    for i in range(3):
+        state = CartesianState(xy[i, 0], xy[i, 1], heading[i], speed[i], accel[i], curvature[i])
+        scalar = cartesian_to_frenet(CLOTHOID, state)
+        assert [float(a[i]) for a in arrays] == pytest.approx(
+            [scalar.s, scalar.s_dot, scalar.s_ddot, scalar.d, scalar.d_dot, scalar.d_ddot], abs=1e-12
+        )
+    with pytest.raises(PlannerInputError) as err:
+        cartesian_to_frenet_arrays(CLOTHOID, xy[:, 0], xy[:, 1], heading, speed[:2], accel, curvature)
+    assert err.value.field == "speed"
+    with pytest.raises(PlannerInputError) as err:
+        cartesian_to_frenet_arrays(CLOTHOID, xy[:, 0], xy[:, 1] * math.nan, heading, speed, accel, curvature)
+    assert err.value.field == "y"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -189,6 +190,12 @@ def test_shapes_are_kept() -> None:
         ([[0.0, 0.0], [1.0, 0.0]], {"resample_step": math.nan}, "resample_step"),
         ([[0.0, 0.0], [1.0, 0.0]], {"smoothing": -1.0}, "smoothing"),
         ([[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]], {"smoothing": 5.0}, "smoothing"),
+        ([[0.0, 0.0], [10.0, 0.0], [5.0, 0.0]], {}, "xy"),  # folds back on itself
+        (
+            [[0.0, 0.0], [1.0, 1.0], [2.0, 0.0], [3.0, 1.0], [4.0, 0.0], [5.0, 1.0], [6.0, 0.0]],
+            {},
+            "xy",
+        ),  # zigzag
     ],
 )
 def test_bad_polylines_get_a_typed_error(xy: object, kwargs: dict[str, float], field: str) -> None:
@@ -217,3 +224,12 @@ def test_bad_arguments_get_a_typed_error(call: object, field: str) -> None:
     with pytest.raises(PlannerInputError) as err:
         call()  # type: ignore[operator]
     assert err.value.field == field
+
+
+def test_a_path_survives_pickling() -> None:
+    """Roads travel to worker processes (Ray, multiprocessing) by pickle."""
+    copy = pickle.loads(pickle.dumps(CLOTHOID))
+    s = interior(CLOTHOID, 7)
+    np.testing.assert_array_equal(copy.position(s), CLOTHOID.position(s))
+    q = CLOTHOID.to_cartesian(s, np.full(7, 2.5))
+    np.testing.assert_array_equal(copy.project(q)[0], CLOTHOID.project(q)[0])
