@@ -101,9 +101,9 @@ class CurvedRoad:
         unless ``lane_extents`` says otherwise."""
         reference = ReferencePath.from_polyline(xy, resample_step=resample_step, smoothing=smoothing)
         if lane_extents is None:
-            if not (isinstance(n_lanes, int) and not isinstance(n_lanes, bool) and n_lanes >= 1):
+            if not (is_int(n_lanes) and n_lanes >= 1):
                 raise PlannerConfigError("road.n_lanes", f"must be a positive int, got {n_lanes!r}")
-            lane_extents = (_OPEN,) * n_lanes
+            lane_extents = (_OPEN,) * int(n_lanes)
         return cls(reference, lane_width, lane_extents)
 
     # ------------------------------------------------------------------ Road protocol

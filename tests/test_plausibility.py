@@ -66,7 +66,7 @@ def scenes(draw: st.DrawFn) -> tuple[EgoState, list[ObjectState]]:
         lat_speed=draw(finite(MAX_SPEED)),
         lat_accel=draw(finite(MAX_ACCEL)),
         length=draw(size(MAX_VEHICLE_SIZE)),
-        width=draw(size(3.0)),
+        width=draw(st.one_of(size(3.0), size(MAX_VEHICLE_SIZE))),
     )
     objects = []
     for i in range(draw(st.integers(0, 4))):
@@ -77,7 +77,7 @@ def scenes(draw: st.DrawFn) -> tuple[EgoState, list[ObjectState]]:
                 s=ego.s + draw(st.floats(-1.2 * MAX_OBJECT_LENGTH, 1.2 * MAX_OBJECT_LENGTH)),
                 speed=draw(st.floats(0.0, MAX_SPEED)),
                 length=length,
-                width=draw(size(3.0)),
+                width=draw(st.one_of(size(3.0), size(MAX_VEHICLE_SIZE))),
                 d=draw(st.floats(0.0, ROAD.width)),
                 lat_speed=draw(finite(MAX_SPEED)),
             )
