@@ -57,7 +57,7 @@ def datasets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     ("args", "message"),
     [
         (("--transitions", "0"), "--transitions must be >= 1, got --transitions 0"),
-        (("--workers", "0"), "--workers must be >= 1, got --workers 0"),
+        (("--workers", "-1"), "--workers must be >= 0, got --workers -1"),
         (
             ("--min-vehicles", "10", "--max-vehicles", "5"),
             "--min-vehicles must be <= --max-vehicles, got --min-vehicles 10, --max-vehicles 5",

@@ -30,6 +30,7 @@ def local_ray() -> Iterator[Any]:
     ray = pytest.importorskip("ray")
     path = os.pathsep.join(p for p in (str(TESTS), os.environ.get("PYTHONPATH", "")) if p)
     ray.init(
+        address="local",  # a new local Ray, not one that another process on this machine started
         num_cpus=2,
         include_dashboard=False,
         log_to_driver=False,

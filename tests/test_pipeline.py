@@ -497,7 +497,7 @@ def test_collect_stage_keeps_a_dataset_made_before_the_prefix_rule(
     def no_worker(*args: Any, **kwargs: Any) -> None:
         raise AssertionError("a worker was started")
 
-    monkeypatch.setattr(collect_module, "_start_worker", no_worker)
+    monkeypatch.setattr(collect_module, "make_pool", no_worker)
     cfg = config_from_dict(TINY)
     sizes = {}
     for mode in ("options", "highlevel"):
