@@ -11,7 +11,7 @@ import pytest
 
 from rlselect.pipeline import CONFIG_DIR, config_from_dict, load_config
 
-TINY = {
+TINY: dict[str, Any] = {
     "name": "tiny",
     "workers": 1,
     "collect": {"transitions": 40, "seed": 1},
