@@ -29,6 +29,7 @@ factories), ``episodes`` (one episode), ``collection_store`` (lock, prefix rule,
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -445,11 +446,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``collect`` from parsed arguments; prints a JSON summary."""
+    """Run ``collect`` from parsed arguments; prints a JSON summary (the only stdout line: what
+    Ray prints meanwhile, e.g. a raylet's note on a dead simulator, goes to stderr)."""
     try:
         config = config_from_args(args)
         check_output_dir(config.out)
-        result = collect(config, progress=not args.no_progress)
+        with contextlib.redirect_stdout(sys.stderr):
+            result = collect(config, progress=not args.no_progress)
     except CollectConfigError as exc:
         print(f"collect: error: {exc.command_line_message()}")
         return 2

@@ -823,3 +823,30 @@ def test_real_sumo_rollout_labels(tmp_path: Path, scene: str) -> None:
     assert (arrays["reward"] > 0.0).all()
     if not random_scene:  # the scene's vehicles (2-8; boxed: 3-9), not 40 random ones, are around the ego
         assert 2 <= int(arrays["obs/vehicles_mask"][0].sum()) <= 9
+
+
+def test_the_cli_runs_in_process_with_workers_0_and_takes_an_address(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--workers 0`` collects in this process (no Ray); ``--address`` reaches the config; a
+    negative worker count or an empty address is a one-line error."""
+    import argparse
+
+    import rlselect.collect as collect_module
+    from rlselect.collect import add_arguments, config_from_args, run
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["--out", str(tmp_path / "ds"), "--transitions", "15", "--env-factory", FAKE, "--no-progress"]
+    assert run(parser.parse_args([*base, "--workers", "0"])) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["transitions"] >= 15 and summary["episodes_by_node"] == {"": summary["episodes"]}
+    assert verify_dataset(tmp_path / "ds").total == summary["transitions"]
+    config = config_from_args(parser.parse_args([*base, "--address", "head:6379"]))
+    assert (config.address, config.workers) == ("head:6379", 2)
+    assert "address" not in config.identity()  # where it ran does not shape the data
+    mistakes = ((["--workers", "-1"], "--workers must be >= 0"), (["--address", " "], "--address"))
+    for flags, message in mistakes:
+        assert run(parser.parse_args([*base, *flags])) == 2
+        assert capsys.readouterr().out.startswith(f"collect: error: {message}")
+    assert "ray" not in collect_module.__dict__  # Ray is imported only where workers run
