@@ -188,3 +188,27 @@ def test_ego_off_the_road_is_a_typed_error_naming_scenario_and_seed(world: Highw
     assert isinstance(err.value, SumoError)
     assert err.value.scenario == "random_n0_s77" and err.value.seed == 77
     assert "random_n0_s77" in str(err.value) and "77" in str(err.value) and "off the road" in str(err.value)
+
+
+def test_sizes_are_read_once_per_vehicle_not_every_step(
+    world: HighwayWorld, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls: list[str] = []
+    get_length, get_width = libsumo.vehicle.getLength, libsumo.vehicle.getWidth
+
+    def length(vid: str) -> float:
+        calls.append(vid)
+        return float(get_length(vid))
+
+    monkeypatch.setattr(libsumo.vehicle, "getLength", length)
+    monkeypatch.setattr(libsumo.vehicle, "getWidth", lambda vid: float(get_width(vid)))
+    world.reset(random(60, seed=5), ego_mode="sumo")
+    seen: set[str] = set()
+    for _ in range(30):
+        world.step()
+        seen |= {o.id for o in world.objects}
+    assert len(calls) == len(set(calls))  # never twice for one vehicle
+    assert set(calls) == seen | {"ego"}  # once for each vehicle that came into range
+    by_id = {o.id: o for o in world.objects}
+    for vid, o in by_id.items():  # the cached sizes are SUMO's
+        assert (o.length, o.width) == (get_length(vid), get_width(vid))
