@@ -27,8 +27,8 @@ if TYPE_CHECKING:
     from gapplanner.candidates import LongitudinalProblems
 
 # Verdict codes of a candidate; a gap reports the largest code among its candidates.
-OK, LATERAL, INFEASIBLE, SOLVER, CONSTRAINT, THW, TTC, COLLISION = range(8)
-REASONS = ("", "lateral", "infeasible", "solver", "constraint", "thw", "ttc", "collision")
+OK, LATERAL, INFEASIBLE, SOLVER, CONSTRAINT, THW, TTC, COLLISION, CURVATURE = range(9)
+REASONS = ("", "lateral", "infeasible", "solver", "constraint", "thw", "ttc", "collision", "curvature")
 """The reason string of each verdict code."""
 
 

@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from gapplanner._numerics import SHORTCUT_TOLERANCE, IntArray, filled, filled_int, safe_solve
+from gapplanner._numerics import SHORTCUT_TOLERANCE, BoolArray, IntArray, filled, filled_int, safe_solve
 from gapplanner.assembly import gap_plans
 from gapplanner.candidates import Cycle
 from gapplanner.checks import (
     COLLISION,
     CONSTRAINT,
+    CURVATURE,
     INFEASIBLE,
     LATERAL,
     OK,
@@ -27,9 +28,11 @@ from gapplanner.checks import (
     CandidateChecks,
 )
 from gapplanner.config import PlannerConfig
+from gapplanner.lateral import LateralProfiles
 from gapplanner.prediction import planning_grid
 from gapplanner.qp import LongitudinalQP
-from gapplanner.records import GapPlan
+from gapplanner.records import FloatArray, GapPlan
+from gapplanner.road import Road
 from gapplanner.solvers import QPSolver
 
 INFEASIBLE_STATUS = frozenset({"infeasible", "primal infeasible"})
@@ -44,12 +47,23 @@ class CandidateDecider:
         lon: the longitudinal QP.
         solver: its solver (set up once with the constant ``(H, A)``).
         checks: the candidate checks.
+        road: the road; on a curved one (``road.is_straight`` false) every candidate that passes
+            the other checks must also keep the lateral-acceleration and steering limits in the
+            plane (:func:`gapplanner.curvature.curvature_feasible`), else its reason is
+            ``"curvature"``. A straight road (or a road without ``is_straight``) skips that check.
     """
 
     def __init__(
-        self, config: PlannerConfig, lon: LongitudinalQP, solver: QPSolver, checks: CandidateChecks
+        self,
+        config: PlannerConfig,
+        lon: LongitudinalQP,
+        solver: QPSolver,
+        checks: CandidateChecks,
+        road: Road | None = None,
     ) -> None:
         cfg = self.config = config
+        self._road = road
+        self._curved = road is not None and not getattr(road, "is_straight", True)
         self._lon = lon
         self._solver = solver
         self._checks = checks
@@ -129,6 +143,8 @@ class CandidateDecider:
             cyc.obstacles.index.shape[0] and self._checks.collides(cyc.scene, cyc.obstacles, s, cyc.prof_d)[0]
         ):
             reason = "collision"
+        elif self._curved and not self._curvature_ok(x0, s, v, a, cyc.profiles, pr.profile_index)[0]:
+            reason = "curvature"
         else:
             best = rows
             verdict = rows.copy()  # OK
@@ -217,6 +233,10 @@ class CandidateDecider:
             if cyc.obstacles.index.shape[0]:
                 hit = self._checks.collides(cyc.scene, cyc.obstacles, s_l, cyc.prof_d.take(prof_l, axis=0))
                 code = np.where((code == OK) & hit, COLLISION, code)
+            if self._curved:
+                v_l, a_l = v.take(local, axis=0), a.take(local, axis=0)
+                bent = ~self._curvature_ok(x0, s_l, v_l, a_l, cyc.profiles, prof_l)
+                code = np.where((code == OK) & bent, CURVATURE, code)
             verdict[cand] = code
             for j, c_ok, cst in zip(local.tolist(), (code == OK).tolist(), cost.tolist(), strict=True):
                 gi = gap_of[j]
@@ -308,3 +328,41 @@ class CandidateDecider:
             "n_pruned": float(n_pruned),
         }
         return plans, n_solves + n_lon_solves, stats
+
+    def _curvature_ok(
+        self,
+        x0: FloatArray,
+        s: FloatArray,
+        v: FloatArray,
+        a: FloatArray,
+        lateral: LateralProfiles,
+        profile_index: IntArray,
+    ) -> BoolArray:
+        """(C,) the candidates (longitudinal states ``s``, ``v``, ``a`` (C, N) on knots 1..N from
+        ``x0`` (3,), lateral profiles ``profile_index`` (C,)) keep the curvature limits on the
+        (curved) road: :func:`gapplanner.curvature.curvature_feasible` with ``max_lat_accel``,
+        ``max_curvature`` and the feasibility tolerance."""
+        from gapplanner.curvature import curvature_feasible  # only on curved roads
+
+        cfg = self.config
+        n_c = s.shape[0]
+
+        def with_start(x: FloatArray, start: float) -> FloatArray:
+            out = np.empty((n_c, x.shape[1] + 1))
+            out[:, 0] = start
+            out[:, 1:] = x
+            return out
+
+        s0, v0, a0 = x0.tolist()
+        return curvature_feasible(
+            self._road,
+            with_start(s, s0),
+            with_start(v, v0),
+            with_start(a, a0),
+            lateral.d.take(profile_index, axis=0),
+            lateral.lat_speed.take(profile_index, axis=0),
+            lateral.lat_accel.take(profile_index, axis=0),
+            cfg.max_lat_accel,
+            cfg.max_curvature,
+            tolerance=cfg.feasibility_tolerance,
+        )

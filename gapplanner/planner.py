@@ -13,7 +13,8 @@ per stage:
 4. decide every candidate exactly and as cheaply as possible (:mod:`gapplanner.decision`):
    infeasibility pre-checks, the unconstrained minimiser, the QP solver for the rest, branch
    and bound over the candidates of a gap, and the solver-independent checks of every bound,
-   safe distance, ttc/thw and the collision check (:mod:`gapplanner.checks`);
+   safe distance, ttc/thw and the collision check (:mod:`gapplanner.checks`), on a curved road
+   also the lateral-acceleration and steering limits in the plane (:mod:`gapplanner.curvature`);
 5. a gap is reachable iff one of its candidates passes; its cheapest passing candidate is its
    best trajectory (the records: :mod:`gapplanner.assembly`).
 
@@ -86,7 +87,7 @@ class Planner:
         self._lateral = LateralPlanner(cfg, self.road, factory)
         self._checks = CandidateChecks(cfg, self._lon.maps)
         self._builder = CandidateBuilder(cfg, self.road, self._lon, self._lateral)
-        self._decider = CandidateDecider(cfg, self._lon, lon_solver, self._checks)
+        self._decider = CandidateDecider(cfg, self._lon, lon_solver, self._checks, self.road)
 
     # ------------------------------------------------------------------ public API
 
@@ -189,7 +190,7 @@ class Planner:
         own = own_gap(scene, gaps)
         fallback = unchecked_braking_trajectory(scene.ego, cfg, road=self.road)
         if not gaps:
-            return PlanResult(ego_lane=scene.ego_lane, gaps=(), fallback=fallback)
+            return PlanResult(ego_lane=scene.ego_lane, gaps=(), fallback=fallback, road=self.road)
         cycle = self._builder.build(scene, gaps, own)
         plans, n_solves, stats = self._decider.decide(cycle)
         return PlanResult(
@@ -199,6 +200,7 @@ class Planner:
             n_qp_solves=n_solves,
             n_candidates=int(cycle.problems.s_target.shape[0]),
             stats=stats,
+            road=self.road,
         )
 
     def _plan_one(self, ego: EgoState, objects: Sequence[ObjectState], gap_id: GapId) -> GapPlan | None:
