@@ -105,6 +105,11 @@ class ReferencePath:
     _curvature_range: tuple[float, float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        for name in ("knots_s", "knots_xy"):
+            if not _numeric(getattr(self, name)):
+                raise PlannerInputError(name, "must be an array of numbers")
+        if not isinstance(self.unbounded, bool):
+            raise PlannerInputError("unbounded", f"must be a bool, got {self.unbounded!r}")
         s = np.array(self.knots_s, dtype=np.float64)
         xy = np.array(self.knots_xy, dtype=np.float64)
         if s.ndim != 1 or s.shape[0] < 2:
@@ -149,16 +154,24 @@ class ReferencePath:
             "_ends",
             (xy[0], first / np.linalg.norm(first), xy[-1], last / np.linalg.norm(last)),
         )
-        # Projection seeds: knots and midpoints; curvature bound from 8 points per interval.
+        # Projection seeds: knots and midpoints; curvature bounds and the parametrisation's
+        # check from 8 points per interval.
+        dense = np.linspace(0.0, float(s[-1]), 8 * s.shape[0])
+        stretch = float(np.abs(np.hypot(*self._derivatives(dense)[1].T) - 1.0).max())
+        kappa = self.points(dense).curvature
+        if not (stretch <= ARC_LENGTH_TOLERANCE and np.isfinite(kappa).all()):
+            raise PlannerInputError(
+                "knots_xy",
+                f"|dr/ds| is off by {stretch:.2g}: the points fold back, turn too sharply for their "
+                "spacing or do not lie at arc lengths knots_s",
+            )
+        object.__setattr__(self, "_curvature_range", (float(kappa.min()), float(kappa.max())))
         samples = np.concatenate([s, 0.5 * (s[1:] + s[:-1])])
         samples.sort()
         object.__setattr__(self, "_samples_s", samples)
         samples_xy = self._derivatives(samples)[0]
         object.__setattr__(self, "_samples_xy", samples_xy)
         object.__setattr__(self, "_tree", cKDTree(samples_xy))
-        dense = np.linspace(0.0, float(s[-1]), 8 * s.shape[0])
-        kappa = self.points(dense).curvature
-        object.__setattr__(self, "_curvature_range", (float(kappa.min()), float(kappa.max())))
 
     # ------------------------------------------------------------------ construction
 
@@ -231,17 +244,14 @@ class ReferencePath:
         n_knots = max(math.ceil(total / float(resample_step)), SPLINE_DEGREE) + 1
         targets = np.linspace(0.0, total, n_knots)
         u_at = _invert_arc_length(curve, grid, cumulative, targets)
-        path = cls(targets, np.asarray(curve(u_at), dtype=np.float64))
-        dense = np.linspace(0.0, total, 8 * n_knots)
-        stretch = float(np.abs(np.hypot(*path._derivatives(dense)[1].T) - 1.0).max())
-        if not (stretch <= ARC_LENGTH_TOLERANCE and np.isfinite(path.curvature_range).all()):
+        try:
+            return cls(targets, np.asarray(curve(u_at), dtype=np.float64))
+        except PlannerInputError as err:
             raise PlannerInputError(
                 "xy",
-                f"the polyline folds back on itself or turns too sharply for resample_step = "
-                f"{resample_step!r} m (|dr/ds| is off by {stretch:.2g}): use a smaller resample_step "
-                "or smoothing",
-            )
-        return path
+                f"folds back on itself or turns too sharply for resample_step = {resample_step!r} m "
+                f"(the resampled knots: {err.message}); use a smaller resample_step or smoothing",
+            ) from None
 
     # ------------------------------------------------------------------ evaluation
 
@@ -389,8 +399,9 @@ class ReferencePath:
             g = np.einsum("ij,ij->i", e, r1)
             speed2 = np.einsum("ij,ij->i", r1, r1)
             g1 = speed2 + np.einsum("ij,ij->i", e, r2)
-            # Near the centre of curvature (g1 -> 0) a gradient step keeps the iteration bounded.
-            step = np.clip(g / np.where(g1 > 0.25 * speed2, g1, speed2), -max_step, max_step)
+            # Newton where the distance is locally convex (g1 = |r'|^2 (1 - kappa d) > 0), else a
+            # gradient step downhill; both at most one sample spacing long.
+            step = np.clip(g / np.where(g1 > 1e-9 * speed2, g1, speed2), -max_step, max_step)
             s_next = np.clip(s - step, 0.0, length)
             done = float(np.abs(s_next - s).max()) <= 1e-12 * max(1.0, length)
             s = s_next

@@ -44,7 +44,7 @@ def clothoid(rate: float, length: float, n: int = 200) -> NDArray[np.float64]:
 
 CIRCLE = ReferencePath.from_polyline(circle_arc(R, 1.5 * math.pi))
 RIGHT_CIRCLE = ReferencePath.from_polyline(circle_arc(R, math.pi) * [1.0, -1.0])
-CLOTHOID = ReferencePath.from_polyline(clothoid(2e-4, 250.0))
+CLOTHOID = ReferencePath.from_polyline(clothoid(2e-4, 170.0))  # turns 2.9 rad, radius 29 m at its end
 PATHS = {"circle": CIRCLE, "right": RIGHT_CIRCLE, "clothoid": CLOTHOID}
 ROAD = StraightRoad()
 
@@ -194,7 +194,7 @@ def test_planned_trajectories_convert_on_the_straight_road() -> None:
     )
     np.testing.assert_array_equal(with_road.cartesian(result.fallback).x, result.fallback.s)
     with pytest.raises(PlannerInputError) as err:
-        result.cartesian(trajectory)  # no road recorded
+        dataclasses.replace(result, road=None).cartesian(trajectory)  # no road recorded
     assert err.value.field == "road"
 
 

@@ -128,10 +128,11 @@ def test_smoothing_damps_noise_but_keeps_a_circle() -> None:
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.floats(0.0, 1.0), st.floats(-0.5 * R, 0.5 * R), st.sampled_from(["circle", "right", "clothoid"]))
-def test_projection_inverts_to_cartesian(fraction: float, d: float, which: str) -> None:
+@given(st.floats(0.0, 1.0), st.floats(-0.5, 0.5), st.sampled_from(["circle", "right", "clothoid"]))
+def test_projection_inverts_to_cartesian(fraction: float, relative_d: float, which: str) -> None:
+    """Unique within half the smallest radius of curvature (1 - kappa d >= 0.5)."""
     path = {"circle": CIRCLE, "right": RIGHT_CIRCLE, "clothoid": CLOTHOID}[which]
-    s = fraction * path.length
+    s, d = fraction * path.length, relative_d / path.max_abs_curvature
     s2, d2 = path.project(path.to_cartesian([s], [d]))
     assert s2[0] == pytest.approx(s, abs=1e-6) and d2[0] == pytest.approx(d, abs=1e-6)
 
