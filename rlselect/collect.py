@@ -34,7 +34,7 @@ import json
 import sys
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -214,7 +214,9 @@ def _startup_failure(config: CollectConfig, fatal: str) -> str:
     )
 
 
-def make_pool(config: CollectConfig, ray: Any, on_progress: Any = None) -> SimulatorPool:
+def make_pool(
+    config: CollectConfig, ray: Any, on_progress: Callable[[int], None] | None = None
+) -> SimulatorPool:
     """The simulators of ``config``: :class:`InProcessPool` without Ray (``ray`` None), else
     ``config.workers`` Ray actors (:class:`RayPool`)."""
     if ray is None:
