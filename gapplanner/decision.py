@@ -97,7 +97,9 @@ class CandidateDecider:
             return GapPlan(gap, False, None, None, inf, inf, None, "lateral", None)
         a_lo = min(x0[2], -cfg.max_decel)
         s_min = x0[0] + x0[1] * self._t1 + a_lo * self._half_t2
-        if bool(np.logical_or.reduce(upper < s_min[None, :], axis=None)):
+        if bool(np.logical_or.reduce(upper < s_min[None, :], axis=None)) or bool(
+            self._checks.certified_infeasible(x0, pr, np.zeros(1, dtype=np.int64))[0]
+        ):
             return GapPlan(gap, False, None, None, inf, inf, None, "infeasible", None)
         p_base = np.array([x0[0], x0[1], x0[2], pr.v_des, 0.0])
         u_base = lon.x_unc @ p_base
@@ -183,6 +185,11 @@ class CandidateDecider:
                 | np.logical_or.reduce(upper < s_min[None, :], axis=1)
             )
         verdict[(verdict == OK) & impossible] = INFEASIBLE
+        open_rows = (verdict == OK).nonzero()[0]
+        if open_rows.shape[0]:  # the stronger relaxations, on what the cheap ones left
+            certified = self._checks.certified_infeasible(x0, pr, open_rows)
+            verdict[open_rows[certified]] = INFEASIBLE
+            impossible[open_rows[certified]] = True
         # Everything below works on the live candidates only (``L`` rows, local index j, candidate
         # ``rows[j]``): every per-candidate number is computed row by row, so it is the same as
         # on all candidates.

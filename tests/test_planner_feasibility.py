@@ -238,3 +238,51 @@ def test_checker_catches_a_lane_change_that_cuts_in_too_close_ahead_of_the_follo
         lane_change_delay=plan.lane_change_delay,
     )
     assert any("follower" in p for p in check_plan(ego, [close], bad))
+
+
+def test_certified_infeasible_never_rejects_a_feasible_candidate() -> None:
+    """The stronger infeasibility relaxations (``CandidateChecks.certified_infeasible``) agree
+    with the QP solver: every candidate they reject is infeasible for the solver (none is
+    solved), on random scenes that give many of both; and they reject most infeasible ones."""
+    from test_planner_exactness import bench_scene
+
+    planner = Planner(CONFIG, ROAD)
+    lon, checks, solver = planner._lon, planner._checks, planner._decider._solver
+    n = CONFIG.n_steps
+    inf = np.full(n, np.inf)
+    rejected = solver_infeasible = caught = 0
+    for seed in range(60):
+        ego, objects = bench_scene(10 + (seed % 8) * 10, seed, ROAD)
+        pr, _, _ = planner.longitudinal_problems(ego, objects)
+        rows = np.arange(pr.s_target.shape[0])
+        if not rows.size:
+            continue
+        certified = checks.certified_infeasible(pr.x0, pr, rows)
+        off = lon.B @ pr.x0
+        p = np.array([*pr.x0, pr.v_des, 0.0])
+        for r in rows.tolist():
+            # Rows (acceleration, speed, leader, follower, ttc) as in gapplanner.qp.
+            lo = np.concatenate(
+                [np.full(n, -CONFIG.max_decel), np.zeros(n), -inf, pr.follow_lower[r], pr.ttc_lower[r]]
+            )
+            up = np.concatenate(
+                [
+                    np.full(n, CONFIG.max_accel),
+                    np.full(n, CONFIG.max_speed),
+                    pr.lead_upper[r],
+                    inf,
+                    pr.ttc_upper[r],
+                ]
+            )
+            lo, up = lo - off, up - off
+            if np.any(lo > up):
+                continue  # the cheap pre-check's case (crossed bounds), not a solver question
+            sol = solver.solve(lon.G @ p + pr.s_target[r] * lon.G[:, 4], lo, up)
+            if certified[r]:
+                rejected += 1
+                assert not sol.solved, (seed, r)
+            if sol.status == "infeasible":
+                solver_infeasible += 1
+                caught += bool(certified[r])
+    assert rejected > 20
+    assert caught >= 0.8 * solver_infeasible
