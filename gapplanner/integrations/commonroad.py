@@ -68,6 +68,10 @@ FloatArray = NDArray[np.float64]
 Selector = Callable[[PlanResult], GapId | None]
 """Picks the gap to drive to from one cycle's result; ``None`` drives the fallback."""
 
+ARRIVAL_TIME = 3.0
+"""The arrival timing acts in the last this many seconds before the goal [s]."""
+ARRIVAL_SPEED_CHANGE = 2.0
+"""Largest speed change the arrival timing makes to the plan's speed [m/s]."""
 BMW_320I = 2
 """CommonRoad vehicle type id of the default ego: BMW 320i (``VehicleType.BMW_320i``)."""
 
@@ -197,6 +201,37 @@ def desired_speed(problem: Any) -> float:
     return float(problem.initial_state.velocity)
 
 
+def _arrival_speed(
+    route: RouteRoad, problem: Any, x: FloatArray, params: Any, planned: float, dt: float
+) -> float | None:
+    """The speed that puts a state on the goal region's centre: the goal region may be shorter
+    along the road than one step's travel, and a discrete run can step over it. In the last
+    :data:`ARRIVAL_TIME` before it, the speed is moved (by at most
+    :data:`ARRIVAL_SPEED_CHANGE`, within the goal's speeds) to ``D / (n dt)``, ``D`` the
+    distance to the goal centre and ``n`` the nearest whole number of steps; ``None`` (drive
+    the plan's speed) elsewhere."""
+    if route.goal_s is None or planned <= 0.5:
+        return None
+    centre = centre_of(x, params.rear)
+    s, _ = route.reference.project(centre[None, :])
+    distance = route.goal_s - float(s[0])
+    if not 0.0 < distance < ARRIVAL_TIME * planned:
+        return None
+    steps = max(1, round(distance / (planned * dt)))
+    speed = distance / (steps * dt)
+    speed = min(max(speed, planned - ARRIVAL_SPEED_CHANGE), planned + ARRIVAL_SPEED_CHANGE)
+    return max(speed, _goal_speed_floor(problem))
+
+
+def _goal_speed_floor(problem: Any) -> float:
+    """Lowest speed the goal accepts, 0.5 m/s inside its velocity interval (0 without one) [m/s]."""
+    for state in problem.goal.state_list:
+        interval = getattr(state, "velocity", None)
+        if interval is not None:
+            return max(0.0, float(interval.start) + 0.5)
+    return 0.0
+
+
 def _goal_reached(problem: Any, state: DrivenState) -> bool:
     from commonroad.scenario.state import KSState
 
@@ -242,7 +277,9 @@ def drive(
     scenario time step, until the goal region is reached or ``max_seconds`` have passed.
 
     ``planner_config`` overrides the planner settings derived from ``config`` and the goal
-    (horizon, time step, lane changes, desired and maximum speed, sensor range).
+    (horizon, time step, lane changes, desired and maximum speed, sensor range). In the last
+    seconds before the goal the tracked speed is timed so that a state lands in the goal region
+    (:func:`_arrival_speed`).
 
     Raises:
         CommonRoadInputError: see :func:`build_route_road` and :func:`perceive`.
@@ -281,6 +318,8 @@ def drive(
     cycles: list[float] = []
     plans: list[tuple[int, PlanResult, GapId | None]] = []
     path: PlannedPath | None = None
+    trajectory: Trajectory | None = None
+    plan_start = 0.0
     previous: GapId | None = None
     status = "max_seconds"
     for step in range(max_steps):
@@ -291,7 +330,10 @@ def drive(
         if step % replan_steps == 0:
             start = time.perf_counter()
             centre = centre_of(x, params.rear)
-            ego = ego_state(route, centre, float(x[4]), float(x[3]), accel, params)
+            lat_accel = 0.0
+            if trajectory is not None:  # the lateral acceleration the ego executes now
+                lat_accel = float(np.interp(k * dt - plan_start, trajectory.t, trajectory.lat_accel))
+            ego = ego_state(route, centre, float(x[4]), float(x[3]), accel, params, lat_accel)
             objects = perceive(table, route, k, centre, ego.s, config.sensor_range)
             result = _plan(planner, ego, objects, previous)
             if result is None:  # a recorded vehicle drove into the ego
@@ -304,9 +346,11 @@ def drive(
             previous = choice
             if config.keep_plans:
                 plans.append((k, result, choice))
-            path = PlannedPath.from_trajectory(trajectory, route.reference, k * dt, params.rear)
+            plan_start = k * dt
+            path = PlannedPath.from_trajectory(trajectory, route.reference, plan_start, params.rear)
         assert path is not None
-        x, accel = track_step(x, path, k * dt, dt, params, model)
+        speed = _arrival_speed(route, problem, x, params, path.speed_at((k + 1) * dt), dt)
+        x, accel = track_step(x, path, k * dt, dt, params, model, target_speed=speed)
         centre = centre_of(x, params.rear)
         states.append(
             DrivenState(

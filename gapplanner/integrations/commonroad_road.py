@@ -55,6 +55,8 @@ class RouteRoad:
     """Lanes of the goal position; empty without one."""
     goal_s: float | None
     """``s`` of the goal position's centre [m]; ``None`` without one."""
+    goal_length: float = math.inf
+    """Extent of the goal position along ``s`` [m] (its vertices' ``s`` range; inf without one)."""
 
     def lane_exists(self, lane: int, s: float) -> bool:
         """Whether ``lane`` exists at ``s`` [m]."""
@@ -94,6 +96,18 @@ def _goal_centre(problem: Any) -> FloatArray | None:
     for state in problem.goal.state_list:
         if getattr(state, "position", None) is not None:
             return _shape_centre(state.position)
+    return None
+
+
+def _goal_vertices(problem: Any) -> FloatArray | None:
+    """Vertices (n, 2) of the goal position's polygon(s), ``None`` without any."""
+    for state in problem.goal.state_list:
+        shape = getattr(state, "position", None)
+        if shape is None:
+            continue
+        shapes = list(shape.shapes) if hasattr(shape, "shapes") else [shape]
+        points = [np.asarray(sh.vertices, dtype=np.float64) for sh in shapes if hasattr(sh, "vertices")]
+        return np.concatenate(points) if points else None
     return None
 
 
@@ -242,6 +256,11 @@ def build_route_road(scenario: Any, planning_problem: Any) -> RouteRoad:
         goal_s = float(gs[0])
         lane = road.lane_of(float(gd[0]))
         goal_lanes = (lane,) if lane >= 0 else ()
+    goal_length = math.inf
+    vertices = _goal_vertices(problem)
+    if vertices is not None:
+        vs, _ = reference.project(vertices)
+        goal_length = float(vs.max() - vs.min())
     return RouteRoad(
         reference=reference,
         road=road,
@@ -250,6 +269,7 @@ def build_route_road(scenario: Any, planning_problem: Any) -> RouteRoad:
         ego_lane=right_of_ego,
         goal_lanes=goal_lanes,
         goal_s=goal_s,
+        goal_length=goal_length,
     )
 
 
@@ -392,8 +412,10 @@ def perceive(
 
 
 def _closures(route: RouteRoad, ego_s: float, sensor_range: float) -> list[ObjectState]:
-    """Standing virtual obstacles on every lane stretch that does not exist within the range."""
-    lo, hi = ego_s - sensor_range, ego_s + sensor_range
+    """Standing virtual obstacles on every lane stretch within the range and the route that
+    does not exist (a lane that ends or starts along the route)."""
+    lo = max(ego_s - sensor_range, 0.0)  # the map ends where the route ends: no wall there
+    hi = min(ego_s + sensor_range, route.reference.length)
     out: list[ObjectState] = []
     for lane, intervals in enumerate(route.lane_extents):
         gaps: list[tuple[float, float]] = []
@@ -427,16 +449,21 @@ def ego_state(
     velocity: float,
     accel: float,
     params: VehicleParameters,
+    lat_accel: float = 0.0,
 ) -> EgoState:
-    """The ego in the road frame from its Cartesian centre state."""
+    """The ego in the road frame from its Cartesian centre state; ``lat_accel`` [m/s^2] is the
+    lateral acceleration it is executing (the plan's at this time: a receding-horizon loop that
+    restarted every plan at 0 would never stop a lateral motion)."""
     s, d = route.reference.project(np.asarray(centre_xy, dtype=np.float64)[None, :])
     rel = orientation - float(route.reference.heading(s)[0])
+    edge = route.road.n_lanes * route.road.lane_width
     return EgoState(
         s=float(s[0]),
-        d=float(d[0]),
+        d=min(max(float(d[0]), 0.01), edge - 0.01),  # the road model is narrower than the lanelets
         speed=max(0.0, velocity * math.cos(rel)),
         lat_speed=velocity * math.sin(rel),
         accel=accel * math.cos(rel),
+        lat_accel=lat_accel,
         length=params.length,
         width=params.width,
     )

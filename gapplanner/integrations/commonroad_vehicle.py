@@ -158,12 +158,20 @@ def _ks_rhs(x: FloatArray, _t: float, u: FloatArray, p: object) -> list[float]:
 
 
 def track_step(
-    x: FloatArray, path: PlannedPath, time: float, dt: float, params: VehicleParameters, model: object
+    x: FloatArray,
+    path: PlannedPath,
+    time: float,
+    dt: float,
+    params: VehicleParameters,
+    model: object,
+    target_speed: float | None = None,
 ) -> tuple[FloatArray, float]:
     """One step of ``dt`` [s] from KS state ``x`` (5,) at absolute ``time`` [s] tracking
-    ``path``: the next KS state (5,) and the acceleration applied [m/s^2]."""
+    ``path`` (its speed at ``time + dt``, or ``target_speed`` [m/s] when given): the next KS
+    state (5,) and the acceleration applied [m/s^2]."""
     v = float(x[3])
-    accel = float(np.clip((path.speed_at(time + dt) - v) / dt, -params.accel_max, params.accel_max))
+    speed = path.speed_at(time + dt) if target_speed is None else target_speed
+    accel = float(np.clip((speed - v) / dt, -params.accel_max, params.accel_max))
     lookahead = max(LOOKAHEAD_MIN, LOOKAHEAD_TIME * v)
     target = path.lookahead_point(np.asarray(x[:2]), lookahead)
     alpha = math.atan2(float(target[1] - x[1]), float(target[0] - x[0])) - float(x[4])
