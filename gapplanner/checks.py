@@ -172,14 +172,18 @@ class CandidateChecks:
         bad = (s_min + h * v_min > upper + m) | (s_min + T * v_min > pr.ttc_upper.take(rows, axis=0) + m)
         bad |= s_max + T * v_max < pr.ttc_lower.take(rows, axis=0) - m
         out = np.logical_or.reduce(bad, axis=1)
-        lag, later = self._lag, self._later
-        # (j, k): the largest s_k from the leader bound at j, the smallest from the follower bound.
-        reach_up = np.where(lag > h, v_max[:, None], v_min[:, None]) * (lag - h) + a_hi * self._half_lag2
-        reach_lo = v_min[:, None] * lag + a_lo * self._half_lag2
-        beyond = (lower[:, None, :] > upper[:, :, None] + reach_up[None] + m) | (
-            lower[:, :, None] + reach_lo[None] > (upper - h * v_min)[:, None, :] + m
-        )
-        out |= np.logical_or.reduce(beyond & later, axis=(1, 2))
+        # Between knots: only where a follower bound exists and nothing rejected the row yet.
+        pairs = (~out & np.logical_or.reduce(lower > -np.inf, axis=1)).nonzero()[0]
+        if pairs.shape[0]:
+            lag, later = self._lag, self._later
+            up, lo = upper.take(pairs, axis=0), lower.take(pairs, axis=0)
+            # (j, k): the largest s_k from the leader bound at j, the smallest from the follower's.
+            reach_up = np.where(lag > h, v_max[:, None], v_min[:, None]) * (lag - h) + a_hi * self._half_lag2
+            reach_lo = v_min[:, None] * lag + a_lo * self._half_lag2
+            beyond = (lo[:, None, :] > up[:, :, None] + reach_up[None] + m) | (
+                lo[:, :, None] + reach_lo[None] > (up - h * v_min)[:, None, :] + m
+            )
+            out[pairs] = np.logical_or.reduce(beyond & later, axis=(1, 2))
         return out
 
     def states(self, U: FloatArray, x0: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
