@@ -565,7 +565,7 @@ class Trainer:
 def commit_order(roots: Sequence[Path]) -> torch.Tensor:
     """Row indices (int64) that put the rows of ``rlselect.dataset.load_tensors(roots)`` into
     the manifests' commit order: ``data.index(commit_order(roots))`` are the rows as the loader
-    read them before session 15 (chunk after chunk as the manifest lists them, an order that
+    read them before the episode-order loader (chunk after chunk as the manifest lists them, an order that
     parallel workers make depend on timing).
 
     The loader reads each dataset's chunks in ``Manifest.in_episode_order``, a chunk's rows
@@ -606,7 +606,7 @@ def resume_trainer(
     """``trainer`` (``build(data)``, ``data`` loaded from the datasets ``roots``) resumed from
     its ``out_dir/checkpoints/last.pt``, if that exists.
 
-    A checkpoint trained before session 15 holds the fingerprint of the rows in the manifests'
+    A checkpoint trained before the episode-order loader holds the fingerprint of the rows in the manifests'
     commit order (the loader's order then), not of ``data`` (episode order). When the stored
     fingerprint differs from ``data``'s but equals the commit-ordered rows'
     (:func:`commit_order`), the trainer is rebuilt with ``build`` on those rows: the run
@@ -627,7 +627,7 @@ def resume_trainer(
             trainer = build(data.index(order))
             note = (
                 f"{last} was trained on the rows in the manifests' commit order (the loader's "
-                "order before session 15): this run continues on that order, bit-exactly"
+                "order before the episode-order loader): this run continues on that order, bit-exactly"
             )
     trainer.load_state(ckpt)
     return Resumed(trainer, True, note)
