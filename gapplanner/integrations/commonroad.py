@@ -207,9 +207,9 @@ def _arrival_speed(
     """The speed that puts a state on the goal region's centre: the goal region may be shorter
     along the road than one step's travel, and a discrete run can step over it. In the last
     :data:`ARRIVAL_TIME` before it, the speed is moved (by at most
-    :data:`ARRIVAL_SPEED_CHANGE`, within the goal's speeds) to ``D / (n dt)``, ``D`` the
+    :data:`ARRIVAL_SPEED_CHANGE`, not below the goal's speeds) to ``D / (n dt)``, ``D`` the
     distance to the goal centre and ``n`` the nearest whole number of steps; ``None`` (drive
-    the plan's speed) elsewhere."""
+    the plan's speed) elsewhere, and always while the ego follows the fallback (it brakes)."""
     if route.goal_s is None or planned <= 0.5:
         return None
     centre = centre_of(x, params.rear)
@@ -349,7 +349,9 @@ def drive(
             plan_start = k * dt
             path = PlannedPath.from_trajectory(trajectory, route.reference, plan_start, params.rear)
         assert path is not None
-        speed = _arrival_speed(route, problem, x, params, path.speed_at((k + 1) * dt), dt)
+        speed = None
+        if trajectory is not None and not trajectory.is_fallback:
+            speed = _arrival_speed(route, problem, x, params, path.speed_at((k + 1) * dt), dt)
         x, accel = track_step(x, path, k * dt, dt, params, model, target_speed=speed)
         centre = centre_of(x, params.rear)
         states.append(
