@@ -21,6 +21,7 @@ commits). Two pools drive runners for the driver's loop (``rlselect.collect``):
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import os
 import sys
@@ -88,11 +89,13 @@ def _node_id() -> str:
 def factory_import_root(spec: str) -> str | None:
     """The folder the driver imports the env factory ``"module:function"`` from (the folder
     holding its top-level module or package), or None if it cannot be found."""
-    top = sys.modules.get(spec.partition(":")[0].split(".")[0])
-    location = getattr(top, "__file__", None)
-    if not location:
+    try:
+        found = importlib.util.find_spec(spec.partition(":")[0].split(".")[0])
+    except (ImportError, ValueError):
         return None
-    path = Path(location).resolve()
+    if found is None or not found.origin or not os.path.isabs(found.origin):
+        return None  # not a file: built in, frozen, or a namespace package
+    path = Path(found.origin).resolve()
     return str(path.parent.parent if path.name == "__init__.py" else path.parent)
 
 

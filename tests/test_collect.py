@@ -850,3 +850,31 @@ def test_the_cli_runs_in_process_with_workers_0_and_takes_an_address(
         assert run(parser.parse_args([*base, *flags])) == 2
         assert capsys.readouterr().out.startswith(f"collect: error: {message}")
     assert "ray" not in collect_module.__dict__  # Ray is imported only where workers run
+
+
+def test_a_simulator_reports_its_outcomes_and_progress_without_raising(tmp_path: Path) -> None:
+    """``EpisodeRunner`` (one Ray actor's object, here in process): a start, a finished episode
+    (its chunk equals the episode run alone), an episode that raises (returned as ``error``, the
+    env rebuilt for the next task), an env that cannot be built (``fatal``), its progress."""
+    import json as json_module
+
+    from rlselect.simulators import EpisodeRunner, factory_import_root
+
+    assert factory_import_root(FAKE) == str(Path(__file__).resolve().parent)
+    assert factory_import_root("rlselect.collect:make_sumo_env") == str(Path(__file__).resolve().parents[1])
+    bad = episode_task(_config(tmp_path, 1), 1)
+    config = _config(tmp_path / "ds", 10, env_overrides={"raise_episode_seed": bad.seed})
+    runner = EpisodeRunner(json_module.dumps(config.to_dict()), str(tmp_path / "ds"))
+    assert runner.start().fatal == "" and runner.progress().index == -1
+    seen: list[int] = []
+    done = runner.run(episode_task(config, 0), seen.append)
+    assert done.record is not None and done.error == "" and seen == list(range(1, done.record.count + 1))
+    alone = _single_episode(config, 0, tmp_path / "alone")
+    for key, value in read_chunk(tmp_path / "ds", done.record).items():
+        np.testing.assert_array_equal(value, alone[key])
+    failed = runner.run(bad)
+    assert failed.record is None and "fake simulator failure" in failed.error and runner.env is None
+    assert runner.run(episode_task(config, 2)).record is not None  # a new env for the next task
+    broken = _config(tmp_path / "ds", 10, env_overrides={"fail_init": True})
+    cannot = EpisodeRunner(json_module.dumps(broken.to_dict()), str(tmp_path / "ds")).run(bad)
+    assert cannot.record is None and "fake simulator cannot start" in cannot.fatal
