@@ -30,12 +30,12 @@ COMMANDS: tuple[Command, ...] = (
     Command("verify", "rlselect.dataset", "check a dataset's chunks against its manifest (sha256)"),
     # further commands, one line each:
     Command(
-        "evaluate", "rlselect.evaluate", "evaluate agents on the paper's scenarios (parallel, resumable)"
+        "evaluate", "rlselect.evaluate", "evaluate agents on the paper's scenarios (Ray tasks, resumable)"
     ),
     Command(
         "report", "rlselect.report", "re-aggregate an evaluation directory's stored episodes: tables, figures"
     ),
-    Command("tune", "rlselect.tune", "Optuna + Hyperband search over Table I's hyper-parameter spaces"),
+    Command("tune", "rlselect.tune", "Optuna + Hyperband search over Table I's spaces (trials as Ray tasks)"),
     Command("demo", "rlselect.pipeline", "small end-to-end pipeline: collect, train, evaluate, plot, report"),
     Command("reproduce", "rlselect.pipeline", "the paper-scale experiment from a JSON config (resumable)"),
 )
