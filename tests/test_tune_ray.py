@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -57,3 +58,22 @@ def test_two_trials_run_as_ray_tasks_on_one_sqlite_study(local_ray: Any, tmp_pat
         for t in optuna.load_study(study_name="on-ray", storage=storage_url(cfg)).trials
     ]
     assert len(set(params)) == 4, "a joining job does not replay the trial tasks' draws"
+
+
+def test_tune_command_runs_its_trials_on_ray_into_the_default_sqlite_study(
+    local_ray: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from rlselect.cli import main
+    from rlselect.collect import CollectConfig, collect
+
+    data = tmp_path / "data"
+    collect(CollectConfig(out=str(data), transitions=30, workers=0, env_factory="fake_highway_env:make_env"),
+            progress=False)  # fmt: skip
+    out = tmp_path / "tune"
+    args = ["tune", "--data", str(data), "--out", str(out), "--objective", "td", "--trials", "2",
+            "--steps", "10", "--reports", "1", "--workers", "2", "--no-progress"]  # fmt: skip
+    capsys.readouterr()
+    assert main(args) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert (printed["n_trials"], printed["errors"]) == (2, [])
+    assert (out / DEFAULT_STORAGE_FILE).is_file() and (out / "tune_result.json").is_file()
