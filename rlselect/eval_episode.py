@@ -183,14 +183,14 @@ def run_unit_in_sim(
     ``build`` makes the unit's agent (default :func:`build_agent`); another one evaluates a
     variant of an agent with this module's machinery, e.g.
     ``run_evaluation(plan, out, runner=functools.partial(run_unit_in_sim, build=my_build))``
-    (a module-level ``my_build``, so that worker processes can unpickle it)."""
+    (``my_build`` a module-level function of a module the Ray workers can import)."""
     mode = AGENT_KINDS[unit.agent].env_mode
     env_key = f"env:{mode}"
     if env_key not in cache:
         for key in [k for k in cache if k.startswith("env:")]:  # one SUMO per process
             cache.pop(key).close()
         cache[env_key] = make_env(mode, plan)
-    # Learned agents are cached (their checkpoint is loaded once per process); every other
+    # Learned agents are cached (their checkpoint is loaded once per batch); every other
     # agent is built for its unit, so an episode never depends on the episodes run before it.
     agent_key = f"agent:{unit.agent}:{unit.model}:{unit.checkpoint}"
     if unit.checkpoint is None:
