@@ -1,6 +1,7 @@
 """Stage 4 of a planning cycle: decide every longitudinal candidate exactly and cheaply.
 
-Infeasibility pre-checks (relaxations that never reject a feasible candidate), the
+Infeasibility pre-checks (relaxations that never reject a feasible candidate: the reachable
+positions per knot, then :meth:`~gapplanner.checks.CandidateChecks.certified_infeasible`), the
 unconstrained minimiser (optimal whenever it satisfies every constraint), the QP solver for
 the rest, branch and bound over the candidates of a gap (a candidate whose unconstrained cost
 already exceeds the gap's best is skipped), the independent checks of
@@ -77,6 +78,9 @@ class CandidateDecider:
         self._lon_upper = np.concatenate(
             [np.full(n, cfg.max_accel), np.full(n, cfg.max_speed), np.full(3 * n, np.inf)]
         )
+        # The s_target columns of the linear term and of the unconstrained minimiser, (N,).
+        self._q_tgt = np.ascontiguousarray(lon.G[:, 4])
+        self._u_tgt = np.ascontiguousarray(lon.x_unc[:, 4])
 
     def decide_one(self, cyc: Cycle) -> GapPlan | None:
         """:meth:`decide` of a cycle with one gap and one candidate (the own gap's keep lane,
@@ -103,7 +107,7 @@ class CandidateDecider:
             return GapPlan(gap, False, None, None, inf, inf, None, "infeasible", None)
         p_base = np.array([x0[0], x0[1], x0[2], pr.v_des, 0.0])
         u_base = lon.x_unc @ p_base
-        U = u_base[None, :] + pr.s_target[:, None] * lon.x_unc[:, 4][None, :]
+        U = u_base[None, :] + pr.s_target[:, None] * self._u_tgt[None, :]
         s, v, a = self._checks.states(U, x0)
         viol = self._checks.violation(s, v, a, pr, slice(None), True)
         lon_terms = self._checks.lon_cost(U, v, s, pr.s_target)
@@ -116,7 +120,7 @@ class CandidateDecider:
             lo_r = self._lon_lower - off
             up_r = self._lon_upper - off
             q_base = lon.G @ p_base
-            q_tgt = lon.G[:, 4]
+            q_tgt = self._q_tgt
             up_r[2 * n : 3 * n] = upper[0] - off[2 * n : 3 * n]
             lo_r[3 * n : 4 * n] = pr.follow_lower[0] - off[3 * n : 4 * n]
             up_r[4 * n :] = pr.ttc_upper[0] - off[4 * n :]
@@ -201,7 +205,7 @@ class CandidateDecider:
         p_base = np.array([x0[0], x0[1], x0[2], pr.v_des, 0.0])
         u_base = lon.x_unc @ p_base
         s_target = pr.s_target.take(rows)
-        U = u_base[None, :] + s_target[:, None] * lon.x_unc[:, 4][None, :]
+        U = u_base[None, :] + s_target[:, None] * self._u_tgt[None, :]
         s, v, a = self._checks.states(U, x0)
         viol = self._checks.violation(s, v, a, pr, rows, open_below)
         shortcut = viol <= SHORTCUT_TOLERANCE
@@ -257,7 +261,7 @@ class CandidateDecider:
         to_solve = (~shortcut).nonzero()[0]
         for j in to_solve.take(bound.take(to_solve).argsort(kind="stable")).tolist():
             pending.setdefault(gap_of[j], []).append(j)
-        n_solves = int(cyc.profiles.n_solves.sum())
+        n_solves = int(np.add.reduce(cyc.profiles.n_solves))
         n_lon_solves = 0
         n_pruned = 0
         if pending:  # the solver's vectors, only when something reaches the solver
@@ -265,7 +269,7 @@ class CandidateDecider:
             base_lo = self._lon_lower - off
             base_up = self._lon_upper - off
             q_base = lon.G @ p_base
-            q_tgt = lon.G[:, 4]
+            q_tgt = self._q_tgt
         n = self._n
         # Round 0 is evaluated together with the shortcut candidates; its picks are bounded by
         # the shortcut costs only provisionally (they may still fail ttc/thw), so nothing is
