@@ -139,9 +139,6 @@ class CandidateChecks:
         t = np.arange(1, self._n + 1) * config.dt  # knots 1..N [s]
         self._t1 = t
         self._half_t2 = 0.5 * t * t
-        self._lag = t[None, :] - t[:, None]  # (N, N): t_k - t_j [s]
-        self._half_lag2 = 0.5 * self._lag * self._lag
-        self._later = self._lag > 0.0
 
     def certified_infeasible(self, x0: FloatArray, pr: LongitudinalProblems, rows: IntArray) -> BoolArray:
         """(L,) candidates ``rows`` that no jerk sequence can take through their rows, from the
@@ -151,12 +148,11 @@ class CandidateChecks:
         The acceleration is piecewise linear between its knot values, so ``a(t)`` stays in
         ``[a_lo, a_hi] = [min(a0, -max_decel), max(a0, max_accel)]``; with the knot speed limits
         ``v_k`` lies in ``[max(v0 + a_lo t_k, 0), min(v0 + a_hi t_k, max_speed)]`` and ``s_k`` at
-        least ``s0 + v0 t_k + a_lo t_k^2 / 2``, at most the same with ``a_hi``; between knots
-        ``j < k`` (``D = t_k - t_j``) ``s_k - s_j`` lies in ``[v_j D + a_lo D^2/2, v_j D +
-        a_hi D^2/2]``. Rejected: a leader row ``s_k + h v_k <= U_k`` or a ttc row that these
-        bounds miss, a follower bound ``s_k >= L_k`` beyond the reach of a leader bound at an
-        earlier knot, or a leader bound below the reach of a follower bound at an earlier knot,
-        each by more than :data:`PRECHECK_MARGIN`.
+        least ``s0 + v0 t_k + a_lo t_k^2 / 2``, at most the same with ``a_hi``. Rejected: a leader
+        row ``s_k + h v_k <= U_k`` or a ttc row (``s_k + T v_k`` within its bounds) that these
+        bounds miss by more than :data:`PRECHECK_MARGIN` at some knot. (Bounds between knots, a
+        follower's bound beyond the reach of a leader's earlier one, certify a few more, but cost
+        more numpy calls than the solves they save.)
         """
         cfg = self.config
         s0, v0, a0 = x0.tolist()
@@ -168,23 +164,9 @@ class CandidateChecks:
         s_max = s0 + v0 * t + a_hi * self._half_t2
         m = PRECHECK_MARGIN
         upper = pr.lead_upper.take(rows, axis=0)
-        lower = pr.follow_lower.take(rows, axis=0)
         bad = (s_min + h * v_min > upper + m) | (s_min + T * v_min > pr.ttc_upper.take(rows, axis=0) + m)
         bad |= s_max + T * v_max < pr.ttc_lower.take(rows, axis=0) - m
-        out = np.logical_or.reduce(bad, axis=1)
-        # Between knots: only where a follower bound exists and nothing rejected the row yet.
-        pairs = (~out & np.logical_or.reduce(lower > -np.inf, axis=1)).nonzero()[0]
-        if pairs.shape[0]:
-            lag, later = self._lag, self._later
-            up, lo = upper.take(pairs, axis=0), lower.take(pairs, axis=0)
-            # (j, k): the largest s_k from the leader bound at j, the smallest from the follower's.
-            reach_up = np.where(lag > h, v_max[:, None], v_min[:, None]) * (lag - h) + a_hi * self._half_lag2
-            reach_lo = v_min[:, None] * lag + a_lo * self._half_lag2
-            beyond = (lo[:, None, :] > up[:, :, None] + reach_up[None] + m) | (
-                lo[:, :, None] + reach_lo[None] > (up - h * v_min)[:, None, :] + m
-            )
-            out[pairs] = np.logical_or.reduce(beyond & later, axis=(1, 2))
-        return out
+        return np.logical_or.reduce(bad, axis=1)
 
     def states(self, U: FloatArray, x0: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(C, N) positions, speeds, accelerations at knots 1..N for jerks ``U`` (C, N) from the

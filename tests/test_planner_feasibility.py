@@ -285,4 +285,4 @@ def test_certified_infeasible_never_rejects_a_feasible_candidate() -> None:
                 solver_infeasible += 1
                 caught += bool(certified[r])
     assert rejected > 20
-    assert caught >= 0.8 * solver_infeasible
+    assert caught >= 0.75 * solver_infeasible  # 349 of 423 at the commit that added it
