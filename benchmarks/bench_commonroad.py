@@ -18,9 +18,10 @@ imports here, else in ``--peer-python``. The same code computes, per run, the RM
 and lateral jerk (finite differences of speed and of speed x yaw rate), the minimum distance
 between the ego's and any obstacle's rectangle, the minimum time-to-collision to any obstacle
 whose rectangle overlaps the ego's lateral extent (ahead or behind, closing speed along the ego's
-heading from the displacements), the mean speed, and the median and p95 wall time of one planning
-cycle. Totals: ``ours_success_rate``, ``peer_success_rate``, ``cycle_ms_median_ratio_peer_over_ours``
-(the peer's median cycle over ours, all cycles of all scenarios pooled)::
+heading from the displacements; ``null`` when nothing closes in), the mean speed, and the median
+and p95 wall time of one planning cycle. Totals: ``ours_success_rate``, ``peer_success_rate``,
+``cycle_ms_median_ratio_peer_over_ours`` (the peer's median cycle over ours, all cycles of all
+scenarios pooled)::
 
     nice .venv/bin/python benchmarks/bench_commonroad.py --out docs/data/commonroad_benchmark.json
 """
@@ -259,6 +260,25 @@ def summary(
     return out
 
 
+def _finite(value: Any) -> Any:
+    """``value`` with every non-finite float (an infinite TTC: nothing closing in) as ``None``."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, float | np.floating):
+        return float(value) if math.isfinite(value) else None
+    return value
+
+
+def _commit() -> str:
+    """Short commit of the working tree ("unknown" outside git)."""
+    done = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=False
+    )
+    return done.stdout.strip() or "unknown"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; print (and with ``--out`` write) its JSON object."""
     args = parse_args(argv)
@@ -303,6 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         "vehicle": "KS model, VehicleType.BMW_320i (both planners)",
         "checker_python": checker or sys.executable,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "commit": _commit(),
         "ours_success_rate": sum(e["ours"]["success"] for e in per_scenario.values()) / n,
         "ours_cycle_ms_median": float(np.median(ours_cycles)) * 1000.0 if ours_cycles else math.nan,
     }
@@ -316,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
             e["ours"]["success"] >= e["peer"]["success"] for e in per_scenario.values()
         )
     result["scenarios"] = per_scenario
-    text = json.dumps(result, indent=1, default=float)
+    text = json.dumps(_finite(result), indent=1, allow_nan=False)
     print(text)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
