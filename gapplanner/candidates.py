@@ -132,7 +132,7 @@ class CandidateBuilder:
         lower = np.full((1, n), -np.inf)
         p_base = np.array([ego.s, ego.speed, ego.accel, cfg.desired_speed, 0.0])
         # Target point: the free-driving end position, clipped below the leader's bound (the own
-        # gap has no relevant follower); the same operations as in _build.
+        # gap has no relevant follower); the same operations as in build.
         lo_T = lower[:, -1]
         hi_T = upper[:, -1] - h * speed[:1]
         free_T = float(lon.free_end @ p_base)
