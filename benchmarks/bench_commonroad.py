@@ -21,7 +21,8 @@ whose rectangle overlaps the ego's lateral extent (ahead or behind, closing spee
 heading from the displacements; ``null`` when nothing closes in), the mean speed, and the median
 and p95 wall time of one planning cycle. Totals: ``ours_success_rate``, ``peer_success_rate``,
 ``cycle_ms_median_ratio_peer_over_ours`` (the peer's median cycle over ours, all cycles of all
-scenarios pooled)::
+scenarios pooled; ours includes perception, ``ours_plan_call_ms_median`` is the ``plan`` call
+alone)::
 
     nice .venv/bin/python benchmarks/bench_commonroad.py --out docs/data/commonroad_benchmark.json
 """
@@ -255,6 +256,8 @@ def summary(
     if verdict.get("messages") or verdict.get("error"):
         out["messages"] = verdict.get("messages") or verdict.get("error")
     out.update(cycle_stats(record.get("cycle_s", [])))
+    if record.get("plan_s"):
+        out["plan_call_ms_median"] = float(np.median(record["plan_s"])) * 1000.0
     if len(record.get("states", [])) >= 2:
         out.update(run_metrics(scenario, record["states"], *ego))
     return out
@@ -295,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     ego = (params.length, params.width)
     per_scenario: dict[str, Any] = {}
     ours_cycles: list[float] = []
+    ours_plans: list[float] = []
     peer_cycles: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
         for path in paths:
@@ -302,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
             name = path.name.removesuffix(".cr.xml")
             ours = run_ours(scenario, problems, args)
             ours_cycles += ours["cycle_s"]
+            ours_plans += ours["plan_s"]
             entry = {"ours": summary(scenario, ours, judge(path, ours, checker, Path(tmp)), ego)}
             if not args.no_peer:
                 peer = run_peer(path, args)
@@ -326,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         "commit": _commit(),
         "ours_success_rate": sum(e["ours"]["success"] for e in per_scenario.values()) / n,
         "ours_cycle_ms_median": float(np.median(ours_cycles)) * 1000.0 if ours_cycles else math.nan,
+        "ours_plan_call_ms_median": float(np.median(ours_plans)) * 1000.0 if ours_plans else math.nan,
     }
     if not args.no_peer:
         result["peer_success_rate"] = sum(e["peer"]["success"] for e in per_scenario.values()) / n

@@ -33,7 +33,7 @@ from gapplanner.integrations.commonroad_road import (
     ObstacleTable,
     RouteRoad,
     build_route_road,
-    ego_state,
+    observe,
     only_problem,
     perceive,
 )
@@ -132,6 +132,8 @@ class DrivenRun:
     ego: the run stops) or "max_seconds"."""
     route: RouteRoad
     vehicle_type_id: int
+    plan_s: tuple[float, ...] = ()
+    """Wall time of the ``Planner.plan`` call of every cycle [s]."""
     plans: tuple[tuple[int, PlanResult, GapId | None], ...] = field(default=())
     """(time step, result, chosen gap) of every cycle when ``keep_plans``."""
 
@@ -140,6 +142,7 @@ class DrivenRun:
         return {
             "status": self.status,
             "cycle_s": list(self.cycle_s),
+            "plan_s": list(self.plan_s),
             "vehicle_type_id": self.vehicle_type_id,
             "states": [
                 {
@@ -316,6 +319,7 @@ def drive(
         )
     ]
     cycles: list[float] = []
+    plans_s: list[float] = []
     plans: list[tuple[int, PlanResult, GapId | None]] = []
     path: PlannedPath | None = None
     trajectory: Trajectory | None = None
@@ -333,9 +337,11 @@ def drive(
             lat_accel = 0.0
             if trajectory is not None:  # the lateral acceleration the ego executes now
                 lat_accel = float(np.interp(k * dt - plan_start, trajectory.t, trajectory.lat_accel))
-            ego = ego_state(route, centre, float(x[4]), float(x[3]), accel, params, lat_accel)
-            objects = perceive(table, route, k, centre, ego.s, config.sensor_range)
+            now = (centre, float(x[4]), float(x[3]), accel, lat_accel)
+            ego, objects = observe(table, route, k, now, params, config.sensor_range)
+            call_start = time.perf_counter()
             result = _plan(planner, ego, objects, previous)
+            plans_s.append(time.perf_counter() - call_start)
             if result is None:  # a recorded vehicle drove into the ego
                 cycles.append(time.perf_counter() - start)
                 status = "collision"
@@ -365,6 +371,7 @@ def drive(
     return DrivenRun(
         states=tuple(states),
         cycle_s=tuple(cycles),
+        plan_s=tuple(plans_s),
         status=status,
         route=route,
         vehicle_type_id=config.vehicle_type_id,

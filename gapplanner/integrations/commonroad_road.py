@@ -369,16 +369,63 @@ def perceive(
     obstacles closing the lanes where they do not exist.
     """
     closures = _closures(route, ego_s, sensor_range)
+    r, idx = _near(table, time_step, ego_xy, sensor_range)
+    if r is None or idx.size == 0:
+        return closures
+    s_all, d_all = route.reference.project(table.position[r, idx])
+    heading = route.reference.heading(s_all)
+    return _objects(table, route, r, idx, s_all, d_all, heading, ego_s, sensor_range) + closures
+
+
+def observe(
+    table: ObstacleTable,
+    route: RouteRoad,
+    time_step: int,
+    ego: tuple[FloatArray, float, float, float, float],
+    params: VehicleParameters,
+    sensor_range: float,
+) -> tuple[EgoState, list[ObjectState]]:
+    """:func:`ego_state` and :func:`perceive` with one projection of the ego and the obstacles
+    (a projection call has a fixed cost of about a millisecond). ``ego`` is (centre (2,) [m],
+    orientation [rad], speed [m/s], acceleration [m/s^2], lateral acceleration [m/s^2])."""
+    centre = ego[0]
+    r, idx = _near(table, time_step, centre, sensor_range)
+    points = centre[None, :] if r is None else np.vstack([centre[None, :], table.position[r, idx]])
+    s_all, d_all = route.reference.project(points)
+    heading = route.reference.heading(s_all)
+    state = _ego(route, float(s_all[0]), float(d_all[0]), float(heading[0]), ego, params)
+    closures = _closures(route, state.s, sensor_range)
+    if r is None or idx.size == 0:
+        return state, closures
+    objects = _objects(table, route, r, idx, s_all[1:], d_all[1:], heading[1:], state.s, sensor_range)
+    return state, objects + closures
+
+
+def _near(
+    table: ObstacleTable, time_step: int, ego_xy: FloatArray, sensor_range: float
+) -> tuple[int | None, NDArray[np.int64]]:
+    """Row of ``time_step`` and the obstacles recorded there within ``sensor_range`` + 20 m."""
     r = table.row(time_step)
     if r is None or not table.ids:
-        return closures
+        return None, np.zeros(0, dtype=np.int64)
     now = table.position[r]
     alive = np.isfinite(now[:, 0]) & (np.hypot(*(now - ego_xy).T) <= sensor_range + 20.0)
-    idx = np.flatnonzero(alive)
-    if idx.size == 0:
-        return closures
-    s_all, d_all = route.reference.project(now[idx])
-    heading = route.reference.heading(s_all)
+    return r, np.flatnonzero(alive)
+
+
+def _objects(
+    table: ObstacleTable,
+    route: RouteRoad,
+    r: int,
+    idx: NDArray[np.int64],
+    s_all: FloatArray,
+    d_all: FloatArray,
+    heading: FloatArray,
+    ego_s: float,
+    sensor_range: float,
+) -> list[ObjectState]:
+    """The perceived obstacles of row ``r`` from their projections (``idx`` their columns)."""
+    now = table.position[r]
     previous = table.position[r - 1, idx] if r > 0 else np.full((idx.size, 2), np.nan)
     delta = now[idx] - previous
     moved = np.hypot(*delta.T) / table.dt
@@ -408,7 +455,7 @@ def perceive(
                 width=float(table.width[j]),
             )
         )
-    return objects + closures
+    return objects
 
 
 def _closures(route: RouteRoad, ego_s: float, sensor_range: float) -> list[ObjectState]:
@@ -454,12 +501,29 @@ def ego_state(
     """The ego in the road frame from its Cartesian centre state; ``lat_accel`` [m/s^2] is the
     lateral acceleration it is executing (the plan's at this time: a receding-horizon loop that
     restarted every plan at 0 would never stop a lateral motion)."""
-    s, d = route.reference.project(np.asarray(centre_xy, dtype=np.float64)[None, :])
-    rel = orientation - float(route.reference.heading(s)[0])
+    centre = np.asarray(centre_xy, dtype=np.float64)
+    s, d = route.reference.project(centre[None, :])
+    heading = float(route.reference.heading(s)[0])
+    return _ego(
+        route, float(s[0]), float(d[0]), heading, (centre, orientation, velocity, accel, lat_accel), params
+    )
+
+
+def _ego(
+    route: RouteRoad,
+    s: float,
+    d: float,
+    road_heading: float,
+    ego: tuple[FloatArray, float, float, float, float],
+    params: VehicleParameters,
+) -> EgoState:
+    """The ego's road-frame state from its projection (``s``, ``d``, the road's heading there)."""
+    _, orientation, velocity, accel, lat_accel = ego
+    rel = orientation - road_heading
     edge = route.road.n_lanes * route.road.lane_width
     return EgoState(
-        s=float(s[0]),
-        d=min(max(float(d[0]), 0.01), edge - 0.01),  # the road model is narrower than the lanelets
+        s=s,
+        d=min(max(d, 0.01), edge - 0.01),  # the road model is narrower than the lanelets
         speed=max(0.0, velocity * math.cos(rel)),
         lat_speed=velocity * math.sin(rel),
         accel=accel * math.cos(rel),
