@@ -140,7 +140,7 @@ class EpisodeOutcome:
 
     ``avg_speed``, ``lane_changes`` and ``collisions`` are ``EpisodeRecord``'s fields; the rest
     is not recorded by today's episodes and must be read from the world at the episode's end
-    (``final_lane``, ``final_ds``) or from reference runs of the same scene (controls only).
+    (``final_ds``) or from reference runs of the same scene (controls only).
     """
 
     avg_speed: float
@@ -149,8 +149,6 @@ class EpisodeOutcome:
     """Lane boundaries crossed by the ego."""
     collisions: int
     """Collisions of the ego."""
-    final_lane: int
-    """The ego's lane at the end (0 = rightmost, as on the road)."""
     final_ds: Mapping[str, float] = field(default_factory=dict)
     """Ego centre s minus vehicle centre s at the end [m], for every id in
     :attr:`SuccessCriterion.ahead_of` (patterns; controls need none)."""
@@ -173,15 +171,14 @@ class OutcomeError(ValueError):
 class SuccessCriterion:
     """The machine-checkable success of one scene (lanes as on the road, mirroring applied).
 
-    Pattern: no collision, the ego ends in ``escape_lane``, ahead of every vehicle in
-    ``ahead_of``, with mean speed >= ``min_speed``. Control: no collision, mean speed >=
+    Pattern: no collision, the ego ends ahead of every vehicle in ``ahead_of`` (the front of
+    every slow lane: once past them, every lane is open, so the final lane is not judged), with
+    mean speed >= ``min_speed``. Control: no collision, mean speed >=
     (1 - :data:`CONTROL_SPEED_TOLERANCE`) * stay speed, and lane changes <= greedy's +
     :data:`CONTROL_EXTRA_CHANGES`.
     """
 
     control: bool
-    escape_lane: int | None = None
-    """Pattern: the lane the ego must end in."""
     ahead_of: tuple[str, ...] = ()
     """Pattern: ids the ego must have passed."""
     min_speed: float | None = None
@@ -206,9 +203,7 @@ class SuccessCriterion:
             if outcome.lane_changes > allowed:
                 out.append(f"{outcome.lane_changes} lane changes > {allowed} (greedy's + 1)")
             return tuple(out)
-        assert self.escape_lane is not None and self.min_speed is not None
-        if outcome.final_lane != self.escape_lane:
-            out.append(f"ends in lane {outcome.final_lane}, not the escape lane {self.escape_lane}")
+        assert self.min_speed is not None
         missing = [vid for vid in self.ahead_of if vid not in outcome.final_ds]
         if missing:
             raise OutcomeError(scene, f"final_ds lacks {missing}")
@@ -230,6 +225,9 @@ class TacticalScene:
     split: Split
     scenario: Scenario
     criterion: SuccessCriterion
+    escape_lane: int | None
+    """The lane the pattern's escape leads into (as on the road; a diagnostic, e.g. for a
+    scripted escape run, not part of success); ``None`` for a control."""
 
     @property
     def name(self) -> str:
@@ -258,7 +256,6 @@ def criterion_of(pattern: str, params: TacticalParams) -> SuccessCriterion:
     escape = build_layout(pattern, q).escape
     return SuccessCriterion(
         control=False,
-        escape_lane=mirror_lane(escape.lane) if q.mirrored else escape.lane,
         ahead_of=escape.ahead_of,
         min_speed=round(q.speed + escape.speed_gain, 2),
     )
@@ -268,12 +265,14 @@ def make_scene(pattern: str, params: TacticalParams, split: Split) -> TacticalSc
     """The record of ``pattern`` under ``params``; ``split`` as decided by the caller
     (:func:`sim.tactical_split.scene` decides it from the split config)."""
     q = quantize(params)
+    lane = build_layout(pattern, q).escape.lane
     return TacticalScene(
         pattern=pattern,
         params=q,
         split=split,
         scenario=generate(pattern, q),
         criterion=criterion_of(pattern, q),
+        escape_lane=None if q.control else (mirror_lane(lane) if q.mirrored else lane),
     )
 
 

@@ -15,6 +15,8 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+from sim.config import STEADY_TYPE
+
 N_LANES = 3
 """The family is defined on the default 3-lane road."""
 DESIRED_SPEED = 30.0
@@ -31,8 +33,11 @@ CLOSING_PLATOON = 6
 """Vehicles of the fast platoon of ``closing_gap``."""
 CLOSING_DV = 5.0
 """Speed of the fast platoon above the common speed in ``closing_gap`` [m/s]."""
-TRAP_SLOWDOWN = 4.0
-"""The trap vehicle of ``trap_lane`` is this much slower than the common speed [m/s]."""
+TRAP_PLATOON = 8
+"""Vehicles of the dense middle-lane platoon of ``trap_lane``."""
+PLATOON_TIME_GAP = 1.0
+"""Time gap within the fast platoon of ``closing_gap`` and the dense one of ``trap_lane`` [s]
+(:func:`platoon_spacing`): the steady type's own headway, too short for the planner to cut in."""
 TRAP_ESCAPE_GAIN = 4.0
 """The leader of the true escape lane of ``trap_lane`` is this much faster [m/s]."""
 
@@ -135,6 +140,13 @@ class PatternSpec:
     build: Callable[[TacticalParams], Layout]
 
 
+def platoon_spacing(speed: float, time_gap: float) -> float:
+    """Centre distance [m] of consecutive platoon vehicles at ``speed`` [m/s] whose bumper gap
+    is SUMO's minGap plus ``time_gap`` [s] of travel. With ``time_gap`` >= the steady type's
+    tau (1 s) Krauss holds the speed; closer platoons would brake at the start."""
+    return STEADY_TYPE.length + STEADY_TYPE.min_gap + time_gap * speed
+
+
 def _boxed_in(p: TacticalParams) -> Layout:
     """Paper figure "7 cars" (``sim.scenarios.critical_boxed_in`` at speed 20, shift 0, timing
     46.5 / 20 s): the ego in the left lane, a tight middle-lane gap C/D, the right lane open
@@ -165,10 +177,11 @@ def _brake_to_merge(p: TacticalParams) -> Layout:
 
 def _slow_platoon(p: TacticalParams) -> Layout:
     """A slow platoon in the right and middle lanes; the middle lane is open beside the ego but
-    no faster, the escape is the empty left lane, two lanes over."""
-    v, sh, gap = p.speed, p.shift, p.speed * p.timing
+    its leader M1 is no further ahead than the ego's (no gain), the escape is the empty left
+    lane, two lanes over."""
+    v, sh, gap = p.speed, p.shift, platoon_spacing(p.speed, p.timing)
     cars = tuple(Car(f"L{i + 1}", 0, 25.0 + i * gap, v) for i in range(3)) + tuple(
-        Car(f"M{i + 1}", 1, 35.0 + sh + i * gap, v) for i in range(3)
+        Car(f"M{i + 1}", 1, 22.0 + sh + i * gap, v) for i in range(3)
     )
     cars += (Car("N", 1, -40.0 + sh, v),)
     return Layout(ego_lane=0, cars=cars, escape=Escape(lane=2, ahead_of=("L3", "M3"), speed_gain=1.0))
@@ -181,73 +194,80 @@ def _closing_gap(p: TacticalParams) -> Layout:
     v, sh = p.speed, p.shift
     fast = v + CLOSING_DV
     head = -CLOSING_DV * p.timing
-    platoon = tuple(Car(f"H{i + 1}", 1, head - i * fast * 1.0, fast) for i in range(CLOSING_PLATOON))
+    spacing = platoon_spacing(fast, PLATOON_TIME_GAP)
+    platoon = tuple(Car(f"H{i + 1}", 1, head - i * spacing, fast) for i in range(CLOSING_PLATOON))
     cars = (Car("L", 0, 25.0, v), *platoon, Car("W1", 2, 15.0 + sh, v), Car("W2", 2, -30.0 + sh, v))
     return Layout(ego_lane=0, cars=cars, escape=Escape(lane=1, ahead_of=("L", "H1"), speed_gain=1.0))
 
 
 def _trap_lane(p: TacticalParams) -> Layout:
-    """The ego in the middle lane behind A; the left lane looks free but a slow vehicle T sits
-    ``timing`` s ahead at the desired speed (the attractive gap is a trap); the right lane's
-    leader R drives faster than the common speed: the true escape."""
+    """The ego in the middle lane at the tail A1 of a dense platoon A1..A8 (no gap to cut into);
+    the left lane looks free, but T drives the common speed as far ahead as the ego closes in
+    ``timing`` s at its desired speed (the attractive gap is a trap: stuck behind T beside the
+    platoon); the right lane's leader R drives faster than the common speed: the true escape."""
     v, sh = p.speed, p.shift
-    slow = v - TRAP_SLOWDOWN
+    spacing = platoon_spacing(v, PLATOON_TIME_GAP)
+    platoon = tuple(Car(f"A{i + 1}", 1, 25.0 + i * spacing, v) for i in range(TRAP_PLATOON))
     cars = (
-        Car("A", 1, 25.0, v),
-        Car("T", 2, (DESIRED_SPEED - slow) * p.timing + sh, slow),
-        Car("R", 0, 40.0 + sh, v + TRAP_ESCAPE_GAIN),
+        *platoon,
+        Car("T", 2, (DESIRED_SPEED - v) * p.timing + sh, v),
+        Car("R", 0, 18.0 + sh, v + TRAP_ESCAPE_GAIN),
         Car("R2", 0, -35.0 + sh, v),
     )
-    return Layout(ego_lane=1, cars=cars, escape=Escape(lane=0, ahead_of=("A",), speed_gain=2.0))
+    escape = Escape(lane=0, ahead_of=("A1", "T"), speed_gain=2.0)
+    return Layout(ego_lane=1, cars=cars, escape=escape)
 
+
+_SPEEDS = (15.0, 24.0)
+"""Common speed range of every pattern [m/s]."""
 
 PATTERNS: dict[str, PatternSpec] = {
     spec.name: spec
     for spec in (
         PatternSpec(
-            "boxed_in",
-            (15.0, 24.0),
-            (-4.0, 4.0),
-            (2.0, 2.8),
-            "middle-lane gap C-D at the common speed",
-            60.0,
-            _boxed_in,
+            name="boxed_in",
+            speed_range=_SPEEDS,
+            shift_range=(-4.0, 4.0),
+            timing_range=(2.0, 2.8),
+            timing_meaning="length of the middle-lane gap C-D at the common speed",
+            episode_duration=60.0,
+            build=_boxed_in,
         ),
         PatternSpec(
-            "brake_to_merge",
-            (15.0, 24.0),
-            (-3.0, 3.0),
-            (0.3, 0.7),
-            "lead of Q over the ego",
-            60.0,
-            _brake_to_merge,
+            name="brake_to_merge",
+            speed_range=_SPEEDS,
+            shift_range=(-3.0, 3.0),
+            timing_range=(0.3, 0.7),
+            timing_meaning="lead of Q over the ego at the common speed",
+            episode_duration=60.0,
+            build=_brake_to_merge,
         ),
         PatternSpec(
-            "slow_platoon",
-            (15.0, 24.0),
-            (-5.0, 5.0),
-            (1.2, 2.0),
-            "headway within the platoons",
-            60.0,
-            _slow_platoon,
+            name="slow_platoon",
+            speed_range=_SPEEDS,
+            shift_range=(-4.0, 3.0),
+            timing_range=(1.0, 2.0),
+            timing_meaning="time gap within the platoons (platoon_spacing)",
+            episode_duration=60.0,
+            build=_slow_platoon,
         ),
         PatternSpec(
-            "closing_gap",
-            (15.0, 24.0),
-            (-4.0, 4.0),
-            (6.0, 11.0),
-            "time until the fast platoon's head reaches the ego",
-            60.0,
-            _closing_gap,
+            name="closing_gap",
+            speed_range=_SPEEDS,
+            shift_range=(-4.0, 4.0),
+            timing_range=(6.0, 11.0),
+            timing_meaning="time until the fast platoon's head reaches the ego",
+            episode_duration=60.0,
+            build=_closing_gap,
         ),
         PatternSpec(
-            "trap_lane",
-            (15.0, 24.0),
-            (-5.0, 5.0),
-            (4.0, 8.0),
-            "time to reach the trap vehicle at the desired speed",
-            60.0,
-            _trap_lane,
+            name="trap_lane",
+            speed_range=_SPEEDS,
+            shift_range=(-5.0, 5.0),
+            timing_range=(5.5, 8.0),
+            timing_meaning="time for the ego at its desired speed to close up on the trap vehicle T",
+            episode_duration=60.0,
+            build=_trap_lane,
         ),
     )
 }

@@ -157,8 +157,8 @@ def test_mirroring_swaps_left_and_right_and_keeps_everything_else(pp: tuple[str,
     assert b.ego == dataclasses.replace(a.ego, lane=mirror_lane(a.ego.lane))
     assert b.vehicles == tuple(dataclasses.replace(p, lane=mirror_lane(p.lane)) for p in a.vehicles)
     if not plain.is_control:
-        assert plain.criterion.escape_lane is not None
-        assert mirrored.criterion.escape_lane == mirror_lane(plain.criterion.escape_lane)
+        assert plain.escape_lane is not None and mirrored.escape_lane == mirror_lane(plain.escape_lane)
+    assert mirrored.criterion == plain.criterion
 
 
 @settings(max_examples=80, deadline=None)
@@ -181,24 +181,21 @@ def test_controls_have_no_alternative_better_than_staying(pp: tuple[str, Tactica
 
 
 def _outcome(**kw: Any) -> EpisodeOutcome:
-    base: dict[str, Any] = {"avg_speed": 25.0, "lane_changes": 2, "collisions": 0, "final_lane": 0}
+    base: dict[str, Any] = {"avg_speed": 25.0, "lane_changes": 2, "collisions": 0}
     return EpisodeOutcome(**(base | kw))
 
 
-def test_boxed_in_success_needs_the_escape_lane_the_box_passed_and_speed() -> None:
+def test_boxed_in_success_needs_the_box_passed_and_speed() -> None:
     sc = scene("boxed_in", TacticalParams(speed=20.0, timing=2.3))
     passed = {"A": 40.0, "C": 50.0, "E": 5.0}
-    assert sc.criterion.escape_lane == 0 and sc.criterion.min_speed == 21.0
+    assert sc.escape_lane == 0 and sc.criterion.min_speed == 21.0 and sc.criterion.ahead_of == ("A", "C", "E")
     assert sc.success(_outcome(final_ds=passed))
-    assert not sc.success(_outcome(final_ds=passed, final_lane=1))
     assert not sc.success(_outcome(final_ds=passed | {"E": -3.0}))
     assert not sc.success(_outcome(final_ds=passed, avg_speed=20.5))
     assert "collision" in sc.failures(_outcome(final_ds=passed, collisions=1))[0]
     with pytest.raises(OutcomeError, match="final_ds"):
         sc.success(_outcome(final_ds={"A": 1.0}))
-    mirrored = scene("boxed_in", TacticalParams(speed=20.0, timing=2.3, mirrored=True))
-    assert mirrored.success(_outcome(final_ds=passed, final_lane=2))
-    assert not mirrored.success(_outcome(final_ds=passed, final_lane=0))
+    assert scene("boxed_in", TacticalParams(speed=20.0, timing=2.3, mirrored=True)).escape_lane == 2
 
 
 def test_control_success_is_nothing_lost_against_staying_and_no_needless_changes() -> None:
@@ -256,7 +253,6 @@ def test_a_generated_scene_runs_in_sumo_with_the_greedy_agent() -> None:
             avg_speed=metrics.average_speed,
             lane_changes=metrics.lane_changes,
             collisions=metrics.collisions,
-            final_lane=world.ego_lane,
             final_ds=final_ds,
         )
         assert outcome.collisions == 0 and metrics.duration == pytest.approx(4.0)
@@ -264,3 +260,61 @@ def test_a_generated_scene_runs_in_sumo_with_the_greedy_agent() -> None:
         assert not sc.success(outcome)  # 4 s is far too short to leave the box
     finally:
         env.close()
+
+
+@settings(max_examples=40, deadline=None)
+@given(pp=pattern_params(control=False))
+def test_every_vehicle_a_pattern_judges_is_in_the_scene(pp: tuple[str, TacticalParams]) -> None:
+    sc = scene(*pp)
+    assert sc.scenario.vehicles is not None and sc.criterion.ahead_of
+    ids = {p.id for p in sc.scenario.vehicles}
+    assert set(sc.criterion.ahead_of) <= ids
+    assert sc.criterion.min_speed is not None and sc.criterion.min_speed > sc.params.speed
+
+
+def _run_to_the_end(sc: Any, escape: bool) -> EpisodeOutcome:
+    """One full episode in options mode: the greedy agent, or (``escape``) a scripted escape
+    that takes any proposed gap toward the scene's escape lane, else acts greedily."""
+    import libsumo
+    import numpy as np
+
+    from rlselect.agents import GreedyAgent
+    from sim.config import HighwayConfig
+    from sim.env import HighwayEnv
+
+    if libsumo.simulation.isLoaded():
+        libsumo.close()
+    env = HighwayEnv(HighwayConfig(mode="options"))
+    try:
+        obs, info = env.reset(options={"scenario": sc.scenario})
+        agent, done = GreedyAgent(), False
+        while not done:
+            action = agent.act(obs, info)
+            lane, gaps = env.world.ego_lane, np.asarray(obs["gaps"])
+            if escape and lane != sc.escape_lane:
+                toward = [
+                    int(i)
+                    for i in np.flatnonzero(obs["action_mask"])
+                    if gaps[i, 2] * (sc.escape_lane - lane) > 0.5  # relative lane toward the escape
+                ]
+                if toward:
+                    action = min(toward, key=lambda i: abs(gaps[i, 0]))
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+        m, ego_s = env.metrics.summary(), env.world.ego.s
+        start = {p.id: p for p in sc.scenario.vehicles}
+        # the judged vehicles lead their lanes, so they keep their constant speed (measured where in range)
+        final_ds = {v: ego_s - (start[v].s + start[v].speed * m.duration) for v in sc.criterion.ahead_of}
+        final_ds |= {o.id: ego_s - o.s for o in env.world.objects if o.id in final_ds}
+        return EpisodeOutcome(m.average_speed, m.lane_changes, m.collisions, final_ds=final_ds)
+    finally:
+        env.close()
+
+
+@pytest.mark.sumo
+def test_boxed_in_defeats_greedy_and_a_scripted_escape_succeeds() -> None:
+    sc = scene("boxed_in", TacticalParams(speed=20.0, timing=2.3))
+    greedy = _run_to_the_end(sc, escape=False)
+    assert not sc.success(greedy) and greedy.lane_changes == 0
+    escaped = _run_to_the_end(sc, escape=True)
+    assert sc.success(escaped), sc.failures(escaped)
