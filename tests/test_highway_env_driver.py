@@ -239,9 +239,9 @@ def test_run_episode_reports_metrics_for_both_drivers() -> None:
 def test_crash_classification_and_settled_lane() -> None:
     frame = HighwayFrame(n_lanes=4)
     ego = fake_vehicle(100.0, 4.0)
-    assert classify_crash(ego, fake_vehicle(95.5, 4.3), frame)[0] == "struck_from_behind"
-    assert classify_crash(ego, fake_vehicle(104.0, 3.8), frame)[0] == "rear_end"
-    assert classify_crash(ego, fake_vehicle(101.0, 6.5), frame)[0] == "side"
+    assert classify_crash(ego, fake_vehicle(95.5, 4.3), frame).kind == "struck_from_behind"
+    assert classify_crash(ego, fake_vehicle(104.0, 3.8), frame).kind == "rear_end"
+    assert classify_crash(ego, fake_vehicle(101.0, 6.5), frame).kind == "side"
     assert settled_lane(frame.road.lane_center(2), frame, 1) == 2
     assert settled_lane(frame.road.lane_center(2) - 1.6, frame, 1) == 1  # mid-change: unchanged
 
@@ -281,3 +281,26 @@ def test_the_selector_hook_chooses_the_gap() -> None:
         if terminated or truncated:
             break
     assert len(calls) >= 3 and set(calls) == {HighwayFrame().planner_lane(lane[2])}
+
+
+def test_a_stopped_ego_backs_off_a_leader_reversing_into_it() -> None:
+    """HighwayEnv's IDM cars reverse when stopped too close to their leader (dense seed 8 of the
+    benchmark: the leader backed 4 m into the stopped ego); the guard reverses the ego with it and
+    a stopped ego plans with the jam distance."""
+    env = make_env(vehicles_count=1, duration=5.0)
+    env.reset(seed=0)
+    u = env.unwrapped
+    ego = u.vehicle
+    ego.speed = 0.0
+    other = next(v for v in u.road.vehicles if v is not ego)
+    other.position = ego.position + np.array([8.0, 0.0])
+    other.speed = -1.5
+    driver = PlannerDriver()
+    driver.reset(env)
+    action = driver.act(env)
+    accel = (action[0] + 1.0) / 2.0 * 10.0 - 5.0
+    assert accel == pytest.approx(driver.config.tracking.speed_gain * -1.5)
+    assert driver.stats.reverse_steps == 1 and driver.stats.jam_switches == 1
+    other.speed = 0.0
+    driver.act(env)
+    assert driver.stats.reverse_steps == 1  # a leader at rest: the plan drives again

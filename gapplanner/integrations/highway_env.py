@@ -84,15 +84,43 @@ class HighwayDriverConfig:
     reach_tolerance: float = 0.4
     """A gap is reached when the ego centre is this close to its lane's centre line [m] (and its
     body lies between the gap's ends)."""
+    jam_min_distance: float = 5.0
+    """Standstill distance d0 planned in a jam [m]: HighwayEnv's IDM jam distance
+    (``DISTANCE_WANTED - LENGTH``). Its IDM vehicles *reverse* when stopped closer than that to
+    their leader (IDM's acceleration is negative at standstill there, and HighwayEnv allows
+    negative speeds), so a leader can back into an ego stopped 2 m (the planner's d0) behind."""
+    jam_enter_speed: float = 3.0
+    """Below this ego speed the jam distance applies [m/s]."""
+    jam_exit_speed: float = 6.0
+    """Above this ego speed the planner's own ``min_distance`` applies again [m/s]."""
+    reverse_guard_speed: float = 1.0
+    """Reverse guard: below this ego speed [m/s] the ego backs off a leader in its lane that
+    reverses toward it (HighwayEnv's IDM vehicles do, see ``jam_min_distance``; the planner
+    plans no negative speeds), matching its speed, while their bumper gap is under
+    ``jam_min_distance`` + ``reverse_guard_margin``."""
+    reverse_guard_margin: float = 3.0
+    """See ``reverse_guard_speed`` [m]."""
 
     def __post_init__(self) -> None:
-        for name in ("replan_period", "decision_period", "option_timeout", "reach_tolerance"):
+        for name in (
+            "replan_period",
+            "decision_period",
+            "option_timeout",
+            "reach_tolerance",
+            "jam_min_distance",
+            "jam_enter_speed",
+            "jam_exit_speed",
+            "reverse_guard_speed",
+            "reverse_guard_margin",
+        ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
                 raise PlannerConfigError(name, f"must be a finite number > 0, got {value!r}")
         ratio = self.decision_period / self.replan_period
         if abs(ratio - round(ratio)) > 1e-9:
             raise PlannerConfigError("decision_period", "must be a whole number of replan periods")
+        if self.jam_exit_speed < self.jam_enter_speed:
+            raise PlannerConfigError("jam_exit_speed", "must be >= jam_enter_speed")
 
 
 def greedy_gap(result: PlanResult) -> GapId | None:
@@ -122,6 +150,10 @@ class DriverStats:
     """Replans where the chosen gap failed and its old trajectory was not clear."""
     planner_cpu_s: float = 0.0
     """Process CPU time inside the planner [s]."""
+    reverse_steps: int = 0
+    """Steps driven by the reverse guard (``HighwayDriverConfig.reverse_guard_speed``)."""
+    jam_switches: int = 0
+    """Switches into or out of the jam distance (``HighwayDriverConfig.jam_min_distance``)."""
 
 
 class PlannerDriver:
@@ -134,7 +166,8 @@ class PlannerDriver:
         self.config = config or HighwayDriverConfig()
         self.selector: GapSelector = selector or greedy_gap
         self.stats = DriverStats()
-        self._planners: dict[int, Planner] = {}
+        self._planners: dict[tuple[int, bool], Planner] = {}
+        self._jam = False
         self._frame = HighwayFrame()
         self._planner: Planner | None = None
         self._dt = 1.0 / 15.0
@@ -175,9 +208,15 @@ class PlannerDriver:
             raise PlannerConfigError("action", f"must be ContinuousAction, got {cfg['action'].get('type')!r}")
         n_lanes = int(cfg["lanes_count"])
         self._frame = HighwayFrame(n_lanes=n_lanes)
-        if n_lanes not in self._planners:
-            self._planners[n_lanes] = Planner(self.config.planner, self._frame.road)
-        self._planner = self._planners[n_lanes]
+        for jam in (False, True):
+            if (n_lanes, jam) not in self._planners:
+                planner_config = self.config.planner
+                if jam:
+                    d0 = max(planner_config.min_distance, self.config.jam_min_distance)
+                    planner_config = replace(planner_config, min_distance=d0)
+                self._planners[n_lanes, jam] = Planner(planner_config, self._frame.road)
+        self._jam = False
+        self._planner = self._planners[n_lanes, False]
         self._dt = 1.0 / float(cfg["policy_frequency"])
         self.stats = DriverStats()
         self._time = self._next_replan = self._next_decision = 0.0
@@ -194,6 +233,13 @@ class PlannerDriver:
             self._next_replan = self._time + self.config.replan_period
         assert self._trajectory is not None
         action = self._track(u.vehicle, self._trajectory, self._time - self._trajectory_start)
+        backing = self._backing_leader_speed(u)
+        if backing is not None:
+            self.stats.reverse_steps += 1
+            tracking = self.config.tracking
+            accel = tracking.speed_gain * (backing - float(u.vehicle.speed))
+            self._accel_cmd = min(max(accel, -tracking.max_decel), tracking.max_accel)
+            action[0] = normalised_action(self._accel_cmd, 0.0, tracking)[0]
         self._time += self._dt
         return action
 
@@ -202,6 +248,13 @@ class PlannerDriver:
     def _replan(self, u: Any) -> None:
         ego, objects = perceive(u.road.vehicles, u.vehicle, self._frame, self.config.planner.sensor_range)
         ego = replace(ego, accel=self._clipped_accel(), lat_accel=self._planned_lat_accel())
+        jam = ego.speed < self.config.jam_enter_speed or (
+            self._jam and ego.speed <= self.config.jam_exit_speed
+        )
+        if jam != self._jam:
+            self._jam = jam
+            self._planner = self._planners[self._frame.n_lanes, jam]
+            self.stats.jam_switches += 1
         start = time.process_time()
         if self._chosen is None or self._time >= self._next_decision - 1e-9:
             self._decide(ego, objects)
@@ -288,6 +341,28 @@ class PlannerDriver:
         return float(np.interp(elapsed, self._trajectory.t, self._trajectory.lat_accel))
 
     # -- tracking ---------------------------------------------------------------------------
+
+    def _backing_leader_speed(self, u: Any) -> float | None:
+        """Speed [m/s] (< 0) of the nearest vehicle ahead that overlaps the ego laterally and
+        reverses toward the slow ego within the guard's gap (``reverse_guard_speed``), else ``None``."""
+        cfg = self.config
+        ego_vehicle = u.vehicle
+        if float(ego_vehicle.speed) >= cfg.reverse_guard_speed:
+            return None
+        ego = motion_of(ego_vehicle, self._frame)
+        reach = cfg.jam_min_distance + cfg.reverse_guard_margin
+        nearest: tuple[float, float] | None = None
+        for vehicle in u.road.vehicles:
+            if vehicle is ego_vehicle:
+                continue
+            m = motion_of(vehicle, self._frame)
+            gap = m.s - ego.s - 0.5 * (m.extent_s + ego.extent_s)
+            beside = abs(m.d - ego.d) < 0.5 * (m.extent_d + ego.extent_d)
+            if m.s > ego.s and beside and gap < reach and (nearest is None or gap < nearest[0]):
+                nearest = (gap, m.speed_s)
+        if nearest is None or nearest[1] >= -0.05:
+            return None
+        return nearest[1]
 
     def _track(self, vehicle: Any, trajectory: Trajectory, elapsed: float) -> FloatArray:
         """Controller outputs toward ``trajectory`` at ``elapsed`` [s] since its start."""

@@ -85,6 +85,34 @@ class EpisodeMetrics:
     planner_fallback_steps: int = 0
     planner_overrides: int = 0
     planner_cpu_s: float = 0.0
+    planner_jam_switches: int = 0
+    planner_reverse_steps: int = 0
+    ego_speed_at_crash: float = math.nan
+    """Ego speed along the road at the crash [m/s]; NaN without one."""
+    partner_speed_at_crash: float = math.nan
+    """Partner speed along the road at the crash [m/s] (negative: reversing); NaN without one."""
+
+
+@dataclass(frozen=True, slots=True)
+class Crash:
+    """The ego's crash and its partner, in the planner's road frame."""
+
+    kind: str
+    """``"struck_from_behind"``, ``"rear_end"`` or ``"side"`` (module docstring)."""
+    partner_rel_s: float
+    """Partner centre minus ego centre along the road [m]."""
+    ego_lat_speed: float
+    """[m/s], positive to the left."""
+    partner_lat_speed: float
+    """[m/s], positive to the left."""
+    ego_speed: float
+    """Along the road [m/s]."""
+    partner_speed: float
+    """Along the road [m/s]; negative when it reverses."""
+
+
+NO_CRASH = Crash("none", math.nan, math.nan, math.nan, math.nan, math.nan)
+"""The :class:`Crash` record of an episode without one."""
 
 
 def settled_lane(d: float, frame: HighwayFrame, previous: int) -> int:
@@ -95,14 +123,13 @@ def settled_lane(d: float, frame: HighwayFrame, previous: int) -> int:
     return lane if abs(d - centre) <= SETTLED_LANE_TOLERANCE else previous
 
 
-def classify_crash(ego: Any, partner: Any, frame: HighwayFrame) -> tuple[str, float, float, float]:
-    """(kind, partner rel. s [m], ego lateral speed [m/s], partner lateral speed [m/s]) of a crash
-    between HighwayEnv vehicles ``ego`` and ``partner`` (module docstring)."""
+def classify_crash(ego: Any, partner: Any, frame: HighwayFrame) -> Crash:
+    """The :class:`Crash` between HighwayEnv vehicles ``ego`` and ``partner`` (module docstring)."""
     e, p = motion_of(ego, frame), motion_of(partner, frame)
     same_lane = int(e.d // frame.lane_width) == int(p.d // frame.lane_width)
     rel_s = p.s - e.s
     kind = ("struck_from_behind" if rel_s < 0.0 else "rear_end") if same_lane else "side"
-    return kind, rel_s, e.speed_d, p.speed_d
+    return Crash(kind, rel_s, e.speed_d, p.speed_d, e.speed_s, p.speed_s)
 
 
 def crash_partner(ego: Any, vehicles: list[Any], crashed_before: set[int]) -> Any | None:
@@ -145,7 +172,7 @@ def run_episode(
     speeds: list[float] = []
     lane_changes = 0
     idle = np.zeros(2)
-    crash = ("none", math.nan, math.nan, math.nan)
+    crash = NO_CRASH
     crashed = False
     while True:
         crashed_before = {id(v) for v in u.road.vehicles if v.crashed}
@@ -161,7 +188,8 @@ def run_episode(
             if partner is not None:
                 crash = classify_crash(ego, partner, frame)
             else:
-                crash = ("side", math.nan, motion_of(ego, frame).speed_d, math.nan)
+                m = motion_of(ego, frame)
+                crash = Crash("side", math.nan, m.speed_d, math.nan, m.speed_s, math.nan)
         if terminated or truncated:
             break
     env.close()
@@ -171,11 +199,11 @@ def run_episode(
         setting=setting.name,
         seed=seed,
         crashed=crashed,
-        crash_kind=crash[0],
+        crash_kind=crash.kind,
         crash_time=float(u.time) if crashed else math.nan,
-        partner_rel_s=crash[1],
-        ego_lat_speed=crash[2],
-        partner_lat_speed=crash[3],
+        partner_rel_s=crash.partner_rel_s,
+        ego_lat_speed=crash.ego_lat_speed,
+        partner_lat_speed=crash.partner_lat_speed,
         mean_speed=float(np.mean(speeds)),
         lane_changes=lane_changes,
         time=float(u.time),
@@ -185,4 +213,8 @@ def run_episode(
         planner_fallback_steps=stats.fallback_steps if stats else 0,
         planner_overrides=stats.overrides if stats else 0,
         planner_cpu_s=stats.planner_cpu_s if stats else 0.0,
+        planner_jam_switches=stats.jam_switches if stats else 0,
+        planner_reverse_steps=stats.reverse_steps if stats else 0,
+        ego_speed_at_crash=crash.ego_speed,
+        partner_speed_at_crash=crash.partner_speed,
     )
