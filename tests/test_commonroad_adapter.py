@@ -310,3 +310,17 @@ def test_drivability_checker_flags_a_run_that_leaves_the_road(exid_run: tuple, t
     report = _peer_check(EXID, run_file)
     assert report["success"] is False
     assert report["feasible"] is False
+
+
+def test_observe_is_ego_state_and_perceive_in_one_projection() -> None:
+    from gapplanner.integrations.commonroad_road import ego_state, observe
+
+    scenario, problems = _open(HIGHD)
+    route = build_route_road(scenario, problems)
+    table = ObstacleTable.from_scenario(scenario)
+    params, _ = vehicle_parameters(2)
+    centre = route.reference.to_cartesian(np.array([150.0]), np.array([route.road.lane_center(1)]))[0]
+    ego, objects = observe(table, route, 12, (centre, math.pi, 20.0, 0.5, 0.1), params, 80.0)
+    alone = ego_state(route, centre, math.pi, 20.0, 0.5, params, 0.1)
+    assert ego == alone
+    assert objects == perceive(table, route, 12, centre, alone.s, 80.0)
