@@ -171,7 +171,8 @@ def _brake_to_merge(p: TacticalParams) -> Layout:
     further ahead; only braking behind Q reaches the middle lane, then the empty left lane."""
     v, sh = p.speed, p.shift
     q = v * p.timing + sh
-    cars = (Car("P", 0, 25.0, v), Car("Q", 1, q, v), Car("S", 1, q + 30.0, v))
+    s = q + max(30.0, platoon_spacing(v, STEADY_TYPE.tau))  # Q never has to brake behind S
+    cars = (Car("P", 0, 25.0, v), Car("Q", 1, q, v), Car("S", 1, s, v))
     return Layout(ego_lane=0, cars=cars, escape=Escape(lane=2, ahead_of=("P", "Q", "S"), speed_gain=1.0))
 
 
@@ -287,13 +288,15 @@ def _own_leader(layout: Layout) -> Car:
 def close_escapes(layout: Layout, speed: float) -> Layout:
     """The no-escape control of ``layout``: every vehicle ahead of the ego drives ``speed``
     [m/s], and in every other lane a wall vehicle ``X<lane>`` drives ``speed`` side by side
-    with the ego's leader (vehicles of that lane within :data:`LANE_SPACING` of it are left
-    out). The ego can then get no further ahead in any lane than behind its own leader, so
-    staying is never beaten (``docs/tactical.md``)."""
+    with the ego's leader (vehicles of that lane closer to it than :func:`platoon_spacing` at
+    the steady type's tau are left out, so that neither a wall nor a neighbour brakes). The
+    ego can then get no further ahead in any lane than behind its own leader, so staying is
+    never beaten (``docs/tactical.md``)."""
     leader = _own_leader(layout)
+    clear = platoon_spacing(speed, STEADY_TYPE.tau)
     kept: list[Car] = []
     for car in layout.cars:
-        if car.lane != layout.ego_lane and abs(car.ds - leader.ds) < LANE_SPACING:
+        if car.lane != layout.ego_lane and abs(car.ds - leader.ds) < clear:
             continue
         kept.append(replace(car, speed=speed) if car.ds > 0.0 else car)
     walls = [Car(f"X{lane}", lane, leader.ds, speed) for lane in range(N_LANES) if lane != layout.ego_lane]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from typing import Any
 
 import pytest
@@ -30,6 +31,7 @@ from sim.tactical_split import (
     sample,
     scene,
 )
+from sim.traffic import safe_follow_speed
 
 PATTERN_NAMES = sorted(PATTERNS)
 
@@ -318,3 +320,22 @@ def test_boxed_in_defeats_greedy_and_a_scripted_escape_succeeds() -> None:
     assert not sc.success(greedy) and greedy.lane_changes == 0
     escaped = _run_to_the_end(sc, escape=True)
     assert sc.success(escaped), sc.failures(escaped)
+
+
+@settings(max_examples=80, deadline=None)
+@given(pp=pattern_params())
+def test_no_pattern_vehicle_brakes_behind_an_equally_fast_leader(pp: tuple[str, TacticalParams]) -> None:
+    """Krauss keeps a follower's speed v behind a leader at v iff the gap beyond minGap is at
+    least v * tau (safe_follow_speed(v, g, b, tau) >= v <=> g >= v tau). Distractors (Z*) and
+    the ego's own follower are exempt: they may drop back a little at the start."""
+    s = scene(*pp).scenario
+    assert s.vehicles is not None
+    for lane in range(3):
+        in_lane = [p for p in s.vehicles if p.lane == lane and not p.id.startswith("Z")]
+        cars = sorted(in_lane, key=lambda p: p.s)
+        for follower, leader in itertools.pairwise(cars):
+            if follower.speed > leader.speed:
+                continue  # closing in by design (the fast platoon of closing_gap in a control)
+            gap = leader.s - follower.s - 0.5 * (leader.length + follower.length) - STEADY_TYPE.min_gap
+            safe = safe_follow_speed(leader.speed, gap, STEADY_TYPE.decel, STEADY_TYPE.tau)
+            assert safe >= follower.speed - 1e-9, (follower.id, leader.id, gap)
