@@ -9,7 +9,7 @@ Every scenario time step the controller picks constant inputs, within the vehicl
 and the model is integrated over the step (``scipy.integrate.odeint``, as the drivability
 checker's forward simulation does), so the driven states are a KS trajectory by construction:
 
-* acceleration: reach the planned speed at the end of the step;
+* acceleration: the plan's over the step plus the speed error over :data:`SPEED_TIME_CONSTANT`;
 * steering: pure pursuit of the planned rear-axle path (the centre path moved back by the
   centre-to-rear-axle distance ``b`` along its heading), look-ahead ``max(6 m, 0.6 s * v)``,
   the steering rate clipped to the vehicle's bounds.
@@ -38,6 +38,8 @@ LOOKAHEAD_MIN = 6.0
 """Shortest pure-pursuit look-ahead distance [m]."""
 LOOKAHEAD_TIME = 0.6
 """Pure-pursuit look-ahead time: the look-ahead distance is ``max(LOOKAHEAD_MIN, v * this)`` [s]."""
+SPEED_TIME_CONSTANT = 0.5
+"""Time constant of the speed-error correction of the tracking [s]."""
 PATH_SAMPLE_DT = 0.02
 """Time step at which a planned trajectory is sampled into a dense path [s]."""
 
@@ -170,8 +172,12 @@ def track_step(
     ``path`` (its speed at ``time + dt``, or ``target_speed`` [m/s] when given): the next KS
     state (5,) and the acceleration applied [m/s^2]."""
     v = float(x[3])
-    speed = path.speed_at(time + dt) if target_speed is None else target_speed
-    accel = float(np.clip((speed - v) / dt, -params.accel_max, params.accel_max))
+    planned_now, planned_next = path.speed_at(time), path.speed_at(time + dt)
+    if target_speed is not None:
+        planned_now, planned_next = target_speed, target_speed
+    # the plan's acceleration over the step, plus a first-order correction of the speed error
+    accel = (planned_next - planned_now) / dt + (planned_now - v) / SPEED_TIME_CONSTANT
+    accel = float(np.clip(accel, -params.accel_max, params.accel_max))
     lookahead = max(LOOKAHEAD_MIN, LOOKAHEAD_TIME * v)
     target = path.lookahead_point(np.asarray(x[:2]), lookahead)
     alpha = math.atan2(float(target[1] - x[1]), float(target[0] - x[0])) - float(x[4])
