@@ -399,8 +399,9 @@ def for_workers(cfg: TuneConfig) -> TuneConfig:
     return replace(cfg, out_dir=str(Path(cfg.out_dir).absolute()), storage=storage_url(cfg))
 
 
-def _run_trials_on_ray(ray: Any, cfg: TuneConfig, data: TransitionTensors, first: int, workers: int,
-                       progress: bool) -> list[str]:  # fmt: skip
+def _run_trials_on_ray(
+    ray: Any, cfg: TuneConfig, data: TransitionTensors, first: int, workers: int, progress: bool
+) -> list[str]:
     """``cfg.n_trials`` trial tasks (:func:`run_trial`), at most ``workers`` at once; the error
     text of every trial task that failed. ``first``: trials in the study before this job."""
     from tqdm import tqdm
