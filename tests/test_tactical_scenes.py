@@ -339,3 +339,21 @@ def test_no_pattern_vehicle_brakes_behind_an_equally_fast_leader(pp: tuple[str, 
             gap = leader.s - follower.s - 0.5 * (leader.length + follower.length) - STEADY_TYPE.min_gap
             safe = safe_follow_speed(leader.speed, gap, STEADY_TYPE.decel, STEADY_TYPE.tau)
             assert safe >= follower.speed - 1e-9, (follower.id, leader.id, gap)
+
+
+COLLECTION_MODULES = ("collect*.py", "environments.py", "dataset.py", "synthetic.py", "targets.py")
+"""rlselect modules that make training data (globs under rlselect/)."""
+
+
+def test_collection_never_uses_tactical_scenes_without_the_held_out_guard() -> None:
+    """A trip-wire for the wiring: any module that makes training data and touches the
+    tactical family must call :func:`assert_not_held_out` on what it runs."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "rlselect"
+    modules = sorted({p for pattern in COLLECTION_MODULES for p in root.glob(pattern)})
+    assert len(modules) >= 4  # the globs still find collection
+    for path in modules:
+        text = path.read_text(encoding="utf-8")
+        if "tactical" in text:
+            assert "assert_not_held_out" in text, f"{path.name} uses tactical scenes without the guard"
