@@ -249,7 +249,7 @@ class TacticalScene:
 
 
 def criterion_of(pattern: str, params: TacticalParams) -> SuccessCriterion:
-    """The success criterion of ``pattern`` under ``params`` (mirroring applied to the lane)."""
+    """The success criterion of ``pattern`` under ``params`` (the same for the mirrored scene)."""
     q = quantize(params)
     if q.control:
         return SuccessCriterion(control=True)
