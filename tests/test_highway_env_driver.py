@@ -144,7 +144,7 @@ def test_normalised_action_inverts_highway_env_lmap_and_flips_steering() -> None
 
     cfg = TrackingConfig()
     action = normalised_action(2.0, 0.3, cfg)
-    assert utils.lmap(action[0], [-1, 1], [-5.0, 5.0]) == pytest.approx(2.0)
+    assert utils.lmap(action[0], [-1, 1], [-6.0, 6.0]) == pytest.approx(2.0)
     assert utils.lmap(action[1], [-1, 1], [-math.pi / 4, math.pi / 4]) == pytest.approx(-0.3)
     assert np.all(np.abs(normalised_action(99.0, -9.0, cfg)) <= 1.0)
 
@@ -204,6 +204,11 @@ def test_the_driver_refuses_a_policy_frequency_below_the_simulation_frequency() 
     env = gymnasium.make("highway-v0", config={"action": {"type": "ContinuousAction"}, "policy_frequency": 5})
     env.reset(seed=0)
     with pytest.raises(PlannerConfigError, match="policy_frequency"):
+        PlannerDriver().reset(env)
+    five = {"action": {"type": "ContinuousAction"}, "policy_frequency": 15}  # +-5 m/s^2, not +-6
+    env = gymnasium.make("highway-v0", config=five)
+    env.reset(seed=0)
+    with pytest.raises(PlannerConfigError, match="ranges"):
         PlannerDriver().reset(env)
 
 
@@ -298,7 +303,7 @@ def test_a_stopped_ego_backs_off_a_leader_reversing_into_it() -> None:
     driver = PlannerDriver()
     driver.reset(env)
     action = driver.act(env)
-    accel = (action[0] + 1.0) / 2.0 * 10.0 - 5.0
+    accel = (action[0] + 1.0) / 2.0 * 12.0 - 6.0  # the +-6 m/s^2 range of highway_config
     assert accel == pytest.approx(driver.config.tracking.speed_gain * -1.5)
     assert driver.stats.reverse_steps == 1 and driver.stats.jam_switches == 1
     other.speed = 0.0

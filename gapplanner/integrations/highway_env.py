@@ -55,6 +55,10 @@ GapSelector = Callable[[PlanResult], GapId | None]
 GREEDY_TIE_TOLERANCE = 0.05
 """Mean speeds within this of the best are ties for :func:`greedy_gap` [m/s]."""
 
+HIGHWAY_ACC_MAX = 6.0
+"""Acceleration bound of HighwayEnv's IDM vehicles (``IDMVehicle.ACC_MAX``) [m/s^2]: the ego's
+action range in :func:`highway_config`, so that both egos can brake as hard as the others."""
+
 HIGHWAY_SPEED_LIMIT = 30.0
 """Speed limit of ``highway-v0``'s lanes (``straight_road_network``) [m/s]; IDM targets are clipped to it."""
 
@@ -62,9 +66,9 @@ HIGHWAY_SPEED_LIMIT = 30.0
 def highway_planner_config() -> PlannerConfig:
     """The planner configuration for ``highway-v0``: desired speed = the lanes' speed limit
     (30 m/s, the IDM baseline's target), 150 m sensor range (a vehicle stopped after a crash is
-    seen more than a 30 m/s -> 0 braking distance ahead), braking planned to 4.5 m/s^2 of the
-    env's 5 m/s^2 (headroom for the tracking feedback); every other value the default."""
-    return PlannerConfig(desired_speed=HIGHWAY_SPEED_LIMIT, max_speed=33.0, max_decel=4.5, sensor_range=150.0)
+    seen more than a 30 m/s -> 0 braking distance ahead), braking planned to 5.5 m/s^2 of the
+    action's 6 m/s^2 (headroom for the tracking feedback); every other value the default."""
+    return PlannerConfig(desired_speed=HIGHWAY_SPEED_LIMIT, max_speed=33.0, max_decel=5.5, sensor_range=150.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -150,6 +154,8 @@ class DriverStats:
     """Replans where the chosen gap failed and its old trajectory was not clear."""
     planner_cpu_s: float = 0.0
     """Process CPU time inside the planner [s]."""
+    emergency_steps: int = 0
+    """Steps of full braking on the fallback with a leader inside the safe distance."""
     reverse_steps: int = 0
     """Steps driven by the reverse guard (``HighwayDriverConfig.reverse_guard_speed``)."""
     jam_switches: int = 0
@@ -168,6 +174,7 @@ class PlannerDriver:
         self.stats = DriverStats()
         self._planners: dict[tuple[int, bool], Planner] = {}
         self._jam = False
+        self._emergency = False
         self._frame = HighwayFrame()
         self._planner: Planner | None = None
         self._dt = 1.0 / 15.0
@@ -206,6 +213,17 @@ class PlannerDriver:
             )
         if cfg["action"].get("type") != "ContinuousAction":
             raise PlannerConfigError("action", f"must be ContinuousAction, got {cfg['action'].get('type')!r}")
+        tracking = self.config.tracking
+        ranges = (
+            tuple(env.unwrapped.action_type.acceleration_range),
+            tuple(env.unwrapped.action_type.steering_range),
+        )
+        wanted = ((-tracking.max_decel, tracking.max_accel), (-tracking.max_steering, tracking.max_steering))
+        if not np.allclose(np.array(ranges, dtype=float), np.array(wanted)):
+            raise PlannerConfigError(
+                "action",
+                f"acceleration and steering ranges {ranges} differ from the tracking config's {wanted}",
+            )
         n_lanes = int(cfg["lanes_count"])
         self._frame = HighwayFrame(n_lanes=n_lanes)
         for jam in (False, True):
@@ -216,6 +234,7 @@ class PlannerDriver:
                     planner_config = replace(planner_config, min_distance=d0)
                 self._planners[n_lanes, jam] = Planner(planner_config, self._frame.road)
         self._jam = False
+        self._emergency = False
         self._planner = self._planners[n_lanes, False]
         self._dt = 1.0 / float(cfg["policy_frequency"])
         self.stats = DriverStats()
@@ -233,6 +252,10 @@ class PlannerDriver:
             self._next_replan = self._time + self.config.replan_period
         assert self._trajectory is not None
         action = self._track(u.vehicle, self._trajectory, self._time - self._trajectory_start)
+        if self._emergency:
+            self.stats.emergency_steps += 1
+            self._accel_cmd = -self.config.tracking.max_decel
+            action[0] = -1.0
         backing = self._backing_leader_speed(u)
         if backing is not None:
             self.stats.reverse_steps += 1
@@ -262,6 +285,10 @@ class PlannerDriver:
         else:
             self._follow(ego, objects, self._chosen)
         self.stats.planner_cpu_s += time.process_time() - start
+        self._emergency = bool(self._trajectory is not None and self._trajectory.is_fallback) and (
+            _leader_gap(ego, objects)
+            < self.config.planner.min_distance + self.config.planner.time_headway * ego.speed
+        )
 
     def _decide(self, ego: EgoState, objects: list[ObjectState]) -> None:
         planner = self._require_planner()
@@ -378,6 +405,16 @@ class PlannerDriver:
         return normalised_action(accel, steering, tracking)
 
 
+def _leader_gap(ego: EgoState, objects: list[ObjectState]) -> float:
+    """Bumper gap to the nearest object ahead that overlaps the ego laterally [m]; inf if none."""
+    gaps = [
+        o.s - ego.s - 0.5 * (o.length + ego.length)
+        for o in objects
+        if o.s > ego.s and o.d is not None and abs(o.d - ego.d) < 0.5 * (o.width + ego.width)
+    ]
+    return min(gaps, default=math.inf)
+
+
 def _own_gap(result: PlanResult, ego: EgoState) -> GapPlan | None:
     """The reachable gap of the ego lane that contains the ego centre, if any."""
     for plan in result.gaps:
@@ -397,12 +434,13 @@ def highway_config(
     lanes_count: int = 4,
     frequency: int = 15,
 ) -> dict[str, Any]:
-    """A ``highway-v0`` config for the driver: ``ContinuousAction``, policy and simulation at
+    """A ``highway-v0`` config for the driver: ``ContinuousAction`` (acceleration range +-6
+    m/s^2, :data:`HIGHWAY_ACC_MAX`; steering +-pi/4), policy and simulation at
     ``frequency`` [Hz], a trivial observation (``AttributesObservation`` of the env time: the
     driver reads the road itself and HighwayEnv's ``Kinematics`` observation costs ~25 % of a
     step). Traffic: ``vehicles_count`` others spawned at ``vehicles_density``; duration [s]."""
     return {
-        "action": {"type": "ContinuousAction"},
+        "action": {"type": "ContinuousAction", "acceleration_range": [-HIGHWAY_ACC_MAX, HIGHWAY_ACC_MAX]},
         "observation": {"type": "AttributesObservation", "attributes": ["time"]},
         "simulation_frequency": frequency,
         "policy_frequency": frequency,

@@ -6,8 +6,10 @@ simulation frequency (``Vehicle.step``)::
     beta = atan(tan(delta) / 2),   x' = v cos(h + beta),   y' = v sin(h + beta),
     h' = v sin(beta) / (L / 2),    v' = a,
 
-with the action ``(a, delta)`` normalised from ``[-5, 5] m/s^2 x [-pi/4, pi/4] rad`` to
-``[-1, 1]^2``. The controllers (planner frame: ``d`` and headings positive to the left):
+with the action ``(a, delta)`` normalised from ``[-6, 6] m/s^2 x [-pi/4, pi/4] rad`` to
+``[-1, 1]^2`` (``highway_config`` sets the acceleration range to the +-6 m/s^2 that
+HighwayEnv's IDM vehicles may use, ``IDMVehicle.ACC_MAX``, instead of the default +-5).
+The controllers (planner frame: ``d`` and headings positive to the left):
 
 * **Longitudinal**: feed-forward of the planned acceleration plus proportional feedback on the
   speed and position errors, ``a = a_ref + k_v (v_ref - v) + k_s (s_ref - s)``, clipped to the
@@ -50,9 +52,9 @@ class TrackingConfig:
     """k_d: feedback on the lateral offset error [1/s]."""
     max_course: float = 0.35
     """Largest course angle (motion direction against the road) commanded [rad]."""
-    max_accel: float = 5.0
-    """Upper end of HighwayEnv's acceleration range (``ContinuousAction.ACCELERATION_RANGE``) [m/s^2]."""
-    max_decel: float = 5.0
+    max_accel: float = 6.0
+    """Upper end of the env's acceleration range (``highway_config``: ``IDMVehicle.ACC_MAX``) [m/s^2]."""
+    max_decel: float = 6.0
     """Lower end of the acceleration range, as a positive number [m/s^2]."""
     max_steering: float = math.pi / 4
     """Half-width of HighwayEnv's steering range (``ContinuousAction.STEERING_RANGE``) [rad]."""

@@ -87,6 +87,7 @@ class EpisodeMetrics:
     planner_cpu_s: float = 0.0
     planner_jam_switches: int = 0
     planner_reverse_steps: int = 0
+    planner_emergency_steps: int = 0
     ego_speed_at_crash: float = math.nan
     """Ego speed along the road at the crash [m/s]; NaN without one."""
     partner_speed_at_crash: float = math.nan
@@ -215,6 +216,7 @@ def run_episode(
         planner_cpu_s=stats.planner_cpu_s if stats else 0.0,
         planner_jam_switches=stats.jam_switches if stats else 0,
         planner_reverse_steps=stats.reverse_steps if stats else 0,
+        planner_emergency_steps=stats.emergency_steps if stats else 0,
         ego_speed_at_crash=crash.ego_speed,
         partner_speed_at_crash=crash.partner_speed,
     )
