@@ -21,7 +21,6 @@ commits). Two pools drive runners for the driver's loop (``rlselect.collect``):
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import json
 import os
 import sys
@@ -86,31 +85,15 @@ def _node_id() -> str:
     return node
 
 
-def factory_import_root(spec: str) -> str | None:
-    """The folder the driver imports the env factory ``"module:function"`` from (the folder
-    holding its top-level module or package), or None if it cannot be found."""
-    try:
-        found = importlib.util.find_spec(spec.partition(":")[0].split(".")[0])
-    except (ImportError, ValueError):
-        return None
-    if found is None or not found.origin or not os.path.isabs(found.origin):
-        return None  # not a file: built in, frozen, or a namespace package
-    path = Path(found.origin).resolve()
-    return str(path.parent.parent if path.name == "__init__.py" else path.parent)
-
-
 class EpisodeRunner:
     """One simulator: builds its environment on first use, runs episode tasks.
 
-    ``import_root`` (:func:`factory_import_root`) is appended to ``sys.path`` when missing, so a
-    Ray worker imports the env factory from where the driver found it (a module next to a
-    test, as ``multiprocessing``'s spawn start method passed the parent's path); an entry that
-    does not exist on this node is ignored by the import system.
+    The env factory ``"module:function"`` must import in the Ray worker as it does in the driver:
+    an installed package, or a module on ``PYTHONPATH``, which local Ray workers inherit from the
+    driver's environment (on a cluster: set on every node, or Ray's ``runtime_env``).
     """
 
-    def __init__(self, config_json: str, root: str, import_root: str | None = None) -> None:
-        if import_root and import_root not in sys.path:
-            sys.path.append(import_root)
+    def __init__(self, config_json: str, root: str) -> None:
         self.config = config_from_json(config_json)
         self.root = Path(root)
         self.env: EnvLike | None = None
@@ -264,7 +247,7 @@ class RayPool:
             max_task_retries=0,
             concurrency_groups={"episode": 1, "monitor": 1},
         )(EpisodeRunner)
-        args = (_config_json(self.config), self.config.out, factory_import_root(self.config.env_factory))
+        args = (_config_json(self.config), self.config.out)
         self.slots = [
             _Slot(actor=remote.options(scheduling_strategy="SPREAD").remote(*args)) for _ in range(self.size)
         ]

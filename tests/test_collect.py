@@ -858,10 +858,8 @@ def test_a_simulator_reports_its_outcomes_and_progress_without_raising(tmp_path:
     env rebuilt for the next task), an env that cannot be built (``fatal``), its progress."""
     import json as json_module
 
-    from rlselect.simulators import EpisodeRunner, factory_import_root
+    from rlselect.simulators import EpisodeRunner
 
-    assert factory_import_root(FAKE) == str(Path(__file__).resolve().parent)
-    assert factory_import_root("rlselect.collect:make_sumo_env") == str(Path(__file__).resolve().parents[1])
     bad = episode_task(_config(tmp_path, 1), 1)
     config = _config(tmp_path / "ds", 10, env_overrides={"raise_episode_seed": bad.seed})
     runner = EpisodeRunner(json_module.dumps(config.to_dict()), str(tmp_path / "ds"))
