@@ -13,8 +13,8 @@ reached, the run ends (collision, no trajectory) or ``--max-seconds`` have passe
 
 Both driven trajectories are judged by the same code, ``gapplanner.integrations.commonroad_check``
 (the drivability checker: collision with every recorded obstacle over the whole run, road
-boundary, KS feasibility for the BMW 320i, goal region), run in this interpreter when the checker
-imports here, else in ``--peer-python``. The same code computes, per run, the RMS longitudinal
+boundary, KS feasibility for the BMW 320i, goal region), in this interpreter (``.venv``;
+``--peer-python`` only runs the peer planner). The same code computes, per run, the RMS longitudinal
 and lateral jerk (finite differences of speed and of speed x yaw rate), the minimum distance
 between the ego's and any obstacle's rectangle, the minimum time-to-collision to any obstacle
 whose rectangle overlaps the ego's lateral extent (ahead or behind, closing speed along the ego's
@@ -36,7 +36,6 @@ import os
 import platform
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -44,7 +43,6 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-CHECK_MODULE = "gapplanner.integrations.commonroad_check"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -164,43 +162,17 @@ def cycle_stats(cycle_s: list[float]) -> dict[str, float]:
 # ----------------------------------------------------------------------------- runs
 
 
-def checker_here() -> bool:
-    """Whether the drivability checker imports in this interpreter."""
-    from gapplanner.integrations.commonroad_check import CheckerUnavailableError, _checker
+def judge(scenario_path: Path, record: dict[str, Any]) -> dict[str, Any]:
+    """The drivability checker's report of ``record``, in this interpreter."""
+    from dataclasses import asdict
 
-    try:
-        _checker()
-    except CheckerUnavailableError:
-        return False
-    return True
+    from gapplanner.integrations.commonroad_check import check_run
 
-
-def judge(scenario_path: Path, record: dict[str, Any], python: str | None, workdir: Path) -> dict[str, Any]:
-    """The check report of ``record`` (in-process when ``python`` is None)."""
-    if python is None:
-        from dataclasses import asdict
-
-        from gapplanner.integrations.commonroad_check import check_run
-
-        report = check_run(str(scenario_path), record)
-        out = asdict(report)
-        out["messages"] = list(report.messages)
-        out["success"] = report.success
-        return out
-    run_file = workdir / "run.json"
-    run_file.write_text(json.dumps(record))
-    done = subprocess.run(
-        [python, "-m", CHECK_MODULE, str(scenario_path), str(run_file)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=False,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-    )
-    if done.returncode != 0:
-        return {"success": False, "error": done.stderr.strip().splitlines()[-1:]}
-    result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
-    return result
+    report = check_run(str(scenario_path), record)
+    out = asdict(report)
+    out["messages"] = list(report.messages)
+    out["success"] = report.success
+    return out
 
 
 def run_ours(scenario: Any, problems: Any, args: argparse.Namespace) -> dict[str, Any]:
@@ -293,32 +265,30 @@ def main(argv: list[str] | None = None) -> int:
     if not paths:
         print(f"error: no scenario under {args.data} matches {args.scenarios}", file=sys.stderr)
         return 2
-    checker = None if checker_here() else args.peer_python
     params, _ = vehicle_parameters(2)
     ego = (params.length, params.width)
     per_scenario: dict[str, Any] = {}
     ours_cycles: list[float] = []
     ours_plans: list[float] = []
     peer_cycles: list[float] = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for path in paths:
-            scenario, problems = CommonRoadFileReader(str(path)).open()
-            name = path.name.removesuffix(".cr.xml")
-            ours = run_ours(scenario, problems, args)
-            ours_cycles += ours["cycle_s"]
-            ours_plans += ours["plan_s"]
-            entry = {"ours": summary(scenario, ours, judge(path, ours, checker, Path(tmp)), ego)}
-            if not args.no_peer:
-                peer = run_peer(path, args)
-                peer_cycles += peer.get("cycle_s", [])
-                verdict = judge(path, peer, checker, Path(tmp)) if len(peer["states"]) >= 2 else {}
-                entry["peer"] = summary(scenario, peer, verdict, ego)
-            per_scenario[name] = entry
-            print(
-                f"{name}: ours {entry['ours']['success']}"
-                + (f", peer {entry['peer']['success']}" if "peer" in entry else ""),
-                file=sys.stderr,
-            )
+    for path in paths:
+        scenario, problems = CommonRoadFileReader(str(path)).open()
+        name = path.name.removesuffix(".cr.xml")
+        ours = run_ours(scenario, problems, args)
+        ours_cycles += ours["cycle_s"]
+        ours_plans += ours["plan_s"]
+        entry = {"ours": summary(scenario, ours, judge(path, ours), ego)}
+        if not args.no_peer:
+            peer = run_peer(path, args)
+            peer_cycles += peer.get("cycle_s", [])
+            verdict = judge(path, peer) if len(peer["states"]) >= 2 else {}
+            entry["peer"] = summary(scenario, peer, verdict, ego)
+        per_scenario[name] = entry
+        print(
+            f"{name}: ours {entry['ours']['success']}"
+            + (f", peer {entry['peer']['success']}" if "peer" in entry else ""),
+            file=sys.stderr,
+        )
     n = len(per_scenario)
     result: dict[str, Any] = {
         "benchmark": "bench_commonroad",
@@ -326,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
         "replan_period_s": args.replan_period,
         "max_seconds": args.max_seconds,
         "vehicle": "KS model, VehicleType.BMW_320i (both planners)",
-        "checker_python": checker or sys.executable,
+        "checker_python": sys.executable,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "commit": _commit(),
         "ours_success_rate": sum(e["ours"]["success"] for e in per_scenario.values()) / n,

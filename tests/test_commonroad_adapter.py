@@ -1,8 +1,7 @@
 """The CommonRoad adapter: road building, perception, the KS ego, the closed loop and the checks.
 
-The scenarios are in ``tests/data/commonroad/`` (README there). The drivability checker's
-verdicts need ``commonroad-io<2026`` (``CheckerUnavailableError`` otherwise): those tests run it
-in ``.venv-peer`` (``make peer-venv``) when that environment exists, and are skipped otherwise.
+The scenarios are in ``tests/data/commonroad/`` (README there). The drivability checker runs
+in process (``commonroad-io<2026``, as pyproject pins it): its tests never skip.
 """
 
 from __future__ import annotations
@@ -12,6 +11,7 @@ import itertools
 import json
 import math
 import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -33,7 +33,8 @@ from gapplanner.integrations.commonroad import (
     perceive,
 )
 from gapplanner.integrations.commonroad_check import (
-    CheckerUnavailableError,
+    check_reference,
+    check_run,
     check_solution,
     solution_from_states,
     write_solution,
@@ -51,7 +52,6 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data" / "commonroad"
 EXID = DATA / "DEU_AachenBrand-1_431052_T-1127.cr.xml"
 HIGHD = DATA / "DEU_LocationAUpper26-1_261805_T-1880.cr.xml"
-PEER_PYTHON = ROOT / ".venv-peer" / "bin" / "python"
 CHECK_MODULE = "gapplanner.integrations.commonroad_check"
 
 
@@ -234,82 +234,48 @@ def test_solution_is_written_as_commonroad_xml(exid_run: tuple, tmp_path: Path) 
     assert back.trajectory.state_list[-1].velocity == pytest.approx(run.states[-1].velocity)
 
 
-def _checker_works() -> bool:
-    try:
-        from gapplanner.integrations.commonroad_check import _checker
+def test_drivability_checker_accepts_the_reference_and_our_exid_run(exid_run: tuple) -> None:
+    scenario, problems, run = exid_run
+    reference = check_reference(str(EXID), str(EXID.with_name(EXID.name.replace(".cr.xml", ".solution.xml"))))
+    assert reference.success, reference.messages
+    problem_id = next(iter(problems.planning_problem_dict))
+    report = check_solution(
+        scenario, problems, solution_from_states(scenario, problem_id, run.as_json()["states"])
+    )
+    assert report.success, report.messages
+    assert (report.collision_free, report.road_compliant, report.feasible, report.goal_reached) == (
+        True,
+        True,
+        True,
+        True,
+    )
 
-        _checker()
-        return True
-    except CheckerUnavailableError:
-        return False
+
+def test_drivability_checker_flags_a_run_that_leaves_the_road(exid_run: tuple) -> None:
+    _, _, run = exid_run
+    record = run.as_json()
+    for i, state in enumerate(record["states"][1:], start=1):
+        state["y"] += 4.0 * i  # drifts sideways off the carriageway (40 m in 2 s), infeasibly fast
+    report = check_run(str(EXID), record)
+    assert report.success is False
+    assert report.feasible is False
+    assert report.road_compliant is False
 
 
-def _peer_check(scenario: Path, run_file: Path, *extra: str) -> dict[str, object]:
+def test_checker_command_line_judges_a_run_file(exid_run: tuple, tmp_path: Path) -> None:
+    _, _, run = exid_run
+    run_file = tmp_path / "run.json"
+    run_file.write_text(json.dumps(run.as_json()))
     out = subprocess.run(
-        [
-            str(PEER_PYTHON),
-            "-m",
-            "gapplanner.integrations.commonroad_check",
-            str(scenario),
-            str(run_file),
-            *extra,
-        ],
+        [sys.executable, "-m", CHECK_MODULE, str(EXID), str(run_file)],
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=120,
         check=True,
     )
-    result: dict[str, object] = json.loads(out.stdout.strip().splitlines()[-1])
-    return result
-
-
-needs_checker = pytest.mark.skipif(
-    not (_checker_works() or PEER_PYTHON.exists()),
-    reason="the drivability checker needs commonroad-io<2026 (make peer-venv)",
-)
-
-
-@needs_checker
-def test_drivability_checker_accepts_the_reference_and_our_exid_run(exid_run: tuple, tmp_path: Path) -> None:
-    scenario, problems, run = exid_run
-    if _checker_works():
-        problem_id = next(iter(problems.planning_problem_dict))
-        report = check_solution(
-            scenario, problems, solution_from_states(scenario, problem_id, run.as_json()["states"])
-        )
-        assert report.success, report.messages
-        return
-    reference = _peer_check(
-        EXID, EXID.with_name(EXID.name.replace(".cr.xml", ".solution.xml")), "--reference"
-    )
-    assert reference["success"] is True
-    run_file = tmp_path / "run.json"
-    run_file.write_text(json.dumps(run.as_json()))
-    ours = _peer_check(EXID, run_file)
-    assert ours == {
-        **ours,
-        "collision_free": True,
-        "road_compliant": True,
-        "feasible": True,
-        "goal_reached": True,
-    }
-    assert ours["success"] is True
-
-
-@needs_checker
-def test_drivability_checker_flags_a_run_that_leaves_the_road(exid_run: tuple, tmp_path: Path) -> None:
-    _, _, run = exid_run
-    record = run.as_json()
-    for i, state in enumerate(record["states"][1:], start=1):
-        state["y"] += 0.5 * i  # drifts sideways off the carriageway, infeasibly fast
-    run_file = tmp_path / "bad.json"
-    run_file.write_text(json.dumps(record))
-    if _checker_works():
-        pytest.skip("covered by the in-process check")
-    report = _peer_check(EXID, run_file)
-    assert report["success"] is False
-    assert report["feasible"] is False
+    verdict = json.loads(out.stdout.strip().splitlines()[-1])
+    assert verdict["success"] is True and verdict["collision_free"] is True
 
 
 def test_observe_is_ego_state_and_perceive_in_one_projection() -> None:

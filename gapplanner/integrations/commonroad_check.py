@@ -6,7 +6,9 @@ by default; ``CostFunction.SM1``); :func:`check_solution` runs the checks of
 ``commonroad_dc.feasibility.solution_checker`` one by one and reports each:
 
 * ``collision_free``: the ego's occupancy over the whole run against every recorded obstacle;
-* ``road_compliant``: against the road boundary built from the lanelet network;
+* ``road_compliant``: against the road boundary built from the lanelet network (the checker's
+  triangulated boundary when the non-free ``triangle`` package is installed, else the checker's
+  ``obb_rectangles`` boundary: :func:`boundary_collision`);
 * ``feasible``: every state transition reconstructable with the KS model's inputs
   (``trajectory_feasibility``);
 * ``goal_reached``: a state in the planning problem's goal region (position, orientation,
@@ -14,12 +16,12 @@ by default; ``CostFunction.SM1``); :func:`check_solution` runs the checks of
 * ``starts_at_initial_state``: the first state is the planning problem's initial state.
 
 ``commonroad-drivability-checker`` 2025.x imports ``commonroad.geometry.shape``, which
-``commonroad-io`` 2026.1 no longer has: with that pair :func:`check_solution` raises
-:class:`CheckerUnavailableError` (``commonroad-io<2026`` works, e.g. in ``.venv-peer``). The
-command line judges a run's JSON (the format of ``DrivenRun.as_json`` and
-``benchmarks/peer_reactive.py``) in whatever environment it runs::
+``commonroad-io`` 2026.1 no longer has; the project pins ``commonroad-io<2026``, so the checker
+imports in the project's environment (with 2026.1 :func:`check_solution` raises
+:class:`CheckerUnavailableError`). The command line judges a run's JSON (the format of
+``DrivenRun.as_json`` and ``benchmarks/peer_reactive.py``)::
 
-    .venv-peer/bin/python -m gapplanner.integrations.commonroad_check SCENARIO.cr.xml RUN.json
+    .venv/bin/python -m gapplanner.integrations.commonroad_check SCENARIO.cr.xml RUN.json
 """
 
 from __future__ import annotations
@@ -52,6 +54,9 @@ class CheckReport:
     starts_at_initial_state: bool
     messages: tuple[str, ...] = ()
     """Why a check failed (the checker's exception text)."""
+    road_boundary: str = "triangulation"
+    """How ``road_compliant`` was judged: "triangulation" (``solution_checker.boundary_collision``,
+    needs the ``triangle`` package) or "obb_rectangles" (:func:`boundary_collision`)."""
 
     @property
     def success(self) -> bool:
@@ -71,9 +76,35 @@ def _checker() -> Any:
     except ImportError as error:  # e.g. commonroad-io 2026 without commonroad.geometry.shape
         raise CheckerUnavailableError(
             f"commonroad-drivability-checker does not import next to this commonroad-io ({error}); "
-            "use commonroad-io<2026 (make peer-venv builds such an environment)"
+            "use commonroad-io<2026 (as pyproject pins it)"
         ) from error
     return solution_checker
+
+
+def triangle_available() -> bool:
+    """Whether the ``triangle`` package (non-free licence) imports: the checker's own road
+    boundary check triangulates the road with it."""
+    try:
+        importlib.import_module("triangle")
+    except ImportError:
+        return False
+    return True
+
+
+def boundary_collision(scenario: Any, planning_problem_set: Any, solution: Any) -> bool:
+    """Whether an ego of ``solution`` leaves the road: its occupancy over the run against the
+    road boundary of ``commonroad_dc.boundary.boundary.create_road_boundary_obstacle`` with
+    ``method="obb_rectangles"`` (oriented rectangles over the contours of the union of all
+    lanelets; no ``triangle`` needed). The drivability checker's own
+    ``solution_checker.boundary_collision`` triangulates the area outside the road instead."""
+    sc = _checker()
+    boundary_module = importlib.import_module("commonroad_dc.boundary.boundary")
+    _, boundary = boundary_module.create_road_boundary_obstacle(scenario, method="obb_rectangles")
+    for pp_solution in solution.planning_problem_solutions:
+        ego = sc._create_pp_solution_collision_object(planning_problem_set, pp_solution, scenario.dt)
+        if boundary.collide(ego):
+            return True
+    return False
 
 
 def solution_from_states(
@@ -146,9 +177,11 @@ def check_solution(scenario: Any, planning_problem_set: Any, solution: Any) -> C
             messages.append(f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}")
             return False
 
+    official = triangle_available()
+    road = sc.boundary_collision if official else boundary_collision
     return CheckReport(
         collision_free=passes(lambda: not sc.obstacle_collision(scenario, planning_problem_set, solution)),
-        road_compliant=passes(lambda: not sc.boundary_collision(scenario, planning_problem_set, solution)),
+        road_compliant=passes(lambda: not road(scenario, planning_problem_set, solution)),
         feasible=passes(
             lambda: all(
                 r[0] for r in sc.solution_feasible(solution, scenario.dt, planning_problem_set).values()
@@ -157,6 +190,7 @@ def check_solution(scenario: Any, planning_problem_set: Any, solution: Any) -> C
         goal_reached=passes(lambda: sc.goal_reached(scenario, planning_problem_set, solution)),
         starts_at_initial_state=passes(lambda: sc.starts_at_correct_state(solution, planning_problem_set)),
         messages=tuple(messages),
+        road_boundary="triangulation" if official else "obb_rectangles",
     )
 
 
