@@ -290,3 +290,68 @@ def test_observe_is_ego_state_and_perceive_in_one_projection() -> None:
     alone = ego_state(route, centre, math.pi, 20.0, 0.5, params, 0.1)
     assert ego == alone
     assert objects == perceive(table, route, 12, centre, alone.s, 80.0)
+
+
+# --------------------------------------------------------------------------- curved roads
+
+
+def _arc_scenario(radius: float, speed: float, goal_speeds: tuple[float, float]) -> tuple[object, object]:
+    """Two same-direction lanelets (3.5 m) along a left-turning arc of ``radius`` [m] over 60
+    degrees, the ego at ``speed`` [m/s] in the right one, 30 m in; the goal asks for
+    ``goal_speeds`` [m/s] from 5 s on."""
+    from commonroad.common.util import Interval
+    from commonroad.planning.goal import GoalRegion
+    from commonroad.planning.planning_problem import PlanningProblem, PlanningProblemSet
+    from commonroad.scenario.lanelet import Lanelet
+    from commonroad.scenario.scenario import Scenario
+    from commonroad.scenario.state import CustomState, InitialState
+
+    theta = np.radians(np.arange(0.0, 60.01, 0.5))
+
+    def line(r: float) -> np.ndarray:
+        return np.c_[r * np.sin(theta), radius - r * np.cos(theta)]
+
+    w = 3.5
+    right = Lanelet(line(radius + w), line(radius + 0.5 * w), line(radius), 1, adjacent_left=2,
+                    adjacent_left_same_direction=True)  # fmt: skip
+    left = Lanelet(line(radius + 2 * w), line(radius + 1.5 * w), line(radius + w), 2, adjacent_right=1,
+                   adjacent_right_same_direction=True)  # fmt: skip
+    scenario = Scenario(dt=0.1)
+    scenario.add_objects([right, left])
+    start = line(radius + 0.5 * w)[int(np.searchsorted(radius * theta, 30.0))]
+    heading = 30.0 / radius
+    init = InitialState(position=start, orientation=heading, velocity=speed, time_step=0, yaw_rate=0.0,
+                        slip_angle=0.0, acceleration=0.0)  # fmt: skip
+    goal = GoalRegion([CustomState(time_step=Interval(50, 200), velocity=Interval(*goal_speeds))])
+    return scenario, PlanningProblemSet([PlanningProblem(1, init, goal)])
+
+
+def test_the_exid_route_is_a_curved_road_with_the_curvature_check_live() -> None:
+    from gapplanner.curved_road import CurvedRoad
+
+    scenario, problems = _open(EXID)
+    route = build_route_road(scenario, problems)
+    assert isinstance(route.road, CurvedRoad) and not route.road.is_straight
+    s = np.linspace(0.0, route.reference.length, 500)
+    assert 0.0 < float(np.abs(route.road.curvature(s)).max()) < 1.0e-3  # smoothed map noise
+    run = drive(scenario, problems, config=DriveConfig(max_seconds=0.4, keep_plans=True))
+    assert run.plans[0][1].road is run.route.road and not run.route.road.is_straight
+
+
+def test_a_candidate_too_fast_for_the_curve_is_rejected_for_curvature() -> None:
+    """Radius 300 m at 30 m/s: 3 m/s^2 centripetal > max_lat_accel 1.5 m/s^2, so no gap is
+    reachable and the reason is "curvature"; at 12 m/s (0.5 m/s^2) the own lane is reachable."""
+    fast = drive(
+        *_arc_scenario(300.0, 30.0, (28.0, 32.0)), config=DriveConfig(max_seconds=0.2, keep_plans=True)
+    )
+    assert not fast.route.road.is_straight
+    np.testing.assert_allclose(fast.route.road.curvature(np.array([50.0, 100.0])), 1.0 / 300.0, rtol=5e-2)
+    _, result, choice = fast.plans[0]
+    assert result.gaps and not result.reachable and choice is None
+    assert "curvature" in {g.reason for g in result.gaps}
+    slow = drive(
+        *_arc_scenario(300.0, 12.0, (10.0, 14.0)), config=DriveConfig(max_seconds=0.2, keep_plans=True)
+    )
+    _, result, choice = slow.plans[0]
+    own = [g for g in result.reachable if g.gap.lane == result.ego_lane]
+    assert own and choice is not None

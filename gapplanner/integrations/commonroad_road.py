@@ -2,28 +2,38 @@
 perceives of a CommonRoad scenario at one time step.
 
 Road (an approximation): the route is the chain of lanelets from the ego's lanelet along
-successors towards the goal (one predecessor chain behind it); its centre line, moved right by
+successors towards the goal (one predecessor chain behind it); its centre line, as a
+:class:`~gapplanner.reference_path.ReferencePath` smoothed over :data:`CENTRE_SMOOTHING` (the
+recorded maps' polylines wiggle by centimetres, which would read as curvature), moved right by
 ``(k + 1/2) w`` (``k`` same-direction lanelets to the right of the ego's lanelet, ``w`` the
-median lanelet width of the chain), is the reference line: the right edge of lane 0. Lane ``j``
-exists along a chain lanelet when that lanelet has a same-direction neighbour ``j - k`` lanes to
-its side; where it does not, :func:`perceive` adds a virtual standing obstacle closing it. Lanes
-right of the ego lanelet's rightmost neighbour (a ramp that starts later) are not represented.
+median lanelet width of the chain), is the reference path: the right edge of lane 0 of a
+:class:`~gapplanner.curved_road.CurvedRoad`. So the planner's curvature check (lateral
+acceleration ``kappa s_dot^2 (1 - kappa d) + d_ddot`` and path curvature,
+:mod:`gapplanner.curvature`) applies on a curved route. Lane ``j`` exists along a chain lanelet
+when that lanelet has a same-direction neighbour ``j - k`` lanes to its side; the road's
+``lane_extents`` are each lane's first to last such ``s`` (unbounded where the lane runs to an
+end of the route: no wall where the map ends), and :func:`perceive` adds the road's
+``lane_boundary_obstacles`` (trimmed clear of the ego and the vehicles) before and after them,
+and a standing obstacle over any stretch inside them where the lane is missing. Lanes right of
+the ego lanelet's rightmost neighbour (a ramp that starts later) are not represented.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from gapplanner.curved_road import CurvedRoad
 from gapplanner.errors import PlannerInputError
 from gapplanner.integrations.commonroad_vehicle import VehicleParameters
 from gapplanner.records import EgoState, ObjectState
 from gapplanner.reference_path import ReferencePath
-from gapplanner.road import StraightRoad
 
 FloatArray = NDArray[np.float64]
 
@@ -31,6 +41,10 @@ BEHIND = 100.0
 """Route length kept behind the ego's lanelet, so vehicles behind it are seen [m]."""
 AHEAD = 400.0
 """Route length added past the goal lanelet (or past the ego without a goal position) [m]."""
+CENTRE_SMOOTHING = 80.0
+"""Smoothing wavelength of the route's centre line [m] (``ReferencePath.from_polyline``'s
+``smoothing``): on the exiD routes it moves the line by at most 0.1 m and turns the polylines'
+curvature noise (up to 3.8e-3 1/m, i.e. 3.8 m/s^2 at 32 m/s) into the road's (below 6e-4 1/m)."""
 
 
 class CommonRoadInputError(PlannerInputError):
@@ -43,8 +57,8 @@ class RouteRoad:
 
     reference: ReferencePath
     """Right edge of lane 0: ``s`` runs along it, ``d`` is the offset to its left [m]."""
-    road: StraightRoad
-    """Lanes of equal width in the (s, d) frame, 0 the rightmost."""
+    road: CurvedRoad
+    """Lanes of equal width in the (s, d) frame along ``reference``, 0 the rightmost."""
     lane_extents: tuple[tuple[tuple[float, float], ...], ...]
     """Per lane, the ``s`` intervals where it exists [m]."""
     lanelet_ids: tuple[int, ...]
@@ -221,7 +235,7 @@ def build_route_road(scenario: Any, planning_problem: Any) -> RouteRoad:
     )
     keep = np.concatenate([[True], np.hypot(*np.diff(centre, axis=0).T) > 1e-6])
     centre = centre[keep]
-    centre_path = ReferencePath.from_polyline(centre, resample_step=1.0)
+    centre_path = ReferencePath.from_polyline(centre, resample_step=1.0, smoothing=CENTRE_SMOOTHING)
     offset = (right_of_ego + 0.5) * lane_width
     knots = np.linspace(0.0, centre_path.length, max(2, math.ceil(centre_path.length) + 1))
     reference = ReferencePath.from_polyline(centre_path.to_cartesian(knots, -offset), resample_step=1.0)
@@ -248,7 +262,7 @@ def build_route_road(scenario: Any, planning_problem: Any) -> RouteRoad:
             else:
                 intervals.append([a * scale, b * scale])
         extents.append(tuple((a, b) for a, b in intervals))
-    road = StraightRoad(n_lanes=n_lanes, lane_width=lane_width)
+    road = CurvedRoad(reference, lane_width, tuple(_hull(e, reference.length) for e in extents))
     goal_lanes: tuple[int, ...] = ()
     goal_s: float | None = None
     if goal_xy is not None:
@@ -271,6 +285,13 @@ def build_route_road(scenario: Any, planning_problem: Any) -> RouteRoad:
         goal_s=goal_s,
         goal_length=goal_length,
     )
+
+
+def _hull(intervals: tuple[tuple[float, float], ...], length: float) -> tuple[float, float]:
+    """First to last ``s`` of a lane's intervals [m], unbounded at an end of the route (0 or
+    ``length``): the map ends there, not the lane."""
+    a, b = min(i[0] for i in intervals), max(i[1] for i in intervals)
+    return (-math.inf if a <= 1e-6 else a, math.inf if b >= length - 1e-6 else b)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -368,13 +389,13 @@ def perceive(
     route's lanes and moving along it, projected onto the road frame; plus virtual standing
     obstacles closing the lanes where they do not exist.
     """
-    closures = _closures(route, ego_s, sensor_range)
     r, idx = _near(table, time_step, ego_xy, sensor_range)
     if r is None or idx.size == 0:
-        return closures
+        return _closures(route, ego_s, sensor_range, [])
     s_all, d_all = route.reference.project(table.position[r, idx])
     heading = route.reference.heading(s_all)
-    return _objects(table, route, r, idx, s_all, d_all, heading, ego_s, sensor_range) + closures
+    objects = _objects(table, route, r, idx, s_all, d_all, heading, ego_s, sensor_range)
+    return objects + _closures(route, ego_s, sensor_range, objects)
 
 
 def observe(
@@ -394,11 +415,11 @@ def observe(
     s_all, d_all = route.reference.project(points)
     heading = route.reference.heading(s_all)
     state = _ego(route, float(s_all[0]), float(d_all[0]), float(heading[0]), ego, params)
-    closures = _closures(route, state.s, sensor_range)
     if r is None or idx.size == 0:
-        return state, closures
+        return state, _closures(route, state.s, sensor_range, (state,))
     objects = _objects(table, route, r, idx, s_all[1:], d_all[1:], heading[1:], state.s, sensor_range)
-    return state, objects + closures
+    around: list[EgoState | ObjectState] = [state, *objects]
+    return state, objects + _closures(route, state.s, sensor_range, around)
 
 
 def _near(
@@ -458,22 +479,19 @@ def _objects(
     return objects
 
 
-def _closures(route: RouteRoad, ego_s: float, sensor_range: float) -> list[ObjectState]:
-    """Standing virtual obstacles on every lane stretch within the range and the route that
-    does not exist (a lane that ends or starts along the route)."""
-    lo = max(ego_s - sensor_range, 0.0)  # the map ends where the route ends: no wall there
-    hi = min(ego_s + sensor_range, route.reference.length)
-    out: list[ObjectState] = []
+def _closures(
+    route: RouteRoad, ego_s: float, sensor_range: float, around: Sequence[EgoState | ObjectState]
+) -> list[ObjectState]:
+    """Standing virtual obstacles closing every lane where it does not exist within the sensor
+    window: the road's ``lane_boundary_obstacles`` before a lane starts and after it ends
+    (trimmed clear of the bodies in ``around``), and one over every stretch between two of a
+    lane's intervals (a lane that ends and starts again along the route)."""
+    lo, hi = ego_s - sensor_range, ego_s + sensor_range
+    out = route.road.lane_boundary_obstacles(lo, hi, around=around)
     for lane, intervals in enumerate(route.lane_extents):
-        gaps: list[tuple[float, float]] = []
-        cursor = lo
-        for a, b in sorted(intervals):
-            if a > cursor:
-                gaps.append((cursor, min(a, hi)))
-            cursor = max(cursor, b)
-        if cursor < hi:
-            gaps.append((cursor, hi))
-        for i, (a, b) in enumerate(gaps):
+        ordered = sorted(intervals)
+        for i, ((_, a), (b, _)) in enumerate(itertools.pairwise(ordered)):
+            a, b = max(a, lo), min(b, hi)
             if b - a < 0.5:
                 continue
             out.append(
