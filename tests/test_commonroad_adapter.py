@@ -355,3 +355,21 @@ def test_a_candidate_too_fast_for_the_curve_is_rejected_for_curvature() -> None:
     _, result, choice = slow.plans[0]
     own = [g for g in result.reachable if g.gap.lane == result.ego_lane]
     assert own and choice is not None
+
+
+def test_rear_threat_is_a_faster_follower_in_the_own_lane_within_the_ttc() -> None:
+    from gapplanner.integrations.commonroad import REAR_TTC, rear_threat
+    from gapplanner.records import EgoState, ObjectState
+
+    ego = EgoState(s=100.0, d=1.75, speed=10.0, length=4.5, width=1.8)
+
+    def follower(gap: float, speed: float, d: float = 1.75) -> ObjectState:
+        return ObjectState(id="f", s=100.0 - 4.5 - gap, d=d, speed=speed, length=4.5, width=1.8)
+
+    closing = 8.0  # m/s
+    assert rear_threat(ego, [follower(0.9 * REAR_TTC * closing, 10.0 + closing)], lane=0)
+    assert not rear_threat(ego, [follower(1.1 * REAR_TTC * closing, 10.0 + closing)], lane=0)
+    assert not rear_threat(ego, [follower(5.0, 9.0)], lane=0)  # slower: falls back
+    assert not rear_threat(ego, [follower(5.0, 30.0, d=5.25)], lane=0)  # the next lane
+    ahead = ObjectState(id="a", s=120.0, d=1.75, speed=30.0, length=4.5, width=1.8)
+    assert not rear_threat(ego, [ahead], lane=0)

@@ -20,13 +20,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from gapplanner.config import PlannerConfig
+from gapplanner.config import MAX_SPEED, PlannerConfig
 from gapplanner.errors import PlannerInputError
 from gapplanner.integrations.commonroad_road import (
     CommonRoadInputError,
@@ -61,6 +61,7 @@ __all__ = [
     "desired_speed",
     "drive",
     "perceive",
+    "rear_threat",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -74,6 +75,11 @@ ARRIVAL_SPEED_CHANGE = 2.0
 """Largest speed change the arrival timing makes to the plan's speed [m/s]."""
 BMW_320I = 2
 """CommonRoad vehicle type id of the default ego: BMW 320i (``VehicleType.BMW_320i``)."""
+REAR_TTC = 4.0
+"""A vehicle behind in the ego's lane closing in faster than this time to collision is a rear
+threat [s] (:func:`rear_threat`)."""
+ESCAPE_SPEED = 5.0
+"""While a rear threat lasts the planner's desired speed is this much above the goal's [m/s]."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -235,6 +241,24 @@ def _goal_speed_floor(problem: Any) -> float:
     return 0.0
 
 
+def rear_threat(ego: EgoState, objects: list[ObjectState], lane: int) -> bool:
+    """Whether a perceived vehicle behind the ego in its ``lane`` closes in with a time to
+    collision below :data:`REAR_TTC` (bumper gap over closing speed). Recorded traffic does not
+    react to the ego: a follower much faster than the ego (the goal's speed window below the
+    flow) drives into it, and the planner's gap checks hold the own lane's follower responsible
+    for its own gap."""
+    for obj in objects:
+        if obj.speed <= ego.speed or obj.s >= ego.s or obj.d is None:
+            continue
+        half = 0.5 * (ego.width + obj.width)
+        if abs(obj.d - ego.d) >= half or (obj.lane is not None and obj.lane != lane):
+            continue
+        gap = (ego.s - 0.5 * ego.length) - (obj.s + 0.5 * obj.length)
+        if gap < REAR_TTC * (obj.speed - ego.speed):
+            return True
+    return False
+
+
 def _goal_reached(problem: Any, state: DrivenState) -> bool:
     from commonroad.scenario.state import KSState
 
@@ -282,7 +306,9 @@ def drive(
     ``planner_config`` overrides the planner settings derived from ``config`` and the goal
     (horizon, time step, lane changes, desired and maximum speed, sensor range). In the last
     seconds before the goal the tracked speed is timed so that a state lands in the goal region
-    (:func:`_arrival_speed`).
+    (:func:`_arrival_speed`). While a vehicle behind closes in on the ego (:func:`rear_threat`)
+    a second planner, :data:`ESCAPE_SPEED` faster, plans instead (recorded traffic does not
+    brake for the ego).
 
     Raises:
         CommonRoadInputError: see :func:`build_route_road` and :func:`perceive`.
@@ -306,6 +332,15 @@ def drive(
             sensor_range=config.sensor_range,
         )
     planner = Planner(planner_config, route.road)
+    escape_speed = min(planner_config.desired_speed + ESCAPE_SPEED, MAX_SPEED)
+    escape = Planner(
+        replace(
+            planner_config,
+            desired_speed=escape_speed,
+            max_speed=min(max(planner_config.max_speed, escape_speed + 2.0), MAX_SPEED),
+        ),
+        route.road,
+    )
     chooser: Selector = selector if selector is not None else GreedySelector(goal_lanes=route.goal_lanes)
     dt = float(scenario.dt)
     replan_steps = max(1, round(config.replan_period / dt))
@@ -340,7 +375,8 @@ def drive(
             now = (centre, float(x[4]), float(x[3]), accel, lat_accel)
             ego, objects = observe(table, route, k, now, params, config.sensor_range)
             call_start = time.perf_counter()
-            result = _plan(planner, ego, objects, previous)
+            threatened = rear_threat(ego, objects, route.road.lane_of(ego.d))
+            result = _plan(escape if threatened else planner, ego, objects, previous)
             plans_s.append(time.perf_counter() - call_start)
             if result is None:  # a recorded vehicle drove into the ego
                 cycles.append(time.perf_counter() - start)
