@@ -373,3 +373,23 @@ def test_rear_threat_is_a_faster_follower_in_the_own_lane_within_the_ttc() -> No
     assert not rear_threat(ego, [follower(5.0, 30.0, d=5.25)], lane=0)  # the next lane
     ahead = ObjectState(id="a", s=120.0, d=1.75, speed=30.0, length=4.5, width=1.8)
     assert not rear_threat(ego, [ahead], lane=0)
+
+
+def test_the_tabulated_projection_matches_the_reference_path() -> None:
+    from gapplanner.integrations.commonroad_projection import RouteProjection
+
+    scenario, problems = _arc_scenario(300.0, 20.0, (18.0, 22.0))
+    route = build_route_road(scenario, problems)
+    exid = build_route_road(*_open(EXID))
+    highd = build_route_road(*_open(HIGHD))
+    assert route.projection is not None and exid.projection is not None and highd.projection is None
+    rng = np.random.default_rng(3)
+    for reference in (route.reference, exid.reference):
+        s = rng.uniform(-10.0, reference.length + 10.0, 400)  # beyond both ends too
+        d = rng.uniform(-3.0, 10.0, 400)
+        xy = reference.to_cartesian(s, d)
+        s_fast, d_fast, heading = RouteProjection.of(reference).project(xy)
+        s_exact, d_exact = reference.project(xy)
+        np.testing.assert_allclose(s_fast, s_exact, atol=1e-4)
+        np.testing.assert_allclose(d_fast, d_exact, atol=1e-4)
+        np.testing.assert_allclose(heading, reference.heading(s_exact), atol=1e-5)

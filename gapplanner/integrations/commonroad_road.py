@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from gapplanner.curved_road import CurvedRoad
 from gapplanner.errors import PlannerInputError
+from gapplanner.integrations.commonroad_projection import RouteProjection
 from gapplanner.integrations.commonroad_vehicle import VehicleParameters
 from gapplanner.records import EgoState, ObjectState
 from gapplanner.reference_path import ReferencePath
@@ -71,6 +72,17 @@ class RouteRoad:
     """``s`` of the goal position's centre [m]; ``None`` without one."""
     goal_length: float = math.inf
     """Extent of the goal position along ``s`` [m] (its vertices' ``s`` range; inf without one)."""
+    projection: RouteProjection | None = None
+    """The fast projection of a curved ``reference`` (``None``: a straight one, projected exactly)."""
+
+    def project(self, xy: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(s, d, heading)`` of the points ``xy`` (n, 2) [m] on ``reference``, each (n,):
+        exact on a straight reference, tabulated on a curved one (within 1e-5 m of
+        ``reference.project`` on the exiD routes; :mod:`~gapplanner.integrations.commonroad_projection`)."""
+        if self.projection is not None:
+            return self.projection.project(xy)
+        s, d = self.reference.project(xy)
+        return s, d, self.reference.heading(s)
 
     def lane_exists(self, lane: int, s: float) -> bool:
         """Whether ``lane`` exists at ``s`` [m]."""
@@ -284,6 +296,7 @@ def build_route_road(scenario: Any, planning_problem: Any) -> RouteRoad:
         goal_lanes=goal_lanes,
         goal_s=goal_s,
         goal_length=goal_length,
+        projection=None if reference.is_straight else RouteProjection.of(reference),
     )
 
 
@@ -392,8 +405,7 @@ def perceive(
     r, idx = _near(table, time_step, ego_xy, sensor_range)
     if r is None or idx.size == 0:
         return _closures(route, ego_s, sensor_range, [])
-    s_all, d_all = route.reference.project(table.position[r, idx])
-    heading = route.reference.heading(s_all)
+    s_all, d_all, heading = route.project(table.position[r, idx])
     objects = _objects(table, route, r, idx, s_all, d_all, heading, ego_s, sensor_range)
     return objects + _closures(route, ego_s, sensor_range, objects)
 
@@ -407,13 +419,12 @@ def observe(
     sensor_range: float,
 ) -> tuple[EgoState, list[ObjectState]]:
     """:func:`ego_state` and :func:`perceive` with one projection of the ego and the obstacles
-    (a projection call has a fixed cost of about a millisecond). ``ego`` is (centre (2,) [m],
+    (:meth:`RouteRoad.project`: a call has a fixed cost of 0.1 ms). ``ego`` is (centre (2,) [m],
     orientation [rad], speed [m/s], acceleration [m/s^2], lateral acceleration [m/s^2])."""
     centre = ego[0]
     r, idx = _near(table, time_step, centre, sensor_range)
     points = centre[None, :] if r is None else np.vstack([centre[None, :], table.position[r, idx]])
-    s_all, d_all = route.reference.project(points)
-    heading = route.reference.heading(s_all)
+    s_all, d_all, heading = route.project(points)
     state = _ego(route, float(s_all[0]), float(d_all[0]), float(heading[0]), ego, params)
     if r is None or idx.size == 0:
         return state, _closures(route, state.s, sensor_range, (state,))
@@ -520,10 +531,14 @@ def ego_state(
     lateral acceleration it is executing (the plan's at this time: a receding-horizon loop that
     restarted every plan at 0 would never stop a lateral motion)."""
     centre = np.asarray(centre_xy, dtype=np.float64)
-    s, d = route.reference.project(centre[None, :])
-    heading = float(route.reference.heading(s)[0])
+    s, d, heading = route.project(centre[None, :])
     return _ego(
-        route, float(s[0]), float(d[0]), heading, (centre, orientation, velocity, accel, lat_accel), params
+        route,
+        float(s[0]),
+        float(d[0]),
+        float(heading[0]),
+        (centre, orientation, velocity, accel, lat_accel),
+        params,
     )
 
 
