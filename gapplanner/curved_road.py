@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -23,9 +24,12 @@ from numpy.typing import ArrayLike
 from gapplanner._checks import is_int, is_real, plain
 from gapplanner.config import MAX_OBJECT_LENGTH
 from gapplanner.errors import PlannerConfigError, PlannerInputError
-from gapplanner.records import EgoState, ObjectState
+from gapplanner.records import EgoState, ObjectState, Trajectory
 from gapplanner.reference_path import ReferencePath
 from gapplanner.road import MAX_LANE_WIDTH, BoolArray, FloatArray, IntArray, StraightRoad
+
+if TYPE_CHECKING:
+    from gapplanner.frenet import CartesianTrajectory
 
 MIN_RADIUS_MARGIN = 0.9
 """The road's whole width must stay within this fraction of the smallest left-turn radius (so
@@ -160,6 +164,13 @@ class CurvedRoad:
             return False
         start, end = self.lane_extents[lane]
         return start <= s <= end
+
+    def cartesian(self, trajectory: Trajectory) -> CartesianTrajectory:
+        """A planned road-frame ``trajectory`` in the plane: t, x, y, heading, curvature, speed,
+        accel, each (N+1,) (:func:`gapplanner.frenet.trajectory_to_cartesian`)."""
+        from gapplanner.frenet import trajectory_to_cartesian  # scipy.interpolate only when needed
+
+        return trajectory_to_cartesian(self, trajectory)
 
     def lane_boundary_obstacles(
         self, s_min: float, s_max: float, around: Sequence[EgoState | ObjectState] = ()

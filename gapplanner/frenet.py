@@ -32,9 +32,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from gapplanner._checks import is_real
 from gapplanner.errors import PlannerInputError
+from gapplanner.records import Trajectory, check_trajectory
 
 if TYPE_CHECKING:
-    from gapplanner.records import Trajectory
     from gapplanner.reference_path import PathPoints, ReferencePath
 
 FloatArray = NDArray[np.float64]
@@ -251,8 +251,6 @@ def trajectory_to_cartesian(road: object, trajectory: Trajectory) -> CartesianTr
     Raises:
         PlannerInputError: naming the trajectory's array that is inconsistent, or ``road``.
     """
-    from gapplanner.validation import check_trajectory
-
     tr = check_trajectory("trajectory", trajectory)
     return frenet_to_cartesian(road, tr.t, tr.s, tr.speed, tr.accel, tr.d, tr.lat_speed, tr.lat_accel)
 

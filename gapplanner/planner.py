@@ -47,10 +47,11 @@ from gapplanner.records import (
     PlanResult,
     Trajectory,
     check_gap_id,
+    check_trajectory,
 )
 from gapplanner.road import Road, StraightRoad
 from gapplanner.solvers import SolverFactory, solver_factory
-from gapplanner.validation import check_trajectory, validate_inputs
+from gapplanner.validation import validate_inputs
 
 __all__ = ["LateralProfile", "LongitudinalProblems", "Planner"]
 
@@ -146,7 +147,7 @@ class Planner:
         Raises:
             PlannerInputError: bad input, naming the field: the ego and objects as in
                 :meth:`plan`, ``"trajectory.<array>"`` for a trajectory that is not finite or
-                whose arrays disagree in length (:func:`~gapplanner.validation.check_trajectory`),
+                whose arrays disagree in length (:func:`~gapplanner.records.check_trajectory`),
                 ``"elapsed"`` unless it is a number in ``[0, t[-1] - t[0]]``.
         """
         check_trajectory("trajectory", trajectory)

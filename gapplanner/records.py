@@ -312,11 +312,11 @@ class PlanResult:
             PlannerInputError: ``field="road"`` when no road was recorded or it has no reference
                 path, or naming the array of ``trajectory`` that is inconsistent.
         """
-        if self.road is None:
-            raise PlannerInputError("road", "this PlanResult records no road to convert with")
-        from gapplanner.frenet import trajectory_to_cartesian  # scipy.interpolate only when needed
-
-        return trajectory_to_cartesian(self.road, trajectory)
+        convert = getattr(self.road, "cartesian", None)
+        if convert is None:
+            raise PlannerInputError("road", "this PlanResult records no road that converts to Cartesian")
+        cartesian: CartesianTrajectory = convert(trajectory)
+        return cartesian
 
     def cartesian_to(self, gap_id: GapId) -> CartesianTrajectory:
         """:meth:`cartesian` of :meth:`trajectory_to` ``gap_id`` (the fallback when that gap is
@@ -326,3 +326,37 @@ class PlanResult:
             PlannerInputError: ``gap_id`` is not a well-formed :class:`GapId`, or as :meth:`cartesian`.
         """
         return self.cartesian(self.trajectory_to(gap_id))
+
+
+_TRAJECTORY_KNOT_FIELDS = ("t", "s", "d", "speed", "accel", "lat_speed", "lat_accel")
+_TRAJECTORY_INTERVAL_FIELDS = ("jerk", "lat_jerk")
+
+
+def check_trajectory(field: str, trajectory: object) -> Trajectory:
+    """``trajectory`` if it is a consistent :class:`Trajectory`: every array 1-D, finite and
+    numeric, ``K >= 2`` knots in every knot array, ``K - 1`` entries in ``jerk``/``lat_jerk``,
+    ``t`` strictly increasing.
+
+    Raises:
+        PlannerInputError: naming the array, e.g. ``"trajectory.s"``.
+    """
+    if not isinstance(trajectory, Trajectory):
+        raise PlannerInputError(field, f"must be a Trajectory, got {type(trajectory).__name__}")
+    k = None
+    for name in (*_TRAJECTORY_KNOT_FIELDS, *_TRAJECTORY_INTERVAL_FIELDS):
+        arr = np.asarray(getattr(trajectory, name))
+        where = f"{field}.{name}"
+        if arr.dtype.kind not in "iuf":
+            raise PlannerInputError(where, f"must be an array of numbers, got dtype {arr.dtype}")
+        if k is None:  # t
+            if arr.ndim != 1 or arr.shape[0] < 2:
+                raise PlannerInputError(where, f"must have shape (K,) with K >= 2 knots, got {arr.shape}")
+            k = arr.shape[0]
+        want = (k,) if name in _TRAJECTORY_KNOT_FIELDS else (k - 1,)
+        if arr.shape != want:
+            raise PlannerInputError(where, f"must have shape {want} like t, got {arr.shape}")
+        if not np.isfinite(arr).all():
+            raise PlannerInputError(where, "must be finite")
+    if not (np.diff(trajectory.t) > 0.0).all():
+        raise PlannerInputError(f"{field}.t", "must be strictly increasing")
+    return trajectory

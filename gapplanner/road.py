@@ -23,7 +23,8 @@ from gapplanner._checks import is_int, is_real, plain
 from gapplanner.errors import PlannerConfigError
 
 if TYPE_CHECKING:
-    from gapplanner.records import EgoState, ObjectState
+    from gapplanner.frenet import CartesianTrajectory
+    from gapplanner.records import EgoState, ObjectState, Trajectory
     from gapplanner.reference_path import ReferencePath
 
 MAX_LANE_WIDTH = 20.0
@@ -173,6 +174,13 @@ class StraightRoad:
     def lane_exists(self, lane: int, s: float) -> bool:
         """Whether ``lane`` exists at ``s`` [m]: every lane runs the whole road."""
         return self.is_lane(lane)
+
+    def cartesian(self, trajectory: Trajectory) -> CartesianTrajectory:
+        """A planned road-frame ``trajectory`` in the plane: t, x, y, heading, curvature, speed,
+        accel, each (N+1,) (:func:`gapplanner.frenet.trajectory_to_cartesian`)."""
+        from gapplanner.frenet import trajectory_to_cartesian  # scipy.interpolate only when needed
+
+        return trajectory_to_cartesian(self, trajectory)
 
     def lane_boundary_obstacles(
         self, s_min: float, s_max: float, around: Sequence[EgoState | ObjectState] = ()

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from gapplanner._checks import is_int, is_real, plain
 from gapplanner.config import MAX_ACCEL, MAX_OBJECT_LENGTH, MAX_SPEED, MAX_VEHICLE_SIZE
 from gapplanner.errors import PlannerInputError
-from gapplanner.records import EgoState, FloatArray, ObjectState, Trajectory
+from gapplanner.records import EgoState, FloatArray, ObjectState
 from gapplanner.road import Road, StraightRoad, lane_of_many, overlap_matrix
 
 _EGO_FIELDS = ("s", "d", "speed", "accel", "lat_speed", "lat_accel", "length", "width")
@@ -447,37 +447,3 @@ def objects_from_arrays(
         )
         for i in range(n)
     )
-
-
-_TRAJECTORY_KNOT_FIELDS = ("t", "s", "d", "speed", "accel", "lat_speed", "lat_accel")
-_TRAJECTORY_INTERVAL_FIELDS = ("jerk", "lat_jerk")
-
-
-def check_trajectory(field: str, trajectory: object) -> Trajectory:
-    """``trajectory`` if it is a consistent :class:`Trajectory`: every array 1-D, finite and
-    numeric, ``K >= 2`` knots in every knot array, ``K - 1`` entries in ``jerk``/``lat_jerk``,
-    ``t`` strictly increasing.
-
-    Raises:
-        PlannerInputError: naming the array, e.g. ``"trajectory.s"``.
-    """
-    if not isinstance(trajectory, Trajectory):
-        raise PlannerInputError(field, f"must be a Trajectory, got {type(trajectory).__name__}")
-    k = None
-    for name in (*_TRAJECTORY_KNOT_FIELDS, *_TRAJECTORY_INTERVAL_FIELDS):
-        arr = np.asarray(getattr(trajectory, name))
-        where = f"{field}.{name}"
-        if arr.dtype.kind not in "iuf":
-            raise PlannerInputError(where, f"must be an array of numbers, got dtype {arr.dtype}")
-        if k is None:  # t
-            if arr.ndim != 1 or arr.shape[0] < 2:
-                raise PlannerInputError(where, f"must have shape (K,) with K >= 2 knots, got {arr.shape}")
-            k = arr.shape[0]
-        want = (k,) if name in _TRAJECTORY_KNOT_FIELDS else (k - 1,)
-        if arr.shape != want:
-            raise PlannerInputError(where, f"must have shape {want} like t, got {arr.shape}")
-        if not np.isfinite(arr).all():
-            raise PlannerInputError(where, "must be finite")
-    if not (np.diff(trajectory.t) > 0.0).all():
-        raise PlannerInputError(f"{field}.t", "must be strictly increasing")
-    return trajectory

@@ -143,14 +143,6 @@ def cyclic_components(graph: Mapping[str, set[str]]) -> list[frozenset[str]]:
     return components
 
 
-KNOWN_CYCLES: tuple[frozenset[str], ...] = (
-    # gapplanner's function-local imports: records -> frenet (trajectory_to_cartesian) ->
-    # validation (check_trajectory) -> records. Remove the entry when the planner breaks it.
-    frozenset({"gapplanner.records", "gapplanner.frenet", "gapplanner.validation"}),
-)
-"""Cycles that exist and are to be broken; no other may appear (and rlselect and sim have none)."""
-
-
 def test_find_cycle_finds_a_cycle_and_accepts_a_dag() -> None:
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": set()}) is None
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
@@ -174,14 +166,8 @@ def test_the_project_import_graph_is_acyclic() -> None:
         inside = {m: {t for t in ts if t.split(".")[0] == package} for m, ts in graph.items()}
         cycle = find_cycle({m: ts for m, ts in inside.items() if m.split(".")[0] == package})
         assert cycle is None, f"import cycle in {package}: " + " -> ".join(cycle or [])
-    unknown = [sorted(c) for c in cyclic_components(graph) if c not in KNOWN_CYCLES]
-    assert not unknown, f"import cycles: {unknown}"
-
-
-def test_the_known_cycles_still_exist() -> None:
-    """A broken cycle leaves :data:`KNOWN_CYCLES`, so that it cannot come back unnoticed."""
-    components = cyclic_components(import_graph())
-    assert [sorted(c) for c in KNOWN_CYCLES if c not in components] == []
+    cycles = [sorted(c) for c in cyclic_components(graph)]
+    assert not cycles, f"import cycles: {cycles}"
 
 
 def test_packages_import_only_the_layers_below() -> None:
