@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import subprocess
 import tempfile
 import time
@@ -24,11 +25,19 @@ from rlselect.execution import Execution, ray_session
 def main() -> None:
     """Parse the options, run the evaluation once, print the JSON line."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--n-values", type=int, nargs="+", default=[20, 40])
-    parser.add_argument("--scenarios-per-n", type=int, default=2)
-    parser.add_argument("--episode-seconds", type=float, default=30.0)
+    parser.add_argument("--workers", type=int, default=2, help="Ray workers; 0 runs in process (default 2)")
+    parser.add_argument("--n-values", type=int, nargs="+", default=[20, 40], help="traffic densities")
+    parser.add_argument("--scenarios-per-n", type=int, default=2, help="random scenarios per density")
+    parser.add_argument("--episode-seconds", type=float, default=30.0, help="episode length [s]")
     args = parser.parse_args()
+    if args.workers < 0:
+        parser.error(f"--workers must be >= 0, got {args.workers}")
+    if any(n < 0 for n in args.n_values):
+        parser.error(f"--n-values must be >= 0, got {args.n_values}")
+    if args.scenarios_per_n < 1:
+        parser.error(f"--scenarios-per-n must be >= 1, got {args.scenarios_per_n}")
+    if not (math.isfinite(args.episode_seconds) and args.episode_seconds > 0):
+        parser.error(f"--episode-seconds must be > 0, got {args.episode_seconds}")
     plan = EvalPlan(
         agents=("random", "greedy"),
         n_values=tuple(args.n_values),

@@ -30,6 +30,37 @@ ERROR_CASES: dict[str, tuple[str, list[str], str]] = {
     "bench_env-sim-seconds-0": (B + "bench_env.py", ["--sim-seconds", "0"], "--sim-seconds must be > 0"),
     "bench_planner-scenes-0": (B + "bench_planner.py", ["--scenes", "0"], "--scenes must be >= 1"),
     "bench_planner-sizes-negative": (B + "bench_planner.py", ["--sizes", "-5"], "--sizes must be >= 0"),
+    "bench_commonroad-horizon-0": (B + "bench_commonroad.py", ["--horizon", "0"], "--horizon must be > 0"),
+    "bench_commonroad-data-missing": (
+        B + "bench_commonroad.py",
+        ["--data", "{tmp}/missing", "--no-peer"],
+        "is not a folder",
+    ),
+    "bench_evaluate-workers-negative": (
+        B + "bench_evaluate.py",
+        ["--workers", "-1"],
+        "--workers must be >= 0",
+    ),
+    "bench_evaluate-scenarios-0": (
+        B + "bench_evaluate.py",
+        ["--scenarios-per-n", "0"],
+        "--scenarios-per-n must be >= 1",
+    ),
+    "bench_highway_env-episodes-0": (
+        B + "bench_highway_env.py",
+        ["--episodes", "0"],
+        "--episodes must be >= 1",
+    ),
+    "bench_highway_env-unknown-setting": (
+        B + "bench_highway_env.py",
+        ["--settings", "nowhere"],
+        "unknown settings",
+    ),
+    "peer_reactive-max-seconds-0": (
+        B + "peer_reactive.py",
+        ["--scenario", "x.cr.xml", "--max-seconds", "0"],
+        "--max-seconds must be > 0",
+    ),
     "bench_train-steps-0": (B + "bench_train.py", ["--no-collect", "--steps", "0"], "--steps must be >= 1"),
     "bench_train-steps-negative": (B + "bench_train.py", ["--steps", "-1"], "--steps must be >= 1"),
     "band_target_odds-missing-csv": (
