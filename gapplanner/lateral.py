@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -71,6 +72,17 @@ class LaneChangeTiming:
     delay: float
     k_duration: int
     duration: float
+
+
+class _Rows(NamedTuple):
+    """What each of ``P`` lateral profiles does (:class:`LateralProfiles` fields of one name)."""
+
+    lanes_of: tuple[int, ...]
+    """Target lane of each profile."""
+    durations: tuple[float | None, ...]
+    """Lane-change durations [s]; ``None`` for keep lane."""
+    delays: tuple[float | None, ...]
+    """Start delays [s]; ``None`` for keep lane."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -362,20 +374,41 @@ class LateralPlanner:
         amax = cfg.max_lat_accel
         if np.abs(A[:, 1:]).max() > amax + SHORTCUT_TOLERANCE:
             return None
+        DDA = self._lateral_states(x0, U)
+        ok = np.abs(DDA[2][:, 1:]).max(axis=1) <= amax + cfg.feasibility_tolerance
+        keep = _Rows(lanes_of=(ego_lane,), durations=(None,), delays=(None,))
+        return self._profiles(U, DDA, ok, np.array([centre]), width, keep, np.zeros(1, dtype=np.int64))
+
+    def _lateral_states(self, x0: FloatArray, U: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Offsets [m], lateral speeds [m/s] and accelerations [m/s^2], each (P, N+1), of the
+        jerk rows ``U`` (P, N) from the lateral state ``x0`` (3,)."""
         K = self._n + 1
         DDA = (x0 @ self._lat_F_T)[None, :] + rowwise(U, self._lat_M_T)
-        D, DV, DA = DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
-        ok = np.abs(DA[:, 1:]).max(axis=1) <= amax + cfg.feasibility_tolerance
-        w = cfg.weights
+        return DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
+
+    def _profiles(
+        self,
+        U: FloatArray,
+        states: tuple[FloatArray, FloatArray, FloatArray],
+        ok: BoolArray,
+        targets: FloatArray,
+        width: float,
+        rows: _Rows,
+        n_solves: IntArray,
+    ) -> LateralProfiles:
+        """The record of the jerk rows ``U`` (P, N) with their ``states`` (:meth:`_lateral_states`),
+        feasibility ``ok`` (P,) and target offsets ``targets`` (P,) [m] for an ego ``width`` [m]
+        wide: the cost terms and the lane occupancy (none where not ok)."""
+        D, DV, DA = states
+        w = self.config.weights
         c_jerk = w.lat_jerk * np.einsum("ij,ij->i", U, U)
-        c_lane = w.lane_center * np.sum((D[:, 1:] - np.array([centre])[:, None]) ** 2, axis=1)
-        occ = self._occupancy(D, width)
-        if not bool(ok[0]):
-            occ[:] = False
+        c_lane = w.lane_center * np.add.reduce((D[:, 1:] - targets[:, None]) ** 2, axis=1)
+        occ = self._occupancy(D, width)  # (P, n_lanes, N+1)
+        occ[~ok] = False
         return LateralProfiles(
-            target_lane=(ego_lane,),
-            duration=(None,),
-            delay=(None,),
+            target_lane=rows.lanes_of,
+            duration=rows.durations,
+            delay=rows.delays,
             ok=ok,
             d=D,
             lat_speed=DV,
@@ -385,7 +418,7 @@ class LateralPlanner:
             cost_lane=c_lane,
             cost=c_jerk + c_lane,
             occupies=occ,
-            n_solves=np.zeros(1, dtype=np.int64),
+            n_solves=n_solves,
         )
 
     def _lat_layout(self, ego_lane: int, lanes: tuple[int, ...]) -> _LatLayout:
@@ -455,7 +488,6 @@ class LateralPlanner:
     ) -> LateralProfiles:
         """:meth:`profiles` from the lateral state ``x0`` (3,) of an ego ``width`` [m] wide."""
         cfg = self.config
-        n = self._n
         lay = self._lat_layouts.get((ego_lane, tuple(lanes)))
         if lay is None:
             lay = self._lat_layout(ego_lane, tuple(lanes))
@@ -465,34 +497,15 @@ class LateralPlanner:
         valid = valid_direct.take(lay.src) & lay.rest_ok
         n_solves = np.where(lay.count, solves_direct.take(lay.src), 0)
         tgt = lay.tgt
-        K = n + 1
-        DDA = (x0 @ self._lat_F_T)[None, :] + rowwise(U, self._lat_M_T)
-        D, DV, DA = DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
+        states = self._lateral_states(x0, U)
+        D, DA = states[0], states[2]
         tol = cfg.feasibility_tolerance
         ok = valid & (np.maximum.reduce(np.abs(DA[:, 1:]), axis=1) <= cfg.max_lat_accel + tol)
         if lanes or tol < 0.0:  # keep lane alone has no end knot (end_err would be 0)
             end_err = np.where(lay.after_end, np.abs(D - tgt[:, None]), 0.0)
             ok &= np.maximum.reduce(end_err, axis=1) <= tol
-        w = cfg.weights
-        c_jerk = w.lat_jerk * np.einsum("ij,ij->i", U, U)
-        c_lane = w.lane_center * np.add.reduce((D[:, 1:] - tgt[:, None]) ** 2, axis=1)
-        occ = self._occupancy(D, width)  # (P, n_lanes, N+1)
-        occ[~ok] = False
-        return LateralProfiles(
-            target_lane=lay.lanes_of,
-            duration=lay.durations,
-            delay=lay.delays,
-            ok=ok,
-            d=D,
-            lat_speed=DV,
-            lat_accel=DA,
-            lat_jerk=U,
-            cost_jerk=c_jerk,
-            cost_lane=c_lane,
-            cost=c_jerk + c_lane,
-            occupies=occ,
-            n_solves=n_solves,
-        )
+        rows = _Rows(lanes_of=lay.lanes_of, durations=lay.durations, delays=lay.delays)
+        return self._profiles(U, states, ok, tgt, width, rows, n_solves)
 
     def _occupancy(self, d: FloatArray, width: float) -> BoolArray:
         """(P, n_lanes, K) for offsets ``d`` (P, K): the body [d - w/2, d + w/2] overlaps

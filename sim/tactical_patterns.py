@@ -127,17 +127,17 @@ class PatternSpec:
     """One pattern: its parameter ranges (the whole family, before the split) and its layout."""
 
     name: str
-    speed_range: tuple[float, float]
-    """Common speed [m/s]."""
     shift_range: tuple[float, float]
     """Shift of the other lanes' vehicles [m]."""
     timing_range: tuple[float, float]
     """The timing parameter [s]."""
     timing_meaning: str
     """What ``timing`` measures in this pattern."""
-    episode_duration: float
-    """Time limit of the scene [s]; success is judged at its end."""
     build: Callable[[TacticalParams], Layout]
+    speed_range: tuple[float, float] = (15.0, 24.0)
+    """Common speed [m/s] (the same range for every pattern)."""
+    episode_duration: float = 60.0
+    """Time limit of the scene [s]; success is judged at its end."""
 
 
 def platoon_spacing(speed: float, time_gap: float) -> float:
@@ -219,55 +219,42 @@ def _trap_lane(p: TacticalParams) -> Layout:
     return Layout(ego_lane=1, cars=cars, escape=escape)
 
 
-_SPEEDS = (15.0, 24.0)
-"""Common speed range of every pattern [m/s]."""
-
 PATTERNS: dict[str, PatternSpec] = {
     spec.name: spec
     for spec in (
         PatternSpec(
             name="boxed_in",
-            speed_range=_SPEEDS,
             shift_range=(-4.0, 4.0),
             timing_range=(2.0, 2.8),
             timing_meaning="length of the middle-lane gap C-D at the common speed",
-            episode_duration=60.0,
             build=_boxed_in,
         ),
         PatternSpec(
             name="brake_to_merge",
-            speed_range=_SPEEDS,
             shift_range=(-3.0, 3.0),
             timing_range=(0.3, 0.7),
             timing_meaning="lead of Q over the ego at the common speed",
-            episode_duration=60.0,
             build=_brake_to_merge,
         ),
         PatternSpec(
             name="slow_platoon",
-            speed_range=_SPEEDS,
             shift_range=(-4.0, 3.0),
             timing_range=(1.0, 2.0),
             timing_meaning="time gap within the platoons (platoon_spacing)",
-            episode_duration=60.0,
             build=_slow_platoon,
         ),
         PatternSpec(
             name="closing_gap",
-            speed_range=_SPEEDS,
             shift_range=(-4.0, 4.0),
             timing_range=(6.0, 11.0),
             timing_meaning="time until the fast platoon's head reaches the ego",
-            episode_duration=60.0,
             build=_closing_gap,
         ),
         PatternSpec(
             name="trap_lane",
-            speed_range=_SPEEDS,
             shift_range=(-5.0, 5.0),
             timing_range=(5.5, 8.0),
             timing_meaning="time for the ego at its desired speed to close up on the trap vehicle T",
-            episode_duration=60.0,
             build=_trap_lane,
         ),
     )
