@@ -7,9 +7,9 @@ import math
 
 import numpy as np
 import pytest
+from geometry_cases import circle_arc
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from numpy.typing import NDArray
 
 from gapplanner import (
     CurvedRoad,
@@ -30,12 +30,7 @@ from gapplanner.road import RoadGeometry
 W = 3.2
 
 
-def circle_arc(radius: float, angle: float, step_deg: float = 1.0) -> NDArray[np.float64]:
-    th = np.radians(np.arange(0.0, math.degrees(angle) + 1e-9, step_deg))
-    return np.c_[radius * np.sin(th), radius * (1.0 - np.cos(th))]
-
-
-CURVE = CurvedRoad.from_polyline(circle_arc(1000.0, 0.6), lane_width=W, n_lanes=3)
+CURVE = CurvedRoad.from_polyline(circle_arc(1000.0, 0.6, step_deg=1.0), lane_width=W, n_lanes=3)
 FLAT = CurvedRoad(ReferencePath.straight(), W)  # the kappa = 0 case
 STRAIGHT = StraightRoad(3, W)
 RAMP = CurvedRoad(CURVE.reference, W, ((100.0, 300.0), (-math.inf, math.inf), (-math.inf, math.inf)))

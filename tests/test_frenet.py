@@ -7,10 +7,10 @@ import math
 
 import numpy as np
 import pytest
+from geometry_cases import circle_arc, clothoid
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
-from scipy.special import fresnel
 
 from gapplanner import (
     CartesianState,
@@ -27,19 +27,6 @@ from gapplanner import (
 from gapplanner.frenet import CARTESIAN_COLUMNS, STOPPED_SPEED, cartesian_to_frenet_arrays
 
 R = 100.0
-
-
-def circle_arc(radius: float, angle: float, step_deg: float = 2.0) -> NDArray[np.float64]:
-    """Polyline of a left-turning arc from (0, 0) heading +x, (n, 2) [m]."""
-    th = np.radians(np.arange(0.0, math.degrees(angle) + 1e-9, step_deg))
-    return np.c_[radius * np.sin(th), radius * (1.0 - np.cos(th))]
-
-
-def clothoid(rate: float, length: float, n: int = 200) -> NDArray[np.float64]:
-    """Polyline of the clothoid kappa(s) = rate * s, (n, 2) [m]."""
-    a = math.sqrt(math.pi / rate)
-    fs, fc = fresnel(np.linspace(0.0, length, n) / a)
-    return np.c_[a * fc, a * fs]
 
 
 CIRCLE = ReferencePath.from_polyline(circle_arc(R, 1.5 * math.pi))
