@@ -127,15 +127,21 @@ def beyond(limit: float) -> st.SearchStrategy[float]:
     )
 
 
+def draw_beyond(data: st.DataObject, name: str, limit: float, signed: tuple[str, ...]) -> float:
+    """A value of field ``name`` past ``limit`` in magnitude; negative at random if ``name`` is in
+    ``signed`` (the fields whose limit bounds both signs)."""
+    magnitude = data.draw(beyond(limit))
+    return -magnitude if name in signed and data.draw(st.booleans()) else magnitude
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.sampled_from(EGO_BEYOND), st.data())
 def test_an_ego_magnitude_beyond_its_limit_is_refused_by_name(
     field_limit: tuple[str, float], data: st.DataObject
 ) -> None:
     name, limit = field_limit
-    magnitude = data.draw(beyond(limit))
-    sign = -1.0 if name in ("accel", "lat_speed", "lat_accel", "s") and data.draw(st.booleans()) else 1.0
-    ego = dataclasses.replace(EGO, **{name: sign * magnitude})
+    value = draw_beyond(data, name, limit, ("accel", "lat_speed", "lat_accel", "s"))
+    ego = dataclasses.replace(EGO, **{name: value})
     with pytest.raises(PlannerInputError) as err:
         PLANNER.plan(ego, [CAR])
     assert err.value.field == f"ego.{name}"
@@ -147,9 +153,7 @@ def test_an_object_magnitude_beyond_its_limit_is_refused_by_name(
     field_limit: tuple[str, float], data: st.DataObject
 ) -> None:
     name, limit = field_limit
-    magnitude = data.draw(beyond(limit))
-    sign = -1.0 if name in ("lat_speed", "s") and data.draw(st.booleans()) else 1.0
-    changes: dict[str, Any] = {name: sign * magnitude}
+    changes: dict[str, Any] = {name: draw_beyond(data, name, limit, ("lat_speed", "s"))}
     car = dataclasses.replace(CAR, **changes)
     with pytest.raises(PlannerInputError) as err:
         PLANNER.plan(EGO, [ObjectState("b", s=-40.0, speed=20.0, lane=1), car])
