@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -24,12 +23,16 @@ from numpy.typing import ArrayLike
 from gapplanner._checks import is_int, is_real, plain
 from gapplanner.config import MAX_OBJECT_LENGTH
 from gapplanner.errors import PlannerConfigError, PlannerInputError
-from gapplanner.records import EgoState, ObjectState, Trajectory
+from gapplanner.records import EgoState, ObjectState
 from gapplanner.reference_path import ReferencePath
-from gapplanner.road import MAX_LANE_WIDTH, BoolArray, FloatArray, IntArray, StraightRoad
-
-if TYPE_CHECKING:
-    from gapplanner.frenet import CartesianTrajectory
+from gapplanner.road import (
+    MAX_LANE_WIDTH,
+    BoolArray,
+    FloatArray,
+    IntArray,
+    PlaneTrajectoryMixin,
+    StraightRoad,
+)
 
 MIN_RADIUS_MARGIN = 0.9
 """The road's whole width must stay within this fraction of the smallest left-turn radius (so
@@ -42,7 +45,7 @@ _OPEN = (-math.inf, math.inf)
 
 
 @dataclass(frozen=True, eq=False)
-class CurvedRoad:
+class CurvedRoad(PlaneTrajectoryMixin):
     """A road of ``len(lane_extents)`` lanes of equal width along ``reference`` (its right edge)."""
 
     reference: ReferencePath
@@ -164,13 +167,6 @@ class CurvedRoad:
             return False
         start, end = self.lane_extents[lane]
         return start <= s <= end
-
-    def cartesian(self, trajectory: Trajectory) -> CartesianTrajectory:
-        """A planned road-frame ``trajectory`` in the plane: t, x, y, heading, curvature, speed,
-        accel, each (N+1,) (:func:`gapplanner.frenet.trajectory_to_cartesian`)."""
-        from gapplanner.frenet import trajectory_to_cartesian  # scipy.interpolate only when needed
-
-        return trajectory_to_cartesian(self, trajectory)
 
     def lane_boundary_obstacles(
         self, s_min: float, s_max: float, around: Sequence[EgoState | ObjectState] = ()

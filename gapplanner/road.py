@@ -92,8 +92,22 @@ class RoadGeometry(Protocol):
         ...
 
 
+class PlaneTrajectoryMixin:
+    """:meth:`cartesian` of a road with a ``reference`` path (:class:`StraightRoad`,
+    :class:`~gapplanner.curved_road.CurvedRoad`)."""
+
+    __slots__ = ()
+
+    def cartesian(self, trajectory: Trajectory) -> CartesianTrajectory:
+        """A planned road-frame ``trajectory`` in the plane: t, x, y, heading, curvature, speed,
+        accel, each (N+1,) (:func:`gapplanner.frenet.trajectory_to_cartesian`)."""
+        from gapplanner.frenet import trajectory_to_cartesian  # scipy.interpolate only when needed
+
+        return trajectory_to_cartesian(self, trajectory)
+
+
 @dataclass(frozen=True, slots=True)
-class StraightRoad:
+class StraightRoad(PlaneTrajectoryMixin):
     """A straight multi-lane road with lanes of equal width."""
 
     n_lanes: int = 3
@@ -174,13 +188,6 @@ class StraightRoad:
     def lane_exists(self, lane: int, s: float) -> bool:
         """Whether ``lane`` exists at ``s`` [m]: every lane runs the whole road."""
         return self.is_lane(lane)
-
-    def cartesian(self, trajectory: Trajectory) -> CartesianTrajectory:
-        """A planned road-frame ``trajectory`` in the plane: t, x, y, heading, curvature, speed,
-        accel, each (N+1,) (:func:`gapplanner.frenet.trajectory_to_cartesian`)."""
-        from gapplanner.frenet import trajectory_to_cartesian  # scipy.interpolate only when needed
-
-        return trajectory_to_cartesian(self, trajectory)
 
     def lane_boundary_obstacles(
         self, s_min: float, s_max: float, around: Sequence[EgoState | ObjectState] = ()
