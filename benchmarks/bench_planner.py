@@ -41,7 +41,10 @@ from gapplanner.planner import LateralProfile, LongitudinalProblems
 def random_scene(
     n_vehicles: int, seed: int, road: StraightRoad, stretch: float = 1000.0
 ) -> tuple[EgoState, list[ObjectState]]:
-    """Ego at s = 0 in a random lane; ``n_vehicles`` non-overlapping vehicles over ``stretch`` m."""
+    """Ego at s = 0 in a random lane; ``n_vehicles`` non-overlapping vehicles over ``stretch`` m.
+
+    ``tests/test_planner_exactness.py --write`` records these scenes (1 km) in the planner's
+    exactness reference: a change here changes the scenes a rewritten reference holds."""
     rng = np.random.default_rng(seed)
     ego_lane = int(rng.integers(road.n_lanes))
     ego = EgoState(

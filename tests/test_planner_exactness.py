@@ -11,12 +11,18 @@ and that ``plan_gap`` toward one recorded gap per scene gives that gap's plan.
 Regenerate (only when a change of the results is intended, and say why in the commit)::
 
     .venv/bin/python tests/test_planner_exactness.py --write
+
+The replay reads the scenes from the reference alone; ``--write`` makes them anew, the
+benchmark's with ``random_scene`` of ``benchmarks/bench_planner.py`` (at 2fd9a85 they equal the
+recorded ones to the bit).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,34 +54,17 @@ def _road() -> StraightRoad:
     return StraightRoad(n_lanes=3, lane_width=3.2)
 
 
-def bench_scene(n_vehicles: int, seed: int, road: StraightRoad) -> tuple[EgoState, list[ObjectState]]:
-    """``benchmarks/bench_planner.py``'s ``random_scene`` (frozen copy, 1 km stretch)."""
-    rng = np.random.default_rng(seed)
-    stretch = 1000.0
-    ego_lane = int(rng.integers(road.n_lanes))
-    ego = EgoState(
-        s=0.0,
-        d=road.lane_center(ego_lane) + float(rng.uniform(-0.3, 0.3)),
-        speed=float(rng.uniform(18.0, 30.0)),
-        accel=float(rng.uniform(-0.5, 0.5)),
-    )
-    placed: dict[int, list[float]] = {lane: [] for lane in range(road.n_lanes)}
-    placed[ego_lane].append(0.0)
-    objects: list[ObjectState] = []
-    attempts = 0
-    while len(objects) < n_vehicles and attempts < 100 * n_vehicles:
-        attempts += 1
-        lane = int(rng.integers(road.n_lanes))
-        s = float(rng.uniform(-0.5 * stretch, 0.5 * stretch))
-        if any(abs(s - other) < 8.0 for other in placed[lane]):
-            continue
-        placed[lane].append(s)
-        objects.append(
-            ObjectState(
-                id=f"v{len(objects)}", s=s, d=road.lane_center(lane), speed=float(rng.uniform(15.0, 33.0))
-            )
-        )
-    return ego, objects
+def benchmark_scene_generator() -> Callable[[int, int, StraightRoad], tuple[EgoState, list[ObjectState]]]:
+    """``random_scene`` of ``benchmarks/bench_planner.py`` (``n_vehicles``, ``seed``, ``road``; 1 km
+    stretch): the benchmark's scenes, which the reference records as they were when written."""
+    script = Path(__file__).parents[1] / "benchmarks" / "bench_planner.py"
+    spec = importlib.util.spec_from_file_location("bench_planner", script)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load the planner benchmark from {script}")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    generator: Callable[[int, int, StraightRoad], tuple[EgoState, list[ObjectState]]] = module.random_scene
+    return generator
 
 
 def random_scene(seed: int, road: StraightRoad) -> tuple[EgoState, list[ObjectState]]:
@@ -125,6 +114,7 @@ def reference_scenes(planner: Planner) -> list[Scene]:
     """The scenes of the reference, with their ``previous_gap`` (every other random scene has
     one: a gap of that scene's own ``plan()``)."""
     road = _road()
+    bench_scene = benchmark_scene_generator()
     scenes: list[Scene] = []
     for size in BENCH_SIZES:
         for i in range(BENCH_SCENES_PER_SIZE):
