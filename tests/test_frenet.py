@@ -94,21 +94,18 @@ def test_the_outputs_are_the_derivatives_of_the_positions(which: str) -> None:
     np.testing.assert_allclose((yaw_rate / out.speed)[inner], out.curvature[inner], atol=1e-6)
 
 
-frenet_states = st.tuples(
-    st.floats(0.05, 0.95),
-    st.floats(0.5, 60.0),
-    st.floats(-8.0, 8.0),
-    st.floats(-20.0, 20.0),
-    st.floats(-3.0, 3.0),
-    st.floats(-5.0, 5.0),
-)
+def float_box(*ranges: tuple[float, float]) -> st.SearchStrategy[tuple[float, ...]]:
+    """Tuples of floats whose entry ``i`` lies in ``ranges[i]``."""
+    return st.tuples(*(st.floats(lo, hi) for lo, hi in ranges))
+
+
+frenet_states = float_box((0.05, 0.95), (0.5, 60.0), (-8.0, 8.0), (-20.0, 20.0), (-3.0, 3.0), (-5.0, 5.0))
+"""(fraction of the path length, s_dot, s_ddot, d, d_dot, d_ddot) [-, m/s, m/s^2, m, m/s, m/s^2]."""
 
 
 @settings(max_examples=150, deadline=None)
 @given(st.sampled_from(sorted(PATHS)), frenet_states)
-def test_frenet_to_cartesian_to_frenet_is_the_identity(
-    which: str, state: tuple[float, float, float, float, float, float]
-) -> None:
+def test_frenet_to_cartesian_to_frenet_is_the_identity(which: str, state: tuple[float, ...]) -> None:
     path = PATHS[which]
     fraction, s_dot, s_ddot, d, d_dot, d_ddot = state
     s = fraction * path.length
@@ -124,21 +121,14 @@ def test_frenet_to_cartesian_to_frenet_is_the_identity(
     assert back.d_ddot == pytest.approx(d_ddot, abs=1e-6)
 
 
-cartesian_offsets = st.tuples(
-    st.floats(0.05, 0.95),
-    st.floats(-20.0, 20.0),
-    st.floats(-1.2, 1.2),
-    st.floats(0.5, 60.0),
-    st.floats(-8.0, 8.0),
-    st.floats(-0.05, 0.05),
-)
+cartesian_offsets = float_box((0.05, 0.95), (-20, 20), (-1.2, 1.2), (0.5, 60), (-8, 8), (-0.05, 0.05))
+"""(fraction of the path length, d, heading relative to the path, speed, accel, curvature)
+[-, m, rad, m/s, m/s^2, 1/m]."""
 
 
 @settings(max_examples=150, deadline=None)
 @given(st.sampled_from(sorted(PATHS)), cartesian_offsets)
-def test_cartesian_to_frenet_to_cartesian_is_the_identity(
-    which: str, state: tuple[float, float, float, float, float, float]
-) -> None:
+def test_cartesian_to_frenet_to_cartesian_is_the_identity(which: str, state: tuple[float, ...]) -> None:
     path = PATHS[which]
     fraction, d, relative_heading, speed, accel, curvature = state
     s = fraction * path.length
