@@ -84,16 +84,10 @@ from rlselect.collection_store import (
     remove_unlisted_chunks,
     surplus_bound,
 )
-from rlselect.dataset import (
-    METADATA_NAME,
-    DatasetError,
-    FailedEpisode,
-    Manifest,
-    ManifestWriter,
-    commit_chunk,
-    read_metadata,
-    write_metadata,
-)
+from rlselect.dataset_errors import DatasetError
+from rlselect.dataset_format import METADATA_NAME, FailedEpisode, Manifest
+from rlselect.dataset_manifest import ManifestWriter, commit_chunk
+from rlselect.dataset_metadata import read_metadata, write_metadata
 from rlselect.environments import (
     EnvFactory,
     EnvLike,

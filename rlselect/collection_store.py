@@ -19,20 +19,10 @@ from pathlib import Path
 from typing import IO, Any
 
 from rlselect.collect_config import CollectConfig, CollectError, settings_conflict
-from rlselect.dataset import (
-    CHUNK_DIR,
-    MANIFEST_NAME,
-    METADATA_NAME,
-    SEGMENT_DIR,
-    DatasetError,
-    Manifest,
-    ManifestError,
-    package_versions,
-    read_manifest,
-    read_metadata,
-    write_manifest,
-    write_metadata,
-)
+from rlselect.dataset_errors import DatasetError, ManifestError
+from rlselect.dataset_format import CHUNK_DIR, MANIFEST_NAME, METADATA_NAME, Manifest
+from rlselect.dataset_manifest import SEGMENT_DIR, read_manifest, write_manifest
+from rlselect.dataset_metadata import package_versions, read_metadata, write_metadata
 
 LOCK_NAME = ".lock"
 LOCK_TRIES = 10

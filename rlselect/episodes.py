@@ -17,7 +17,8 @@ import numpy as np
 
 from rlselect.behaviour import make_policy, valid_actions
 from rlselect.collect_config import CollectConfig, CollectError, EpisodeTask, reset_options
-from rlselect.dataset import ChunkRecord, EpisodeBuffer, chunk_schema, write_chunk
+from rlselect.dataset_chunks import EpisodeBuffer, chunk_schema, write_chunk
+from rlselect.dataset_format import ChunkRecord
 from rlselect.environments import EnvLike
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from rlselect.agent_kinds import AGENT_KINDS
-from rlselect.dataset import sha256_file
+from rlselect.atomic_files import sha256_file
 from rlselect.eval_episode import env_config, sim_scenario
 from rlselect.eval_plan import EvalPlan, EvalUnit
 from rlselect.eval_records import EpisodeRecord, UnitStore

@@ -14,7 +14,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from rlselect.dataset import atomic_write
+from rlselect.atomic_files import atomic_write
 from rlselect.eval_plan import EvalUnit
 
 

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from rlselect.collect_config import CollectConfig, EpisodeTask, config_from_json
-from rlselect.dataset import ChunkRecord
+from rlselect.dataset_format import ChunkRecord
 from rlselect.environments import EnvLike, describe_env, load_factory
 from rlselect.episodes import run_episode
 

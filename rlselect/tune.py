@@ -41,7 +41,9 @@ from typing import Any
 
 import torch
 
-from rlselect.dataset import DatasetError, TransitionTensors, load_tensors
+from rlselect.batch import TransitionTensors
+from rlselect.dataset_errors import DatasetError
+from rlselect.dataset_loader import load_tensors
 from rlselect.execution import Execution, ExecutionConfigError, add_execution_arguments, ray_session
 from rlselect.network import NetworkConfig
 from rlselect.trainer import TrainConfig, Trainer, usable_indices
