@@ -41,21 +41,25 @@ Reward of a 1-s interval (paper, "Reward function", speed error normalised by v_
 the interval's steps, ``p_ac = change_penalty`` (-0.01) in the first interval of a choice
 that differs from the previous one (gap identity for options, action for high-level; none
 for the first choice of an episode).
+
+The stateless parts live in their own modules (re-exported here): the rules of choice
+(:mod:`sim.option_rules`: action indices, interval reward, keep / left / right targets, gap
+reached), the observation (:mod:`sim.observation`) and the snapshot record
+(:mod:`sim.env_snapshot`). This module keeps :class:`HighwayEnv` whole (about 550 lines): its
+decide / run-option / fallback loop shares one episode state, and cutting the class apart
+would spread that state over several objects.
 """
 
 from __future__ import annotations
 
 import contextlib
-import copy
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from types import MappingProxyType
 from typing import Any, SupportsFloat, TypeVar
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from numpy.typing import NDArray
 
 from gapplanner import (
     EgoState,
@@ -68,54 +72,22 @@ from gapplanner import (
     Trajectory,
 )
 from sim.config import HighwayConfig
+from sim.env_snapshot import SENSOR_FIELDS, SNAPSHOT_FIELDS, copied_fields, restore_fields
+from sim.env_snapshot import EnvSnapshot as EnvSnapshot
 from sim.errors import HighwayConfigError, InvalidActionError, PlanningError, SnapshotError
 from sim.metrics import MetricsRecorder
+from sim.observation import Obs as Obs
+from sim.observation import encode_observation, gap_feature_count, observation_space
+from sim.option_rules import KEEP as KEEP
+from sim.option_rules import LEFT as LEFT
+from sim.option_rules import RIGHT as RIGHT
+from sim.option_rules import best_in_lane, current_gap, gap_reached
+from sim.option_rules import interval_reward as interval_reward
 from sim.scenarios import Scenario
-from sim.sensor import Sensor, lateral_offset, separate
-from sim.world import HighwayWorld, WorldState
+from sim.sensor import Sensor, separate
+from sim.world import HighwayWorld
 
-Obs = dict[str, NDArray[Any]]
-KEEP, LEFT, RIGHT = 0, 1, 2
 _T = TypeVar("_T")
-
-
-_SNAPSHOT_FIELDS = (
-    "_objects",
-    "_result",
-    "_check_result",
-    "_proposals",
-    "_targets",
-    "_mask",
-    "_previous_gap",
-    "_previous_action",
-    "_lane_change",
-    "_episode_limit",
-    "_goal_s",
-    "_done",
-    "scenario",
-    "_np_random",
-)
-"""The environment's own per-episode fields that a snapshot copies."""
-
-
-@dataclass(frozen=True, slots=True)
-class EnvSnapshot:
-    """A decision state of a :class:`HighwayEnv`, to try several actions from it
-    (:meth:`HighwayEnv.snapshot`, :meth:`HighwayEnv.restore`)."""
-
-    world: WorldState
-    """SUMO's state and the world's ground truth."""
-    env_fields: Mapping[str, Any]
-    """Copies of the environment's decision state (proposals, mask, previous choice)."""
-    sensor_fields: Mapping[str, Any]
-    """Copies of the sensor's noise stream and tracks."""
-    metrics_fields: Mapping[str, Any]
-    """Copies of the episode metrics so far."""
-
-    @property
-    def time(self) -> float:
-        """Simulation time of the decision [s]."""
-        return self.world.time
 
 
 def is_overlap_error(exc: PlannerInputError) -> bool:
@@ -132,18 +104,6 @@ class _Option:
     trajectory: Trajectory
     age: float = 0.0
     lost: bool = False
-
-
-def _copied(obj: object, names: tuple[str, ...]) -> Mapping[str, Any]:
-    """Deep copies of ``obj``'s attributes ``names`` (read-only mapping)."""
-    return MappingProxyType({name: copy.deepcopy(getattr(obj, name)) for name in names})
-
-
-def interval_reward(speed: float, desired_speed: float, penalty: float) -> float:
-    """The paper's reward of one interval with mean ego ``speed`` [m/s]."""
-    if speed < desired_speed:
-        return 1.0 - abs(speed - desired_speed) / desired_speed + penalty
-    return 1.0 + penalty
 
 
 class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
@@ -179,18 +139,9 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         self.metrics = MetricsRecorder(self.road)
         n_actions = {"options": c.max_gaps, "high_level": 3, "sumo": 1}[c.mode]
         self.action_space = spaces.Discrete(n_actions)
-        f32 = np.float32
-        self.gap_dim = 6 if c.gap_speed_feature else 5
+        self.gap_dim = gap_feature_count(c)
         """Features per gap row of the observation (5: the paper's; 6 with the speed feature)."""
-        self.observation_space = spaces.Dict(
-            {
-                "ego": spaces.Box(-np.inf, np.inf, (3,), f32),
-                "vehicles": spaces.Box(-np.inf, np.inf, (c.max_vehicles, 3), f32),
-                "vehicles_mask": spaces.Box(0, 1, (c.max_vehicles,), np.int8),
-                "gaps": spaces.Box(-np.inf, np.inf, (c.max_gaps, self.gap_dim), f32),
-                "action_mask": spaces.Box(0, 1, (n_actions,), np.int8),
-            }
-        )
+        self.observation_space = observation_space(c, n_actions)
         self._steps_per_interval = c.steps_per_decision
         self._objects: tuple[ObjectState, ...] = ()
         self._result: PlanResult | None = None
@@ -316,9 +267,9 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         world = self.world.save_state()
         return EnvSnapshot(
             world=world,
-            env_fields=_copied(self, _SNAPSHOT_FIELDS),
-            sensor_fields=_copied(self.sensor, ("_rng", "_tracker")),
-            metrics_fields=_copied(self.metrics, tuple(k for k in vars(self.metrics) if k != "_road")),
+            env_fields=copied_fields(self, SNAPSHOT_FIELDS),
+            sensor_fields=copied_fields(self.sensor, SENSOR_FIELDS),
+            metrics_fields=copied_fields(self.metrics, tuple(k for k in vars(self.metrics) if k != "_road")),
         )
 
     def restore(self, snapshot: EnvSnapshot) -> Obs:
@@ -337,8 +288,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
             (self.sensor, snapshot.sensor_fields),
             (self.metrics, snapshot.metrics_fields),
         ):
-            for name, value in fields.items():
-                setattr(target, name, copy.deepcopy(value))
+            restore_fields(target, fields)
         self._closed = False
         self._trace = {"t": [], "s": [], "d": [], "speed": []}
         return self._observation()
@@ -404,9 +354,9 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
             mask[: len(self._proposals)] = 1
         else:
             left_lane, right_lane = self._high_level_lanes(result.ego_lane)
-            current = self._current_gap(result)
-            left = self._best_in_lane(result, left_lane)
-            right = self._best_in_lane(result, right_lane)
+            current = current_gap(result, self.world.ego)
+            left = best_in_lane(result, left_lane)
+            right = best_in_lane(result, right_lane)
             self._targets = (current, left, right)
             mask = np.array([1, left is not None, right is not None], dtype=np.int8)
         self._mask = mask
@@ -434,35 +384,10 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
                 right = target
         return left, right
 
-    def _current_gap(self, result: PlanResult) -> GapPlan | None:
-        ego = self.world.ego
-        lane = result.ego_lane
-        best: GapPlan | None = None
-        for g in result.gaps:
-            if g.gap.lane == lane and g.gap.rear_s <= ego.s <= g.gap.front_s:
-                return g
-            if g.gap.lane == lane and (
-                best is None or abs(g.gap.center - ego.s) < abs(best.gap.center - ego.s)
-            ):
-                best = g
-        return best
-
-    @staticmethod
-    def _best_in_lane(result: PlanResult, lane: int) -> GapPlan | None:
-        best: GapPlan | None = None
-        for g in result.reachable:
-            if (
-                g.gap.lane == lane
-                and g.cost is not None
-                and (best is None or best.cost is None or g.cost.total < best.cost.total)
-            ):
-                best = g
-        return best
-
     def _substitute_action(self) -> int:
         if self.config.mode != "options":
             return KEEP
-        cur = self._current_gap(self._result) if self._result is not None else None
+        cur = current_gap(self._result, self.world.ego) if self._result is not None else None
         for i, g in enumerate(self._proposals):
             if cur is not None and g.gap.id == cur.gap.id:
                 return i
@@ -522,7 +447,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         age = min(opt.age, float(opt.trajectory.t[-1]))
         if self._call_planner(lambda e, o, tr: self.planner.conflicts(e, o, tr, age), opt.trajectory):
             result = self._plan(self._previous_gap)
-            own = self._current_gap(result)
+            own = current_gap(result, self.world.ego)
             safe = own.trajectory if own is not None and own.reachable else None
             opt.trajectory, opt.age = (safe if safe is not None else result.fallback), 0.0
             self.metrics.safety_overrides += 1
@@ -543,16 +468,6 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
             if done:
                 return float(np.mean(speeds)), True
         return float(np.mean(speeds)), False
-
-    def _reached(self, plan: GapPlan) -> bool:
-        ego = self.world.ego
-        g = plan.gap
-        if self.road.lane_of(ego.d) != g.lane:
-            return False
-        if abs(ego.d - self.road.lane_center(g.lane)) > self.config.reach_lateral_tolerance:
-            return False
-        half = 0.5 * ego.length
-        return g.rear_s <= ego.s - half and ego.s + half <= g.front_s
 
     def _run_option(self, action: int) -> tuple[float, int, str, GapId | None, Trajectory | None]:
         c = self.config
@@ -581,7 +496,7 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
             if plan is None:
                 end = "unavailable"
                 break
-            if self._reached(plan):
+            if gap_reached(self.road, self.world.ego, plan.gap, c.reach_lateral_tolerance):
                 end = "reached"
                 break
             if not plan.reachable or plan.trajectory is None:
@@ -644,33 +559,9 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
     # ------------------------------------------------------------------ observation
 
     def _observation(self) -> Obs:
-        c = self.config
-        ego: EgoState = self.world.ego
-        lane = self.road.lane_of(ego.d)
-        ego_feat = np.array(
-            [ego.speed / c.desired_speed, float(0 <= lane < c.n_lanes - 1), float(lane > 0)],
-            dtype=np.float32,
+        return encode_observation(
+            self.config, self.road, self.world.ego, self._objects, self._proposals, self._mask
         )
-        veh = np.zeros((c.max_vehicles, 3), dtype=np.float32)
-        vmask = np.zeros(c.max_vehicles, dtype=np.int8)
-        objs = sorted(self._objects, key=lambda o: abs(o.s - ego.s))[: c.max_vehicles]
-        sr = c.sensor.range
-        for i, o in enumerate(objs):
-            o_lane = o.lane if o.lane is not None else self.road.lane_of(lateral_offset(o, self.road))
-            veh[i] = ((o.s - ego.s) / sr, (o.speed - ego.speed) / c.desired_speed, float(o_lane - lane))
-            vmask[i] = 1
-        gaps = np.zeros((c.max_gaps, self.gap_dim), dtype=np.float32)
-        for i, g in enumerate(self._proposals[: c.max_gaps]):
-            gaps[i, :5] = g.gap.features.as_array()
-            if c.gap_speed_feature and g.trajectory is not None:
-                gaps[i, 5] = (float(np.mean(g.trajectory.speed)) - ego.speed) / c.desired_speed
-        return {
-            "ego": ego_feat,
-            "vehicles": veh,
-            "vehicles_mask": vmask,
-            "gaps": gaps,
-            "action_mask": self._mask.copy(),
-        }
 
     def _info(
         self,
