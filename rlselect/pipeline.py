@@ -112,7 +112,8 @@ def train_job(job: TrainJob) -> dict[str, Any]:
 
     from rlselect.batch import TransitionTensors
     from rlselect.dataset import load_tensors
-    from rlselect.trainer import Trainer, paper_gap_features, resume_trainer
+    from rlselect.train_data import paper_gap_features
+    from rlselect.train_loop import Trainer, resume_trainer
 
     torch.set_num_threads(1)
     out = Path(job.out)

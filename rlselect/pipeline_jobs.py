@@ -71,7 +71,7 @@ def train_config(job: TrainJob, gap_dim: int, value_offset: float = 0.0) -> Any:
     """The job's :class:`TrainConfig`; ``gap_dim``: features per gap of its data;
     ``value_offset``: the network's constant (:func:`value_offset_of`)."""
     from rlselect.network import NetworkConfig
-    from rlselect.trainer import TrainConfig
+    from rlselect.train_config import TrainConfig
 
     s = job.stage
     options = job.mode == "options"
@@ -103,7 +103,7 @@ def train_config(job: TrainJob, gap_dim: int, value_offset: float = 0.0) -> Any:
 def value_offset_of(job: TrainJob, data: Any) -> float:
     """The q offset of ``job``'s network: ``options_value_offset`` for the options agent (``"auto"``
     read from ``data``, a ``TransitionTensors``), 0 for the high-level agent."""
-    from rlselect.trainer import data_value_offset
+    from rlselect.train_data import data_value_offset
 
     if job.mode != "options":
         return 0.0

@@ -46,7 +46,7 @@ def _train_settings(job: TrainJob, gap_dim: int) -> tuple[dict[str, Any], dict[s
     stored ``steps`` up to the job's is not a difference (``train_job`` resumes the model to
     more steps), a larger one is (a model is not trained back to fewer)."""
     from rlselect.network import NetworkConfig
-    from rlselect.trainer import TrainConfig
+    from rlselect.train_config import TrainConfig
 
     path = Path(job.out) / "config.json"
     if not path.is_file():

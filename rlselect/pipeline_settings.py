@@ -78,7 +78,7 @@ class TrainStage:
     highlevel_tau: float | None = None
     """tau of the high-level agent (None: ``tau``); validation (docs/results.md) chose 1e-3 / 1e-4."""
     loss: str = "mse"
-    """"mse" or "huber" (``rlselect.trainer.LOSSES``); the paper names none."""
+    """"mse" or "huber" (``rlselect.train_config.LOSSES``); the paper names none."""
     huber_delta: float = 1.0
     phi_hidden: int = 20
     phi_out: int = 80
@@ -94,10 +94,10 @@ class TrainStage:
     ``rlselect.targets``). The high-level agent always uses "max"."""
     options_value_offset: float | str = 0.0
     """Constant added to the options agent's q, or "auto": its data's mean reward per interval
-    over 1 - gamma (``rlselect.trainer.data_value_offset``); 0: the paper."""
+    over 1 - gamma (``rlselect.train_data.data_value_offset``); 0: the paper."""
     options_paper_gap_features: bool = False
     """Train the options agent on the paper's 5 gap features only: the planned-speed column of
-    ``collect.env.gap_speed_feature`` data is dropped (``rlselect.trainer.paper_gap_features``);
+    ``collect.env.gap_speed_feature`` data is dropped (``rlselect.train_data.paper_gap_features``);
     evaluate it without the feature."""
 
 

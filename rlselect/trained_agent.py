@@ -11,7 +11,8 @@ import torch
 from numpy.typing import NDArray
 
 from rlselect.network import NetworkConfig, ObsTensors, QNetwork, build_network, greedy_actions
-from rlselect.trainer import TrainConfig, load_checkpoint
+from rlselect.train_checkpoint import load_checkpoint
+from rlselect.train_config import TrainConfig
 
 
 class NoProposalError(ValueError):
@@ -21,7 +22,7 @@ class NoProposalError(ValueError):
 def read_checkpoint(path: Path) -> tuple[dict[str, Any], TrainConfig]:
     """A trainer checkpoint and its :class:`TrainConfig`; :class:`CheckpointError` (one line,
     naming ``path``) when ``path`` is missing, a directory, or any file that is not one
-    (:func:`rlselect.trainer.load_checkpoint` makes every check)."""
+    (:func:`rlselect.train_checkpoint.load_checkpoint` makes every check)."""
     ckpt = load_checkpoint(Path(path))
     return ckpt, TrainConfig.from_dict(ckpt["config"])
 
