@@ -244,8 +244,9 @@ def test_certified_infeasible_never_rejects_a_feasible_candidate() -> None:
     """The stronger infeasibility relaxations (``CandidateChecks.certified_infeasible``) agree
     with the QP solver: every candidate they reject is infeasible for the solver (none is
     solved), on random scenes that give many of both; and they reject most infeasible ones."""
-    from test_planner_exactness import bench_scene
+    from test_planner_exactness import benchmark_scene_generator
 
+    bench_scene = benchmark_scene_generator()
     planner = Planner(CONFIG, ROAD)
     lon, checks, solver = planner._lon, planner._checks, planner._decider._solver
     n = CONFIG.n_steps
