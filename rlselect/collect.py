@@ -417,6 +417,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="P(open steady-traffic scene) per episode (default 0: none)")  # fmt: skip
     parser.add_argument("--boxed-fraction", type=float, default=0.0,
                         help="P(steady scene in the boxed layout) per episode (default 0: none)")  # fmt: skip
+    parser.add_argument("--tactical-fraction", type=float, default=0.0,
+                        help="P(tactical scene, training part) per episode (default 0: none)")  # fmt: skip
     parser.add_argument("--steady-episode-duration", type=float, default=None, metavar="SECONDS",
                         help="time limit of steady and boxed scenes (default: the env's)")  # fmt: skip
     parser.add_argument("--greedy-fraction", type=float, default=0.0,
@@ -475,6 +477,7 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
         steady_fraction=args.steady_fraction,
         boxed_fraction=args.boxed_fraction,
         steady_episode_duration=args.steady_episode_duration,
+        tactical_fraction=args.tactical_fraction,
         greedy_fraction=args.greedy_fraction,
         branch_actions=args.branch_actions,
         rollout_horizon=args.rollout_horizon,

@@ -74,6 +74,12 @@ class CollectConfig:
     steady_episode_duration: float | None = None
     """Time limit of the steady and boxed scenes [s] (``None``: the environment's
     ``episode_duration``, as for random traffic)."""
+    tactical_fraction: float = 0.0
+    """Probability of a scene of the tactical family's *training* part
+    (:func:`sim.tactical_split.sample`, drawn from the episode seed; run with the pattern's own
+    time limit); the held-out part never enters a dataset (:func:`episode_task` and the env
+    adapter both call :func:`sim.tactical_split.assert_not_held_out`);
+    ``steady_fraction + boxed_fraction + tactical_fraction <= 1``."""
     greedy_fraction: float = 0.0
     """Options policy: probability that a decision takes the greedy agent's gap instead of a
     uniform draw (0: the paper's random policy; an extension, ``docs/learner.md``)."""
@@ -127,6 +133,16 @@ class CollectConfig:
                 self.boxed_fraction <= 1.0 - self.steady_fraction,
                 "{boxed_fraction} + {steady_fraction} must be <= 1",
                 ("boxed_fraction", "steady_fraction"),
+            ),
+            (
+                0.0 <= self.tactical_fraction <= 1.0,
+                "{tactical_fraction} must be in [0, 1]",
+                ("tactical_fraction",),
+            ),
+            (
+                self.tactical_fraction <= 1.0 - self.steady_fraction - self.boxed_fraction + 1e-12,
+                "{steady_fraction} + {boxed_fraction} + {tactical_fraction} must be <= 1",
+                ("steady_fraction", "boxed_fraction", "tactical_fraction"),
             ),
             (
                 self.steady_episode_duration is None or self.steady_episode_duration > 0,
@@ -201,9 +217,12 @@ class EpisodeTask:
     """Surrounding vehicles of the scene (random traffic)."""
     scene: str = "random"
     """"random" (``n_vehicles`` random vehicles), "steady" or "boxed"
-    (:func:`sim.scenarios.steady_traffic` of ``seed``, ``n_vehicles`` unused)."""
+    (:func:`sim.scenarios.steady_traffic` of ``seed``, ``n_vehicles`` unused), or "tactical"
+    (the training-part scene named :attr:`tactical`)."""
     episode_duration: float | None = None
     """The scene's own time limit [s] (``None``: the environment's)."""
+    tactical: str | None = None
+    """Name of the tactical scene (``scene == "tactical"`` only; :func:`sim.tactical.parse_name`)."""
 
 
 def episode_task(config: CollectConfig, index: int) -> EpisodeTask:
@@ -214,14 +233,40 @@ def episode_task(config: CollectConfig, index: int) -> EpisodeTask:
     n_vehicles = int(rng.integers(config.min_vehicles, config.max_vehicles + 1))
     # Drawn after n_vehicles, and only when enabled: datasets without steady scenes keep their tasks.
     scene = "random"
-    if config.steady_fraction + config.boxed_fraction > 0.0:
+    steady, boxed, tactical = config.steady_fraction, config.boxed_fraction, config.tactical_fraction
+    if steady + boxed + tactical > 0.0:
         u = float(rng.random())
-        if u < config.steady_fraction:
+        if u < steady:
             scene = "steady"
-        elif u < config.steady_fraction + config.boxed_fraction:
+        elif u < steady + boxed:
             scene = "boxed"
+        elif u < steady + boxed + tactical:
+            scene = "tactical"
+    if scene == "tactical":
+        return tactical_task(index, seed, n_vehicles)
     duration = None if scene == "random" else config.steady_episode_duration
     return EpisodeTask(index=index, seed=seed, n_vehicles=n_vehicles, scene=scene, episode_duration=duration)
+
+
+def tactical_task(index: int, seed: int, n_vehicles: int) -> EpisodeTask:
+    """The task of a tactical episode: one scene of the family's training part drawn from
+    ``seed`` (:func:`sim.tactical_split.sample`), checked against the held-out part.
+
+    Raises:
+        sim.tactical_split.HeldOutSceneError: if the scene is held out (never, by the sampler).
+    """
+    from sim.tactical_split import assert_not_held_out, sample
+
+    (scene,) = sample("train", 1, seed)
+    assert_not_held_out([scene])
+    return EpisodeTask(
+        index=index,
+        seed=seed,
+        n_vehicles=n_vehicles,
+        scene="tactical",
+        episode_duration=scene.scenario.episode_duration,
+        tactical=scene.name,
+    )
 
 
 def reset_options(task: EpisodeTask) -> dict[str, Any]:
@@ -229,6 +274,8 @@ def reset_options(task: EpisodeTask) -> dict[str, Any]:
     steady-traffic scene (with its time limit, when it has its own)."""
     if task.scene == "random":
         return {"n_vehicles": task.n_vehicles}
+    if task.scene == "tactical":
+        return {"scene": "tactical", "tactical": task.tactical}
     options: dict[str, Any] = {"scene": task.scene}
     if task.episode_duration is not None:
         options["episode_duration"] = task.episode_duration

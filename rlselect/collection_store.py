@@ -171,8 +171,10 @@ def open_dataset(
                 "episode_seed": "SeedSequence([run_seed, index]).generate_state(1)[0] & 0x7FFFFFFF",
                 "n_vehicles": "default_rng(episode_seed).integers(min_vehicles, max_vehicles+1)",
                 "scene": "u = default_rng(episode_seed).random() drawn after n_vehicles, only if "
-                "steady_fraction + boxed_fraction > 0: steady if u < steady_fraction, boxed if "
-                "u < steady_fraction + boxed_fraction",
+                "steady_fraction + boxed_fraction + tactical_fraction > 0: steady if u < "
+                "steady_fraction, boxed if u < steady_fraction + boxed_fraction, tactical if u < "
+                "steady_fraction + boxed_fraction + tactical_fraction (the scene: "
+                "sim.tactical_split.sample('train', 1, episode_seed))",
                 "policy": "default_rng([episode_seed, 1])",
             },
             "versions": package_versions(),

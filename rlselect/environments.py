@@ -109,7 +109,9 @@ class ScenarioResetEnv:
     ``reset(seed=s, options={"n_vehicles": n})`` becomes
     ``reset(seed=s, options={"scenario": sim.scenarios.random(n, s)})``, and
     ``options={"scene": "steady" | "boxed"[, "episode_duration": T]}`` becomes
-    ``sim.scenarios.steady_traffic(s, boxed=..., episode_duration=T)``.
+    ``sim.scenarios.steady_traffic(s, boxed=..., episode_duration=T)``, and
+    ``options={"scene": "tactical", "tactical": name}`` the tactical scene of that name, refused
+    (:class:`sim.tactical_split.HeldOutSceneError`) when it belongs to the held-out part.
     """
 
     def __init__(self, env: Any) -> None:
@@ -125,9 +127,11 @@ class ScenarioResetEnv:
 
         options = dict(options or {})
         scene = options.get("scene")
-        if scene is not None and scene not in ("steady", "boxed"):
-            raise CollectError(f"reset option scene must be 'steady' or 'boxed', got {scene!r}")
-        if scene is not None and seed is not None:
+        if scene is not None and scene not in ("steady", "boxed", "tactical"):
+            raise CollectError(f"reset option scene must be 'steady', 'boxed' or 'tactical', got {scene!r}")
+        if scene == "tactical":
+            options = {"scenario": tactical_scenario(options.get("tactical"))}
+        elif scene is not None and seed is not None:
             n_lanes = int(self.unwrapped.config.n_lanes)
             duration = options.get("episode_duration")
             scenario = scenarios.steady_traffic(
@@ -147,6 +151,28 @@ class ScenarioResetEnv:
     def close(self) -> None:
         """Close the wrapped env (ends its SUMO)."""
         self.env.close()
+
+
+def tactical_scenario(name: Any) -> Any:
+    """The ``sim.scenarios.Scenario`` of the tactical scene ``name``, after the held-out guard.
+
+    Raises:
+        CollectError: when ``name`` is not a tactical scene name.
+        sim.tactical_split.HeldOutSceneError: when the scene belongs to the held-out part.
+    """
+    from sim.tactical import generate, parse_name
+    from sim.tactical_patterns import TacticalParamsError
+    from sim.tactical_split import assert_not_held_out
+
+    try:
+        parsed = parse_name(name) if isinstance(name, str) else None
+    except TacticalParamsError as exc:
+        raise CollectError(f"reset option tactical: {exc}") from exc
+    if parsed is None:
+        raise CollectError(f"reset option tactical must name a tactical scene, got {name!r}")
+    scenario = generate(*parsed)
+    assert_not_held_out([scenario])
+    return scenario
 
 
 def make_sumo_env(mode: str, overrides: Mapping[str, Any]) -> EnvLike:

@@ -18,6 +18,8 @@ def _steady_text(c: CollectStage) -> str:
         parts.append(f"{c.boxed_fraction:.0%} boxed steady scenes")
     if parts and c.steady_episode_duration is not None:
         parts.append(f"steady scenes in {c.steady_episode_duration:g}-s episodes")
+    if c.tactical_fraction > 0:
+        parts.append(f"{c.tactical_fraction:.0%} tactical scenes of the training part")
     return "".join(f", {p}" for p in parts)
 
 

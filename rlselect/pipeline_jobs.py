@@ -34,6 +34,7 @@ def collect_config(cfg: ExperimentConfig, out: Path, mode: str) -> Any:
         steady_fraction=c.steady_fraction,
         boxed_fraction=c.boxed_fraction,
         steady_episode_duration=c.steady_episode_duration,
+        tactical_fraction=c.tactical_fraction,
         env_overrides=dict(c.env),
     )
 

@@ -54,6 +54,9 @@ class CollectStage:
     steady_episode_duration: float | None = None
     """Time limit of the steady and boxed scenes [s] (``None``: ``env.episode_duration``;
     ``rlselect.collect.CollectConfig.steady_episode_duration``)."""
+    tactical_fraction: float = 0.0
+    """Both datasets: probability of a scene of the tactical family's training part per episode
+    (``rlselect.collect.CollectConfig.tactical_fraction``)."""
     env: Mapping[str, Any] = field(default_factory=dict)
     """sim.HighwayConfig overrides during collection (dotted keys)."""
 

@@ -607,7 +607,7 @@ def test_a_steady_boxed_dataset_resumes_under_the_new_field_names(tmp_path: Path
     assert collect(_config(root, 40, boxed_fraction=1.0), progress=False).transitions >= 40
     with pytest.raises(CollectError, match="boxed_fraction"):
         collect(_config(root, 60, steady_fraction=1.0), progress=False)
-    with pytest.raises(CollectError, match="scene must be 'steady' or 'boxed'"):
+    with pytest.raises(CollectError, match="scene must be 'steady', 'boxed' or 'tactical'"):
         ScenarioResetEnv(object()).reset(seed=1, options={"scene": "cubic"})
 
 
