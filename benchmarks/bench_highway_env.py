@@ -3,11 +3,14 @@
     .venv/bin/python benchmarks/bench_highway_env.py                    # 100 seeds x 2 settings x 2 drivers
     .venv/bin/python benchmarks/bench_highway_env.py --quick            # 2 seeds, 10 s episodes
     .venv/bin/python benchmarks/bench_highway_env.py --episodes 20 --jsonl runs.jsonl --out summary.json
+    .venv/bin/python benchmarks/bench_highway_env.py --settings dense --drivers planner \
+        --seed 40 --episodes 10 --jsonl part.jsonl                      # one setting and driver, seeds 40-49
 
 Settings: ``default`` (HighwayEnv's defaults: 50 vehicles, ``vehicles_density`` 1, 4 lanes, 40 s)
 and ``dense`` (the same 50 vehicles spawned at ``vehicles_density`` 2, half the spacing). Both
 drivers run in the same config (``ContinuousAction``, 15 Hz policy = simulation frequency) and
-seeds ``seed .. seed + episodes - 1``. ``--jsonl`` appends one line per episode and skips the
+seeds ``seed .. seed + episodes - 1``; ``--drivers`` runs only some (the summary reports what the
+``--jsonl`` file holds for the others). ``--jsonl`` appends one line per episode and skips the
 episodes already in it (a run can be continued). Prints one JSON object: per setting and driver
 the collisions (and their kinds: ``struck_from_behind`` = hit from behind in its own lane),
 mean speed, lane changes; top-level ``planner_collisions``, ``idm_collisions``,
@@ -121,14 +124,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=100, help="seeded episodes per setting and driver")
     parser.add_argument("--seed", type=int, default=0, help="first seed")
     parser.add_argument("--settings", default="default,dense", help=f"comma-separated, of {sorted(SETTINGS)}")
+    parser.add_argument("--drivers", default=",".join(DRIVERS), help=f"comma-separated, of {list(DRIVERS)}")
     parser.add_argument("--quick", action="store_true", help="2 episodes of 10 s per setting and driver")
     parser.add_argument("--jsonl", type=Path, help="append per-episode records here; skip those present")
     parser.add_argument("--out", type=Path, help="also write the summary JSON here")
     args = parser.parse_args(argv)
     settings = [s for s in args.settings.split(",") if s]
-    unknown = [s for s in settings if s not in SETTINGS]
+    drivers = [d for d in args.drivers.split(",") if d]
+    unknown = [s for s in settings if s not in SETTINGS] + [d for d in drivers if d not in DRIVERS]
     if unknown or args.episodes < 1:
-        parser.error(f"unknown settings {unknown}" if unknown else "--episodes must be >= 1")
+        parser.error(f"unknown settings or drivers {unknown}" if unknown else "--episodes must be >= 1")
     episodes = 2 if args.quick else args.episodes
     if args.quick:
         for name in settings:
@@ -137,7 +142,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     done = {(r.driver, r.setting, r.seed) for r in runs}
     for seed in range(args.seed, args.seed + episodes):
         for name in settings:
-            for driver in DRIVERS:
+            for driver in drivers:
                 if (driver, name, seed) in done:
                     continue
                 record = run_episode(driver, SETTINGS[name], seed)

@@ -104,6 +104,11 @@ class HighwayDriverConfig:
     ``jam_min_distance`` + ``reverse_guard_margin``."""
     reverse_guard_margin: float = 3.0
     """See ``reverse_guard_speed`` [m]."""
+    braking_threshold: float = 1.0
+    """A vehicle ahead of the ego braking harder than this [m/s^2] is predicted by its mean
+    speed over the planning horizon until it stops (``highway_env_frame.chord_speed``) instead
+    of its present speed; ``math.inf``: present speeds only. Without it, dense seed 77 ran the
+    ego into a leader that braked at 6 m/s^2 from 23 m/s to a stop 47 m ahead of it."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -120,6 +125,10 @@ class HighwayDriverConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
                 raise PlannerConfigError(name, f"must be a finite number > 0, got {value!r}")
+        if not (isinstance(self.braking_threshold, int | float) and self.braking_threshold > 0.0):
+            raise PlannerConfigError(
+                "braking_threshold", f"must be a number > 0 (inf: off), got {self.braking_threshold!r}"
+            )
         ratio = self.decision_period / self.replan_period
         if abs(ratio - round(ratio)) > 1e-9:
             raise PlannerConfigError("decision_period", "must be a whole number of replan periods")
@@ -269,7 +278,15 @@ class PlannerDriver:
     # -- planning ---------------------------------------------------------------------------
 
     def _replan(self, u: Any) -> None:
-        ego, objects = perceive(u.road.vehicles, u.vehicle, self._frame, self.config.planner.sensor_range)
+        planner_config = self.config.planner
+        ego, objects = perceive(
+            u.road.vehicles,
+            u.vehicle,
+            self._frame,
+            planner_config.sensor_range,
+            braking_threshold=self.config.braking_threshold,
+            horizon=planner_config.horizon,
+        )
         ego = replace(ego, accel=self._clipped_accel(), lat_accel=self._planned_lat_accel())
         jam = ego.speed < self.config.jam_enter_speed or (
             self._jam and ego.speed <= self.config.jam_exit_speed

@@ -162,8 +162,27 @@ def _overlap(a: ObjectState | EgoState, b: ObjectState) -> bool:
     return abs(a.s - b.s) < 0.5 * (a.length + b.length) and abs(a.d - b.d) < 0.5 * (a.width + b.width)
 
 
+def chord_speed(speed: float, accel: float, horizon: float) -> float:
+    """Mean speed [m/s] over ``horizon`` [s] of a vehicle at ``speed`` [m/s] braking at ``accel``
+    (< 0) [m/s^2] until it stops: ``s(T) / T`` with ``s(T) = v T + a T^2 / 2`` before the stop
+    and ``v^2 / (2 |a|)`` after it. Its path ``s(t)`` is concave, so the chord ``t s(T) / T``
+    lies behind it at every ``t`` in ``[0, T]``: a constant-speed prediction at this speed never
+    puts a braking vehicle ahead of where it will be. ``accel >= 0`` gives ``speed``."""
+    if accel >= 0.0 or speed <= 0.0:
+        return max(speed, 0.0)
+    stop_time = speed / -accel
+    if stop_time <= horizon:
+        return 0.5 * speed * stop_time / horizon
+    return speed + 0.5 * accel * horizon
+
+
 def perceive(
-    vehicles: Sequence[Any], ego_vehicle: Any, frame: HighwayFrame, sensor_range: float
+    vehicles: Sequence[Any],
+    ego_vehicle: Any,
+    frame: HighwayFrame,
+    sensor_range: float,
+    braking_threshold: float = math.inf,
+    horizon: float = 6.0,
 ) -> tuple[EgoState, list[ObjectState]]:
     """Perfect perception: the ego state and every other vehicle within ``sensor_range`` [m].
 
@@ -174,6 +193,14 @@ def perceive(
     by a turned body) is left out, and a vehicle overlapping the ego's box falls back to its
     nominal body and is left out only if that still overlaps (a contact the plan cannot undo).
     The ego's ``accel``/``lat_accel`` are 0; the driver replaces them.
+
+    Braking vehicles ahead: the planner predicts objects at constant speed, which puts a
+    hard-braking leader far ahead of where it will be (at 23 m/s braking at 6 m/s^2 it stops
+    44 m on; at constant speed it would be 139 m on after 6 s). So every vehicle *ahead* of the
+    ego (centre) that brakes harder than ``braking_threshold`` [m/s^2] (``action["acceleration"]``
+    below ``-braking_threshold``) is given its :func:`chord_speed` over ``horizon`` [s]; vehicles
+    behind keep their speed (constant speed is the cautious guess for them). The default
+    ``braking_threshold`` = inf reports true speeds only.
     """
     if not (is_real(sensor_range) and sensor_range > 0.0):
         raise PlannerInputError("sensor_range", f"must be a number > 0 [m], got {sensor_range!r}")
@@ -185,10 +212,14 @@ def perceive(
         m = motion_of(vehicle, frame)
         if abs(m.s - ego.s) > sensor_range:
             continue
+        speed = max(m.speed_s, 0.0)
+        accel = float(getattr(vehicle, "action", {}).get("acceleration", 0.0))
+        if m.s > ego.s and accel < -braking_threshold:
+            speed = chord_speed(speed, accel, horizon)
         boxed = ObjectState(
             id=f"v{index}",
             s=m.s,
-            speed=max(m.speed_s, 0.0),
+            speed=speed,
             d=frame.clip_d(m.d),
             length=m.extent_s,
             width=m.extent_d,
