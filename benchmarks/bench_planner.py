@@ -17,7 +17,9 @@ Run on one core::
 
 The top-level ``cycle_ms_median_80`` (thread-CPU median of ``plan()`` at 80 vehicles [ms]) and
 ``speedup_vs_naive_80`` (the naive baseline's cycle time over ``plan()``'s on the same scenes)
-summarise the run; ``planner_package`` says which ``gapplanner`` was timed (``PYTHONPATH``
+summarise the run, with ``stage_ms_80``: the thread-CPU median [ms] of each stage of the cycle
+(validation, enumeration, fallback, build, decide), its stage function timed alone on the same
+scenes; ``planner_package`` says which ``gapplanner`` was timed (``PYTHONPATH``
 selects another checkout, e.g. an older commit's worktree, for a before/after comparison).
 """
 
@@ -30,12 +32,22 @@ import json
 import os
 import platform
 import time
+from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
 import gapplanner
 from gapplanner import EgoState, ObjectState, Planner, PlannerConfig, StraightRoad
+from gapplanner.candidates import own_gap
+from gapplanner.fallback import DEFAULT_RAMP_JERK, unchecked_braking_trajectory
+from gapplanner.gaps import enumerate_gaps
 from gapplanner.planner import LateralProfile, LongitudinalProblems
+from gapplanner.records import Gap
+from gapplanner.validation import Scene, validate_inputs
+
+STAGES = ("validation", "enumeration", "fallback", "build", "decide")
+"""The stages of one ``plan()`` cycle that ``stage_ms_80`` times, in cycle order."""
 
 
 def random_scene(
@@ -73,6 +85,9 @@ def random_scene(
             )
         )
     return ego, objects
+
+
+_T = TypeVar("_T")
 
 
 def _timed_cycles(
@@ -157,6 +172,44 @@ def _timed_plan_gap_kinds(
                 c0 = time.thread_time()
                 planner.plan_gap(e, objects, gap_id)
                 out[kind].append(1e3 * (time.thread_time() - c0))
+    return out
+
+
+def _gaps_and_own(scene: Scene, road: StraightRoad, cfg: PlannerConfig) -> tuple[tuple[Gap, ...], Gap | None]:
+    """The enumeration stage of ``plan()``: the gaps and the ego's own gap."""
+    gaps = enumerate_gaps(scene, road, cfg, None)
+    return gaps, own_gap(scene, gaps)
+
+
+def _timed_stages(
+    planner: Planner, scenes: list[tuple[EgoState, list[ObjectState]]], repeats: int
+) -> dict[str, list[float]]:
+    """Thread-CPU latencies [ms] of each stage of ``plan()`` (:data:`STAGES`), each stage function
+    called ``repeats`` times per scene on that scene's output of the stages before it, as
+    ``Planner._plan`` calls them: validation (:func:`~gapplanner.validation.validate_inputs`),
+    enumeration (:func:`~gapplanner.gaps.enumerate_gaps` and
+    :func:`~gapplanner.candidates.own_gap`), fallback
+    (:func:`~gapplanner.fallback.unchecked_braking_trajectory`), build (lateral profiles and
+    candidates, ``CandidateBuilder.build``) and decide (``CandidateDecider.decide``)."""
+    cfg, road = planner.config, planner.road
+    builder, decider = planner._builder, planner._decider
+    out: dict[str, list[float]] = {stage: [] for stage in STAGES}
+
+    def timed(stage: str, fn: Callable[..., _T], *args: object) -> _T:
+        result = fn(*args)  # warm-up, and the input of the next stage
+        for _ in range(repeats):
+            c0 = time.thread_time()
+            fn(*args)
+            out[stage].append(1e3 * (time.thread_time() - c0))
+        return result
+
+    for ego, objects in scenes:
+        scene = timed("validation", validate_inputs, ego, objects, road, cfg.lane_occupancy_margin)
+        gaps, own = timed("enumeration", _gaps_and_own, scene, road, cfg)
+        timed("fallback", unchecked_braking_trajectory, scene.ego, cfg, DEFAULT_RAMP_JERK, road)
+        if gaps:
+            cycle = timed("build", builder.build, scene, gaps, own)
+            timed("decide", decider.decide, cycle)
     return out
 
 
@@ -275,8 +328,11 @@ def main() -> None:
     out: dict[str, object] = {
         "cycle_ms_median_80": None,
         "speedup_vs_naive_80": None,
+        "stage_ms_80": None,
         "cycle_ms_median_80_is": "thread-CPU median of plan() at 80 vehicles [ms] (sizes.80.daqp_cpu)",
         "speedup_vs_naive_80_is": "naive cycle (one Opti/IPOPT per QP) / plan(), same scenes, 80 vehicles",
+        "stage_ms_80_is": "thread-CPU median of each stage function of plan() at 80 vehicles [ms], "
+        "timed alone on the same scenes (sizes.80.stages_cpu)",
         "command": "python benchmarks/bench_planner.py "
         + " ".join(
             f"--{k.replace('_', '-')} {v}"
@@ -313,6 +369,7 @@ def main() -> None:
             daqp_planner, scenes, args.repeats, args.seed + size
         )
         gap_kinds = _timed_plan_gap_kinds(daqp_planner, scenes, args.repeats, args.seed + size)
+        stage_ms = _timed_stages(daqp_planner, scenes, args.repeats)
         osqp_ms, _, osqp_qps, _, _ = _timed_cycles(osqp_planner, scenes, max(1, args.repeats // 5))
         # Naive: the same problems, one Opti per QP, on the first few scenes.
         naive_ms, naive_qps, fast_ms = [], [], []
@@ -327,6 +384,7 @@ def main() -> None:
         sizes[str(size)] = {
             "daqp": _stats(lat_ms),
             "daqp_cpu": _stats(cpu_ms),
+            "stages_cpu": {stage: _stats(ms) for stage, ms in stage_ms.items() if ms},
             "osqp": _stats(osqp_ms),
             "plan_gap": {
                 "daqp": _stats(gap_ms),
@@ -362,6 +420,7 @@ def main() -> None:
         assert isinstance(at_80, dict)
         out["cycle_ms_median_80"] = at_80["daqp_cpu"]["median_ms"]
         out["speedup_vs_naive_80"] = at_80["naive"]["speedup"]
+        out["stage_ms_80"] = {stage: s["median_ms"] for stage, s in at_80["stages_cpu"].items()}
     print(json.dumps(out, indent=1))
     if args.profile:
         import cProfile
