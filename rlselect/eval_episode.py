@@ -172,6 +172,7 @@ def record_from_metrics(
         solved=solved,
         wall_s=wall_s,
         safety_overrides=int(metrics.get("safety_overrides", 0)),
+        gap_switches=int(metrics.get("gap_switches", 0)),
     )
 
 

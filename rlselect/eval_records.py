@@ -10,7 +10,7 @@ import csv
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +53,9 @@ class EpisodeRecord:
     safety_overrides: int = 0
     """SUMO steps at which a followed trajectory was no longer clear and was replaced
     (``sim.metrics.EpisodeMetrics.safety_overrides``)."""
+    gap_switches: int = 0
+    """Decisions whose target gap is not the continuation of the previous decision's
+    (``sim.metrics.EpisodeMetrics.gap_switches``; 0 for the SUMO-driven agent)."""
 
     def to_json(self) -> dict[str, Any]:
         """JSON-safe dict (non-finite floats as strings ``inf``/``nan``)."""
@@ -69,6 +72,8 @@ class EpisodeRecord:
         """Inverse of :meth:`to_json`."""
         kwargs: dict[str, Any] = {}
         for f in fields(cls):
+            if f.name not in data and f.default is not MISSING:
+                continue  # a record stored before this field existed: its default
             v = data[f.name]
             if f.type in ("float", float):
                 v = float(v)

@@ -64,6 +64,7 @@ from rlselect.eval_episode import (
     sim_scenario,
     traffic_speed,
 )
+from rlselect.eval_noise import NOISE_LEVELS, NoiseCondition, condition_overrides
 from rlselect.eval_plan import (
     CRITICAL_SCENARIOS,
     PAPER_N_VALUES,
@@ -143,6 +144,7 @@ __all__ = [
     "load_records",
     "load_summary",
     "make_env",
+    "noise_env_overrides",
     "paired_rows",
     "read_episodes_csv",
     "read_unit_records",
@@ -426,8 +428,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_execution_arguments(parser)
     parser.add_argument("--env", action="append", default=[], type=_parse_env, metavar="KEY=VALUE",
                         help="sim.HighwayConfig override, JSON value, dotted keys (repeatable)")  # fmt: skip
+    parser.add_argument(
+        "--noise",
+        choices=["none", *NOISE_LEVELS],
+        default="none",
+        help="sensor noise level (rlselect.eval_noise.NOISE_LEVELS), merged into the --env overrides",
+    )
+    parser.add_argument(
+        "--no-tracker",
+        action="store_true",
+        help="with --noise: the planner gets the raw noisy detections, no Kalman tracker",
+    )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def noise_env_overrides(env: dict[str, Any], noise: str, no_tracker: bool) -> dict[str, Any]:
+    """``env`` (the ``--env`` overrides) with those of ``--noise`` / ``--no-tracker`` merged in.
+
+    Raises:
+        ValueError: ``--no-tracker`` without a noise level, or an ``--env`` key of the noise
+            overrides with another value.
+    """
+    if noise == "none":
+        if no_tracker:
+            raise ValueError("--no-tracker: needs --noise low|middle|high (without noise, no tracker runs)")
+        return dict(env)
+    extra = condition_overrides(NoiseCondition(noise, tracker=not no_tracker))
+    clash = sorted(k for k, v in extra.items() if k in env and env[k] != v)
+    if clash:
+        key = clash[0]
+        raise ValueError(f"--env {key}={env[key]!r} contradicts --noise {noise} ({key}={extra[key]!r})")
+    return {**env, **extra}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -445,6 +477,11 @@ def run(args: argparse.Namespace) -> int:
     except ExecutionConfigError as exc:
         print(f"evaluate: error: {exc.command_line_message()}")
         return 2
+    try:
+        env = noise_env_overrides(dict(args.env), args.noise, args.no_tracker)
+    except ValueError as exc:
+        print(f"evaluate: error: {exc}")
+        return 2
     ckpts: dict[str, list[str]] = defaultdict(list)
     for agent, path in args.checkpoint:
         ckpts[agent].append(path)
@@ -457,7 +494,7 @@ def run(args: argparse.Namespace) -> int:
         random_runs=args.random_runs,
         checkpoints=tuple(sorted((a, tuple(p)) for a, p in ckpts.items())),
         episode_seconds=args.episode_seconds,
-        env_overrides=tuple(sorted(dict(args.env).items())),
+        env_overrides=tuple(sorted(env.items())),
     )
     try:
         check_plan(plan)

@@ -199,6 +199,10 @@ class SensorConfig:
     """Std of the Gaussian noise on the speed [m/s]."""
     dropout_prob: float = 0.0
     """Probability that an object is missed in one sensor frame [0, 1)."""
+    tracker: bool = True
+    """With noise or dropouts: the planner works on the Kalman tracker's confirmed tracks
+    (True) or on the raw noisy detections of the current frame (False; dropped objects are
+    missing). Without noise it changes nothing."""
 
     def __post_init__(self) -> None:
         _check(
@@ -209,10 +213,13 @@ class SensorConfig:
         )
         if self.dropout_prob >= 1.0:
             raise HighwayConfigError("sensor.dropout_prob", f"must be < 1, got {self.dropout_prob!r}")
+        if not isinstance(self.tracker, bool):
+            raise HighwayConfigError("sensor.tracker", f"must be a bool, got {self.tracker!r}")
 
     @property
     def noisy(self) -> bool:
-        """True when any noise or dropout is on (the planner then runs on the Kalman tracker)."""
+        """True when any noise or dropout is on (the planner then runs on the Kalman tracker,
+        or on the raw detections with ``tracker=False``)."""
         return (
             self.position_std > 0.0
             or self.lateral_std > 0.0

@@ -476,6 +476,8 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         assert chosen.trajectory is not None
         opt = _Option(gap=gap, trajectory=chosen.trajectory)
         penalty = c.change_penalty if self._previous_gap is not None and gap != self._previous_gap else 0.0
+        if self._previous_gap is not None and chosen.gap.features.association != 0:
+            self.metrics.gap_switches += 1  # not the continuation of the previous choice
         self._previous_gap = gap
         total, k, end = 0.0, 0, ""
         fresh = True
@@ -524,6 +526,8 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
             c.change_penalty if self._previous_action is not None and action != self._previous_action else 0.0
         )
         self._previous_action = action
+        if self._previous_gap is not None and opt.gap != self._previous_gap:
+            self.metrics.gap_switches += 1  # the target gap is not the previous decision's
         self._previous_gap = opt.gap
         v, done = self._interval(opt, True)
         r = interval_reward(v, c.desired_speed, penalty)

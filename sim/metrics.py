@@ -52,6 +52,11 @@ class EpisodeMetrics:
     truncated_proposals: int
     """Decision points (the reset's included) at which more than ``max_gaps`` gaps were
     reachable, so the proposals were cut to the first ``max_gaps`` in ``PlanResult`` order."""
+    gap_switches: int
+    """Decisions whose target gap is not the continuation of the previous decision's: options,
+    a chosen proposal whose association flag is 1 (not the gap chosen before) at a decision
+    after the first; high-level, a target gap (keep's own gap, left's / right's cheapest)
+    other than the previous decision's target, when that one had a gap; SUMO, always 0."""
     total_reward: float
     """Undiscounted sum of the 1-s rewards."""
     goal_reached: bool
@@ -87,6 +92,7 @@ class MetricsRecorder:
         self.decisions = 0
         self.invalid_actions = 0
         self.truncated_proposals = 0
+        self.gap_switches = 0
         self.total_reward = 0.0
         self.goal_reached = False
         self.end_reason = "running"
@@ -125,6 +131,7 @@ class MetricsRecorder:
             decisions=self.decisions,
             invalid_actions=self.invalid_actions,
             truncated_proposals=self.truncated_proposals,
+            gap_switches=self.gap_switches,
             total_reward=self.total_reward,
             goal_reached=self.goal_reached,
             end_reason=self.end_reason,

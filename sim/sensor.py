@@ -8,8 +8,12 @@ tracker needs a few frames to confirm a track; at a reset it is primed with two 
 earlier frames (the first frame extrapolated backwards at constant velocity, with fresh noise)
 so the first observation already holds confirmed tracks.
 
-Tracks may overlap each other or the ego by a noise-sized amount; :func:`separate` pushes
-them apart (the planner rejects overlapping inputs).
+With ``SensorConfig.tracker = False`` the planner sees the raw detections of the current frame
+instead (the same noise stream; a dropped object is simply missing; no lateral speed, which
+only the tracker estimates): the baseline that shows what the tracker buys.
+
+Tracks (or raw detections) may overlap each other or the ego by a noise-sized amount;
+:func:`separate` pushes them apart (the planner rejects overlapping inputs).
 
 An object given only by its lane (``d is None``) is taken at that lane's centre line
 (:func:`lateral_offset`), as the planner does.
@@ -56,7 +60,7 @@ class Sensor:
         self._road = road
         self._rng = np.random.default_rng(0)
         self._tracker: KalmanTracker | None = None
-        if config.noisy:
+        if config.noisy and config.tracker:
             eps = 0.05
             self._tracker = KalmanTracker(
                 TrackerConfig(
@@ -68,8 +72,13 @@ class Sensor:
 
     @property
     def tracker(self) -> KalmanTracker | None:
-        """The Kalman tracker (``None`` for the noiseless sensor)."""
+        """The Kalman tracker (``None`` for the noiseless sensor and the raw one)."""
         return self._tracker
+
+    @property
+    def raw(self) -> bool:
+        """True when the planner gets the raw noisy detections (noise on, tracker off)."""
+        return self.config.noisy and self._tracker is None
 
     def visible(self, ego: EgoState, truth: Sequence[ObjectState]) -> list[ObjectState]:
         """Ground-truth objects whose centre is within range ahead or behind."""
@@ -82,7 +91,7 @@ class Sensor:
         """Start a new episode (noise stream from ``seed``) and perceive the first frame."""
         self._rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5E45]))
         if self._tracker is None:
-            return tuple(self.visible(ego, truth))
+            return self.perceive(ego, truth, t)
         self._tracker.reset()
         seen = self.visible(ego, truth)
         for back in (2, 1):
@@ -103,11 +112,30 @@ class Sensor:
         return self._track(ego, seen, t)
 
     def perceive(self, ego: EgoState, truth: Sequence[ObjectState], t: float) -> tuple[ObjectState, ...]:
-        """Objects the planner works on at time ``t`` [s]: ground truth or confirmed tracks."""
+        """Objects the planner works on at time ``t`` [s]: ground truth, confirmed tracks or
+        (tracker off) the raw detections."""
         seen = self.visible(ego, truth)
         if self._tracker is None:
-            return tuple(seen)
+            return self._raw_frame(ego, seen) if self.config.noisy else tuple(seen)
         return self._track(ego, seen, t)
+
+    def _raw_frame(self, ego: EgoState, seen: Sequence[ObjectState]) -> tuple[ObjectState, ...]:
+        """This frame's detections as objects (sensor ids, measured s, d, speed; lateral speed 0),
+        within range by their measured position and separated."""
+        r = self.config.range
+        objects = [
+            ObjectState(
+                id=str(det.sensor_id),
+                s=det.s,
+                speed=float(det.speed or 0.0),
+                length=det.length,
+                width=det.width,
+                d=det.d,
+            )
+            for det in self._detections(seen)
+            if abs(det.s - ego.s) <= r
+        ]
+        return separate(ego, objects, self._road)
 
     def _track(self, ego: EgoState, seen: Sequence[ObjectState], t: float) -> tuple[ObjectState, ...]:
         assert self._tracker is not None
