@@ -2,7 +2,10 @@
 
 ``python -m rlselect demo --out runs/demo`` (= ``make demo``) runs the small configuration
 ``rlselect/configs/demo.json`` (a few thousand transitions per dataset, two models per
-learned agent, a reduced suite with both critical scenarios; minutes on 2 cores).
+learned agent, a reduced suite with both critical scenarios and a few tactical scenes, one
+noise level; minutes on 2 cores). ``rlselect/configs/tactical-noise.json`` is issue 23's
+evaluation: the tactical family, 30 scenarios per density, three noise levels with the
+tracker on and off, and an options model trained on noisy data.
 ``python -m rlselect reproduce --config rlselect/configs/paper.json`` runs the paper-scale
 experiment (5e5 transitions per dataset, 10 models x 75K steps per learned agent, the full
 80 + 2 scenario suite); ``rlselect/configs/paper-huber-500k.json`` is the headline run of
@@ -18,6 +21,12 @@ units. Layout of ``OUT``::
     OUT/train/{options,highlevel}/seed_<k>/   trainer runs, checkpoints/last.pt
     OUT/eval/                            units/, episodes.csv, speed_by_n.csv, critical.csv,
                                          summary.json, speed_vs_density.png, critical.png
+    OUT/noise/none/, OUT/noise/<condition>/   with a ``noise`` section: the reduced suite
+                                         noise-free and under each sensor-noise condition (units/)
+    OUT/data/options_noisy/              the options dataset collected under noise.train_level
+    OUT/train/options_noisy/seed_<k>/    options models trained on it
+    OUT/noise/<condition>-noisy-data/    those models noise-free (none-noisy-data) and under noise
+    OUT/noise/summary.json               the noise table's rows (rlselect.eval_noise.NoiseRow)
     OUT/report.md                        the report (tables, figures, run facts)
 
 This module runs the stages and the ``demo`` / ``reproduce`` command; the config's records are
@@ -31,27 +40,41 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from rlselect.atomic_files import atomic_write_json
 from rlselect.pipeline_config import REQUIRED_SECTIONS as REQUIRED_SECTIONS
 from rlselect.pipeline_config import config_from_dict as config_from_dict
 from rlselect.pipeline_config import eval_label as eval_label
 from rlselect.pipeline_config import load_config as load_config
-from rlselect.pipeline_facts import dataset_facts, tau_text, train_facts
+from rlselect.pipeline_facts import (
+    dataset_facts,
+    noise_facts,
+    noise_section,
+    tactical_text,
+    tau_text,
+    train_facts,
+)
 from rlselect.pipeline_facts import options_data_description as options_data_description
+from rlselect.pipeline_jobs import NoiseRun as NoiseRun
 from rlselect.pipeline_jobs import TrainJob as TrainJob
+from rlselect.pipeline_jobs import checkpoints_of, train_config
 from rlselect.pipeline_jobs import collect_config as collect_config
 from rlselect.pipeline_jobs import collect_env_config as collect_env_config
 from rlselect.pipeline_jobs import eval_plan as eval_plan
 from rlselect.pipeline_jobs import gap_dim_of as gap_dim_of
-from rlselect.pipeline_jobs import train_config
+from rlselect.pipeline_jobs import noise_plan as noise_plan
+from rlselect.pipeline_jobs import noise_runs as noise_runs
+from rlselect.pipeline_jobs import noisy_collect_config as noisy_collect_config
+from rlselect.pipeline_jobs import noisy_train_jobs as noisy_train_jobs
 from rlselect.pipeline_jobs import train_jobs as train_jobs
 from rlselect.pipeline_jobs import value_offset_of as value_offset_of
 from rlselect.pipeline_resume import ResumeError as ResumeError
@@ -63,11 +86,15 @@ from rlselect.pipeline_resume import train_conflicts as train_conflicts
 from rlselect.pipeline_settings import CONFIG_DIR as CONFIG_DIR
 from rlselect.pipeline_settings import DATASET_MODES as DATASET_MODES
 from rlselect.pipeline_settings import LEARNED as LEARNED
+from rlselect.pipeline_settings import NOISY_DATASET as NOISY_DATASET
 from rlselect.pipeline_settings import CollectStage as CollectStage
 from rlselect.pipeline_settings import EvalStage as EvalStage
 from rlselect.pipeline_settings import ExperimentConfig as ExperimentConfig
+from rlselect.pipeline_settings import NoiseStage as NoiseStage
 from rlselect.pipeline_settings import TrainStage as TrainStage
 from rlselect.pipeline_settings import learned_agents as learned_agents
+from rlselect.pipeline_settings import noise_agents as noise_agents
+from rlselect.pipeline_settings import trains_noisy_model as trains_noisy_model
 
 _train_config = train_config
 """The name :func:`rlselect.pipeline_jobs.train_config` had here (tests import it)."""
@@ -103,7 +130,10 @@ def check_resume(cfg: ExperimentConfig, out: Path) -> None:
     other settings (:func:`rlselect.pipeline_resume.check_stored_outputs`, given the datasets'
     :func:`collect_config` that :func:`collect_stage` collects with); reads only small files, so it
     runs before any stage (and before ``OUT/config.json`` is rewritten)."""
-    check_stored_outputs(cfg, out, {mode: collect_config(cfg, out, mode) for mode in learned_agents(cfg)})
+    datasets = {mode: collect_config(cfg, out, mode) for mode in learned_agents(cfg)}
+    if trains_noisy_model(cfg):
+        datasets[NOISY_DATASET] = noisy_collect_config(cfg, out)
+    check_stored_outputs(cfg, out, datasets)
 
 
 def train_job(job: TrainJob) -> dict[str, Any]:
@@ -142,12 +172,18 @@ def train_job(job: TrainJob) -> dict[str, Any]:
 
 def train_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str, list[str]]:
     """Train every model not yet finished (in ``workers`` processes); checkpoints per agent."""
+    return train_models(cfg, train_jobs(cfg, out), progress)
+
+
+def train_models(
+    cfg: ExperimentConfig, jobs: Sequence[TrainJob], progress: bool, desc: str = "train"
+) -> dict[str, list[str]]:
+    """Train the ``jobs`` not yet finished (in ``workers`` processes); checkpoints per agent."""
     from tqdm import tqdm
 
     s = cfg.train
-    jobs = train_jobs(cfg, out)
     todo = [j for j in jobs if not model_done(Path(j.out), s.steps)]
-    with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="train", unit="model",
+    with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=desc, unit="model",
               disable=not progress) as bar:  # fmt: skip
         if len(todo) == 1 or cfg.workers == 1:
             for job in todo:  # no process to spawn for a single worker
@@ -158,10 +194,117 @@ def train_stage(cfg: ExperimentConfig, out: Path, progress: bool) -> dict[str, l
             with ProcessPoolExecutor(max_workers=max(1, min(cfg.workers, len(todo))), mp_context=ctx) as pool:
                 for _ in pool.map(train_job, todo):
                     bar.update(1)
-    ckpts: dict[str, list[str]] = {}
-    for j in jobs:
-        ckpts.setdefault(j.mode, []).append(str(Path(j.out) / "checkpoints" / "last.pt"))
-    return ckpts
+    return checkpoints_of(jobs)
+
+
+@dataclass(frozen=True, slots=True)
+class NoiseOutcome:
+    """What :func:`noise_stage` produced."""
+
+    rows: tuple[Any, ...]
+    """``rlselect.eval_noise.NoiseRow`` of the evaluated agents, then of the noisy-data models."""
+    markdown: str
+    """The report's noise section (``rlselect.eval_noise.noise_markdown``)."""
+    summary_json: Path
+    """``OUT/noise/summary.json``."""
+    episodes: int
+    """Episodes of every noise run together."""
+    noisy_size: int | None
+    """Transitions of the noisy options dataset (None: not collected)."""
+    stage_s: dict[str, float]
+    """Wall time of its parts [s]: ``noise evaluate``, ``noisy collect``, ``noisy train``."""
+
+
+NOISY_DATA_LABEL = "options (noisy data)"
+"""Label of the noisy-data options models' rows in the noise table."""
+
+
+def _evaluate_run(
+    run: NoiseRun, out: Path, cfg: ExperimentConfig, address: str | None, progress: bool
+) -> Any:
+    """Run (or resume) one noise run in ``out/noise/<run.name>``; its records of the plan's agents
+    (the reference runs the plan adds on control scenes left out)."""
+    from rlselect.evaluate import run_evaluation
+
+    report = run_evaluation(run.plan, out / "noise" / run.name, workers=cfg.workers, address=address,
+                            progress=progress)  # fmt: skip
+    if report.failed:
+        raise RuntimeError(
+            f"{len(report.failed)} episodes of noise run {run.name} failed, e.g. {report.failed[0][1]}"
+        )
+    return [r for r in report.records if r.agent in run.plan.agents]
+
+
+def noise_stage(
+    cfg: ExperimentConfig, out: Path, checkpoints: Mapping[str, Sequence[str]], progress: bool,
+    address: str | None = None,
+) -> NoiseOutcome:  # fmt: skip
+    """The noise stage (``cfg.noise``; after the main evaluation): the noise-free baseline of the
+    reduced suite ``OUT/noise/none`` and every condition ``OUT/noise/<condition>`` for the
+    evaluated agents' first ``noise.models`` models (``checkpoints``); then the noisy options
+    dataset ``OUT/data/options_noisy``, its models ``OUT/train/options_noisy/seed_<k>``, and those
+    evaluated noise-free and under every condition (``OUT/noise/<condition>-noisy-data``).
+    Every part resumes; writes ``OUT/noise/summary.json``."""
+    from rlselect.collect import collect
+    from rlselect.dataset import read_manifest
+    from rlselect.eval_noise import noise_markdown, noise_rows
+
+    stage_s: dict[str, float] = {}
+    t = time.perf_counter()
+    clean_runs = noise_runs(cfg, checkpoints, ())
+    records = {run.name: _evaluate_run(run, out, cfg, address, progress) for run in clean_runs}
+    stage_s["noise evaluate"] = time.perf_counter() - t
+    noisy_size: int | None = None
+    noisy_runs: list[NoiseRun] = []
+    if trains_noisy_model(cfg):
+        t = time.perf_counter()
+        config = noisy_collect_config(cfg, out)
+        collect(config, progress=progress)
+        noisy_size = read_manifest(Path(config.out)).total
+        stage_s["noisy collect"] = time.perf_counter() - t
+        t = time.perf_counter()
+        noisy = train_models(cfg, noisy_train_jobs(cfg, out), progress, desc="train (noisy data)")["options"]
+        stage_s["noisy train"] = time.perf_counter() - t
+        t = time.perf_counter()
+        noisy_runs = [run for run in noise_runs(cfg, checkpoints, noisy) if run.noisy_data]
+        records.update({run.name: _evaluate_run(run, out, cfg, address, progress) for run in noisy_runs})
+        stage_s["noise evaluate"] += time.perf_counter() - t
+    conditions = [run.name for run in clean_runs if run.name != "none"]
+    rows = list(noise_rows(records["none"], {c: records[c] for c in conditions}))
+    if noisy_runs:
+        noisy_by = {run.condition: records[run.name] for run in noisy_runs}
+        rows += noise_rows(noisy_by["none"], {c: noisy_by[c] for c in conditions}, label=NOISY_DATA_LABEL)
+    summary = out / "noise" / "summary.json"
+    payload = {
+        "conditions": ["none", *conditions],
+        "runs": {
+            run.name: {
+                "condition": run.condition,
+                "noisy_data": run.noisy_data,
+                "episodes": len(records[run.name]),
+                "plan": run.plan.to_json(),
+            }
+            for run in clean_runs + noisy_runs
+        },
+        "noisy_dataset": None
+        if noisy_size is None
+        else {"path": str(out / "data" / NOISY_DATASET), "transitions": noisy_size},
+        "rows": [_json_safe(asdict(row)) for row in rows],
+    }
+    atomic_write_json(summary, payload)
+    episodes = sum(len(r) for r in records.values())
+    return NoiseOutcome(tuple(rows), noise_markdown(rows), summary, episodes, noisy_size, stage_s)
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with non-finite floats as the strings ``inf`` / ``-inf`` / ``nan``, tuples as lists."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, Mapping):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 @dataclass(frozen=True, slots=True)
@@ -225,6 +368,11 @@ def _run_stages(
     summary, files = write_results(report.records, eval_dir, plan, extra={"config": cfg.to_json()})
     plots = write_plots(summary, eval_dir)
     stage_s["evaluate"] = time.perf_counter() - t
+    noise = noise_stage(cfg, out, checkpoints, progress, address) if cfg.noise is not None else None
+    if noise is not None:
+        stage_s.update(noise.stage_s)
+        if noise.noisy_size is not None:
+            sizes[NOISY_DATASET] = noise.noisy_size
     wall = time.perf_counter() - t0
     e = cfg.evaluate
     facts: dict[str, str] = {
@@ -237,6 +385,8 @@ def _run_stages(
         "random suite": f"n in {list(e.n_values)}, {e.scenarios_per_n} scenarios each, "
         f"{e.episode_seconds:g} s episodes; random agent {e.random_runs} runs",
         "critical scenarios": ", ".join(e.critical) or "none",
+        "tactical scenes": tactical_text(e),
+        **({} if noise is None else noise_facts(cfg, out, noise.episodes, noise.noisy_size)),
         "episodes evaluated": str(len(report.records)),
         "wall time of this call": f"{wall:.0f} s ("
         + ", ".join(f"{k} {v:.0f} s" for k, v in stage_s.items())
@@ -258,7 +408,8 @@ def _run_stages(
             "it starts in (rlselect.evaluate.SOLVED_MARGIN).",
         ),
     )
-    path = write_report(summary, out / "report.md", context)
+    extra = () if noise is None else (("Sensor noise", noise_section(noise.markdown)),)
+    path = write_report(summary, out / "report.md", context, extra_sections=extra)
     return PipelineResult(path, files.summary_json, wall, stage_s, sizes)
 
 

@@ -20,12 +20,24 @@ from rlselect.pipeline_jobs import (
     collect_env_config,
     eval_plan,
     gap_dim_of,
+    noise_plan,
+    noisy_collect_config,
     train_config,
 )
-from rlselect.pipeline_settings import DATASET_MODES, CollectStage, EvalStage, ExperimentConfig, TrainStage
+from rlselect.pipeline_settings import (
+    DATASET_MODES,
+    CollectStage,
+    EvalStage,
+    ExperimentConfig,
+    NoiseStage,
+    TrainStage,
+    noise_agents,
+)
 
 REQUIRED_SECTIONS: tuple[str, ...] = ("collect", "train", "evaluate")
 """Sections a config must have: ``{}`` would otherwise start the paper-scale defaults (hours)."""
+OPTIONAL_SECTIONS: tuple[str, ...] = ("noise",)
+"""Sections a config may have (absent or null: that stage does not run)."""
 
 
 def _fits(hint: Any, value: Any) -> bool:
@@ -82,7 +94,7 @@ def _build(cls: Any, data: Any, where: str) -> Any:
     hints = get_type_hints(cls)
     values = dict(data)
     for name, value in values.items():
-        if cls is ExperimentConfig and name in REQUIRED_SECTIONS:
+        if cls is ExperimentConfig and name in REQUIRED_SECTIONS + OPTIONAL_SECTIONS:
             continue  # a stage, built (and checked) by config_from_dict
         if not _fits(hints[name], value):
             key = name if cls is ExperimentConfig else f"{where}.{name}"
@@ -160,10 +172,11 @@ def eval_label(name: str) -> str:
 
 def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
     """Parse and check a config mapping: ``ValueError`` naming the key for an unknown key, a
-    missing section (:data:`REQUIRED_SECTIONS`), a value of the wrong type (the stage
+    missing section (:data:`REQUIRED_SECTIONS`; ``noise`` is optional), a value of the wrong type (the stage
     dataclasses' annotations) or range, ``collect.env`` / ``evaluate.env`` overrides that
     ``sim.HighwayConfig`` rejects, unknown critical scenarios, and anything the stages'
-    ``CollectConfig`` / ``TrainConfig`` would refuse, before any stage runs."""
+    ``CollectConfig`` / ``TrainConfig`` would refuse, and noise settings the noise runs cannot use
+    (:func:`_check_noise`), before any stage runs."""
     if not isinstance(data, Mapping):
         raise ValueError(f"expected a JSON object with the sections {list(REQUIRED_SECTIONS)}")
     values = dict(data)
@@ -177,6 +190,9 @@ def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
     for key, cls in (("collect", CollectStage), ("train", TrainStage), ("evaluate", EvalStage)):
         if key in values:
             parts[key] = _build(cls, values.pop(key), key)
+    noise = values.pop("noise", None)
+    if noise is not None:
+        parts["noise"] = _build(NoiseStage, noise, "noise")
     missing = [k for k in REQUIRED_SECTIONS if k not in parts]
     if missing:
         raise ValueError(
@@ -202,8 +218,87 @@ def config_from_dict(data: Mapping[str, Any]) -> ExperimentConfig:
     _check_train(cfg)
     from rlselect.eval_checks import check_plan
 
+    _check_tactical(cfg.evaluate)
     check_plan(eval_plan(cfg, {}), label=eval_label, checkpoints=False)  # PlanError: a ValueError
+    _check_noise(cfg)
     return cfg
+
+
+def _check_tactical(e: EvalStage) -> None:
+    """``ValueError`` naming the ``evaluate.tactical_*`` setting out of range."""
+    for key, value in (
+        ("tactical_train", e.tactical_train),
+        ("tactical_held_out", e.tactical_held_out),
+        ("tactical_seed", e.tactical_seed),
+    ):
+        if value < 0:
+            raise ValueError(f"evaluate.{key} must be >= 0, got {value!r}")
+    if not _in_unit(e.tactical_control_fraction):
+        raise ValueError(
+            f"evaluate.tactical_control_fraction must be in [0, 1], got {e.tactical_control_fraction!r}"
+        )
+
+
+def noise_label(name: str) -> str:
+    """The config key of :class:`rlselect.evaluate.EvalPlan` field ``name`` in a noise run's plan:
+    ``noise.<name>`` for the settings the noise section sets, else :func:`eval_label`."""
+    return f"noise.{name}" if name in ("scenarios_per_n", "tactical_held_out") else eval_label(name)
+
+
+def _check_noise(cfg: ExperimentConfig) -> None:
+    """``ValueError`` naming the ``noise.<key>`` that the noise runs, the noisy dataset or its
+    models cannot use (unknown or repeated levels or agents, agents ``evaluate`` leaves out,
+    counts out of range, a noisy dataset ``CollectConfig`` refuses)."""
+    noise = cfg.noise
+    if noise is None:
+        return
+    from rlselect.collect import CollectConfigError, CollectError
+    from rlselect.eval_checks import check_plan
+    from rlselect.eval_noise import NOISE_LEVELS
+    from rlselect.usage import describe_invalid
+
+    known = list(NOISE_LEVELS)
+    unknown = [level for level in noise.levels if level not in NOISE_LEVELS]
+    if unknown or not noise.levels:
+        raise ValueError(
+            f"noise.levels: {f'unknown levels {unknown}' if unknown else 'no level'}; known: {known}"
+        )
+    if len(set(noise.levels)) < len(noise.levels):
+        raise ValueError(f"noise.levels: a level given more than once in {list(noise.levels)}")
+    if noise.train_level is not None and noise.train_level not in NOISE_LEVELS:
+        raise ValueError(f"noise.train_level: unknown level {noise.train_level!r}; known: {known} or null")
+    agents = noise_agents(cfg)
+    outside = [a for a in agents if a not in cfg.evaluate.agents]
+    if outside or not agents:
+        what = f"{outside} not among evaluate.agents {list(cfg.evaluate.agents)}" if outside else "no agent"
+        raise ValueError(f"noise.agents: {what} (the noise runs reuse the evaluated agents' models)")
+    if len(set(agents)) < len(agents):
+        raise ValueError(f"noise.agents: an agent given more than once in {list(agents)}")
+    if noise.models < 1:
+        raise ValueError(f"noise.models must be >= 1, got {noise.models!r}")
+    if noise.models > cfg.train.models:
+        raise ValueError(
+            f"noise.models must be <= train.models ({cfg.train.models}): the noise runs evaluate the first "
+            f"models of each learned agent, got {noise.models!r}"
+        )
+    if noise.scenarios_per_n < 1:
+        raise ValueError(f"noise.scenarios_per_n must be >= 1, got {noise.scenarios_per_n!r}")
+    if noise.tactical_held_out < 0:
+        raise ValueError(f"noise.tactical_held_out must be >= 0, got {noise.tactical_held_out!r}")
+    if noise.transitions is not None and noise.transitions < 1:
+        raise ValueError(f"noise.transitions must be >= 1, got {noise.transitions!r}")
+    check_plan(noise_plan(cfg, agents, {}, {}), label=noise_label, checkpoints=False)
+    if noise.train_level is None:
+        return
+    try:
+        noisy_collect_config(cfg, Path("OUT"))
+    except CollectConfigError as exc:
+        keys = _collect_keys(cfg, "options")
+        if noise.transitions is not None:
+            keys["transitions"] = "noise.transitions"
+        raise ValueError(describe_invalid("CollectConfig", exc.requirement, exc.values, keys)) from exc
+    except CollectError as exc:
+        raise ValueError(f"noise (the noisy options dataset): {exc}") from exc
 
 
 def _check_options_training(cfg: ExperimentConfig) -> None:

@@ -9,7 +9,15 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from rlselect.agent_kinds import AGENT_LABELS
-from rlselect.pipeline_settings import CollectStage, TrainStage
+from rlselect.pipeline_settings import (
+    NOISY_DATASET,
+    CollectStage,
+    EvalStage,
+    ExperimentConfig,
+    TrainStage,
+    noise_agents,
+    trains_noisy_model,
+)
 
 
 def _steady_text(c: CollectStage) -> str:
@@ -73,3 +81,48 @@ def train_facts(out: Path, checkpoints: Mapping[str, Sequence[str]]) -> dict[str
                 + (f", {sum(rates) / len(rates):.0f} steps/s on average (last run)" if any(rates) else "")
             )
     return facts
+
+
+def tactical_text(e: EvalStage) -> str:
+    """The tactical scenes of the main evaluation, in words."""
+    if e.tactical_train == 0 and e.tactical_held_out == 0:
+        return "none"
+    return (
+        f"{e.tactical_train} of the training part (seed {e.tactical_seed}), {e.tactical_held_out} of the "
+        f"held-out part (seed {e.tactical_seed + 1}), {e.tactical_control_fraction:.0%} no-escape controls"
+    )
+
+
+def noise_facts(cfg: ExperimentConfig, out: Path, episodes: int, noisy_size: int | None) -> dict[str, str]:
+    """The noise stage's run facts: conditions, reduced suite, agents, the noisy-data models."""
+    noise = cfg.noise
+    if noise is None:
+        return {}
+    levels = ", ".join(noise.levels) + (
+        " (Kalman tracker on, and off: <level>-raw)" if noise.tracker_off else ""
+    )
+    facts = {
+        "noise conditions": f"{levels}; noise-free baseline 'none'",
+        "noise suite": f"n in {list(cfg.evaluate.n_values)}, {noise.scenarios_per_n} scenarios each, the "
+        f"critical scenarios, {noise.tactical_held_out} held-out tactical scenes; agents "
+        + ", ".join(AGENT_LABELS.get(a, a) for a in noise_agents(cfg))
+        + f", the first {noise.models} model(s) of each learned agent; {episodes} episodes",
+    }
+    if trains_noisy_model(cfg) and noisy_size is not None:
+        facts["noisy options dataset"] = (
+            f"{noisy_size} transitions at noise level {noise.train_level} (tracker on), seed "
+            f"{cfg.collect.seed + 2}, otherwise as the options dataset ({out / 'data' / NOISY_DATASET})"
+        )
+        facts["noisy-data options models"] = f"{noise.models}, trained as the options agent's models"
+    return facts
+
+
+def noise_section(table: str) -> str:
+    """The report's noise section: what the table compares, then ``table``
+    (``rlselect.eval_noise.noise_markdown``)."""
+    return (
+        "Every agent on the reduced suite under each sensor-noise condition, paired per (agent, model, "
+        "scenario) against the same episodes without noise (OUT/noise/none); 'options (noisy data)' is "
+        "the options agent trained on the noisy dataset, paired against its own noise-free episodes. "
+        "Per-run records: OUT/noise/<condition>/, figures: OUT/noise/summary.json.\n\n" + table
+    )

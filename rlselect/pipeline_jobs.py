@@ -1,16 +1,25 @@
 """What each stage of the pipeline runs: the collection, training and evaluation configs of an
 :class:`rlselect.pipeline_settings.ExperimentConfig` (one ``CollectConfig`` per dataset, one
-:class:`TrainJob` per model, one ``EvalPlan``).
+:class:`TrainJob` per model, one ``EvalPlan``) and of its noise stage (the noisy options dataset,
+its models, one ``EvalPlan`` per noise condition).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from rlselect.pipeline_settings import DATASET_MODES, ExperimentConfig, TrainStage, learned_agents
+from rlselect.pipeline_settings import (
+    DATASET_MODES,
+    NOISY_DATASET,
+    ExperimentConfig,
+    TrainStage,
+    learned_agents,
+    noise_agents,
+    trains_noisy_model,
+)
 
 
 def collect_config(cfg: ExperimentConfig, out: Path, mode: str) -> Any:
@@ -141,4 +150,124 @@ def eval_plan(cfg: ExperimentConfig, checkpoints: Mapping[str, Sequence[str]]) -
         checkpoints=tuple(sorted((a, tuple(p)) for a, p in checkpoints.items() if a in e.agents)),
         episode_seconds=e.episode_seconds,
         env_overrides=tuple(sorted(dict(e.env).items())),
+        tactical_train=e.tactical_train,
+        tactical_held_out=e.tactical_held_out,
+        tactical_seed=e.tactical_seed,
+        tactical_control_fraction=e.tactical_control_fraction,
     )
+
+
+def checkpoints_of(jobs: Sequence[TrainJob]) -> dict[str, list[str]]:
+    """The checkpoint (``<job.out>/checkpoints/last.pt``) of every job, per agent, in job order."""
+    checkpoints: dict[str, list[str]] = {}
+    for job in jobs:
+        checkpoints.setdefault(job.mode, []).append(str(Path(job.out) / "checkpoints" / "last.pt"))
+    return checkpoints
+
+
+# ----------------------------------------------------------------------------- noise runs
+
+
+def noisy_collect_config(cfg: ExperimentConfig, out: Path) -> Any:
+    """The :class:`rlselect.collect.CollectConfig` of the noisy options dataset ``out/data/
+    options_noisy``: the options dataset's with seed ``collect.seed + 2`` and the sensor noise of
+    ``noise.train_level`` (tracker on) over ``collect.env``; ``noise.transitions``, when set, is
+    its target (the target is no part of a dataset's identity). Needs a ``noise`` section with a
+    ``train_level``."""
+    from rlselect.eval_noise import NoiseCondition, condition_overrides
+
+    noise = cfg.noise
+    if noise is None or noise.train_level is None:
+        raise ValueError("noisy_collect_config: the config has no noise.train_level")
+    base = collect_config(cfg, out, "options")
+    target = base.transitions if noise.transitions is None else noise.transitions
+    return replace(
+        base,
+        out=str(out / "data" / NOISY_DATASET),
+        transitions=target,
+        seed=cfg.collect.seed + 2,
+        env_overrides={
+            **dict(cfg.collect.env),
+            **condition_overrides(NoiseCondition(noise.train_level, True)),
+        },
+    )
+
+
+def noisy_train_jobs(cfg: ExperimentConfig, out: Path) -> list[TrainJob]:
+    """The noisy-data options models (``noise.models`` seeds from ``train.seed``, the options
+    agent's training) under ``out/train/options_noisy``; none unless :func:`trains_noisy_model`."""
+    if not trains_noisy_model(cfg) or cfg.noise is None:
+        return []
+    s = cfg.train
+    data = str(out / "data" / NOISY_DATASET)
+    root = out / "train" / NOISY_DATASET
+    return [
+        TrainJob("options", s.seed + k, data, str(root / f"seed_{s.seed + k}"), s)
+        for k in range(cfg.noise.models)
+    ]
+
+
+@dataclass(frozen=True, slots=True)
+class NoiseRun:
+    """One evaluation of the noise stage: a condition's plan and where its units are stored."""
+
+    name: str
+    """Directory name under ``OUT/noise``: ``none``, ``<condition>``, ``<condition>-noisy-data``."""
+    condition: str
+    """The noise condition's name (``rlselect.eval_noise.NoiseCondition.name``), ``none`` noise-free."""
+    noisy_data: bool
+    """True for the options models trained on the noisy dataset."""
+    plan: Any
+    """The run's :class:`rlselect.eval_plan.EvalPlan`."""
+
+
+def noise_plan(
+    cfg: ExperimentConfig,
+    agents: Sequence[str],
+    checkpoints: Mapping[str, Sequence[str]],
+    overrides: Mapping[str, Any],
+) -> Any:
+    """The reduced suite of the noise runs (``noise.scenarios_per_n`` per density, the critical
+    scenarios, ``noise.tactical_held_out`` held-out tactical scenes) for ``agents`` with the first
+    ``noise.models`` checkpoints of each learned agent and ``overrides`` over ``evaluate.env``."""
+    noise = cfg.noise
+    if noise is None:
+        raise ValueError("noise_plan: the config has no noise section")
+    base = eval_plan(cfg, {})
+    return replace(
+        base,
+        agents=tuple(agents),
+        scenarios_per_n=noise.scenarios_per_n,
+        tactical_train=0,
+        tactical_held_out=noise.tactical_held_out,
+        checkpoints=tuple(
+            sorted((a, tuple(p[: noise.models])) for a, p in checkpoints.items() if a in agents)
+        ),
+        env_overrides=tuple(sorted({**dict(cfg.evaluate.env), **dict(overrides)}.items())),
+    )
+
+
+def noise_runs(
+    cfg: ExperimentConfig, checkpoints: Mapping[str, Sequence[str]], noisy: Sequence[str]
+) -> list[NoiseRun]:
+    """Every evaluation of the noise stage, in run order: the noise-free baseline ``none`` and
+    each condition of ``noise.levels`` (``rlselect.eval_noise.noise_conditions``) for
+    :func:`rlselect.pipeline_settings.noise_agents` with ``checkpoints``; then, with ``noisy``
+    (the noisy-data options checkpoints), the same for the options agent alone as
+    ``<condition>-noisy-data``. Empty without a ``noise`` section."""
+    noise = cfg.noise
+    if noise is None:
+        return []
+    from rlselect.eval_noise import CLEAN, condition_overrides, noise_conditions
+
+    conditions: list[tuple[str, dict[str, Any]]] = [(CLEAN, {})] + [
+        (c.name, condition_overrides(c)) for c in noise_conditions(noise.levels, noise.tracker_off)
+    ]
+    agents = noise_agents(cfg)
+    runs = [NoiseRun(name, name, False, noise_plan(cfg, agents, checkpoints, o)) for name, o in conditions]
+    if noisy:
+        runs += [
+            NoiseRun(f"{name}-noisy-data", name, True, noise_plan(cfg, ("options",), {"options": noisy}, o))
+            for name, o in conditions
+        ]
+    return runs

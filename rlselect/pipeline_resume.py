@@ -10,8 +10,17 @@ from pathlib import Path
 from typing import Any
 
 from rlselect.eval_checks import is_int
-from rlselect.pipeline_jobs import TrainJob, eval_plan, gap_dim_of, train_config, train_jobs
-from rlselect.pipeline_settings import ExperimentConfig, learned_agents
+from rlselect.pipeline_jobs import (
+    TrainJob,
+    checkpoints_of,
+    eval_plan,
+    gap_dim_of,
+    noise_runs,
+    noisy_train_jobs,
+    train_config,
+    train_jobs,
+)
+from rlselect.pipeline_settings import ExperimentConfig
 
 
 class ResumeError(ValueError):
@@ -114,28 +123,30 @@ def check_stored_outputs(cfg: ExperimentConfig, out: Path, datasets: Mapping[str
     dataset, a model or evaluated episodes that ``cfg`` would reuse although they were made with
     other settings; reads only small files, so it runs before any stage (and before
     ``OUT/config.json`` is rewritten). ``datasets``: the :class:`rlselect.collect.CollectConfig`
-    that collects each learned agent's dataset (``rlselect.pipeline.check_resume`` passes the ones
-    its collection stage runs).
+    of every dataset the run collects, by name (``rlselect.pipeline.check_resume`` passes the
+    learned agents' and the noisy options dataset's, as its collection stages run them).
 
     A model stored with fewer ``train.steps`` is fine (it is trained on to the config's), but
     episodes evaluated with its checkpoint are refused up front: that checkpoint will change,
     and the evaluation would refuse them only after the training. A model stored with more
     steps is refused (:func:`_train_settings`); models with the same difference are named in
-    one clause (:func:`train_conflicts`)."""
+    one clause (:func:`train_conflicts`). The noise runs' stored units (``OUT/noise/<run>``)
+    are checked like the main evaluation's: a noise setting that changes an episode (the
+    condition's sensor overrides, a checkpoint) is refused, one that adds units is not."""
     from rlselect.collect import kept_as_collected, prefix_end
     from rlselect.dataset import DatasetError, read_manifest
     from rlselect.eval_checks import check_resume as check_eval_resume
 
     problems: list[str] = []
-    jobs = train_jobs(cfg, out)
-    for mode in learned_agents(cfg):
-        config = datasets[mode]
+    main_jobs, noisy_jobs = train_jobs(cfg, out), noisy_train_jobs(cfg, out)
+    jobs = main_jobs + noisy_jobs
+    for config in datasets.values():
         conflict = collect_conflict(config)
         if conflict is not None:
             problems.append(conflict)
             continue
         root = Path(config.out)
-        trained = [j.out for j in jobs if j.mode == mode and (Path(j.out) / "config.json").is_file()]
+        trained = [j.out for j in jobs if Path(j.data) == root and (Path(j.out) / "config.json").is_file()]
         if trained and (root / "manifest.json").is_file():
             try:
                 manifest = read_manifest(root)
@@ -154,14 +165,17 @@ def check_stored_outputs(cfg: ExperimentConfig, out: Path, datasets: Mapping[str
         raise ResumeError(
             f"{out} cannot be resumed with this config: {'; '.join(problems)}; use another --out"
         )
-    checkpoints: dict[str, list[str]] = {}
-    further: list[str] = []  # checkpoints train_stage changes: models resumed to cfg.train.steps
-    for job in jobs:
-        last = Path(job.out) / "checkpoints" / "last.pt"
-        checkpoints.setdefault(job.mode, []).append(str(last))
-        if last.is_file() and not model_done(Path(job.out), cfg.train.steps):
-            further.append(str(last))
+    further = [  # checkpoints train_stage changes: models resumed to cfg.train.steps
+        str(Path(job.out) / "checkpoints" / "last.pt")
+        for job in jobs
+        if (Path(job.out) / "checkpoints" / "last.pt").is_file()
+        and not model_done(Path(job.out), cfg.train.steps)
+    ]
+    checkpoints = checkpoints_of(main_jobs)
     check_eval_resume(eval_plan(cfg, checkpoints), out / "eval", trained_further=further)
+    noisy = checkpoints_of(noisy_jobs).get("options", [])
+    for run in noise_runs(cfg, checkpoints, noisy):
+        check_eval_resume(run.plan, out / "noise" / run.name, trained_further=further)
 
 
 def model_done(run_dir: Path, steps: int) -> bool:

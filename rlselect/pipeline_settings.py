@@ -110,11 +110,51 @@ class EvalStage:
 
     agents: tuple[str, ...] = tuple(AGENT_KINDS)
     n_values: tuple[int, ...] = (10, 20, 30, 40, 50, 60, 70, 80)
-    scenarios_per_n: int = 10
+    scenarios_per_n: int = 30
+    """Random scenarios per density (the paper: 10; 30 for paired intervals narrow enough to
+    tell agents apart, docs/evaluation.md)."""
     random_runs: int = 10
     critical: tuple[str, ...] = ("critical_boxed_in", "critical_brake_to_merge")
     episode_seconds: float = 60.0
     env: Mapping[str, Any] = field(default_factory=dict)
+    tactical_train: int = 40
+    """Scenes drawn from the tactical family's training part (``sim.tactical_split.sample``)."""
+    tactical_held_out: int = 40
+    """Scenes drawn from the tactical family's held-out part (never in training data)."""
+    tactical_seed: int = 400_000
+    """Draw seed of the training part; the held-out part is drawn with ``tactical_seed + 1``."""
+    tactical_control_fraction: float = 0.25
+    """Share of no-escape control scenes among the tactical draws, in [0, 1]."""
+
+
+NOISE_LEVEL_NAMES: tuple[str, ...] = ("low", "middle", "high")
+"""The sensor noise levels of ``rlselect.eval_noise.NOISE_LEVELS``, mildest first."""
+
+
+@dataclass(frozen=True, slots=True)
+class NoiseStage:
+    """Evaluation under sensor noise (issue 23) and an options model trained on noisy data; a
+    config has it when its ``noise`` section is present. Runs on a reduced suite: the random
+    suite with ``scenarios_per_n`` per density of ``evaluate.n_values``, the critical scenarios
+    and ``tactical_held_out`` scenes of the tactical family's held-out part."""
+
+    levels: tuple[str, ...] = NOISE_LEVEL_NAMES
+    """Noise levels evaluated (names of ``rlselect.eval_noise.NOISE_LEVELS``)."""
+    tracker_off: bool = True
+    """Evaluate every level with the Kalman tracker off as well (raw detections, ``<level>-raw``)."""
+    scenarios_per_n: int = 5
+    """Random scenarios per density of the reduced suite."""
+    tactical_held_out: int = 20
+    """Held-out tactical scenes of the reduced suite (drawn as ``evaluate``'s, with its seed)."""
+    models: int = 2
+    """Learned models per agent in the noise runs (the first ones of ``train``), and noisy-data
+    options models trained."""
+    agents: tuple[str, ...] | None = None
+    """Agents of the noise runs (None: ``evaluate.agents`` except the random and stay agents)."""
+    train_level: str | None = "middle"
+    """Noise level (tracker on) of the noisy options dataset and its models; None: neither."""
+    transitions: int | None = None
+    """Target of the noisy options dataset (None: the options dataset's target)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,12 +167,16 @@ class ExperimentConfig:
     collect: CollectStage = field(default_factory=CollectStage)
     train: TrainStage = field(default_factory=TrainStage)
     evaluate: EvalStage = field(default_factory=EvalStage)
+    noise: NoiseStage | None = None
+    """The noise runs and the noisy-data model (None: the config has no ``noise`` section)."""
 
     def to_json(self) -> dict[str, Any]:
-        """JSON-safe dict (the format :func:`load_config` reads)."""
+        """JSON-safe dict (the format :func:`load_config` reads; no ``noise`` key without noise runs)."""
         d = asdict(self)
         d["collect"]["env"] = dict(self.collect.env)
         d["evaluate"]["env"] = dict(self.evaluate.env)
+        if self.noise is None:
+            del d["noise"]
         return d
 
 
@@ -140,6 +184,28 @@ DATASET_MODES: tuple[str, ...] = ("options", "highlevel")
 """The two datasets, in collection order; dataset i is collected with seed ``collect.seed + i``."""
 
 
+NOISY_DATASET = "options_noisy"
+"""Directory name of the noisy options dataset (``OUT/data/...``) and its models (``OUT/train/...``)."""
+REFERENCE_AGENTS: tuple[str, ...] = ("random", "stay")
+"""Agents the noise runs leave out by default: the random agent and the stay reference."""
+
+
 def learned_agents(cfg: ExperimentConfig) -> tuple[str, ...]:
     """The learned agents that ``cfg`` evaluates: the datasets and models the pipeline builds."""
     return tuple(m for m in DATASET_MODES if m in cfg.evaluate.agents)
+
+
+def noise_agents(cfg: ExperimentConfig) -> tuple[str, ...]:
+    """The agents of the noise runs: ``noise.agents``, else ``evaluate.agents`` less
+    :data:`REFERENCE_AGENTS` (empty without a ``noise`` section)."""
+    if cfg.noise is None:
+        return ()
+    if cfg.noise.agents is not None:
+        return cfg.noise.agents
+    return tuple(a for a in cfg.evaluate.agents if a not in REFERENCE_AGENTS)
+
+
+def trains_noisy_model(cfg: ExperimentConfig) -> bool:
+    """Whether ``cfg`` collects the noisy options dataset and trains its models: a ``noise``
+    section with a ``train_level`` and the options agent among ``evaluate.agents``."""
+    return cfg.noise is not None and cfg.noise.train_level is not None and "options" in learned_agents(cfg)

@@ -16,7 +16,14 @@ TINY: dict[str, Any] = {
     "workers": 1,
     "collect": {"transitions": 40, "seed": 1},
     "train": {"models": 1, "steps": 30, "checkpoint_every": 30},
-    "evaluate": {"n_values": [10], "scenarios_per_n": 1, "random_runs": 1, "episode_seconds": 6.0},
+    "evaluate": {
+        "n_values": [10],
+        "scenarios_per_n": 1,
+        "random_runs": 1,
+        "episode_seconds": 6.0,
+        "tactical_train": 0,
+        "tactical_held_out": 0,
+    },
 }
 
 
