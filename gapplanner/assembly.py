@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gapplanner import _kernels as kernels
 from gapplanner._numerics import IntArray
 from gapplanner.candidates import Cycle
 from gapplanner.checks import REASONS
@@ -22,13 +23,8 @@ def gap_plans(
     rows: IntArray,
     best: IntArray,
     verdict: IntArray,
-    lon_terms: FloatArray,
-    ttc_all: FloatArray,
-    thw_all: FloatArray,
-    U: FloatArray,
-    s: FloatArray,
-    v: FloatArray,
-    a: FloatArray,
+    sva: FloatArray,
+    aux: FloatArray,
 ) -> tuple[GapPlan, ...]:
     """One :class:`GapPlan` per gap of ``cyc`` (``G`` gaps, ``C`` candidates of which ``L`` were
     decided beyond the pre-checks, knot times ``t`` (N+1,) [s]).
@@ -37,27 +33,19 @@ def gap_plans(
         rows: (L,) the candidate of each row of the per-row arrays below.
         best: (G,) each gap's best row, -1 where none passed.
         verdict: (C,) verdict code of each candidate (:mod:`gapplanner.checks`).
-        lon_terms: (3, L) weighted longitudinal cost terms (jerk, speed, gap fit).
-        ttc_all, thw_all: (L,) min ttc / thw [s].
-        U: (L, N) jerks [m/s^3]; ``s``, ``v``, ``a``: (L, N) states at knots 1..N.
+        sva: (L, 4N) [jerks [m/s^3] | s | v | a at knots 1..N] of each row.
+        aux: (AUX_ROWS, L) per-row numbers: the weighted (jerk, speed, gap fit) terms and min
+            ttc / thw [s] (rows ``AUX_*`` of :mod:`gapplanner._kernels`).
     """
     pr = cyc.problems
     x0 = pr.x0
     n_gaps = len(cyc.gaps)
-    if n_gaps == 1:  # plan_gap: every candidate belongs to the one gap
-        gap_reason = np.array([int(verdict.max()) if verdict.size else 0], dtype=np.int64)
-    else:
-        gap_reason = np.zeros(n_gaps, dtype=np.int64)
-        np.maximum.at(gap_reason, pr.gap_index, verdict)
-    has = np.zeros(n_gaps, dtype=np.bool_)
-    has[pr.gap_index] = True
-    has_candidate = has.tolist()
+    summary = kernels.gap_summary(verdict, pr.gap_index, n_gaps)
     plans: list[GapPlan] = []
     lat = cyc.profiles
-    n1 = t.shape[0]
     inf = np.inf
     for gap, r, blocked, has_cand, code in zip(
-        cyc.gaps, best.tolist(), cyc.blocked.tolist(), has_candidate, gap_reason.tolist(), strict=True
+        cyc.gaps, best.tolist(), cyc.blocked.tolist(), summary[1].tolist(), summary[0].tolist(), strict=True
     ):
         if r < 0:
             if blocked:
@@ -69,28 +57,24 @@ def gap_plans(
             plans.append(GapPlan(gap, False, None, None, inf, inf, None, reason, None))
             continue
         i = int(pr.profile_index[rows[r]])
-        sva = np.empty((3, n1))  # (s, speed, accel) at knots 0..N, one buffer
-        sva[:, 0] = x0
-        sva[0, 1:] = s[r]
-        sva[1, 1:] = v[r]
-        sva[2, 1:] = a[r]
+        knots = kernels.trajectory_rows(x0, sva, r)  # (s, speed, accel, jerk) on knots 0..N
         traj = Trajectory(
             t=t,
-            s=sva[0],
+            s=knots[0],
             d=lat.d[i],
-            speed=sva[1],
-            accel=sva[2],
-            jerk=U[r].copy(),
+            speed=knots[1],
+            accel=knots[2],
+            jerk=knots[3, :-1],
             lat_speed=lat.lat_speed[i],
             lat_accel=lat.lat_accel[i],
             lat_jerk=lat.lat_jerk[i],
         )
         cost = CostTerms(
-            lon_jerk=float(lon_terms[0, r]),
+            lon_jerk=float(aux[kernels.AUX_JERK, r]),
             lat_jerk=float(lat.cost_jerk[i]),
-            speed=float(lon_terms[1, r]),
+            speed=float(aux[kernels.AUX_SPEED, r]),
             lane_center=float(lat.cost_lane[i]),
-            gap_fit=float(lon_terms[2, r]),
+            gap_fit=float(aux[kernels.AUX_FIT, r]),
         )
         plans.append(
             GapPlan(
@@ -98,8 +82,8 @@ def gap_plans(
                 reachable=True,
                 trajectory=traj,
                 cost=cost,
-                min_ttc=float(ttc_all[r]),
-                min_thw=float(thw_all[r]),
+                min_ttc=float(aux[kernels.AUX_TTC, r]),
+                min_thw=float(aux[kernels.AUX_THW, r]),
                 lane_change_duration=lat.duration[i],
                 lane_change_delay=lat.delay[i],
             )

@@ -168,7 +168,7 @@ class CandidateBuilder:
                 mask=np.ones((n_obj, 1, n), dtype=np.bool_),
             ),
             obstacles=collision_obstacles(scene, self._t1, cfg, self.road),
-            prof_d=profiles.d[:, 1:],
+            prof_d=np.ascontiguousarray(profiles.d[:, 1:]),
             open_below=True,
         )
 
@@ -328,5 +328,5 @@ class CandidateBuilder:
             blocked=blocked,
             roles=Roles(pred=pred, speed=speed, length=length, index=role_idx, mask=role_mask),
             obstacles=collision_obstacles(scene, self._t1, cfg, self.road),
-            prof_d=profiles.d[:, 1:],
+            prof_d=np.ascontiguousarray(profiles.d[:, 1:]),
         )
