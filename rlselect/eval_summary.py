@@ -9,6 +9,12 @@ Outputs in ``OUT`` (see :func:`write_results`):
 * ``critical.csv``: per agent and critical scenario, average speed and duration (mean and std
   over models), collisions and the fraction of runs that solved it.
 * ``paired.csv``: the options agent against every other agent, paired by scenario.
+* ``verdicts.csv``: every agent against greedy and options against high-level, per density
+  and overall: the mean paired speed difference, its 95 % bootstrap interval and the verdict
+  (:mod:`rlselect.paired_stats`).
+* ``lane_changes.csv``: lane changes per episode per agent and scene kind (:data:`SCENE_KINDS`).
+* ``tactical.csv``: success rates per agent, tactical pattern, split and control
+  (:mod:`rlselect.eval_tactical`), when the plan ran tactical scenes.
 * ``summary.json``: all of the above plus the plan that produced them.
 """
 
@@ -29,6 +35,8 @@ import numpy as np
 from rlselect.agent_kinds import AGENT_KINDS
 from rlselect.eval_plan import EvalPlan
 from rlselect.eval_records import EpisodeRecord, atomic_write_text
+from rlselect.paired_stats import DEFAULT_MARGIN, DEFAULT_RESAMPLES, OVERALL, VerdictRow, verdict_pairs
+from rlselect.paired_stats import verdict_table as paired_verdict_table
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,6 +97,34 @@ class AgentTotals:
     """Steps at which a stale trajectory was replaced (:attr:`EpisodeRecord.safety_overrides`)."""
 
 
+@dataclass(frozen=True, slots=True)
+class LaneChangeRow:
+    """Lane changes of one agent in one scene kind (:data:`SCENE_KINDS`)."""
+
+    agent: str
+    scene_kind: str
+    episodes: int
+    lane_changes_mean: float
+    """Per episode, mean over every episode of the kind (all models / runs)."""
+    lane_changes_std: float
+    """Std (ddof 0) over those episodes."""
+
+
+SCENE_KINDS: tuple[str, ...] = (
+    "random",
+    "critical",
+    "tactical train",
+    "tactical held-out",
+    "tactical control",
+)
+"""Scene kinds of the lane-change table: tactical scenes by split, the controls of both splits
+apart (:func:`scene_kind`)."""
+VERDICT_BASELINE = "greedy"
+"""The baseline every agent is compared with in the verdict table."""
+VERDICT_EXTRA_PAIRS: tuple[tuple[str, str], ...] = (("options", "highlevel"),)
+"""(agent, baseline) compared besides every agent against :data:`VERDICT_BASELINE`."""
+VERDICT_SEED = 0
+"""Seed of the verdict table's bootstrap (:func:`rlselect.paired_stats.compare`)."""
 PAIRED_REFERENCE = "options"
 """The agent that :class:`PairedRow` compares every other agent with."""
 ALL_DENSITIES = -1
@@ -136,10 +172,19 @@ class Summary:
     totals: tuple[AgentTotals, ...]
     paired: tuple[PairedRow, ...] = ()
     """Options against every other agent (:class:`PairedRow`); empty without options."""
+    verdicts: tuple[VerdictRow, ...] = ()
+    """Paired bootstrap comparisons of the random suite (:func:`verdict_table`)."""
+    lane_changes: tuple[LaneChangeRow, ...] = ()
+    """Per agent and scene kind (:func:`lane_change_rows`)."""
+    tactical: tuple[Any, ...] = ()
+    """``rlselect.eval_tactical.SuccessRow`` per agent, pattern (and ``"all"``), split, control."""
+    tactical_error: str = ""
+    """Why the tactical scenes could not be judged (e.g. a missing reference run); "" if they were."""
 
     def agents(self) -> list[str]:
         """Agents present, in the canonical order of :data:`AGENT_KINDS`."""
         present = {r.agent for r in self.speed} | {r.agent for r in self.critical}
+        present |= {r.agent for r in self.lane_changes}
         order = [a for a in AGENT_KINDS if a in present]
         return order + sorted(present - set(order))
 
@@ -164,6 +209,32 @@ class Summary:
                 return r
         return None
 
+    def verdict_of(self, agent: str, baseline: str, density: int = OVERALL) -> VerdictRow | None:
+        """The verdict row of ``agent`` against ``baseline`` at ``density`` (default: overall)."""
+        for r in self.verdicts:
+            if (r.agent, r.baseline, r.density) == (agent, baseline, density):
+                return r
+        return None
+
+    def lane_changes_of(self, agent: str, scene_kind: str) -> LaneChangeRow | None:
+        """The lane-change row of ``agent`` in ``scene_kind``."""
+        for r in self.lane_changes:
+            if r.agent == agent and r.scene_kind == scene_kind:
+                return r
+        return None
+
+    def lane_change_ratio(
+        self, agent: str = "options", baseline: str = VERDICT_BASELINE, scene_kind: str = "random"
+    ) -> float | None:
+        """Lane changes per episode of ``agent`` over ``baseline``'s in ``scene_kind`` (inf when
+        only the baseline never changes lanes); ``None`` when either is missing."""
+        a, b = self.lane_changes_of(agent, scene_kind), self.lane_changes_of(baseline, scene_kind)
+        if a is None or b is None:
+            return None
+        if b.lane_changes_mean == 0.0:
+            return 1.0 if a.lane_changes_mean == 0.0 else math.inf
+        return a.lane_changes_mean / b.lane_changes_mean
+
     def to_json(self) -> dict[str, Any]:
         """JSON-safe dict."""
         return _json_safe(
@@ -172,6 +243,10 @@ class Summary:
                 "critical": [asdict(r) for r in self.critical],
                 "totals": [asdict(r) for r in self.totals],
                 "paired": [asdict(r) for r in self.paired],
+                "verdicts": [asdict(r) for r in self.verdicts],
+                "lane_changes": [asdict(r) for r in self.lane_changes],
+                "tactical": [asdict(r) for r in self.tactical],
+                "tactical_error": self.tactical_error,
             }
         )
 
@@ -183,7 +258,25 @@ class Summary:
             critical=tuple(CriticalRow(**_floats(r)) for r in data["critical"]),
             totals=tuple(AgentTotals(**_floats(r)) for r in data["totals"]),
             paired=tuple(PairedRow(**_floats(r)) for r in data.get("paired", ())),
+            verdicts=tuple(VerdictRow(**_floats(r)) for r in data.get("verdicts", ())),
+            lane_changes=tuple(LaneChangeRow(**_floats(r)) for r in data.get("lane_changes", ())),
+            tactical=_success_rows_from_json(data.get("tactical", ())),
+            tactical_error=str(data.get("tactical_error", "")),
         )
+
+
+def _success_rows_from_json(rows: Sequence[Mapping[str, Any]]) -> tuple[Any, ...]:
+    if not rows:
+        return ()
+    success_row = _tactical_module().SuccessRow
+    return tuple(success_row(**_floats(r)) for r in rows)
+
+
+def _tactical_module() -> Any:
+    """``rlselect.eval_tactical``, imported when tactical records are present."""
+    import importlib
+
+    return importlib.import_module("rlselect.eval_tactical")
 
 
 def _floats(row: Mapping[str, Any]) -> dict[str, Any]:
@@ -247,6 +340,70 @@ def paired_rows(records: Iterable[EpisodeRecord], reference: str = PAIRED_REFERE
                 PairedRow(agent, n, float(d.mean()), ci, int(d.size), int((d > 0).sum()), int((d < 0).sum()))
             )
     return rows
+
+
+def _agent_order(agents: Iterable[str]) -> list[str]:
+    """``agents`` in the order of :data:`AGENT_KINDS`, others after them by name."""
+    present = set(agents)
+    order = [a for a in AGENT_KINDS if a in present]
+    return order + sorted(present - set(order))
+
+
+def verdict_table(
+    records: Iterable[EpisodeRecord], margin: float = DEFAULT_MARGIN, n_resamples: int = DEFAULT_RESAMPLES
+) -> list[VerdictRow]:
+    """The paired verdicts of the random suite: every agent against :data:`VERDICT_BASELINE`,
+    then :data:`VERDICT_EXTRA_PAIRS` (:func:`rlselect.paired_stats.verdict_table`)."""
+    recs = [r for r in records if r.kind == "random"]
+    pairs = verdict_pairs(_agent_order(r.agent for r in recs), VERDICT_BASELINE, VERDICT_EXTRA_PAIRS)
+    return paired_verdict_table(recs, pairs, margin, n_resamples, seed=VERDICT_SEED)
+
+
+def scene_kind(record: EpisodeRecord) -> str:
+    """The :data:`SCENE_KINDS` entry of ``record``: its ``kind``, a tactical scene by its split
+    (``sim.tactical_split``), every tactical control as ``"tactical control"``."""
+    if record.kind != "tactical":
+        return record.kind
+    from sim.tactical import parse_name
+    from sim.tactical_split import held_out_reason
+
+    parsed = parse_name(record.scenario)
+    if parsed is None:
+        return "tactical"
+    pattern, params = parsed
+    if params.control:
+        return "tactical control"
+    return "tactical held-out" if held_out_reason(pattern, params) is not None else "tactical train"
+
+
+def lane_change_rows(records: Iterable[EpisodeRecord]) -> list[LaneChangeRow]:
+    """Lane changes per episode for every agent and scene kind it drove (agents in canonical
+    order, kinds in the order of :data:`SCENE_KINDS`)."""
+    groups: dict[tuple[str, str], list[int]] = defaultdict(list)
+    for r in records:
+        groups[(r.agent, scene_kind(r))].append(r.lane_changes)
+    kinds = [k for k in SCENE_KINDS if any(k == kind for _, kind in groups)]
+    kinds += sorted({kind for _, kind in groups} - set(kinds))
+    return [
+        LaneChangeRow(agent, kind, len(changes), _mean(changes), _std(changes))
+        for agent in _agent_order(a for a, _ in groups)
+        for kind in kinds
+        if (changes := groups.get((agent, kind)))
+    ]
+
+
+def tactical_summary(records: Iterable[EpisodeRecord]) -> tuple[tuple[Any, ...], str]:
+    """Success rows of the tactical records (:func:`rlselect.eval_tactical.judge_tactical`,
+    :func:`~rlselect.eval_tactical.success_rows`) and "" ; with none, ``((), "")``; when they
+    cannot be judged, ``((), why)``."""
+    tactical = [r for r in records if r.kind == "tactical"]
+    if not tactical:
+        return (), ""
+    judge = _tactical_module()
+    try:
+        return tuple(judge.success_rows(judge.judge_tactical(tactical))), ""
+    except ValueError as exc:
+        return (), f"{type(exc).__name__}: {exc}"
 
 
 def aggregate(records: Iterable[EpisodeRecord]) -> Summary:
@@ -323,6 +480,7 @@ def aggregate(records: Iterable[EpisodeRecord]) -> Summary:
         return order.get(a, len(order))
 
     paired = paired_rows(recs) if any(r.agent == PAIRED_REFERENCE for r in recs) else []
+    tactical, tactical_error = tactical_summary(recs)
     return Summary(
         speed=tuple(sorted(speed_rows, key=lambda r: (akey(r.agent), r.n_vehicles))),
         critical=tuple(sorted(crit_rows, key=lambda r: (akey(r.agent), r.scenario))),
@@ -330,6 +488,10 @@ def aggregate(records: Iterable[EpisodeRecord]) -> Summary:
         paired=tuple(
             sorted(paired, key=lambda r: (akey(r.agent), r.n_vehicles == ALL_DENSITIES, r.n_vehicles))
         ),
+        verdicts=tuple(verdict_table(recs)),
+        lane_changes=tuple(lane_change_rows(recs)),
+        tactical=tactical,
+        tactical_error=tactical_error,
     )
 
 
@@ -363,11 +525,18 @@ class ResultFiles:
     summary_json: Path
     paired_csv: Path | None = None
     """``paired.csv`` (:class:`PairedRow`), when the options agent was evaluated."""
+    verdicts_csv: Path | None = None
+    """``verdicts.csv`` (:class:`~rlselect.paired_stats.VerdictRow`), when there is a comparison."""
+    lane_changes_csv: Path | None = None
+    """``lane_changes.csv`` (:class:`LaneChangeRow`)."""
+    tactical_csv: Path | None = None
+    """``tactical.csv`` (``rlselect.eval_tactical.SuccessRow``), when tactical scenes were judged."""
 
     def paths(self) -> list[Path]:
         """Every file written."""
         found = [self.summary_json, self.speed_csv, self.critical_csv, self.episodes_csv]
-        return found + ([self.paired_csv] if self.paired_csv is not None else [])
+        optional = (self.paired_csv, self.verdicts_csv, self.lane_changes_csv, self.tactical_csv)
+        return found + [p for p in optional if p is not None]
 
 
 def write_results(
@@ -386,13 +555,22 @@ def write_results(
         critical_csv=out_dir / "critical.csv",
         summary_json=out_dir / "summary.json",
         paired_csv=out_dir / "paired.csv" if summary.paired else None,
+        verdicts_csv=out_dir / "verdicts.csv" if summary.verdicts else None,
+        lane_changes_csv=out_dir / "lane_changes.csv" if summary.lane_changes else None,
+        tactical_csv=out_dir / "tactical.csv" if summary.tactical else None,
     )
     ordered = sorted(records, key=lambda r: (r.agent, r.model, r.kind, r.n_vehicles, r.scenario))
     _write_csv(files.episodes_csv, ordered)
     _write_csv(files.speed_csv, summary.speed)
     _write_csv(files.critical_csv, summary.critical)
-    if files.paired_csv is not None:
-        _write_csv(files.paired_csv, summary.paired)
+    for path, rows in (
+        (files.paired_csv, summary.paired),
+        (files.verdicts_csv, summary.verdicts),
+        (files.lane_changes_csv, summary.lane_changes),
+        (files.tactical_csv, summary.tactical),
+    ):
+        if path is not None:
+            _write_csv(path, rows)
     payload: dict[str, Any] = {"summary": summary.to_json(), "episodes": len(records)}
     if plan is not None:
         payload["plan"] = _json_safe(plan.to_json() if isinstance(plan, EvalPlan) else dict(plan))

@@ -313,3 +313,122 @@ def comparison_rows(comparison: PairedComparison) -> list[dict[str, str | int | 
         }
         for density, iv in rows
     ]
+
+
+OVERALL = -1
+"""``VerdictRow.density`` of a comparison's stratified overall row."""
+
+
+@dataclass(frozen=True, slots=True)
+class VerdictRow:
+    """One row of the verdict table: a comparison at one density, or overall (flat, JSON-ready)."""
+
+    agent: str
+    baseline: str
+    density: int
+    """Surrounding vehicles, or :data:`OVERALL` for the stratified overall interval."""
+    n: int
+    """Paired scenarios."""
+    mean_diff: float
+    """Mean over scenarios of agent - baseline [m/s]."""
+    lower: float
+    """Lower bound of the bootstrap interval [m/s]."""
+    upper: float
+    """Upper bound [m/s]."""
+    margin: float
+    """Non-inferiority margin [m/s]."""
+    confidence: float
+    verdict: str
+    """One of :data:`VERDICTS`."""
+
+    def __post_init__(self) -> None:
+        if self.verdict not in VERDICTS:
+            raise PairedStatsError("verdict", f"must be one of {VERDICTS}, got {self.verdict!r}")
+
+    @property
+    def interval(self) -> Interval:
+        """The row as an :class:`Interval`."""
+        v = next(x for x in VERDICTS if x == self.verdict)
+        return Interval(mean=self.mean_diff, lower=self.lower, upper=self.upper, n=self.n, verdict=v)
+
+
+def verdict_rows(comparison: PairedComparison) -> list[VerdictRow]:
+    """The rows of ``comparison``: one per density (ascending), then the :data:`OVERALL` one."""
+    rows = [*comparison.per_density, (OVERALL, comparison.overall)]
+    return [
+        VerdictRow(
+            agent=comparison.agent,
+            baseline=comparison.baseline,
+            density=density,
+            n=iv.n,
+            mean_diff=iv.mean,
+            lower=iv.lower,
+            upper=iv.upper,
+            margin=comparison.margin,
+            confidence=comparison.confidence,
+            verdict=iv.verdict,
+        )
+        for density, iv in rows
+    ]
+
+
+def comparisons_from_rows(rows: Iterable[VerdictRow]) -> list[PairedComparison]:
+    """Inverse of :func:`verdict_rows` over a table of several comparisons, in the order of each
+    comparison's first row (e.g. the forest plot of a stored summary).
+
+    Raises:
+        PairedStatsError: for a comparison without its overall row, or with two rows of one density.
+    """
+    grouped: dict[tuple[str, str], list[VerdictRow]] = {}
+    for r in rows:
+        grouped.setdefault((r.agent, r.baseline), []).append(r)
+    out: list[PairedComparison] = []
+    for (agent, baseline), rs in grouped.items():
+        densities = [r.density for r in rs]
+        if len(set(densities)) != len(densities):
+            raise PairedStatsError("rows", f"{agent} against {baseline}: a density given twice")
+        overall = [r for r in rs if r.density == OVERALL]
+        if not overall:
+            raise PairedStatsError("rows", f"{agent} against {baseline}: no overall row")
+        per = tuple(sorted(((r.density, r.interval) for r in rs if r.density != OVERALL), key=lambda x: x[0]))
+        out.append(
+            PairedComparison(
+                agent=agent,
+                baseline=baseline,
+                margin=overall[0].margin,
+                confidence=overall[0].confidence,
+                per_density=per,
+                overall=overall[0].interval,
+            )
+        )
+    return out
+
+
+def verdict_pairs(
+    agents: Sequence[str], baseline: str, extra: Sequence[tuple[str, str]] = ()
+) -> list[tuple[str, str]]:
+    """(agent, baseline) pairs among ``agents`` (in their order): each against ``baseline``
+    (when present), then the ``extra`` pairs whose two agents are present."""
+    present = set(agents)
+    pairs = [(a, baseline) for a in agents if a != baseline and baseline in present]
+    return pairs + [(a, b) for a, b in extra if a in present and b in present and (a, b) not in pairs]
+
+
+def verdict_table(
+    records: Sequence[SpeedRecord],
+    pairs: Sequence[tuple[str, str]],
+    margin: float = DEFAULT_MARGIN,
+    n_resamples: int = DEFAULT_RESAMPLES,
+    seed: int = 0,
+) -> list[VerdictRow]:
+    """:func:`verdict_rows` of every (agent, baseline) in ``pairs`` over ``records``; a pair whose
+    agents share no scenario gets no rows."""
+    scenarios: dict[str, set[str]] = defaultdict(set)
+    for r in records:
+        scenarios[r.agent].add(r.scenario)
+    rows: list[VerdictRow] = []
+    for agent, baseline in pairs:
+        if scenarios[agent] & scenarios[baseline]:
+            pairing = pair_records(records, agent, baseline)
+            rows += verdict_rows(compare(agent, baseline, pairing, margin, n_resamples, seed=seed))
+    return rows

@@ -5,6 +5,8 @@
   (the paper's "performance in the randomly generated scenarios").
 * :func:`plot_critical`: two panels, a) average speed [m/s] and b) duration [s] per agent,
   one bar per critical scenario (blue: boxed in, green: brake to merge), error bars = std.
+* the forest plot of the paired verdicts (:mod:`rlselect.forest_plot`), when the summary has
+  any (``paired_forest.png``).
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ import numpy as np
 
 from rlselect.agent_kinds import AGENT_LABELS
 from rlselect.eval_summary import Summary
+from rlselect.forest_plot import forest_plot
+from rlselect.paired_stats import comparisons_from_rows
 
 AGENT_COLORS: Mapping[str, str] = MappingProxyType(
     {
@@ -47,6 +51,12 @@ class PlotFiles:
 
     speed: Path
     critical: Path
+    forest: Path | None = None
+    """The forest plot of the paired verdicts; ``None`` without any."""
+
+    def paths(self) -> list[Path]:
+        """Every file written."""
+        return [self.speed, self.critical] + ([self.forest] if self.forest is not None else [])
 
 
 def _pyplot() -> Any:
@@ -128,10 +138,21 @@ def plot_critical(summary: Summary, path: Path) -> Path:
     return _save(plt, fig, path)
 
 
+def plot_verdicts(summary: Summary, path: Path) -> Path | None:
+    """The forest plot of ``summary.verdicts`` (one panel per comparison) as PNG at ``path``;
+    ``None`` (nothing written) without verdicts."""
+    if not summary.verdicts:
+        return None
+    comparisons = comparisons_from_rows(summary.verdicts)
+    return forest_plot(comparisons, path, title="Paired mean-speed differences (random suite)")
+
+
 def write_plots(summary: Summary, out_dir: Path) -> PlotFiles:
-    """Both figures as ``speed_vs_density.png`` and ``critical.png`` in ``out_dir``."""
+    """``speed_vs_density.png``, ``critical.png`` and, with paired verdicts,
+    ``paired_forest.png`` in ``out_dir``."""
     out_dir = Path(out_dir)
     return PlotFiles(
         speed=plot_speed_vs_density(summary, out_dir / "speed_vs_density.png"),
         critical=plot_critical(summary, out_dir / "critical.png"),
+        forest=plot_verdicts(summary, out_dir / "paired_forest.png"),
     )

@@ -1,10 +1,14 @@
 """Markdown report of an evaluation: the results tables and the figures.
 
 :func:`render_report` turns a :class:`rlselect.eval_summary.Summary` into Markdown: the average
-speed per number of vehicles for every agent (mean +- std over models/runs), the critical
-scenarios (speed, duration, solved), collisions / lane changes / planner fallbacks, the
-figures (relative links) and a list of facts about the run (dataset sizes, training steps,
-models), followed by automatic checks of the paper's claims against the measured numbers.
+speed per number of vehicles for every agent (mean +- std over models/runs), the paired
+verdicts against greedy (bootstrap intervals, :mod:`rlselect.paired_stats`), the critical
+scenarios (speed, duration, solved), the tactical scenes' success rates
+(:mod:`rlselect.eval_tactical`), lane changes per agent and scene kind, collisions / planner
+fallbacks, the figures (relative links) and a list of facts about the run (dataset sizes,
+training steps, models), followed by automatic checks of the paper's claims and of the
+evaluation's targets (:func:`target_checks`) against the measured numbers, and any extra
+sections of the caller (e.g. the noise table).
 """
 
 from __future__ import annotations
@@ -17,14 +21,41 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any
 
 from rlselect.agent_kinds import AGENT_LABELS
 from rlselect.eval_records import read_unit_records
-from rlselect.eval_summary import ALL_DENSITIES, Summary, write_results
+from rlselect.eval_summary import ALL_DENSITIES, VERDICT_BASELINE, Summary, write_results
+from rlselect.paired_stats import DEFAULT_RESAMPLES, OVERALL
+
+if TYPE_CHECKING:
+    from rlselect.plots import PlotFiles
 
 PAPER_ORDER: tuple[str, ...] = ("random", "sumo", "greedy", "highlevel", "options")
 """The paper's ordering of average speeds, slowest first (high-level <= options)."""
+VERDICT_ABBREVIATIONS: Mapping[str, str] = MappingProxyType(
+    {"superior": "S", "non-inferior": "NI", "inferior": "I", "undecided": "U"}
+)
+"""Short verdicts in the cells of the verdict table."""
+LANE_CHANGE_RATIO_TARGET = 1.5
+"""Most lane changes per episode of options over greedy's in random traffic [-]."""
+TACTICAL_SOLVE_TARGET = 0.9
+"""Least fraction of held-out tactical scenes (not controls) the options agent solves."""
+CONTROL_PASS_TARGET = 0.9
+"""Least fraction of tactical controls the options agent passes."""
+FOREST_CAPTION = (
+    "Paired speed difference against the baseline per density and overall (95 % bootstrap interval)"
+)
+"""Caption of the forest plot in the report."""
+
+
+class ReportError(ValueError):
+    """Bad input to the report; ``field`` names what is wrong."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,6 +164,159 @@ def paired_table(summary: Summary) -> str:
     return "\n".join(lines) + "\n"
 
 
+def verdict_table(summary: Summary) -> str:
+    """Markdown: one row per comparison (agent - baseline), one column per density and overall;
+    cells: mean paired difference [95 % interval] and the short verdict [m/s]."""
+    if not summary.verdicts:
+        return "_no paired comparison (the random suite needs the baseline and another agent)_\n"
+    pairs = list(dict.fromkeys((r.agent, r.baseline) for r in summary.verdicts))
+    ns = sorted({r.density for r in summary.verdicts if r.density != OVERALL})
+    lines = ["| agent - baseline | " + " | ".join(f"n={n}" for n in ns) + " | overall | verdict |"]
+    lines.append("|---|" + "---:|" * (len(ns) + 1) + "---|")
+    for agent, baseline in pairs:
+        cells = []
+        for n in [*ns, OVERALL]:
+            r = summary.verdict_of(agent, baseline, n)
+            cells.append(
+                "-"
+                if r is None
+                else f"{r.mean_diff:+.2f} [{r.lower:+.2f}, {r.upper:+.2f}] {VERDICT_ABBREVIATIONS[r.verdict]}"
+            )
+        overall = summary.verdict_of(agent, baseline)
+        verdict = f"**{overall.verdict}**" if overall is not None else "-"
+        lines.append(f"| {_label(agent)} - {_label(baseline)} | " + " | ".join(cells) + f" | {verdict} |")
+    return "\n".join(lines) + "\n"
+
+
+def lane_change_table(summary: Summary) -> str:
+    """Markdown: lane changes per episode, rows agents, columns scene kinds (episodes in brackets),
+    and the ratio options / greedy in random traffic against :data:`LANE_CHANGE_RATIO_TARGET`."""
+    if not summary.lane_changes:
+        return "_no episodes_\n"
+    kinds = list(dict.fromkeys(r.scene_kind for r in summary.lane_changes))
+    agents = [a for a in summary.agents() if any(r.agent == a for r in summary.lane_changes)]
+    lines = ["| agent | " + " | ".join(kinds) + " |", "|---|" + "---:|" * len(kinds)]
+    for a in agents:
+        cells = [
+            ""
+            if (r := summary.lane_changes_of(a, k)) is None
+            else f"{r.lane_changes_mean:.2f} ({r.episodes})"
+            for k in kinds
+        ]
+        lines.append(f"| {_label(a)} | " + " | ".join(cells) + " |")
+    ratio = summary.lane_change_ratio()
+    if ratio is not None:
+        lines.append(
+            f"\nOptions / greedy in random traffic: **{ratio:.2f}** (target <= {LANE_CHANGE_RATIO_TARGET:g})."
+        )
+    return "\n".join(lines) + "\n"
+
+
+def tactical_section(summary: Summary) -> str:
+    """Markdown of the tactical scenes: ``rlselect.eval_tactical.tactical_markdown`` of the
+    summary's success rows, or why they could not be judged; "" without tactical scenes."""
+    if summary.tactical_error:
+        return f"The tactical scenes could not be judged: {summary.tactical_error}\n"
+    if not summary.tactical:
+        return ""
+    import importlib
+
+    text: str = importlib.import_module("rlselect.eval_tactical").tactical_markdown(summary.tactical)
+    return text.rstrip() + "\n"
+
+
+def _tactical_rows(summary: Summary, agent: str, split: str, control: bool) -> list[Any]:
+    return [
+        r
+        for r in summary.tactical
+        if r.agent == agent and r.pattern == "all" and r.control == control and split in ("any", r.split)
+    ]
+
+
+def _rate_text(row: Any) -> str:
+    return f"{row.successes}/{row.n} = {row.rate:.0%} [{row.lo:.0%}, {row.hi:.0%}]"
+
+
+def target_checks(summary: Summary) -> list[tuple[str, bool | None, str]]:
+    """The evaluation's targets on ``summary``: (target, met? (None = not measurable), detail with
+    the measured numbers and, where missed, by how much). Only targets whose data is present."""
+    out: list[tuple[str, bool | None, str]] = []
+    ni = summary.verdict_of("options", VERDICT_BASELINE)
+    if ni is not None:
+        met = ni.lower > -ni.margin
+        detail = (
+            f"{ni.mean_diff:+.2f} m/s [{ni.lower:+.2f}, {ni.upper:+.2f}] over {ni.n} scenarios: {ni.verdict}"
+        )
+        if not met:
+            detail += f"; the lower bound misses -{ni.margin:g} by {-ni.margin - ni.lower:.2f} m/s"
+        out.append(
+            (
+                f"random traffic: options non-inferior to greedy (lower bound > -{ni.margin:g} m/s)",
+                met,
+                detail,
+            )
+        )
+    ratio = summary.lane_change_ratio()
+    if ratio is not None:
+        detail = f"ratio {ratio:.2f}"
+        if ratio > LANE_CHANGE_RATIO_TARGET:
+            detail += f", {ratio - LANE_CHANGE_RATIO_TARGET:.2f} above the target"
+        out.append(
+            (
+                f"random traffic: options changes lanes <= {LANE_CHANGE_RATIO_TARGET:g} x as often as greedy",
+                ratio <= LANE_CHANGE_RATIO_TARGET,
+                detail,
+            )
+        )
+    held = _tactical_rows(summary, "options", "held-out", control=False)
+    if held:
+        row = held[0]
+        detail = _rate_text(row)
+        if row.rate < TACTICAL_SOLVE_TARGET:
+            detail += f"; {TACTICAL_SOLVE_TARGET - row.rate:.0%} short"
+        out.append(
+            (
+                f"held-out tactical scenes: options solves >= {TACTICAL_SOLVE_TARGET:.0%}",
+                row.rate >= TACTICAL_SOLVE_TARGET,
+                detail,
+            )
+        )
+        others = [
+            (a, r[0]) for a in ("greedy", "highlevel") if (r := _tactical_rows(summary, a, "held-out", False))
+        ]
+        if others:
+            out.append(
+                (
+                    "held-out tactical scenes: options' interval above greedy's and the high-level agent's",
+                    all(row.lo > r.hi for _, r in others),
+                    "; ".join(f"{_label(a)} {_rate_text(r)}" for a, r in [("options", row), *others]),
+                )
+            )
+    controls = _tactical_rows(summary, "options", "any", control=True)
+    if controls:
+        n, ok = sum(r.n for r in controls), sum(r.successes for r in controls)
+        rate = ok / n if n else math.nan
+        detail = f"{ok}/{n} = {rate:.0%} (" + "; ".join(f"{r.split} {_rate_text(r)}" for r in controls) + ")"
+        if not rate >= CONTROL_PASS_TARGET:
+            detail += f"; {CONTROL_PASS_TARGET - rate:.0%} short"
+        out.append(
+            (
+                f"tactical controls: options passes >= {CONTROL_PASS_TARGET:.0%}",
+                rate >= CONTROL_PASS_TARGET,
+                detail,
+            )
+        )
+    return out
+
+
+def _checks_table(checks: Sequence[tuple[str, bool | None, str]], head: str) -> list[str]:
+    lines = [f"| {head} | holds | detail |", "|---|---|---|"]
+    for claim, holds, detail in checks:
+        mark = "n/a" if holds is None else ("yes" if holds else "**no**")
+        lines.append(f"| {claim} | {mark} | {detail} |")
+    return [*lines, ""]
+
+
 def claim_checks(summary: Summary) -> list[tuple[str, bool | None, str]]:
     """The paper's claims checked on ``summary``: (claim, holds? (None = not testable), detail)."""
     out: list[tuple[str, bool | None, str]] = []
@@ -216,8 +400,29 @@ def _rel(path: Path, base: Path) -> str:
     return Path(os.path.relpath(Path(path).resolve(), Path(base).resolve())).as_posix()
 
 
-def render_report(summary: Summary, context: ReportContext, base_dir: Path) -> str:
-    """The Markdown text; figure links are relative to ``base_dir`` (the report's folder)."""
+def _check_sections(extra_sections: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
+    out = []
+    for i, item in enumerate(extra_sections):
+        if not (isinstance(item, tuple | list) and len(item) == 2 and all(isinstance(x, str) for x in item)):
+            raise ReportError(
+                f"extra_sections[{i}]", f"need a (title, markdown) pair of strings, got {item!r}"
+            )
+        if not item[0].strip():
+            raise ReportError(f"extra_sections[{i}]", "the title is empty")
+        out.append((item[0].strip(), item[1]))
+    return out
+
+
+def render_report(
+    summary: Summary, context: ReportContext, base_dir: Path, extra_sections: Sequence[tuple[str, str]] = ()
+) -> str:
+    """The Markdown text; figure links are relative to ``base_dir`` (the report's folder);
+    ``extra_sections``: (title, markdown) pairs appended as sections of their own.
+
+    Raises:
+        ReportError: for an extra section that is not a pair of strings with a title.
+    """
+    extra = _check_sections(extra_sections)
     parts = [f"# {context.title}\n"]
     if context.facts:
         parts.append("## Run\n")
@@ -229,7 +434,17 @@ def render_report(summary: Summary, context: ReportContext, base_dir: Path) -> s
         "density's scenarios; ± is the standard deviation over models/runs.\n"
     )
     parts.append(speed_table(summary))
-    if summary.paired:
+    if summary.verdicts:
+        parts.append("## Paired verdicts: every agent against greedy, options against high-level [m/s]\n")
+        parts.append(
+            "Random suite. Per scenario the agent's mean speed minus the baseline's (each the mean "
+            "over its models / runs); the mean over the density's scenarios with its 95 % percentile "
+            f"bootstrap interval ({DEFAULT_RESAMPLES} resamples of scenarios; overall: resampled within "
+            f"each density). Verdict at a margin of {summary.verdicts[0].margin:g} m/s: S superior "
+            "(lower bound > 0), NI non-inferior (lower bound > -margin), I inferior (upper bound < "
+            "-margin), U undecided.\n"
+        )
+        parts.append(verdict_table(summary))
         parts.append("## The options agent against each baseline, paired by scenario [m/s]\n")
         parts.append(
             "Mean over the density's scenarios of options' speed minus the agent's (each the mean "
@@ -240,6 +455,12 @@ def render_report(summary: Summary, context: ReportContext, base_dir: Path) -> s
         parts.append(paired_table(summary))
     parts.append("## Critical scenarios\n")
     parts.append(critical_table(summary))
+    tactical = tactical_section(summary)
+    if tactical:
+        parts.append("## Tactical scenes\n")
+        parts.append(tactical)
+    parts.append("## Lane changes per episode by scene kind\n")
+    parts.append(lane_change_table(summary))
     parts.append("## Collisions, lane changes, planner fallbacks (random suite)\n")
     parts.append(totals_table(summary))
     if context.figures:
@@ -249,38 +470,56 @@ def render_report(summary: Summary, context: ReportContext, base_dir: Path) -> s
     checks = claim_checks(summary)
     if checks:
         parts.append("## The paper's claims on these numbers\n")
-        parts.append("| claim | holds | detail |\n|---|---|---|")
-        for claim, holds, detail in checks:
-            mark = "n/a" if holds is None else ("yes" if holds else "**no**")
-            parts.append(f"| {claim} | {mark} | {detail} |")
-        parts.append("")
+        parts += _checks_table(checks, "claim")
+    targets = target_checks(summary)
+    if targets:
+        parts.append("## The evaluation's targets on these numbers\n")
+        parts += _checks_table(targets, "target")
+    for title, text in extra:
+        parts.append(f"## {title}\n")
+        parts.append(text.rstrip() + "\n")
     for note in context.notes:
         parts.append(note + "\n")
     return "\n".join(parts).rstrip() + "\n"
 
 
-def write_report(summary: Summary, path: Path, context: ReportContext) -> Path:
+def write_report(
+    summary: Summary, path: Path, context: ReportContext, extra_sections: Sequence[tuple[str, str]] = ()
+) -> Path:
     """Write :func:`render_report` to ``path`` (Markdown) and return it."""
     path = Path(path)
+    text = render_report(summary, context, path.parent, extra_sections)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(render_report(summary, context, path.parent), encoding="utf-8")
+    path.write_text(text, encoding="utf-8")
     return path
 
 
+def report_figures(plots: PlotFiles) -> tuple[tuple[str, Path], ...]:
+    """(caption, path) of every figure of :func:`rlselect.plots.write_plots` (``ReportContext.figures``)."""
+    figures = [
+        ("Average speed against the number of vehicles (band: std over models/runs)", plots.speed),
+        ("Average speed and duration in the critical scenarios", plots.critical),
+    ]
+    if plots.forest is not None:
+        figures.append((FOREST_CAPTION, plots.forest))
+    return tuple(figures)
+
+
 def write_figures_and_report(
-    summary: Summary, out_dir: Path, context: ReportContext | None = None
+    summary: Summary,
+    out_dir: Path,
+    context: ReportContext | None = None,
+    extra_sections: Sequence[tuple[str, str]] = (),
 ) -> list[Path]:
     """The evaluation's figures (``rlselect.plots``) and ``report.md`` in ``out_dir``; their paths.
-    ``context``: facts and notes of the report (its figures are these two)."""
+    ``context``: facts and notes of the report (its figures are :func:`report_figures`);
+    ``extra_sections``: (title, markdown) sections appended to the report."""
     from rlselect.plots import write_plots
 
     plots = write_plots(summary, out_dir)
-    figures = (
-        ("Average speed against the number of vehicles (band: std over models/runs)", plots.speed),
-        ("Average speed and duration in the critical scenarios", plots.critical),
-    )
-    context = replace(context or ReportContext(), figures=figures)
-    return [plots.speed, plots.critical, write_report(summary, Path(out_dir) / "report.md", context)]
+    context = replace(context or ReportContext(), figures=report_figures(plots))
+    report = write_report(summary, Path(out_dir) / "report.md", context, extra_sections)
+    return [*plots.paths(), report]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
