@@ -12,16 +12,22 @@ from hypothesis import strategies as st
 
 from rlselect.forest_plot import forest_plot
 from rlselect.paired_stats import (
+    OVERALL,
     PairedScenario,
     PairedStatsError,
+    VerdictRow,
     bootstrap_interval,
     bootstrap_means,
     compare,
     comparison_rows,
     comparisons_from_records,
+    comparisons_from_rows,
     pair_records,
     stratified_bootstrap_means,
     verdict,
+    verdict_pairs,
+    verdict_rows,
+    verdict_table,
 )
 
 
@@ -182,3 +188,39 @@ def test_forest_plot_writes_a_png(tmp_path: Path) -> None:
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(PairedStatsError):
         forest_plot([], tmp_path / "none.png")
+
+
+def test_verdict_rows_are_flat_and_round_trip_to_the_comparison() -> None:
+    rng = np.random.default_rng(2)
+    ps = [PairedScenario(f"s{d}_{i}", d, float(rng.normal(0.3, 1)), 0.0) for d in (20, 10) for i in range(6)]
+    comp = compare("options", "greedy", ps, n_resamples=300, seed=4)
+    rows = verdict_rows(comp)
+    assert [r.density for r in rows] == [10, 20, OVERALL]
+    assert rows[-1].interval == comp.overall and rows[-1].margin == comp.margin
+    other = compare("options", "highlevel", ps[:6], n_resamples=300)
+    assert comparisons_from_rows([*rows, *verdict_rows(other)]) == [comp, other]
+    with pytest.raises(PairedStatsError, match="no overall row"):
+        comparisons_from_rows(rows[:-1])
+    with pytest.raises(PairedStatsError, match="twice"):
+        comparisons_from_rows([*rows, rows[0]])
+    with pytest.raises(PairedStatsError, match="verdict"):
+        VerdictRow("a", "b", 10, 3, 0.0, -1.0, 1.0, 0.1, 0.95, "better")
+
+
+def test_verdict_pairs_and_table_follow_the_agents_present() -> None:
+    agents = ["random", "greedy", "highlevel", "options"]
+    extra = [("options", "highlevel"), ("options", "sumo")]
+    assert verdict_pairs(agents, "greedy", extra) == [
+        ("random", "greedy"),
+        ("highlevel", "greedy"),
+        ("options", "greedy"),
+        ("options", "highlevel"),
+    ]
+    assert verdict_pairs(["options", "highlevel"], "greedy", extra) == [("options", "highlevel")]
+    recs = [_Rec("options", "e1", 10, 24.0), _Rec("greedy", "e1", 10, 23.0), _Rec("sumo", "e9", 10, 20.0)]
+    rows = verdict_table(recs, [("options", "greedy"), ("sumo", "greedy")], n_resamples=20)
+    assert [(r.agent, r.density, r.mean_diff) for r in rows] == [
+        ("options", 10, 1.0),
+        ("options", OVERALL, 1.0),
+    ]
+    assert rows[-1].verdict == "superior"
