@@ -18,12 +18,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gapplanner._checks import is_int, is_real, plain
+from gapplanner._front_kernels import check_objects
 from gapplanner.config import MAX_ACCEL, MAX_OBJECT_LENGTH, MAX_SPEED, MAX_VEHICLE_SIZE
 from gapplanner.errors import PlannerInputError
 from gapplanner.records import EgoState, FloatArray, ObjectState
 from gapplanner.road import Road, StraightRoad, lane_of_many, overlap_matrix
 
 _EGO_FIELDS = ("s", "d", "speed", "accel", "lat_speed", "lat_accel", "length", "width")
+_EGO_GETTER = operator.attrgetter(*_EGO_FIELDS)
 _OBJECT_FIELDS = ("s", "speed", "length", "width")
 _OBJECT_GETTER = operator.attrgetter(*_OBJECT_FIELDS, "d", "lane", "id", "lat_speed")
 """One object's (s, speed, length, width, d, lane, id, lat_speed)."""
@@ -54,6 +56,10 @@ _EGO_LIMITS = (
 )
 """Plausibility limits of the ego's |field|: (name, limit, unit)."""
 _ABS_LIMITS.setflags(write=False)
+_LIMITS = np.array([MAX_ABS_S, MAX_SPEED, MAX_OBJECT_LENGTH, MAX_VEHICLE_SIZE])
+"""The limits of :func:`~gapplanner._front_kernels.check_objects`, (4,): ``|s|`` [m], ``|speed|``
+and ``|lat_speed|`` [m/s], length [m], width [m]."""
+_LIMITS.setflags(write=False)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -99,6 +105,21 @@ def checked_ego(ego: EgoState) -> EgoState:
             ``MAX_SPEED``; ``|accel|``, ``|lat_accel|`` > ``MAX_ACCEL``; ``length``, ``width`` >
             ``MAX_VEHICLE_SIZE``).
     """
+    if type(ego) is EgoState:
+        values = _EGO_GETTER(ego)
+        if countOf(map(type, values), float) == 8:  # plain floats: one test of every limit
+            s, d, speed, accel, lat_speed, lat_accel, length, width = values
+            if (
+                abs(s) <= MAX_ABS_S
+                and math.isfinite(d)
+                and 0.0 <= speed <= MAX_SPEED
+                and abs(lat_speed) <= MAX_SPEED
+                and abs(accel) <= MAX_ACCEL
+                and abs(lat_accel) <= MAX_ACCEL
+                and 0.0 < length <= MAX_VEHICLE_SIZE
+                and 0.0 < width <= MAX_VEHICLE_SIZE
+            ):
+                return ego
     if not isinstance(ego, EgoState):
         raise PlannerInputError("ego", f"must be an EgoState, got {type(ego).__name__}")
     exotic = False
@@ -291,6 +312,70 @@ def validate_inputs(
     if isinstance(objects, ObjectState) or not isinstance(objects, Sequence):
         raise PlannerInputError("objects", "must be a sequence of ObjectState")
     objs = tuple(objects)
+    scene = _checked_plain_scene(ego, ego_lane, objs, road, float(occupancy_margin))
+    if scene is not None:
+        return scene
+    return _checked_scene(ego, ego_lane, objs, road, occupancy_margin)
+
+
+def _checked_plain_scene(
+    ego: EgoState, ego_lane: int, objs: tuple[ObjectState, ...], road: Road, occupancy_margin: float
+) -> Scene | None:
+    """:func:`validate_inputs` of the common input in one compiled pass, or ``None`` when the
+    input is not that or is not valid (then :func:`_checked_scene` judges it and names the error).
+
+    The common input: a :class:`~gapplanner.road.StraightRoad`, every object an
+    :class:`ObjectState` with plain ``float`` numbers and a ``d`` (no ``lane``), non-empty string
+    ids all different. Its checks (:func:`~gapplanner._front_kernels.check_objects`) are those of
+    :func:`_checked_scene`, so a scene is returned exactly when that one would return the same.
+    """
+    n = len(objs)
+    if type(road) is not StraightRoad or countOf(map(type, objs), ObjectState) != n:
+        return None
+    ids = [o.id for o in objs]
+    values = [
+        *[o.s for o in objs],
+        *[o.speed for o in objs],
+        *[o.length for o in objs],
+        *[o.width for o in objs],
+        *[o.d for o in objs],
+        *[o.lat_speed for o in objs],
+    ]
+    if not (
+        countOf(map(type, values), float) == 6 * n
+        and countOf(map(type, ids), str) == n
+        and countOf([o.lane for o in objs], None) == n
+        and len(id_set := set(ids)) == n
+        and "" not in id_set
+    ):
+        return None
+    cols = np.array(values, dtype=np.float64).reshape(6, n)
+    body = (float(ego.s), float(ego.d), float(ego.length), float(ego.width))
+    lanes = (road.n_lanes, float(road.lane_width))
+    ok, lane, in_lane = check_objects(cols, *body, *lanes, occupancy_margin, _LIMITS)
+    if not ok:
+        return None
+    return Scene(
+        ego=ego,
+        ego_lane=ego_lane,
+        objects=objs,
+        ids=tuple(ids),
+        s=cols[0],
+        d=cols[4],
+        speed=cols[1],
+        length=cols[2],
+        width=cols[3],
+        lat_speed=cols[5],
+        lane=lane,
+        in_lane=in_lane,
+    )
+
+
+def _checked_scene(
+    ego: EgoState, ego_lane: int, objs: tuple[ObjectState, ...], road: Road, occupancy_margin: float
+) -> Scene:
+    """:func:`validate_inputs` of any input, object by object where one is exotic or invalid:
+    raises the error naming the first bad field."""
     n = len(objs)
     if set(map(type, objs)) - {ObjectState}:
         for i, obj in enumerate(objs):
