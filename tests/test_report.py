@@ -18,13 +18,8 @@ import pytest
 from rlselect.eval_records import EpisodeRecord
 from rlselect.eval_summary import SCENE_KINDS, Summary, aggregate, lane_change_rows, scene_kind, write_results
 from rlselect.paired_stats import OVERALL
-from rlselect.report import (
-    ReportContext,
-    ReportError,
-    render_report,
-    target_checks,
-    write_figures_and_report,
-)
+from rlselect.report import ReportContext, ReportError, render_report, write_figures_and_report
+from rlselect.report_checks import target_checks
 from sim.scenarios import Scenario
 from sim.tactical_split import is_held_out, sample
 
