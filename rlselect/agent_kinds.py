@@ -1,4 +1,5 @@
-"""The names of the paper's five agents and what every layer needs to know about them.
+"""The names of the paper's five agents, the evaluation's reference agents, and what every layer
+needs to know about them.
 
 The bottom of rlselect's import graph (it imports nothing from the project): the agents
 (:mod:`rlselect.agents`), the trainer's greedy target (:mod:`rlselect.targets`), the
@@ -38,7 +39,17 @@ AGENT_KINDS: Mapping[str, AgentKind] = MappingProxyType(
         "options": AgentKind("options", "options", learned=True, stochastic=False),
     }
 )
-"""The five agents of the paper, in the order of its figures."""
+"""The five agents of the paper, in the order of its figures (the default agents of every plan)."""
+
+REFERENCE_KINDS: Mapping[str, AgentKind] = MappingProxyType(
+    {"stay": AgentKind("stay", "options", learned=False, stochastic=False)}
+)
+"""Reference agents the evaluation adds on its own where a judgement needs them (not among the
+paper's agents): ``stay`` always takes the ego's own gap, i.e. keeps its lane; its mean speed is
+what a tactical control scene must not fall below (``rlselect.eval_plan.EvalPlan.units``)."""
+
+ALL_AGENT_KINDS: Mapping[str, AgentKind] = MappingProxyType({**AGENT_KINDS, **REFERENCE_KINDS})
+"""Every agent an evaluation unit can name: the paper's five, then the reference agents."""
 
 AGENT_LABELS: Mapping[str, str] = MappingProxyType(
     {
@@ -47,6 +58,7 @@ AGENT_LABELS: Mapping[str, str] = MappingProxyType(
         "sumo": "SUMO (IDM)",
         "highlevel": "High-level DQN",
         "options": "AQL-MAP options",
+        "stay": "Stay in lane",
     }
 )
-"""Human-readable names for tables and plots."""
+"""Human-readable names for tables and plots (the reference agents' too)."""

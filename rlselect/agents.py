@@ -12,6 +12,7 @@ agent          env mode        decision rule
 ``sumo``       ``sumo``        none: SUMO's IDM / LC2013 drive the ego (sim's SUMO-ego mode)
 ``highlevel``  ``high_level``  argmax-q of the high-level DeepSet DQN over keep / left / right
 ``options``    ``options``     AQL-MAP: argmax-q of the DeepSets Q-network over proposed gaps
+``stay``       ``options``     reference, not a paper agent: the ego's own gap (keeps its lane)
 =============  ==============  ==============================================================
 
 Every agent returns only actions whose ``action_mask`` entry is 1. When the mask is all
@@ -24,6 +25,11 @@ length). Scores within ``tie_tolerance`` [m/s] of the best count as ties, broken
 of the gap chosen at the previous decision (gap association 0), then the ego's own lane,
 then the lowest index. This mirrors the paper's greedy agent, which, with equal speeds,
 stays in its gap because a change costs the reward's action-change penalty.
+
+Stay rule (:class:`StayAgent`): the proposal of the ego's own gap, the gap of the ego's lane
+whose rear and front bounds enclose the ego's centre; when that gap is not offered (not
+reachable), the offered gap of the ego's lane whose centre is nearest, then the gap chosen at
+the previous decision, then index 0 (what the environment substitutes for an invalid action).
 """
 
 from __future__ import annotations
@@ -36,17 +42,27 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gapplanner.records import GAP_FEATURE_NAMES, GapPlan
-from rlselect.agent_kinds import AGENT_KINDS, AGENT_LABELS, GREEDY_TIE_TOLERANCE_MPS, AgentKind
+from rlselect.agent_kinds import (
+    AGENT_KINDS,
+    AGENT_LABELS,
+    ALL_AGENT_KINDS,
+    GREEDY_TIE_TOLERANCE_MPS,
+    REFERENCE_KINDS,
+    AgentKind,
+)
 
 __all__ = [
     "AGENT_KINDS",
     "AGENT_LABELS",
+    "ALL_AGENT_KINDS",
     "GREEDY_TIE_TOLERANCE_MPS",
+    "REFERENCE_KINDS",
     "Agent",
     "AgentKind",
     "GreedyAgent",
     "QAgent",
     "RandomAgent",
+    "StayAgent",
     "SumoAgent",
     "load_learned_agent",
     "make_agent",
@@ -178,6 +194,37 @@ class GreedyAgent:
         return min(ties, key=key)
 
 
+class StayAgent:
+    """The ego's own gap at every decision: it keeps its lane (module docstring, "Stay rule").
+
+    The reference run of a tactical control scene: its mean speed is what staying gives.
+    """
+
+    def reset(self) -> None:
+        """Stateless."""
+
+    def act(self, obs: Obs, info: Mapping[str, Any]) -> int:
+        """Index of the own gap's proposal (the fallbacks of the module docstring); 0 when none is valid."""
+        valid = valid_actions(obs)
+        if valid.size == 0:
+            return 0
+        props = _proposals(info)
+        own_lane: list[tuple[float, int]] = []
+        for i in (int(j) for j in valid):
+            plan = props[i] if i < len(props) else None
+            if plan is None or plan.trajectory is None or plan.gap.features.rel_lane != 0:
+                continue
+            ego_s = float(plan.trajectory.s[0])  # every trajectory starts at the ego's state
+            if plan.gap.rear_s <= ego_s <= plan.gap.front_s:
+                return i
+            own_lane.append((abs(plan.gap.center - ego_s), i))
+        if own_lane:
+            return min(own_lane)[1]
+        gaps = np.asarray(obs["gaps"])
+        previous = [int(i) for i in valid if gaps[i, _ASSOC] < 0.5]
+        return previous[0] if previous else 0
+
+
 class SumoAgent:
     """The SUMO-controlled ego (IDM car following, LC2013 lane changes, permissive settings).
 
@@ -236,20 +283,22 @@ def load_learned_agent(checkpoint: str | Path, name: str = "options", mode: str 
 
 
 def make_agent(kind: str, *, seed: int = 0, checkpoint: str | Path | None = None) -> Agent:
-    """Build agent ``kind`` (a key of :data:`AGENT_KINDS`).
+    """Build agent ``kind`` (a key of :data:`ALL_AGENT_KINDS`: the paper's agents and ``stay``).
 
     ``seed`` seeds the random agent; ``checkpoint`` is required for the learned agents and
     must hold the agent's network (the options agent refuses a high-level checkpoint and
     vice versa).
     """
-    if kind not in AGENT_KINDS:
-        raise ValueError(f"unknown agent {kind!r}; choose from {sorted(AGENT_KINDS)}")
+    if kind not in ALL_AGENT_KINDS:
+        raise ValueError(f"unknown agent {kind!r}; choose from {sorted(ALL_AGENT_KINDS)}")
     if kind == "random":
         return RandomAgent(seed)
     if kind == "greedy":
         return GreedyAgent()
     if kind == "sumo":
         return SumoAgent()
+    if kind == "stay":
+        return StayAgent()
     if checkpoint is None:
         raise ValueError(f"agent {kind!r} needs a checkpoint")
     return load_learned_agent(checkpoint, name=kind, mode=kind)

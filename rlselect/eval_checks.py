@@ -16,7 +16,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any, NoReturn
 
-from rlselect.agent_kinds import AGENT_KINDS
+from rlselect.agent_kinds import AGENT_KINDS, ALL_AGENT_KINDS
 from rlselect.atomic_files import sha256_file
 from rlselect.eval_episode import env_config, sim_scenario
 from rlselect.eval_plan import EvalPlan, EvalUnit
@@ -62,7 +62,9 @@ def check_plan(plan: EvalPlan, label: Callable[[str], str] = cli_flag, checkpoin
 
     Checks the agents (known, not repeated), ``n_values`` (integers >= 0, not repeated),
     ``scenarios_per_n`` >= 1, ``suite_seed`` >= 0, the critical scenarios (sim's names, not
-    repeated), ``random_runs`` (>= 1 with the random agent), ``episode_seconds`` (finite, > 0),
+    repeated), ``tactical_train`` / ``tactical_held_out`` / ``tactical_seed`` (integers >= 0),
+    ``tactical_control_fraction`` (in [0, 1]), ``random_runs`` (>= 1 with the random agent),
+    ``episode_seconds`` (finite, > 0),
     ``env_overrides`` (every environment the agents need is built as a ``sim.HighwayConfig``)
     and that every scenario can be placed on that road. With ``checkpoints``, also that every
     learned agent has a checkpoint and that none is given for an agent the plan leaves out
@@ -75,10 +77,10 @@ def check_plan(plan: EvalPlan, label: Callable[[str], str] = cli_flag, checkpoin
         raise PlanError(f"{label(name)}: {what}")
 
     agents = list(plan.agents)
-    unknown = [a for a in agents if a not in AGENT_KINDS]
+    unknown = [a for a in agents if a not in ALL_AGENT_KINDS]
     if unknown or not agents:
         what = f"unknown agents {unknown}" if unknown else "no agent"
-        fail("agents", f"{what}; known: {list(AGENT_KINDS)}")
+        fail("agents", f"{what}; known: {list(ALL_AGENT_KINDS)}")
     if _repeated(agents):
         fail("agents", f"{_repeated(agents)} given more than once")
     bad_n = [n for n in plan.n_values if not is_int(n) or n < 0]
@@ -96,7 +98,14 @@ def check_plan(plan: EvalPlan, label: Callable[[str], str] = cli_flag, checkpoin
         fail("critical", f"unknown critical scenarios {bogus}; known: {known}")
     if _repeated(plan.critical):
         fail("critical", f"{_repeated(plan.critical)} given more than once")
-    least_runs = 1 if any(AGENT_KINDS[a].stochastic for a in agents) else 0
+    for name in ("tactical_train", "tactical_held_out", "tactical_seed"):
+        value = getattr(plan, name)
+        if not is_int(value) or value < 0:
+            fail(name, f"must be an integer >= 0, got {value!r}")
+    fraction = plan.tactical_control_fraction
+    if not is_finite_number(fraction) or not 0.0 <= fraction <= 1.0:
+        fail("tactical_control_fraction", f"must be a number in [0, 1], got {fraction!r}")
+    least_runs = 1 if any(ALL_AGENT_KINDS[a].stochastic for a in agents) else 0
     if not is_int(plan.random_runs) or plan.random_runs < least_runs:
         fail("random_runs", f"must be an integer >= {least_runs}, got {plan.random_runs!r}")
     seconds = plan.episode_seconds
@@ -104,8 +113,9 @@ def check_plan(plan: EvalPlan, label: Callable[[str], str] = cli_flag, checkpoin
         fail("episode_seconds", f"must be a finite number > 0, got {seconds!r}")
     refs = plan.scenarios()
     if not refs:
-        fail("n_values", f"nothing to evaluate: no density and no {label('critical')} scenario")
-    for mode in sorted({AGENT_KINDS[a].env_mode for a in agents}):
+        fail("n_values", f"nothing to evaluate: no density, no {label('critical')} and no tactical scenario")
+    run_agents = set(agents) | ({"greedy", "stay"} if any(r.is_control for r in refs) else set())
+    for mode in sorted({ALL_AGENT_KINDS[a].env_mode for a in run_agents}):
         try:
             config = env_config(mode, plan)
         except (ValueError, RuntimeError) as exc:  # HighwayConfigError, CollectError (apply_overrides)
@@ -116,7 +126,8 @@ def check_plan(plan: EvalPlan, label: Callable[[str], str] = cli_flag, checkpoin
             try:
                 scenarios.materialize(sim_scenario(ref), config)
             except ValueError as exc:  # ScenarioError
-                fail("n_values" if ref.kind == "random" else "critical", str(exc))
+                where = {"random": "n_values", "critical": "critical"}.get(ref.kind, "tactical_seed")
+                fail(where, str(exc))
     if checkpoints:
         for agent, _paths in plan.checkpoints:
             if agent not in AGENT_KINDS or not AGENT_KINDS[agent].learned:
@@ -125,7 +136,7 @@ def check_plan(plan: EvalPlan, label: Callable[[str], str] = cli_flag, checkpoin
             if agent not in agents:
                 fail("checkpoints", f"given for agent {agent!r}, which {label('agents')} {agents} leaves out")
         for agent in agents:
-            if AGENT_KINDS[agent].learned and not plan.checkpoints_of(agent):
+            if ALL_AGENT_KINDS[agent].learned and not plan.checkpoints_of(agent):
                 fail("checkpoints", f"learned agent {agent!r} needs at least one ({agent}=PATH)")
 
 
@@ -174,8 +185,9 @@ def unit_settings(
 ) -> dict[str, Any]:
     """What determines ``unit``'s episode besides its key: the scenario seed (from
     ``suite_seed``), the environment overrides, the episode length (random suite; a critical
-    scenario brings its own) and the checkpoint's :func:`checkpoint_identity` (learned agents;
-    ``identities`` caches them by path). Stored with the unit, compared by :func:`check_resume`."""
+    or tactical scenario brings its own, a tactical scene's name encodes it whole) and the
+    checkpoint's :func:`checkpoint_identity` (learned agents; ``identities`` caches them by
+    path). Stored with the unit, compared by :func:`check_resume`."""
     settings: dict[str, Any] = {
         "scenario_seed": int(unit.scenario.seed),
         "env_overrides": _json_normal(dict(plan.env_overrides)),
@@ -232,7 +244,7 @@ def resume_conflicts(
             if old is None or new is None or old == new:
                 continue
             if name == "env_overrides":
-                mode = AGENT_KINDS[unit.agent].env_mode
+                mode = ALL_AGENT_KINDS[unit.agent].env_mode
                 before, after = (_effective_env(mode, o, plan, envs) for o in (old, new))
                 if before is not None and before == after:
                     continue

@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 import zlib
 from collections.abc import Callable, Mapping
@@ -14,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from rlselect.agent_kinds import AGENT_KINDS
+from rlselect.agent_kinds import ALL_AGENT_KINDS
 from rlselect.agents import Agent, make_agent
 from rlselect.eval_plan import SOLVED_MARGIN, EvalPlan, EvalUnit, ScenarioRef
 from rlselect.eval_records import EpisodeRecord
@@ -32,10 +33,27 @@ def build_agent(unit: EvalUnit) -> Agent:
     return make_agent(unit.agent, seed=agent_seed(unit), checkpoint=unit.checkpoint)
 
 
+FINAL_S_KEY = "final_s"
+"""Key of the final positions (the environment's terminal ``info["final_s"]``: vehicle id ->
+centre s [m], the ego under ``sim.traffic.EGO_ID``) in :func:`run_episode`'s metrics."""
+
+
 def sim_scenario(ref: ScenarioRef) -> Any:
-    """The ``sim.scenarios.Scenario`` of ``ref``."""
+    """The ``sim.scenarios.Scenario`` of ``ref`` (a tactical one: ``sim.tactical.generate`` of
+    the pattern and parameters its name encodes).
+
+    Raises:
+        ValueError: an unknown critical scenario or a name that is no tactical scene's.
+    """
     from sim import scenarios
 
+    if ref.kind == "tactical":
+        from sim.tactical import generate, parse_name
+
+        parsed = parse_name(ref.name)  # TacticalParamsError (a ValueError) for a malformed tac__ name
+        if parsed is None:
+            raise ValueError(f"tactical scenario {ref.name!r} is not a tactical scene name (tac__...)")
+        return generate(*parsed)
     if ref.kind == "critical":
         for sc in scenarios.critical_scenarios():
             if sc.name == ref.name:
@@ -96,7 +114,8 @@ class EpisodeTrace:
 def run_episode(
     env: Any, agent: Agent, scenario: Any, trace: bool = False
 ) -> tuple[dict[str, Any], EpisodeTrace | None]:
-    """Drive one episode of ``scenario`` with ``agent``; (sim's episode metrics, optional trace)."""
+    """Drive one episode of ``scenario`` with ``agent``; (sim's episode metrics with the final
+    positions under :data:`FINAL_S_KEY`, optional trace)."""
     obs, info = env.reset(options={"scenario": scenario})
     agent.reset()
     ts: list[float] = []
@@ -131,7 +150,7 @@ def run_episode(
     out = None
     if trace:
         out = EpisodeTrace(tuple(ts), tuple(ss), tuple(ds), tuple(vs), tuple(decisions), dict(metrics))
-    return dict(metrics), out
+    return {**metrics, FINAL_S_KEY: dict(info.get(FINAL_S_KEY) or {})}, out
 
 
 def traffic_speed(scenario: Any) -> float:
@@ -140,10 +159,32 @@ def traffic_speed(scenario: Any) -> float:
     return max((float(v.desired_speed) for v in vehicles), default=0.0)
 
 
+def final_ds_text(ref: ScenarioRef, final_s: Mapping[str, float]) -> str:
+    """:attr:`EpisodeRecord.final_ds` of a tactical pattern scene: JSON ``{id: ego s - vehicle s}``
+    [m] over the scene's ``criterion.ahead_of`` (sorted keys, mm resolution); "" for any other
+    scene, or when ``final_s`` lacks the ego or a judged vehicle (then judging the record fails
+    with a typed error, ``rlselect.eval_tactical``)."""
+    if ref.kind != "tactical" or not final_s:
+        return ""
+    from sim.tactical import parse_name
+    from sim.tactical_split import scene
+    from sim.traffic import EGO_ID
+
+    parsed = parse_name(ref.name)
+    if parsed is None:
+        return ""
+    ids = scene(*parsed).criterion.ahead_of
+    if not ids or EGO_ID not in final_s or any(v not in final_s for v in ids):
+        return ""
+    ego_s = float(final_s[EGO_ID])
+    return json.dumps({v: round(ego_s - float(final_s[v]), 3) for v in ids}, sort_keys=True)
+
+
 def record_from_metrics(
     unit: EvalUnit, scenario: Any, metrics: Mapping[str, Any], wall_s: float
 ) -> EpisodeRecord:
-    """An :class:`EpisodeRecord` from sim's ``info["metrics"]``."""
+    """An :class:`EpisodeRecord` from sim's ``info["metrics"]`` (and, for a tactical pattern
+    scene, the final positions under :data:`FINAL_S_KEY`)."""
     collisions = int(metrics["collisions"])
     avg_speed = float(metrics["average_speed"])
     solved = (
@@ -173,6 +214,7 @@ def record_from_metrics(
         wall_s=wall_s,
         safety_overrides=int(metrics.get("safety_overrides", 0)),
         gap_switches=int(metrics.get("gap_switches", 0)),
+        final_ds=final_ds_text(unit.scenario, metrics.get(FINAL_S_KEY) or {}),
     )
 
 
@@ -185,7 +227,7 @@ def run_unit_in_sim(
     variant of an agent with this module's machinery, e.g.
     ``run_evaluation(plan, out, runner=functools.partial(run_unit_in_sim, build=my_build))``
     (``my_build`` a module-level function of a module the Ray workers can import)."""
-    mode = AGENT_KINDS[unit.agent].env_mode
+    mode = ALL_AGENT_KINDS[unit.agent].env_mode
     env_key = f"env:{mode}"
     if env_key not in cache:
         for key in [k for k in cache if k.startswith("env:")]:  # one SUMO per process
@@ -206,6 +248,18 @@ def run_unit_in_sim(
     return record_from_metrics(unit, scenario, metrics, time.perf_counter() - t0)
 
 
+def named_ref(name: str) -> ScenarioRef:
+    """The :class:`ScenarioRef` of a critical scenario's or a tactical scene's name."""
+    if name.startswith("tac__"):
+        from sim.tactical import generate, parse_name
+
+        parsed = parse_name(name)
+        assert parsed is not None
+        sc = generate(*parsed)
+        return ScenarioRef(sc.name, "tactical", sc.vehicle_count, sc.seed)
+    return ScenarioRef(name, "critical", -1, -1)
+
+
 def replay(
     agent: str,
     scenario: str | ScenarioRef,
@@ -215,13 +269,14 @@ def replay(
 ) -> EpisodeTrace:
     """Re-run one evaluation episode in this process and return its :class:`EpisodeTrace`.
 
-    ``scenario`` is a :class:`ScenarioRef` or the name of a critical scenario. The same
-    (agent, model, scenario) gives the same episode as in the evaluation.
+    ``scenario`` is a :class:`ScenarioRef`, the name of a critical scenario or a tactical
+    scene's name (``tac__...``). The same (agent, model, scenario) gives the same episode as in
+    the evaluation.
     """
     plan = plan if plan is not None else EvalPlan()
-    ref = scenario if isinstance(scenario, ScenarioRef) else ScenarioRef(scenario, "critical", -1, -1)
+    ref = scenario if isinstance(scenario, ScenarioRef) else named_ref(scenario)
     unit = EvalUnit(agent, model, ref, checkpoint)
-    env = make_env(AGENT_KINDS[agent].env_mode, plan)
+    env = make_env(ALL_AGENT_KINDS[agent].env_mode, plan)
     try:
         _, tr = run_episode(env, build_agent(unit), sim_scenario(ref), trace=True)
     finally:

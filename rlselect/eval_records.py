@@ -56,6 +56,19 @@ class EpisodeRecord:
     gap_switches: int = 0
     """Decisions whose target gap is not the continuation of the previous decision's
     (``sim.metrics.EpisodeMetrics.gap_switches``; 0 for the SUMO-driven agent)."""
+    final_ds: str = ""
+    """Tactical pattern scenes: JSON object text, vehicle id -> ego centre s minus vehicle centre
+    s at the episode's end [m], for the ids of the scene's ``criterion.ahead_of`` (a vehicle that
+    left the road at its end counts as at ``road_length``: ahead of the ego); "" otherwise."""
+
+    def final_ds_map(self) -> dict[str, float]:
+        """:attr:`final_ds` as a dict (empty when "")."""
+        if not self.final_ds:
+            return {}
+        data = json.loads(self.final_ds)
+        if not isinstance(data, dict):
+            raise ValueError(f"final_ds of {self.scenario!r} is not a JSON object: {self.final_ds!r}")
+        return {str(k): float(v) for k, v in data.items()}
 
     def to_json(self) -> dict[str, Any]:
         """JSON-safe dict (non-finite floats as strings ``inf``/``nan``)."""

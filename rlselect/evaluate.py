@@ -1,4 +1,5 @@
-"""The paper's evaluation: every agent on the random suite and the two critical scenarios.
+"""The paper's evaluation: every agent on the random suite, the two critical scenarios and the
+tactical scene family (``docs/tactical.md``; judged by :mod:`rlselect.eval_tactical`).
 
 :func:`run_evaluation` runs the units of an :class:`~rlselect.eval_plan.EvalPlan` (one episode
 each) that ``OUT/units/`` does not hold yet, as Ray tasks (:mod:`rlselect.execution`:
@@ -18,6 +19,7 @@ module                     job
 ``rlselect.eval_episode``  one episode in SUMO: :func:`run_unit_in_sim`, :func:`replay`
 ``rlselect.eval_checks``   :func:`check_plan`, :func:`check_checkpoints`, :func:`check_resume`
 ``rlselect.eval_summary``  :func:`aggregate`, :class:`Summary`, :func:`write_results`
+``rlselect.eval_tactical`` tactical scenes judged, success rates with Wilson intervals
 =========================  ============================================================
 """
 
@@ -35,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rlselect.agent_kinds import AGENT_KINDS
+from rlselect.agent_kinds import AGENT_KINDS, ALL_AGENT_KINDS
 from rlselect.eval_checks import (
     EvalResumeError,
     PlanError,
@@ -252,7 +254,7 @@ def batch_units(units: Sequence[EvalUnit], workers: int) -> list[tuple[EvalUnit,
     batches: list[list[EvalUnit]] = []
     open_batch: dict[str, list[EvalUnit]] = {}
     for unit in ordered:
-        mode = AGENT_KINDS[unit.agent].env_mode if unit.agent in AGENT_KINDS else unit.agent
+        mode = ALL_AGENT_KINDS[unit.agent].env_mode if unit.agent in ALL_AGENT_KINDS else unit.agent
         batch = open_batch.get(mode)
         if batch is None or len(batch) >= size:
             batch = open_batch[mode] = []
@@ -404,7 +406,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``python -m rlselect evaluate``."""
     d = EvalPlan()
     parser.add_argument("--out", required=True, help="result directory (created / resumed)")
-    parser.add_argument("--agents", nargs="+", default=list(d.agents), choices=list(AGENT_KINDS))
+    parser.add_argument("--agents", nargs="+", default=list(d.agents), choices=list(ALL_AGENT_KINDS))
     parser.add_argument(
         "--checkpoint",
         action="append",
@@ -424,6 +426,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--critical", nargs="*", default=list(d.critical), help="critical scenarios")
     parser.add_argument("--random-runs", type=int, default=d.random_runs)
+    parser.add_argument(
+        "--tactical-train",
+        type=int,
+        default=d.tactical_train,
+        metavar="N",
+        help=f"scenes of the tactical family's training part (default {d.tactical_train}; 0: none)",
+    )
+    parser.add_argument(
+        "--tactical-held-out",
+        type=int,
+        default=d.tactical_held_out,
+        metavar="N",
+        help=f"scenes of the tactical family's held-out part (default {d.tactical_held_out}; 0: none)",
+    )
+    parser.add_argument(
+        "--tactical-seed",
+        type=int,
+        default=d.tactical_seed,
+        metavar="S",
+        help=f"draw seed of the tactical training part, S + 1: held-out (default {d.tactical_seed})",
+    )
     parser.add_argument("--episode-seconds", type=float, default=d.episode_seconds)
     add_execution_arguments(parser)
     parser.add_argument("--env", action="append", default=[], type=_parse_env, metavar="KEY=VALUE",
@@ -492,6 +515,9 @@ def run(args: argparse.Namespace) -> int:
         suite_seed=args.suite_seed,
         critical=tuple(args.critical),
         random_runs=args.random_runs,
+        tactical_train=args.tactical_train,
+        tactical_held_out=args.tactical_held_out,
+        tactical_seed=args.tactical_seed,
         checkpoints=tuple(sorted((a, tuple(p)) for a, p in ckpts.items())),
         episode_seconds=args.episode_seconds,
         env_overrides=tuple(sorted(env.items())),

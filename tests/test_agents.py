@@ -1,4 +1,5 @@
-"""The evaluation agents: greedy picks the fastest gap; every agent returns masked-in actions."""
+"""The evaluation agents: greedy picks the fastest gap, stay the ego's own; every agent returns
+masked-in actions."""
 
 from __future__ import annotations
 
@@ -12,9 +13,11 @@ import torch
 from gapplanner.records import Gap, GapFeatures, GapId, GapPlan, ObjectState, Trajectory
 from rlselect.agents import (
     AGENT_KINDS,
+    ALL_AGENT_KINDS,
     GreedyAgent,
     QAgent,
     RandomAgent,
+    StayAgent,
     SumoAgent,
     make_agent,
     masked_argmax,
@@ -81,6 +84,51 @@ def test_greedy_keeps_its_gap_on_a_tie() -> None:
     assert GreedyAgent().act(obs, info) == 1
 
 
+def _bounded(
+    lane: int, rear: float, front: float, v_end: float, assoc: int = 1, reachable: bool = True
+) -> GapPlan:
+    """A gap of ``lane`` (the ego in lane 1 at s = 0) between ``rear`` and ``front`` [m]."""
+    leader = ObjectState(id=f"L{lane}_{front:g}", s=front + 2.5, speed=v_end, lane=lane)
+    features = GapFeatures(0.5 * (rear + front) / 80.0, (v_end - 25.0) / 30.0, lane - 1, 0.5, assoc)
+    gap = Gap(GapId(lane, leader.id, None), lane, rear, front, v_end, leader, None, features)
+    traj = _trajectory(25.0, v_end, d=1.6 + 3.2 * lane) if reachable else None
+    return GapPlan(gap, reachable, traj, None, 5.0, 2.0, None if lane == 1 else 4.0)
+
+
+def test_stay_takes_the_own_gap_where_greedy_takes_a_faster_one() -> None:
+    """The own gap contains the ego's centre (s = 0): not the own lane's gap ahead, not the faster
+    neighbour, whatever the order of the proposals."""
+    plans = [
+        _bounded(1, 60.0, 140.0, 30.0),  # own lane, ahead of the leader
+        _bounded(2, -30.0, 40.0, 29.0),  # faster, left
+        _bounded(1, -20.0, 57.5, 24.0, assoc=1),  # the own gap
+    ]
+    obs, info = _scene(plans)
+    assert GreedyAgent().act(obs, info) == 0
+    stay = make_agent("stay")
+    assert isinstance(stay, StayAgent)
+    stay.reset()
+    assert stay.act(obs, info) == 2
+
+
+def test_stay_without_its_own_gap_on_offer() -> None:
+    """Own gap unreachable: the own lane's gap nearest the ego; no own-lane gap: the previous
+    choice; nothing of either: index 0, as the environment substitutes."""
+    stay = StayAgent()
+    unreachable_own = _bounded(1, -20.0, 57.5, 24.0, reachable=False)
+    plans = [_bounded(1, 150.0, 260.0, 30.0), unreachable_own, _bounded(1, 60.0, 140.0, 30.0)]
+    obs, info = _scene(plans)
+    assert stay.act(obs, info) == 2  # centre 100 m ahead beats 205 m
+    plans = [_bounded(0, -40.0, 30.0, 28.0), _bounded(2, -30.0, 40.0, 29.0, assoc=0)]
+    obs, info = _scene(plans)
+    assert stay.act(obs, info) == 1
+    plans = [_bounded(0, -40.0, 30.0, 28.0), _bounded(2, -30.0, 40.0, 29.0)]
+    obs, info = _scene(plans)
+    assert stay.act(obs, info) == 0
+    obs["action_mask"][:] = 0
+    assert stay.act(obs, info) == 0
+
+
 def test_masked_argmax() -> None:
     q = np.array([5.0, 1.0, 3.0, np.inf * -1])
     assert masked_argmax(q, np.array([0, 1, 1, 1])) == 2
@@ -131,6 +179,7 @@ def test_every_agent_returns_masked_in_actions(seed: int, tmp_path_factory: pyte
         (RandomAgent(seed), obs),
         (GreedyAgent(), obs),
         (SumoAgent(), obs),
+        (StayAgent(), obs),
         (QAgent(_FixedQ()), obs),
         (QAgent(_FixedQ()), hl_obs),
     ]
@@ -177,6 +226,8 @@ def test_agent_kinds_and_factory() -> None:
     assert list(AGENT_KINDS) == ["random", "greedy", "sumo", "highlevel", "options"]
     assert AGENT_KINDS["sumo"].env_mode == "sumo"
     assert AGENT_KINDS["highlevel"].env_mode == "high_level"
+    assert list(ALL_AGENT_KINDS) == [*AGENT_KINDS, "stay"]  # a reference agent, not among the paper's
+    assert ALL_AGENT_KINDS["stay"].env_mode == "options" and not ALL_AGENT_KINDS["stay"].learned
     with pytest.raises(ValueError, match="checkpoint"):
         make_agent("options")
     with pytest.raises(ValueError, match="unknown"):

@@ -81,7 +81,8 @@ def checkpoints(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 BASE = ["--agents", "greedy", "--n-values", "10", "--scenarios-per-n", "1", "--critical", "--random-runs",
-        "1", "--episode-seconds", "2", "--workers", "0", "--no-progress", "--no-plots"]  # fmt: skip
+        "1", "--episode-seconds", "2", "--tactical-train", "0", "--tactical-held-out", "0", "--workers", "0",
+        "--no-progress", "--no-plots"]  # fmt: skip
 
 
 def _evaluate(capsys: pytest.CaptureFixture[str], out: Path, *args: str) -> tuple[int, str]:
@@ -159,7 +160,8 @@ def test_good_checkpoints_of_both_agents_pass_the_checks(checkpoints: dict[str, 
 def _cli_plan(**changes: Any) -> EvalPlan:
     """The plan of ``evaluate`` with :data:`BASE`."""
     base: dict[str, Any] = dict(agents=("greedy",), n_values=(10,), scenarios_per_n=1, critical=(),
-                                random_runs=1, episode_seconds=2.0)  # fmt: skip
+                                random_runs=1, episode_seconds=2.0, tactical_train=0,
+                                tactical_held_out=0)  # fmt: skip
     return EvalPlan(**{**base, **changes})
 
 

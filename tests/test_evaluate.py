@@ -73,6 +73,8 @@ def _plan(**kw: Any) -> EvalPlan:
         scenarios_per_n=2,
         random_runs=2,
         checkpoints=(("highlevel", ("a.pt", "b.pt")), ("options", ("a.pt", "b.pt"))),
+        tactical_train=0,
+        tactical_held_out=0,
     )
     defaults.update(kw)
     return EvalPlan(**defaults)
@@ -95,8 +97,12 @@ def test_plan_units_cover_every_agent_model_and_scenario() -> None:
     assert len({u.key for u in units}) == len(units)
     with pytest.raises(ValueError, match="checkpoints"):
         EvalPlan(agents=("options",)).units()
-    full = EvalPlan(checkpoints=(("highlevel", ("x",) * 10), ("options", ("x",) * 10)))
-    assert len(full.scenarios()) == 82  # the paper's 80 + 2 critical
+    ckpts = (("highlevel", ("x",) * 10), ("options", ("x",) * 10))
+    paper = EvalPlan(checkpoints=ckpts, scenarios_per_n=10, tactical_train=0, tactical_held_out=0)
+    assert len(paper.scenarios()) == 82  # the paper's 80 + 2 critical
+    full = EvalPlan(checkpoints=ckpts)  # the default suite: 30 per density, 40 + 40 tactical scenes
+    kinds = [s.kind for s in full.scenarios()]
+    assert kinds.count("random") == 240 and kinds.count("critical") == 2 and kinds.count("tactical") == 80
 
 
 def test_in_process_evaluation_resumes_from_its_stored_units(tmp_path: Path) -> None:
@@ -221,7 +227,8 @@ def test_reduced_sumo_evaluation_cli_writes_csv_json_png(tmp_path: Path) -> None
     argv = ["evaluate", "--out", str(out), "--agents", "random", "greedy", "sumo",
             "--n-values", "20", "--scenarios-per-n", "1", "--random-runs", "1",
             "--critical", "critical_brake_to_merge", "--episode-seconds", "8",
-            "--workers", "0", "--no-progress"]  # fmt: skip
+            "--tactical-train", "0", "--tactical-held-out", "0", "--workers", "0",
+            "--no-progress"]  # fmt: skip
     assert main(argv) == 0
     for name in ("episodes.csv", "speed_by_n.csv", "critical.csv", "summary.json",
                  "speed_vs_density.png", "critical.png", "report.md"):  # fmt: skip
@@ -259,7 +266,8 @@ def test_a_custom_agent_builder_runs_through_the_sumo_runner(tmp_path: Path) -> 
         built.append((unit.key, _LastProposal()))
         return built[-1][1]
 
-    plan = EvalPlan(agents=("greedy",), n_values=(20,), scenarios_per_n=2, critical=(), episode_seconds=6.0)
+    plan = EvalPlan(agents=("greedy",), n_values=(20,), scenarios_per_n=2, critical=(), episode_seconds=6.0,
+                    tactical_train=0, tactical_held_out=0)  # fmt: skip
     runner = functools.partial(run_unit_in_sim, build=build)
     report = run_evaluation(plan, tmp_path / "eval", workers=0, runner=runner, progress=False)
     assert [key for key, _ in built] == ["greedy/m000/eval_n20_0", "greedy/m000/eval_n20_1"]

@@ -96,7 +96,7 @@ def test_a_unit_that_keeps_raising_fails_alone_on_ray(local_ray: Any, tmp_path: 
 def test_real_sumo_units_on_ray_match_the_in_process_ones(local_ray: Any, tmp_path: Path) -> None:
     plan = EvalPlan(
         agents=("random", "greedy"), n_values=(10,), scenarios_per_n=1, random_runs=1, critical=(),
-        episode_seconds=4.0,
+        episode_seconds=4.0, tactical_train=0, tactical_held_out=0,
     )  # fmt: skip
     on_ray = run_evaluation(plan, tmp_path / "ray", workers=2, progress=False)
     here = run_evaluation(plan, tmp_path / "here", workers=0, progress=False)
