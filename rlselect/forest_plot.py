@@ -8,7 +8,7 @@ a bar, coloured by verdict. Vertical lines mark zero (superiority) and ``-margin
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,8 +38,14 @@ def _rows(comparison: PairedComparison) -> list[tuple[str, Interval]]:
     return [*rows, ("overall", comparison.overall)]
 
 
-def forest_plot(comparisons: Sequence[PairedComparison], path: Path, title: str | None = None) -> Path:
-    """Write the forest plot of ``comparisons`` as PNG to ``path`` and return ``path``.
+def forest_plot(
+    comparisons: Sequence[PairedComparison],
+    path: Path,
+    title: str | None = None,
+    labels: Mapping[str, str] | None = None,
+) -> Path:
+    """Write the forest plot of ``comparisons`` as PNG to ``path`` and return ``path``;
+    ``labels``: display names of the agents in the panel titles (default: their names).
 
     Raises:
         PairedStatsError: for no comparisons.
@@ -65,7 +71,8 @@ def forest_plot(comparisons: Sequence[PairedComparison], path: Path, title: str 
         ax.axvline(0.0, color="black", lw=0.8)
         ax.axvline(-comp.margin, color="#b2182b", lw=0.8, ls="--")
         ax.set_yticks(range(len(rows)), [label for label, _ in rows])
-        ax.set_title(f"{comp.agent} - {comp.baseline}\noverall: {comp.overall.verdict}", fontsize=9)
+        names = [(labels or {}).get(a, a) for a in (comp.agent, comp.baseline)]
+        ax.set_title(f"{names[0]} - {names[1]}\noverall: {comp.overall.verdict}", fontsize=9)
         ax.set_xlabel("paired speed difference [m/s]", fontsize=8)
         ax.tick_params(labelsize=7)
         ax.invert_yaxis()

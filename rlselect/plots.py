@@ -144,7 +144,9 @@ def plot_verdicts(summary: Summary, path: Path) -> Path | None:
     if not summary.verdicts:
         return None
     comparisons = comparisons_from_rows(summary.verdicts)
-    return forest_plot(comparisons, path, title="Paired mean-speed differences (random suite)")
+    return forest_plot(
+        comparisons, path, title="Paired mean-speed differences (random suite)", labels=AGENT_LABELS
+    )
 
 
 def write_plots(summary: Summary, out_dir: Path) -> PlotFiles:
