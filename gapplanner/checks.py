@@ -14,9 +14,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from gapplanner._kernels_build import obstacles as obstacle_kernel
 from gapplanner._numerics import BoolArray, IntArray, filled, rowwise
 from gapplanner.config import PlannerConfig
-from gapplanner.prediction import predict_constant_velocity
 from gapplanner.qp import IntegratorMaps
 from gapplanner.records import FloatArray
 from gapplanner.road import Road
@@ -88,36 +88,22 @@ def collision_obstacles(scene: Scene, t: FloatArray, config: PlannerConfig, road
     """
     cfg = config
     ego = scene.ego
-    if not scene.objects:
-        return Obstacles.none(t.shape[0])
-    half_l = 0.5 * (scene.length + ego.length) + cfg.clearance_lon
-    half_w = 0.5 * (scene.width + ego.width) + cfg.clearance_lat
-    lat_now = np.abs(scene.d - ego.d)
-    lon_now = np.abs(scene.s - ego.s)
-    follower = (scene.s < ego.s) & (lat_now < 0.5 * (scene.width + ego.width))
-    inside = (lon_now < half_l) & (lat_now < half_w)
-    s_lo = ego.s + np.maximum(ego.speed * t - 0.5 * cfg.max_decel * t * t, 0.0)
-    s_hi = ego.s + np.minimum(ego.speed * t + 0.5 * cfg.max_accel * t * t, cfg.max_speed * t)
-    # Necessary condition of (c) on the (n,) arrays first: speeds are >= 0, so an object's
-    # predicted centre runs from s + v t_0 to s + v t_K; only the candidates it leaves (a metre of
-    # slack against rounding) get the exact (m, K) test below, which decides as before.
-    reach_all = half_l + 1.0
-    maybe = (
-        (scene.s + scene.speed * t[-1] > np.minimum.reduce(s_lo) - reach_all)
-        & (scene.s + scene.speed * t[0] < np.maximum.reduce(s_hi) + reach_all)
-        & ~follower
-        & ~inside
+    par = np.array(
+        [
+            cfg.clearance_lon,
+            cfg.clearance_lat,
+            cfg.max_decel,
+            cfg.max_accel,
+            cfg.max_speed,
+            cfg.lateral_prediction_horizon,
+            road.n_lanes * road.lane_width,
+        ]
     )
-    cand = maybe.nonzero()[0]
-    pred = predict_constant_velocity(scene.s[cand], scene.speed[cand], t)
-    reach = half_l[cand, None]
-    near = np.logical_or.reduce((pred > s_lo[None, :] - reach) & (pred < s_hi[None, :] + reach), axis=1)
-    idx = cand[near]
-    t_lat = np.minimum(t, cfg.lateral_prediction_horizon)
-    road_width = road.n_lanes * road.lane_width
-    d_free = scene.d.take(idx)[:, None] + scene.lat_speed.take(idx)[:, None] * t_lat[None, :]
-    d_pred = np.minimum(np.maximum(d_free, 0.0), road_width)  # np.clip, at less overhead
-    return Obstacles(idx, pred[near], d_pred, scene.length.take(idx), scene.width.take(idx))
+    ego_row = np.array([ego.s, ego.d, ego.speed, ego.length, ego.width], dtype=np.float64)
+    idx, pred, size = obstacle_kernel(
+        scene.s, scene.d, scene.speed, scene.length, scene.width, scene.lat_speed, ego_row, t, par
+    )
+    return Obstacles(idx, pred[0], pred[1], size[0], size[1])
 
 
 class CandidateChecks:
