@@ -363,6 +363,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", help="evaluation directory (its units/ are read, its outputs rewritten)")
     parser.add_argument("--title", default=None, help="report title (default: the report's own)")
     parser.add_argument("--no-plots", action="store_true", help="CSV and JSON only")
+    parser.add_argument(
+        "--section",
+        action="append",
+        default=[],
+        metavar="TITLE=FILE",
+        help="append the Markdown of FILE as a section titled TITLE (repeatable; e.g. a noise table)",
+    )
+
+
+def _read_sections(specs: Sequence[str]) -> list[tuple[str, str]]:
+    """(title, markdown) of every ``TITLE=FILE`` of ``--section``.
+
+    Raises:
+        ReportError: for a spec without ``=`` or title, or a file that cannot be read.
+    """
+    out = []
+    for spec in specs:
+        title, sep, name = spec.partition("=")
+        if not sep or not title.strip():
+            raise ReportError("--section", f"expects TITLE=FILE, got {spec!r}")
+        try:
+            out.append((title.strip(), Path(name).read_text(encoding="utf-8")))
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ReportError("--section", f"cannot read {name!r}: {exc}") from exc
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -383,6 +408,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         plan = previous_plan(out)
+        sections = _read_sections(getattr(args, "section", []))
     except ValueError as exc:
         print(f"report: error: {exc}")
         return 2
@@ -390,7 +416,7 @@ def run(args: argparse.Namespace) -> int:
     written = [str(p) for p in files.paths()]
     if not args.no_plots:
         context = ReportContext() if args.title is None else ReportContext(title=args.title)
-        written += [str(p) for p in write_figures_and_report(summary, out, context)]
+        written += [str(p) for p in write_figures_and_report(summary, out, context, sections)]
     print(json.dumps({"episodes": len(records), "files": written}))
     return 0
 

@@ -287,7 +287,9 @@ def test_report_command_writes_the_same_sections_from_stored_units(
         path = tmp_path / "units" / r.agent / f"m{r.model:03d}" / f"{r.scenario}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(r.to_json()))
-    assert main(["report", str(tmp_path)]) == 0
+    noise = tmp_path / "noise.md"
+    noise.write_text("| condition | loss |\n|---|---:|\n| middle | 2 % |\n")
+    assert main(["report", str(tmp_path), "--section", f"Sensor noise={noise}"]) == 0
     files = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["files"]
     assert {Path(f).name for f in files} >= {
         "verdicts.csv",
@@ -298,3 +300,7 @@ def test_report_command_writes_the_same_sections_from_stored_units(
     text = (tmp_path / "report.md").read_text()
     assert "## Paired verdicts: every agent against greedy" in text and "## Tactical scenes" in text
     assert "## The evaluation's targets on these numbers" in text
+    assert "## Sensor noise\n\n| condition | loss |" in text and text.rstrip().endswith("| middle | 2 % |")
+    assert main(["report", str(tmp_path), "--section", "no-equals-sign"]) == 2
+    assert "--section: expects TITLE=FILE" in capsys.readouterr().out
+    assert main(["report", str(tmp_path), "--section", f"Gone={tmp_path / 'missing.md'}"]) == 2
