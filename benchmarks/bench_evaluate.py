@@ -44,6 +44,8 @@ def main() -> None:
         scenarios_per_n=args.scenarios_per_n,
         random_runs=1,
         episode_seconds=args.episode_seconds,
+        tactical_train=0,
+        tactical_held_out=0,
     )
     out = Path(tempfile.mkdtemp(prefix="bench_evaluate_"))
     t0 = time.perf_counter()

@@ -162,7 +162,13 @@ class EnsembleRuleAgent:
 
 def validation_plan(env_overrides: tuple[tuple[str, Any], ...] = ()) -> EvalPlan:
     """The validation suite: seed 200000, 6 scenarios per n, both critical."""
-    return EvalPlan(suite_seed=200_000, scenarios_per_n=6, env_overrides=env_overrides)
+    return EvalPlan(
+        suite_seed=200_000,
+        scenarios_per_n=6,
+        env_overrides=env_overrides,
+        tactical_train=0,
+        tactical_held_out=0,
+    )
 
 
 def suite_plan(suite: str, env_overrides: tuple[tuple[str, Any], ...] = ()) -> EvalPlan:
@@ -170,7 +176,9 @@ def suite_plan(suite: str, env_overrides: tuple[tuple[str, Any], ...] = ()) -> E
     if suite == "validation":
         return validation_plan(env_overrides)
     if suite == "test":
-        return EvalPlan(env_overrides=env_overrides)
+        return EvalPlan(
+            env_overrides=env_overrides, scenarios_per_n=10, tactical_train=0, tactical_held_out=0
+        )
     raise ValueError(f"suite must be 'validation' or 'test', got {suite!r}")
 
 
