@@ -77,6 +77,27 @@ def _gap(
     return Gap(gap_id, lane, rear_s, front_s, speed, leader, follower, features)
 
 
+def _visible_by_s(
+    scene: Scene, sensor_range: float
+) -> tuple[list[int], list[float], list[float], list[list[bool]]]:
+    """The objects within ``sensor_range`` [m] of the ego (``|s - ego s| <= range``), stably
+    sorted by ``s``: their indices, front bumpers ``s + L/2`` (the rear bound of the gap ahead
+    of each) and rear bumpers ``s - L/2`` (the front bound of the gap behind each) [m], and
+    their lane occupancy rows (``Scene.in_lane``). Filtered to one lane, the order is that
+    lane's stable sort by ``s``."""
+    s = scene.s
+    idx = (np.abs(s - scene.ego.s) <= sensor_range).nonzero()[0]
+    order = idx.take(s.take(idx).argsort(kind="stable"))
+    s_sorted = s.take(order)
+    half = 0.5 * scene.length.take(order)
+    return (
+        order.tolist(),
+        (s_sorted + half).tolist(),
+        (s_sorted - half).tolist(),
+        scene.in_lane.take(order, axis=0).tolist(),
+    )
+
+
 def enumerate_gaps(
     scene: Scene,
     road: Road,
@@ -94,9 +115,7 @@ def enumerate_gaps(
     ego = scene.ego
     sr = config.sensor_range
     lo, hi = ego.s - sr, ego.s + sr
-    visible = np.abs(scene.s - ego.s) <= sr
-    half = 0.5 * scene.length
-    rear_all, front_all = (scene.s + half).tolist(), (scene.s - half).tolist()
+    order, front_bumpers, rear_bumpers, occupancy = _visible_by_s(scene, sr)
     objects = scene.objects
     gaps: list[Gap] = []
     # The features of _features, inlined (the same expressions): one Gap per loop iteration.
@@ -104,13 +123,12 @@ def enumerate_gaps(
     for lane in _candidate_lanes(ego_lane, road):
         if lanes is not None and lane not in lanes:
             continue
-        idx = (visible & scene.in_lane[:, lane]).nonzero()[0]
-        order = idx.take(scene.s.take(idx).argsort(kind="stable")).tolist()
-        members: list[ObjectState | None] = [None, *(objects[i] for i in order), None]
-        rears = [lo, *(rear_all[i] for i in order)]  # follower front bumpers
-        fronts = [*(front_all[i] for i in order), hi]  # leader rear bumpers
+        here = [k for k, row in enumerate(occupancy) if row[lane]]  # positions in ``order``
+        members: list[ObjectState | None] = [None, *(objects[order[k]] for k in here), None]
+        rears = [lo, *(front_bumpers[k] for k in here)]  # follower front bumpers
+        fronts = [*(rear_bumpers[k] for k in here), hi]  # leader rear bumpers
         rel_lane = lane - ego_lane
-        for k in range(len(order) + 1):
+        for k in range(len(here) + 1):
             follower, leader = members[k], members[k + 1]
             rear_s, front_s = rears[k], fronts[k]
             if front_s - rear_s <= 0.0:
@@ -145,37 +163,33 @@ def own_and_chosen_gap(
     ego_lane = scene.ego_lane
     if gap_id.lane not in _candidate_lanes(ego_lane, road):
         return None, None
-    visible = np.abs(scene.s - ego.s) <= sr
-    half = 0.5 * scene.length
-    rear_all, front_all = (scene.s + half).tolist(), (scene.s - half).tolist()
+    order, front_bumpers, rear_bumpers, occupancy = _visible_by_s(scene, sr)
     objects = scene.objects
-    found: dict[str, Gap | None] = {"own": None, "chosen": None}
-
-    def make(lane: int, order: list[int], k: int, rear_s: float, front_s: float) -> Gap:
-        follower = None if k == 0 else objects[order[k - 1]]
-        leader = None if k == len(order) else objects[order[k]]
-        return _gap(scene, config, lane, leader, follower, rear_s, front_s, gap_id)
-
+    own: Gap | None = None
+    chosen: Gap | None = None
     for lane in dict.fromkeys((ego_lane, gap_id.lane)):
-        idx = (visible & scene.in_lane[:, lane]).nonzero()[0]
-        order = idx.take(scene.s.take(idx).argsort(kind="stable")).tolist()
-        rears = [lo, *(rear_all[i] for i in order)]  # follower front bumpers
-        fronts = [*(front_all[i] for i in order), hi]  # leader rear bumpers
-        ids: list[str | None] = [None, *(objects[i].id for i in order), None]
-        for k in range(len(order) + 1):
+        here = [k for k, row in enumerate(occupancy) if row[lane]]  # positions in ``order``
+        members = [objects[order[k]] for k in here]
+        rears = [lo, *(front_bumpers[k] for k in here)]  # follower front bumpers
+        fronts = [*(rear_bumpers[k] for k in here), hi]  # leader rear bumpers
+        ids: list[str | None] = [None, *(o.id for o in members), None]
+        for k in range(len(members) + 1):
             rear_s, front_s = rears[k], fronts[k]
             if front_s - rear_s <= 0.0:
                 continue
-            if lane == ego_lane and found["own"] is None and rear_s <= ego.s <= front_s:
-                found["own"] = make(lane, order, k, rear_s, front_s)
-            if (
+            is_own = lane == ego_lane and own is None and rear_s <= ego.s <= front_s
+            is_chosen = (
                 lane == gap_id.lane
-                and found["chosen"] is None
-                and ids[k + 1] == gap_id.leader
-                and ids[k] == gap_id.follower
-            ):
-                found["chosen"] = make(lane, order, k, rear_s, front_s)
-    return found["own"], found["chosen"]
+                and chosen is None
+                and (ids[k + 1], ids[k]) == (gap_id.leader, gap_id.follower)
+            )
+            if is_own or is_chosen:
+                follower = None if k == 0 else members[k - 1]
+                leader = None if k == len(members) else members[k]
+                gap = _gap(scene, config, lane, leader, follower, rear_s, front_s, gap_id)
+                own = gap if is_own else own
+                chosen = gap if is_chosen else chosen
+    return own, chosen
 
 
 def current_gap_id(scene: Scene, gaps: tuple[Gap, ...]) -> GapId | None:
