@@ -408,7 +408,7 @@ def _run_stages(
             "it starts in (rlselect.evaluate.SOLVED_MARGIN).",
         ),
     )
-    extra = () if noise is None else (("Sensor noise", noise_section(noise.markdown)),)
+    extra = () if noise is None else (("Sensor noise", noise_section(noise.markdown, noise.rows)),)
     path = write_report(summary, out / "report.md", context, extra_sections=extra)
     return PipelineResult(path, files.summary_json, wall, stage_s, sizes)
 

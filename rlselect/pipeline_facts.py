@@ -5,8 +5,10 @@ in words.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from rlselect.agent_kinds import AGENT_LABELS
 from rlselect.pipeline_settings import (
@@ -117,12 +119,36 @@ def noise_facts(cfg: ExperimentConfig, out: Path, episodes: int, noisy_size: int
     return facts
 
 
-def noise_section(table: str) -> str:
-    """The report's noise section: what the table compares, then ``table``
-    (``rlselect.eval_noise.noise_markdown``)."""
+MIDDLE_NOISE_MAX_LOSS_PCT = 5.0
+"""Target of issue 23: at the middle noise level (tracker on) the options agent loses at most this
+much of its noise-free mean speed [%], with no collision."""
+
+
+def noise_targets(rows: Sequence[Any]) -> list[str]:
+    """The middle-noise target for every options row under ``middle`` (``rlselect.eval_noise.
+    NoiseRow``): met, or missed by how much."""
+    lines = []
+    for row in rows:
+        if row.agent != "options" or row.condition != "middle":
+            continue
+        who = row.label or AGENT_LABELS["options"]
+        excess = row.speed_loss_pct - MIDDLE_NOISE_MAX_LOSS_PCT
+        verdict = "met" if excess <= 0 else f"missed by {excess:.1f} points" if math.isfinite(excess) else "?"
+        loss = f"speed loss {row.speed_loss_pct:.1f} % (target <= {MIDDLE_NOISE_MAX_LOSS_PCT:g} %: {verdict})"
+        crashes = f"{row.collisions} collisions (target 0: {'met' if row.collisions == 0 else 'missed'})"
+        lines.append(f"- middle noise, tracker on, {who}: {loss}, {crashes}")
+    return lines
+
+
+def noise_section(table: str, rows: Sequence[Any] = ()) -> str:
+    """The report's noise section: what the table compares, ``table``
+    (``rlselect.eval_noise.noise_markdown``), then the middle-noise target (:func:`noise_targets`)
+    of ``rows``."""
+    targets = noise_targets(rows)
     return (
         "Every agent on the reduced suite under each sensor-noise condition, paired per (agent, model, "
         "scenario) against the same episodes without noise (OUT/noise/none); 'options (noisy data)' is "
-        "the options agent trained on the noisy dataset, paired against its own noise-free episodes. "
-        "Per-run records: OUT/noise/<condition>/, figures: OUT/noise/summary.json.\n\n" + table
+        "the options agent trained on the noisy dataset, paired against its own noise-free episodes "
+        "(OUT/noise/none-noisy-data). Per-run records: OUT/noise/<run>/units/; the rows: "
+        "OUT/noise/summary.json.\n\n" + table + ("\n" + "\n".join(targets) + "\n" if targets else "")
     )

@@ -297,6 +297,7 @@ def test_the_noise_stage_end_to_end_and_resumed(tmp_path: Path, monkeypatch: pyt
     import rlselect.evaluate as evaluate_module
     import rlselect.pipeline as pipeline_module
     from rlselect.dataset import read_manifest, read_metadata
+    from rlselect.pipeline_facts import noise_section
 
     real_collect_config, real_run = pipeline_module.noisy_collect_config, evaluate_module.run_evaluation
     ran: list[tuple[str, str, str]] = []  # (run directory, overrides, unit key) of every episode run
@@ -346,6 +347,10 @@ def test_the_noise_stage_end_to_end_and_resumed(tmp_path: Path, monkeypatch: pyt
     noisy_middle = rows[("options (noisy data)", "options", "middle")]
     assert noisy_middle.mean_speed == pytest.approx(22.5) and noisy_middle.speed_loss == pytest.approx(2.0)
     assert "options (noisy data)" in result.markdown and "middle-raw" in result.markdown
+    section = noise_section(result.markdown, result.rows)  # 2 m/s of 25 m/s lost: 8 %
+    assert "AQL-MAP options: speed loss 8.0 % (target <= 5 %: missed by 3.0 points), 0 collisions" in section
+    assert "options (noisy data): speed loss 8.2 % (target <= 5 %: missed by 3.2 points)" in section
+    assert section.count("(target 0: met)") == 2
     summary = json.loads(result.summary_json.read_text())
     assert summary["conditions"] == ["none", "middle", "middle-raw"]
     assert (
