@@ -382,9 +382,9 @@ def test_the_tabulated_projection_matches_the_reference_path() -> None:
     route = build_route_road(scenario, problems)
     exid = build_route_road(*_open(EXID))
     highd = build_route_road(*_open(HIGHD))
-    assert route.projection is not None and exid.projection is not None and highd.projection is None
+    assert route.projection is not None and exid.projection is not None and highd.projection is not None
     rng = np.random.default_rng(3)
-    for reference in (route.reference, exid.reference):
+    for reference in (route.reference, exid.reference, highd.reference):
         s = rng.uniform(-10.0, reference.length + 10.0, 400)  # beyond both ends too
         d = rng.uniform(-3.0, 10.0, 400)
         xy = reference.to_cartesian(s, d)

@@ -73,12 +73,13 @@ class RouteRoad:
     goal_length: float = math.inf
     """Extent of the goal position along ``s`` [m] (its vertices' ``s`` range; inf without one)."""
     projection: RouteProjection | None = None
-    """The fast projection of a curved ``reference`` (``None``: a straight one, projected exactly)."""
+    """The fast projection of ``reference`` (``build_route_road`` always makes it; ``None``:
+    ``reference.project``)."""
 
     def project(self, xy: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``(s, d, heading)`` of the points ``xy`` (n, 2) [m] on ``reference``, each (n,):
-        exact on a straight reference, tabulated on a curved one (within 1e-5 m of
-        ``reference.project`` on the exiD routes; :mod:`~gapplanner.integrations.commonroad_projection`)."""
+        tabulated (exact on a straight reference, within 1e-5 m of ``reference.project`` on
+        the exiD routes; :mod:`~gapplanner.integrations.commonroad_projection`)."""
         if self.projection is not None:
             return self.projection.project(xy)
         s, d = self.reference.project(xy)
@@ -296,7 +297,7 @@ def build_route_road(scenario: Any, planning_problem: Any) -> RouteRoad:
         goal_lanes=goal_lanes,
         goal_s=goal_s,
         goal_length=goal_length,
-        projection=None if reference.is_straight else RouteProjection.of(reference),
+        projection=RouteProjection.of(reference),
     )
 
 
@@ -402,11 +403,8 @@ def perceive(
     route's lanes and moving along it, projected onto the road frame; plus virtual standing
     obstacles closing the lanes where they do not exist.
     """
-    r, idx = _near(table, time_step, ego_xy, sensor_range)
-    if r is None or idx.size == 0:
-        return _closures(route, ego_s, sensor_range, [])
-    s_all, d_all, heading = route.project(table.position[r, idx])
-    objects = _objects(table, route, r, idx, s_all, d_all, heading, ego_s, sensor_range)
+    centre = np.asarray(ego_xy, dtype=np.float64)
+    _, objects = _perceived(table, route, time_step, centre, ego_s, sensor_range)
     return objects + _closures(route, ego_s, sensor_range, objects)
 
 
@@ -418,76 +416,46 @@ def observe(
     params: VehicleParameters,
     sensor_range: float,
 ) -> tuple[EgoState, list[ObjectState]]:
-    """:func:`ego_state` and :func:`perceive` with one projection of the ego and the obstacles
-    (:meth:`RouteRoad.project`: a call has a fixed cost of 0.1 ms). ``ego`` is (centre (2,) [m],
-    orientation [rad], speed [m/s], acceleration [m/s^2], lateral acceleration [m/s^2])."""
-    centre = ego[0]
-    r, idx = _near(table, time_step, centre, sensor_range)
-    points = centre[None, :] if r is None else np.vstack([centre[None, :], table.position[r, idx]])
-    s_all, d_all, heading = route.project(points)
-    state = _ego(route, float(s_all[0]), float(d_all[0]), float(heading[0]), ego, params)
-    if r is None or idx.size == 0:
-        return state, _closures(route, state.s, sensor_range, (state,))
-    objects = _objects(table, route, r, idx, s_all[1:], d_all[1:], heading[1:], state.s, sensor_range)
+    """:func:`ego_state` and :func:`perceive` in one compiled pass over the ego and the
+    obstacles (``RouteProjection.perceive_row``). ``ego`` is (centre (2,) [m], orientation
+    [rad], speed [m/s], acceleration [m/s^2], lateral acceleration [m/s^2])."""
+    projected, objects = _perceived(table, route, time_step, ego[0], math.nan, sensor_range)
+    state = _ego(route, float(projected[0]), float(projected[1]), float(projected[2]), ego, params)
     around: list[EgoState | ObjectState] = [state, *objects]
     return state, objects + _closures(route, state.s, sensor_range, around)
 
 
-def _near(
-    table: ObstacleTable, time_step: int, ego_xy: FloatArray, sensor_range: float
-) -> tuple[int | None, NDArray[np.int64]]:
-    """Row of ``time_step`` and the obstacles recorded there within ``sensor_range`` + 20 m."""
-    r = table.row(time_step)
-    if r is None or not table.ids:
-        return None, np.zeros(0, dtype=np.int64)
-    now = table.position[r]
-    alive = np.isfinite(now[:, 0]) & (np.hypot(*(now - ego_xy).T) <= sensor_range + 20.0)
-    return r, np.flatnonzero(alive)
-
-
-def _objects(
+def _perceived(
     table: ObstacleTable,
     route: RouteRoad,
-    r: int,
-    idx: NDArray[np.int64],
-    s_all: FloatArray,
-    d_all: FloatArray,
-    heading: FloatArray,
+    time_step: int,
+    centre: FloatArray,
     ego_s: float,
     sensor_range: float,
-) -> list[ObjectState]:
-    """The perceived obstacles of row ``r`` from their projections (``idx`` their columns)."""
-    now = table.position[r]
-    previous = table.position[r - 1, idx] if r > 0 else np.full((idx.size, 2), np.nan)
-    delta = now[idx] - previous
-    moved = np.hypot(*delta.T) / table.dt
-    tracked = np.isfinite(moved) & (moved > 0.1)
-    speed = np.where(tracked, moved, table.velocity[r, idx])
-    yaw = np.where(tracked, np.arctan2(delta[:, 1], delta[:, 0]), table.orientation[r, idx])
-    rel = yaw - heading
-    w, n = route.road.lane_width, route.road.n_lanes
-    objects: list[ObjectState] = []
-    for i, j in enumerate(idx):
-        s, d = float(s_all[i]), float(d_all[i])
-        if abs(s - ego_s) > sensor_range or not (-0.5 * w <= d <= (n + 0.5) * w):
-            continue
-        if not (0.0 <= s <= route.reference.length):
-            continue
-        v, c = float(speed[i]), math.cos(float(rel[i]))
-        if c <= 0.0 and v > 0.5:  # oncoming traffic
-            continue
-        objects.append(
-            ObjectState(
-                id=table.ids[j],
-                s=s,
-                d=min(max(d, 0.01), n * w - 0.01),  # a centre on the shoulder: on the edge lane
-                speed=max(0.0, v * c),
-                lat_speed=v * math.sin(float(rel[i])),
-                length=float(table.length[j]),
-                width=float(table.width[j]),
-            )
-        )
-    return objects
+) -> tuple[FloatArray, list[ObjectState]]:
+    """The ego centre's ``(s, d, heading)`` (3,) and the obstacles perceived at ``time_step``
+    (``RouteProjection.perceive_row``; ``ego_s`` NaN: the centre's projection decides the
+    sensor window)."""
+    projection = route.projection or RouteProjection.of(route.reference)
+    r = table.row(time_step)
+    m = len(table.ids) if r is not None else 0
+    if m == 0 or r is None:
+        now = previous = np.zeros((0, 2))
+        recorded = (np.zeros(0), np.zeros(0))
+    else:
+        now = table.position[r]
+        previous = table.position[r - 1] if r > 0 else np.full((m, 2), np.nan)
+        recorded = (table.velocity[r], table.orientation[r])
+    road = route.road
+    projected, columns, values = projection.perceive_row(
+        now, previous, recorded, centre, ego_s, sensor_range, table.dt, (road.lane_width, road.n_lanes)
+    )
+    ids, length, width = table.ids, table.length.tolist(), table.width.tolist()
+    objects = [
+        ObjectState(id=ids[j], s=s, d=d, speed=u, lat_speed=lat, length=length[j], width=width[j])
+        for j, (s, d, u, lat) in zip(columns.tolist(), values.tolist(), strict=True)
+    ]
+    return projected, objects
 
 
 def _closures(
@@ -498,7 +466,8 @@ def _closures(
     (trimmed clear of the bodies in ``around``), and one over every stretch between two of a
     lane's intervals (a lane that ends and starts again along the route)."""
     lo, hi = ego_s - sensor_range, ego_s + sensor_range
-    out = route.road.lane_boundary_obstacles(lo, hi, around=around)
+    near = _near_closed(route, lo, hi, around)
+    out = [] if near is None else route.road.lane_boundary_obstacles(lo, hi, around=near)
     for lane, intervals in enumerate(route.lane_extents):
         ordered = sorted(intervals)
         for i, ((_, a), (b, _)) in enumerate(itertools.pairwise(ordered)):
@@ -516,6 +485,29 @@ def _closures(
                 )
             )
     return out
+
+
+def _near_closed(
+    route: RouteRoad, lo: float, hi: float, around: Sequence[EgoState | ObjectState]
+) -> list[EgoState | ObjectState] | None:
+    """The bodies of ``around`` whose extent along ``s`` overlaps a stretch of the window
+    ``[lo, hi]`` [m] where a lane does not exist (before its start, after its end): the only
+    ones ``CurvedRoad.lane_boundary_obstacles`` trims its obstacles against, so it gives the
+    same obstacles for them as for all of ``around``, without reading every body. ``None``
+    when every lane exists over the whole window (it gives no obstacle then)."""
+    stretches = []
+    for start, end in route.road.lane_extents:
+        if start > lo:
+            stretches.append((lo, min(start, hi)))
+        if end < hi:
+            stretches.append((max(end, lo), hi))
+    if not stretches:
+        return None
+    return [
+        body
+        for body in around
+        if any(body.s - 0.5 * body.length < b and body.s + 0.5 * body.length > a for a, b in stretches)
+    ]
 
 
 def ego_state(
