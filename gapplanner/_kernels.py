@@ -36,13 +36,16 @@ _jit = numba.njit(cache=True, nogil=True)
 
 
 @_jit
-def _states_row(x0: FloatArray, u: FloatArray, M: FloatArray, F: FloatArray, out: FloatArray) -> None:
-    """``out`` (3N,) = ``F @ x0 + M @ u``: [s | v | a] at knots 1..N of jerks ``u`` (N,)."""
-    n_rows, n = M.shape
-    for r in range(n_rows):
+def _states_row(
+    x0: FloatArray, u: FloatArray, M: FloatArray, M_stop: IntArray, F: FloatArray, out: FloatArray
+) -> None:
+    """``out`` (3N,) = ``F @ x0 + M @ u``: [s | v | a] at knots 1..N of jerks ``u`` (N,); row
+    ``r`` of ``M`` is zero from column ``M_stop[r]`` on (the integrator is causal), so the sum
+    stops there (the zeros would not change it)."""
+    for r in range(M.shape[0]):
         f = F[r, 0] * x0[0] + F[r, 1] * x0[1] + F[r, 2] * x0[2]
         m = 0.0
-        for i in range(n):
+        for i in range(M_stop[r]):
             m += M[r, i] * u[i]
         out[r] = f + m
 
@@ -110,12 +113,13 @@ def _refresh_row(
     ttc_lower: FloatArray,
     open_below: bool,
     M: FloatArray,
+    M_stop: IntArray,
     F: FloatArray,
     par: FloatArray,
 ) -> None:
     """States, violation and cost terms of row ``j`` (candidate ``c``) from its jerks."""
     n = lead_upper.shape[1]
-    _states_row(x0, sva[j, :n], M, F, sva[j, n:])
+    _states_row(x0, sva[j, :n], M, M_stop, F, sva[j, n:])
     aux[AUX_VIOL, j] = _violation_row(
         sva, j, c, lead_upper, follow_lower, ttc_upper, ttc_lower, open_below, par
     )
@@ -139,6 +143,7 @@ def prepare(
     t1: FloatArray,
     x_unc: FloatArray,
     M: FloatArray,
+    M_stop: IntArray,
     F: FloatArray,
     par: FloatArray,
 ) -> tuple[IntArray, FloatArray, FloatArray, IntArray, FloatArray]:
@@ -153,7 +158,8 @@ def prepare(
         prof_ok, lat_cost: (P,) validity (bool) and lateral cost of each lateral profile.
         open_below: every lower bound is ``-inf`` (only the leader side is pre-checked).
         t1: knot times 1..N [s]; x_unc: (N, 5) unconstrained minimiser per parameter;
-        M: (3N, N), F: (3N, 3) the [s | v | a] maps of knots 1..N; par: :func:`lon_parameters`.
+        M: (3N, N), F: (3N, 3) the [s | v | a] maps of knots 1..N (``M_stop``: see
+            :func:`nonzero_stop`); par: :func:`lon_parameters`.
 
     Returns:
         ``ints`` (3C + 2,): [verdict (C,) | pre-checked infeasible (C,) (0/1) | rows (L,), unused
@@ -249,6 +255,7 @@ def prepare(
             ttc_lower,
             open_below,
             M,
+            M_stop,
             F,
             par,
         )
@@ -339,6 +346,7 @@ def evaluate(
     ttc_lower: FloatArray,
     open_below: bool,
     M: FloatArray,
+    M_stop: IntArray,
     F: FloatArray,
     par: FloatArray,
     role_pred: FloatArray,
@@ -379,6 +387,7 @@ def evaluate(
             ttc_lower,
             open_below,
             M,
+            M_stop,
             F,
             par,
         )
@@ -472,6 +481,13 @@ def trajectory_rows(x0: FloatArray, sva: FloatArray, j: int) -> FloatArray:
         out[3, k] = sva[j, k]
     out[3, n] = 0.0
     return out
+
+
+def nonzero_stop(M: FloatArray) -> IntArray:
+    """(rows,) one past the last nonzero column of each row of ``M`` (0 for a zero row)."""
+    nz = M != 0.0
+    last = M.shape[1] - np.argmax(nz[:, ::-1], axis=1)
+    return np.where(nz.any(axis=1), last, 0).astype(np.int64)
 
 
 def lon_parameters(

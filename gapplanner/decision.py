@@ -106,6 +106,7 @@ class CandidateDecider:
         m = lon.maps
         self._M = np.ascontiguousarray(np.concatenate([m.Mp[1:], m.Mv[1:], m.Ma[1:]]))
         """(3N, N) jerks to [s | v | a] at knots 1..N."""
+        self._M_stop = kernels.nonzero_stop(self._M)
         self._F = np.ascontiguousarray(np.concatenate([m.Fp[1:], m.Fv[1:], m.Fa[1:]]))
         """(3N, 3) initial state to [s | v | a] at knots 1..N."""
         self._x_unc = np.ascontiguousarray(lon.x_unc)
@@ -147,6 +148,7 @@ class CandidateDecider:
             self._t1,
             self._x_unc,
             self._M,
+            self._M_stop,
             self._F,
             self._par,
         )
@@ -207,6 +209,7 @@ class CandidateDecider:
             pr.ttc_lower,
             cyc.open_below,
             self._M,
+            self._M_stop,
             self._F,
             self._par,
             roles.pred,

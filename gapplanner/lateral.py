@@ -17,13 +17,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from gapplanner import _kernels_lateral as lat_kernels
+from gapplanner._kernels import nonzero_stop
 from gapplanner._numerics import (
     SHORTCUT_TOLERANCE,
     BoolArray,
     IntArray,
     filled_int,
     is_zero,
-    rowwise,
     safe_solve,
 )
 from gapplanner.config import PlannerConfig
@@ -208,9 +209,25 @@ class LateralPlanner:
         )
         self._holds: tuple[int, ...] = tuple(sorted({p.k_delay for p in self._pairs if p.k_delay > 0}))
         lm = self.qp.maps
-        self._lat_Ma_T = np.ascontiguousarray(lm.Ma.T)
-        self._lat_M_T = np.ascontiguousarray(np.concatenate([lm.Mp, lm.Mv, lm.Ma]).T)  # (N, 3(N+1))
-        self._lat_F_T = np.ascontiguousarray(np.concatenate([lm.Fp, lm.Fv, lm.Fa]).T)  # (3, 3(N+1))
+        self._lat_Fa = np.ascontiguousarray(lm.Fa)  # (N+1, 3)
+        self._lat_Ma = np.ascontiguousarray(lm.Ma)  # (N+1, N)
+        self._lat_M = np.ascontiguousarray(np.concatenate([lm.Mp, lm.Mv, lm.Ma]))  # (3(N+1), N)
+        self._lat_M_stop = nonzero_stop(self._lat_M)
+        self._lat_F = np.ascontiguousarray(np.concatenate([lm.Fp, lm.Fv, lm.Fa]))  # (3(N+1), 3)
+        self._lat_limit = cfg.max_lat_accel + SHORTCUT_TOLERANCE
+        """Acceleration bound of a closed-form minimiser [m/s^2]."""
+        w = cfg.weights
+        self._lat_par = np.array(
+            [
+                cfg.max_lat_accel,
+                cfg.feasibility_tolerance,
+                w.lat_jerk,
+                w.lane_center,
+                0.0,
+                cfg.lane_occupancy_margin,
+            ]
+        )
+        """Parameters of :func:`gapplanner._kernels_lateral.profile_rows` (the width is set per call)."""
         # Closed-form minimisers of every manoeuvre key (None = keep lane, k = ends at knot k),
         # stacked (K, N, 4); keys without a closed form (fewer than 3 intervals) get zeros and
         # are invalid.
@@ -219,21 +236,16 @@ class LateralPlanner:
         self._lat_X = np.stack(
             [self.qp.x_keep if k is None else self.qp.x_change.get(k, np.zeros((n, 4))) for k in keys]
         )
-        self._lat_X_keep = np.ascontiguousarray(self._lat_X[[self._key_row[None]]])  # (1, N, 4)
         # The key batches of _lateral_profiles for 0, 1 and 2 neighbour lanes (read-only).
         self._lat_batches: dict[tuple[int | None, ...], tuple[FloatArray, BoolArray]] = {}
         for n_side in (0, 1, 2):
             direct = [p.k_duration for p in self._pairs if p.k_delay == 0] * n_side
             batch_keys = (None, *direct, *(self._holds if n_side else ()))
             X_b, valid_b = self._gather_lat_batch(batch_keys)
-            X_b.setflags(write=False)
-            valid_b.setflags(write=False)
             self._lat_batches[batch_keys] = (X_b, valid_b)
         centres = np.array([self.road.lane_center(j) for j in range(self.road.n_lanes)])
         self._lane_left = centres - 0.5 * self.road.lane_width
         self._lane_right = centres + 0.5 * self.road.lane_width
-        self._lane_left_b = self._lane_left[None, :, None]  # (1, n_lanes, 1)
-        self._lane_right_b = self._lane_right[None, :, None]
         # The lane-change part of a delayed manoeuvre starts at rest on the current lane centre,
         # so it depends only on (current lane, target lane, duration): solved once here.
         self._from_rest: dict[tuple[int, int, int], tuple[FloatArray, bool]] = {}
@@ -282,6 +294,8 @@ class LateralPlanner:
         """:meth:`_lat_batch` by gathering the rows of ``self._lat_X``."""
         X = self._lat_X[[self._key_row[k] for k in keys]]  # (P, N, 4)
         valid = np.array([k is None or k in self.qp.x_change for k in keys], dtype=np.bool_)
+        X.setflags(write=False)  # read-only like the batches of __init__ (one kernel signature)
+        valid.setflags(write=False)
         return X, valid
 
     def lateral_jerks(
@@ -302,20 +316,15 @@ class LateralPlanner:
         (:func:`~gapplanner.qp.lateral_infeasible`) or handed to the solver, as the QP reduced
         to the null space of its equalities.
         """
-        lat, m = self.qp, self.qp.maps
-        n_p = len(keys)
-        P = np.empty((n_p, 4))
-        P[:, :3] = x0
-        P[:, 3] = targets
+        lat = self.qp
         X, valid_keys = self._lat_batch(tuple(keys))
-        U = np.einsum("pij,pj->pi", X, P)
-        a_x0 = (x0 @ m.Fa.T)[None, :] if x0.ndim == 1 else rowwise(x0, m.Fa.T)
-        A_all = a_x0 + rowwise(U, self._lat_Ma_T)
-        n_solves = np.zeros(n_p, dtype=np.int64)
-        valid = valid_keys.copy()
+        x0_rows = x0.reshape(-1, 3)
+        U, A_all, valid, over = lat_kernels.closed_form(
+            X, x0_rows, targets, self._lat_Fa, self._lat_Ma, valid_keys, self._lat_limit
+        )
+        n_solves = np.zeros(len(keys), dtype=np.int64)
         amax = self.config.max_lat_accel
-        over = valid & (np.maximum.reduce(np.abs(A_all[:, 1:]), axis=1) > amax + SHORTCUT_TOLERANCE)
-        for i in over.nonzero()[0].tolist():
+        for i in over.tolist():
             red = lat.reduced[keys[i]]
             x0_i = x0 if x0.ndim == 1 else x0[i]
             if lateral_infeasible(red, x0_i, float(targets[i])):  # exact, no solver needed
@@ -350,76 +359,8 @@ class LateralPlanner:
             centre = self.road.lane_center(ego_lane)
             if ego.d == centre and math.copysign(1.0, ego.d) == math.copysign(1.0, centre):
                 return self._keep_at_rest[ego_lane]
-        x0 = np.array([ego.d, ego.lat_speed, ego.lat_accel])
-        if not lanes:
-            keep = self._keep_lane_closed_form(x0, ego_lane, ego.width)
-            if keep is not None:
-                return keep
-        return self._plan_lateral(x0, ego_lane, lanes, ego.width)
-
-    def _keep_lane_closed_form(self, x0: FloatArray, ego_lane: int, width: float) -> LateralProfiles | None:
-        """Keep lane alone from ``x0`` (3,) when its closed-form minimiser is within the lateral
-        acceleration limit (``None`` otherwise: :meth:`_plan_lateral` decides).
-
-        The same operations as :meth:`lateral_jerks` and :meth:`_plan_lateral` on one row, so
-        the numbers are those of the general path, without its bookkeeping.
-        """
-        cfg = self.config
-        centre = self.road.lane_center(ego_lane)
-        P = np.empty((1, 4))
-        P[:, :3] = x0
-        P[:, 3] = centre
-        U = np.einsum("pij,pj->pi", self._lat_X_keep, P)
-        A = (x0 @ self.qp.maps.Fa.T)[None, :] + rowwise(U, self._lat_Ma_T)
-        amax = cfg.max_lat_accel
-        if np.abs(A[:, 1:]).max() > amax + SHORTCUT_TOLERANCE:
-            return None
-        DDA = self._lateral_states(x0, U)
-        ok = np.abs(DDA[2][:, 1:]).max(axis=1) <= amax + cfg.feasibility_tolerance
-        keep = _Rows(lanes_of=(ego_lane,), durations=(None,), delays=(None,))
-        return self._profiles(U, DDA, ok, np.array([centre]), width, keep, np.zeros(1, dtype=np.int64))
-
-    def _lateral_states(self, x0: FloatArray, U: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Offsets [m], lateral speeds [m/s] and accelerations [m/s^2], each (P, N+1), of the
-        jerk rows ``U`` (P, N) from the lateral state ``x0`` (3,)."""
-        K = self._n + 1
-        DDA = (x0 @ self._lat_F_T)[None, :] + rowwise(U, self._lat_M_T)
-        return DDA[:, :K], DDA[:, K : 2 * K], DDA[:, 2 * K :]
-
-    def _profiles(
-        self,
-        U: FloatArray,
-        states: tuple[FloatArray, FloatArray, FloatArray],
-        ok: BoolArray,
-        targets: FloatArray,
-        width: float,
-        rows: _Rows,
-        n_solves: IntArray,
-    ) -> LateralProfiles:
-        """The record of the jerk rows ``U`` (P, N) with their ``states`` (:meth:`_lateral_states`),
-        feasibility ``ok`` (P,) and target offsets ``targets`` (P,) [m] for an ego ``width`` [m]
-        wide: the cost terms and the lane occupancy (none where not ok)."""
-        D, DV, DA = states
-        w = self.config.weights
-        c_jerk = w.lat_jerk * np.einsum("ij,ij->i", U, U)
-        c_lane = w.lane_center * np.add.reduce((D[:, 1:] - targets[:, None]) ** 2, axis=1)
-        occ = self._occupancy(D, width)  # (P, n_lanes, N+1)
-        occ[~ok] = False
-        return LateralProfiles(
-            target_lane=rows.lanes_of,
-            duration=rows.durations,
-            delay=rows.delays,
-            ok=ok,
-            d=D,
-            lat_speed=DV,
-            lat_accel=DA,
-            lat_jerk=U,
-            cost_jerk=c_jerk,
-            cost_lane=c_lane,
-            cost=c_jerk + c_lane,
-            occupies=occ,
-            n_solves=n_solves,
-        )
+        x0 = np.array([ego.d, ego.lat_speed, ego.lat_accel], dtype=np.float64)
+        return self._plan_lateral(x0, ego_lane, lanes, float(ego.width))
 
     def _lat_layout(self, ego_lane: int, lanes: tuple[int, ...]) -> _LatLayout:
         """How the profiles of :meth:`_plan_lateral` are put together for an ego on ``ego_lane``
@@ -479,39 +420,55 @@ class LateralPlanner:
         arrays = (src, take, template, rest_ok, count, tgt, end_knot, after_end)
         for arr in arrays:
             arr.setflags(write=False)
-        targets_arr = np.array(targets)
-        targets_arr.setflags(write=False)
+        targets_arr = np.array(targets)  # writable, as every caller's targets (one kernel signature)
         return _LatLayout(tuple(keys), targets_arr, *arrays, tuple(lanes_of), tuple(durations), tuple(delays))
 
     def _plan_lateral(
         self, x0: FloatArray, ego_lane: int, lanes: Sequence[int], width: float
     ) -> LateralProfiles:
-        """:meth:`profiles` from the lateral state ``x0`` (3,) of an ego ``width`` [m] wide."""
-        cfg = self.config
+        """:meth:`profiles` from the lateral state ``x0`` (3,) of an ego ``width`` [m] wide: the
+        rows solved from ``x0`` (:meth:`lateral_jerks`), then the layout's profiles with their
+        states, feasibility (lateral acceleration limit; at the target centre from the end knot
+        on), cost terms and lane occupancy (:func:`gapplanner._kernels_lateral.profile_rows`)."""
         lay = self._lat_layouts.get((ego_lane, tuple(lanes)))
         if lay is None:
             lay = self._lat_layout(ego_lane, tuple(lanes))
         U_direct, solves_direct, valid_direct = self.lateral_jerks(x0, lay.targets, lay.keys)
-        # Assemble the profiles from the direct rows and the precomputed lane changes from rest.
-        U = np.where(lay.take, U_direct.take(lay.src, axis=0), lay.template)
-        valid = valid_direct.take(lay.src) & lay.rest_ok
-        n_solves = np.where(lay.count, solves_direct.take(lay.src), 0)
-        tgt = lay.tgt
-        states = self._lateral_states(x0, U)
-        D, DA = states[0], states[2]
-        tol = cfg.feasibility_tolerance
-        ok = valid & (np.maximum.reduce(np.abs(DA[:, 1:]), axis=1) <= cfg.max_lat_accel + tol)
-        if lanes or tol < 0.0:  # keep lane alone has no end knot (end_err would be 0)
-            end_err = np.where(lay.after_end, np.abs(D - tgt[:, None]), 0.0)
-            ok &= np.maximum.reduce(end_err, axis=1) <= tol
-        rows = _Rows(lanes_of=lay.lanes_of, durations=lay.durations, delays=lay.delays)
-        return self._profiles(U, states, ok, tgt, width, rows, n_solves)
-
-    def _occupancy(self, d: FloatArray, width: float) -> BoolArray:
-        """(P, n_lanes, K) for offsets ``d`` (P, K): the body [d - w/2, d + w/2] overlaps
-        lane j by more than the occupancy margin."""
-        lo, hi = d - 0.5 * width, d + 0.5 * width
-        overlap = np.minimum(hi[:, None, :], self._lane_right_b) - np.maximum(
-            lo[:, None, :], self._lane_left_b
+        par = self._lat_par.copy()
+        par[lat_kernels.L_WIDTH] = width
+        U, states, ok, n_solves, cost, occ = lat_kernels.profile_rows(
+            U_direct,
+            valid_direct,
+            solves_direct,
+            lay.src,
+            lay.take,
+            lay.template,
+            lay.rest_ok,
+            lay.count,
+            lay.tgt,
+            lay.after_end,
+            bool(lanes) or self.config.feasibility_tolerance < 0.0,  # keep lane alone: no end knot
+            x0,
+            self._lat_F,
+            self._lat_M,
+            self._lat_M_stop,
+            par,
+            self._lane_left,
+            self._lane_right,
         )
-        return np.asarray(overlap > self.config.lane_occupancy_margin)
+        K = self._n + 1
+        return LateralProfiles(
+            target_lane=lay.lanes_of,
+            duration=lay.durations,
+            delay=lay.delays,
+            ok=ok,
+            d=states[:, :K],
+            lat_speed=states[:, K : 2 * K],
+            lat_accel=states[:, 2 * K :],
+            lat_jerk=U,
+            cost_jerk=cost[0],
+            cost_lane=cost[1],
+            cost=cost[2],
+            occupies=occ,
+            n_solves=n_solves,
+        )
