@@ -393,3 +393,44 @@ def test_the_tabulated_projection_matches_the_reference_path() -> None:
         np.testing.assert_allclose(s_fast, s_exact, atol=1e-4)
         np.testing.assert_allclose(d_fast, d_exact, atol=1e-4)
         np.testing.assert_allclose(heading, reference.heading(s_exact), atol=1e-5)
+
+
+def test_lane_closures_trimmed_against_nearby_bodies_equal_those_against_all() -> None:
+    """``_closures`` hands ``lane_boundary_obstacles`` only the bodies near a closed stretch:
+    on the exiD route with a lane that starts and ends and one that ends (an on-ramp, a
+    merge) the virtual obstacles equal those trimmed against every body, for random windows
+    and bodies (some inside the closed stretches)."""
+    from gapplanner.curved_road import CurvedRoad
+    from gapplanner.integrations.commonroad_road import _near_closed
+    from gapplanner.records import ObjectState
+
+    exid = build_route_road(*_open(EXID))
+    extents = ((-math.inf, math.inf), (50.0, 250.0), (-math.inf, 120.0))
+    road = CurvedRoad(exid.reference, exid.road.lane_width, extents)
+    route = replace(exid, road=road)
+    rng = np.random.default_rng(7)
+    length = route.reference.length
+    closed_seen = 0
+    for case in range(300):
+        ego_s = float(rng.uniform(0.0, length))
+        lo, hi = ego_s - 150.0, ego_s + 150.0
+        bodies = [
+            ObjectState(
+                id=f"o{i}",
+                s=float(rng.uniform(lo - 20.0, hi + 20.0)),
+                d=float(rng.uniform(0.0, road.n_lanes * road.lane_width)),
+                speed=20.0,
+                length=float(rng.uniform(3.0, 15.0)),
+                width=1.8,
+            )
+            for i in range(int(rng.integers(0, 40)))
+        ]
+        full = road.lane_boundary_obstacles(lo, hi, around=bodies)
+        near = _near_closed(route, lo, hi, bodies)
+        if near is None:
+            assert full == [], case
+            continue
+        closed_seen += 1
+        assert len(near) <= len(bodies)
+        assert road.lane_boundary_obstacles(lo, hi, around=near) == full, case
+    assert closed_seen > 50  # the windows met closed lanes often
