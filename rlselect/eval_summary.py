@@ -35,6 +35,7 @@ import numpy as np
 from rlselect.agent_kinds import AGENT_KINDS
 from rlselect.eval_plan import EvalPlan
 from rlselect.eval_records import EpisodeRecord, atomic_write_text
+from rlselect.eval_tactical import SuccessRow, judge_tactical, success_rows
 from rlselect.paired_stats import DEFAULT_MARGIN, DEFAULT_RESAMPLES, OVERALL, VerdictRow, verdict_pairs
 from rlselect.paired_stats import verdict_table as paired_verdict_table
 
@@ -176,8 +177,8 @@ class Summary:
     """Paired bootstrap comparisons of the random suite (:func:`verdict_table`)."""
     lane_changes: tuple[LaneChangeRow, ...] = ()
     """Per agent and scene kind (:func:`lane_change_rows`)."""
-    tactical: tuple[Any, ...] = ()
-    """``rlselect.eval_tactical.SuccessRow`` per agent, pattern (and ``"all"``), split, control."""
+    tactical: tuple[SuccessRow, ...] = ()
+    """Success rates per agent, pattern (and ``"all"``), split, control (:func:`tactical_summary`)."""
     tactical_error: str = ""
     """Why the tactical scenes could not be judged (e.g. a missing reference run); "" if they were."""
 
@@ -260,23 +261,9 @@ class Summary:
             paired=tuple(PairedRow(**_floats(r)) for r in data.get("paired", ())),
             verdicts=tuple(VerdictRow(**_floats(r)) for r in data.get("verdicts", ())),
             lane_changes=tuple(LaneChangeRow(**_floats(r)) for r in data.get("lane_changes", ())),
-            tactical=_success_rows_from_json(data.get("tactical", ())),
+            tactical=tuple(SuccessRow(**_floats(r)) for r in data.get("tactical", ())),
             tactical_error=str(data.get("tactical_error", "")),
         )
-
-
-def _success_rows_from_json(rows: Sequence[Mapping[str, Any]]) -> tuple[Any, ...]:
-    if not rows:
-        return ()
-    success_row = _tactical_module().SuccessRow
-    return tuple(success_row(**_floats(r)) for r in rows)
-
-
-def _tactical_module() -> Any:
-    """``rlselect.eval_tactical``, imported when tactical records are present."""
-    import importlib
-
-    return importlib.import_module("rlselect.eval_tactical")
 
 
 def _floats(row: Mapping[str, Any]) -> dict[str, Any]:
@@ -392,16 +379,15 @@ def lane_change_rows(records: Iterable[EpisodeRecord]) -> list[LaneChangeRow]:
     ]
 
 
-def tactical_summary(records: Iterable[EpisodeRecord]) -> tuple[tuple[Any, ...], str]:
-    """Success rows of the tactical records (:func:`rlselect.eval_tactical.judge_tactical`,
-    :func:`~rlselect.eval_tactical.success_rows`) and "" ; with none, ``((), "")``; when they
-    cannot be judged, ``((), why)``."""
+def tactical_summary(records: Iterable[EpisodeRecord]) -> tuple[tuple[SuccessRow, ...], str]:
+    """(success rows, "") of the tactical records (:func:`rlselect.eval_tactical.judge_tactical`,
+    :func:`~rlselect.eval_tactical.success_rows`); ``((), "")`` without any; ``((), why)`` when
+    they cannot be judged (a missing reference run, a record without its final positions)."""
     tactical = [r for r in records if r.kind == "tactical"]
     if not tactical:
         return (), ""
-    judge = _tactical_module()
     try:
-        return tuple(judge.success_rows(judge.judge_tactical(tactical))), ""
+        return tuple(success_rows(judge_tactical(tactical))), ""
     except ValueError as exc:
         return (), f"{type(exc).__name__}: {exc}"
 

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 from rlselect.agent_kinds import AGENT_LABELS
 from rlselect.eval_records import read_unit_records
 from rlselect.eval_summary import ALL_DENSITIES, Summary, write_results
+from rlselect.eval_tactical import tactical_markdown
 from rlselect.paired_stats import DEFAULT_RESAMPLES, OVERALL
 from rlselect.report_checks import LANE_CHANGE_RATIO_TARGET, claim_checks, target_checks
 
@@ -211,10 +212,7 @@ def tactical_section(summary: Summary) -> str:
         return f"The tactical scenes could not be judged: {summary.tactical_error}\n"
     if not summary.tactical:
         return ""
-    import importlib
-
-    text: str = importlib.import_module("rlselect.eval_tactical").tactical_markdown(summary.tactical)
-    return text.rstrip() + "\n"
+    return tactical_markdown(summary.tactical).rstrip() + "\n"
 
 
 def _checks_table(checks: Sequence[tuple[str, bool | None, str]], head: str) -> list[str]:

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import itertools
 import math
-from typing import Any
 
 from rlselect.agent_kinds import AGENT_LABELS
 from rlselect.eval_summary import ALL_DENSITIES, VERDICT_BASELINE, Summary
+from rlselect.eval_tactical import ALL_PATTERNS, SuccessRow
 
 PAPER_ORDER: tuple[str, ...] = ("random", "sumo", "greedy", "highlevel", "options")
 """The paper's ordering of average speeds, slowest first (high-level <= options)."""
@@ -27,15 +27,16 @@ def _label(agent: str) -> str:
     return AGENT_LABELS.get(agent, agent)
 
 
-def _tactical_rows(summary: Summary, agent: str, split: str, control: bool) -> list[Any]:
+def _tactical_rows(summary: Summary, agent: str, split: str, control: bool) -> list[SuccessRow]:
+    """The rows over every pattern of ``agent`` in ``split`` ("any": every split)."""
     return [
         r
         for r in summary.tactical
-        if r.agent == agent and r.pattern == "all" and r.control == control and split in ("any", r.split)
+        if (r.agent, r.pattern, r.control) == (agent, ALL_PATTERNS, control) and split in ("any", r.split)
     ]
 
 
-def _rate_text(row: Any) -> str:
+def _rate_text(row: SuccessRow) -> str:
     return f"{row.successes}/{row.n} = {row.rate:.0%} [{row.lo:.0%}, {row.hi:.0%}]"
 
 

@@ -4,11 +4,7 @@ lane changes per scene kind, the tactical section, the targets, extra sections, 
 from __future__ import annotations
 
 import json
-import sys
-import types
-from collections import defaultdict
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,8 +16,8 @@ from rlselect.eval_summary import SCENE_KINDS, Summary, aggregate, lane_change_r
 from rlselect.paired_stats import OVERALL
 from rlselect.report import ReportContext, ReportError, render_report, write_figures_and_report
 from rlselect.report_checks import target_checks
-from sim.scenarios import Scenario
-from sim.tactical_split import is_held_out, sample
+from sim.tactical import TacticalScene
+from sim.tactical_split import sample
 
 DENSITIES = (10, 20)
 SCENARIOS_PER_N = 8
@@ -42,8 +38,8 @@ def _record(
 
 def suite_records(seed: int = 3) -> list[EpisodeRecord]:
     """Random suite (two models / runs for the random and learned agents, per-model noise 0.05
-    m/s around a scenario level shared by all agents), two critical scenes, four tactical
-    training and four held-out scenes with the reference runs on the controls."""
+    m/s around a scenario level shared by all agents), two critical scenes, six tactical
+    training and twelve held-out scenes (:func:`_tactical_records`)."""
     rng = np.random.default_rng(seed)
     recs: list[EpisodeRecord] = []
     for n in DENSITIES:
@@ -55,89 +51,26 @@ def suite_records(seed: int = 3) -> list[EpisodeRecord]:
                     recs.append(_record(agent, m, f"eval_n{n}_{i}", "random", n, speed, LANE_CHANGES[agent]))
     for sc in ("critical_boxed_in", "critical_brake_to_merge"):
         recs += [_record(a, 0, sc, "critical", 6, 20.0 + SHIFT[a], 1) for a in SHIFT]
-    for scene in sample("train", 4, 11, control_fraction=0.5) + sample(
-        "held-out", 4, 12, control_fraction=0.5
-    ):
-        n = len(scene.scenario.vehicles or ())
-        agents = ["greedy", "highlevel", "options"] + (["stay"] if scene.is_control else [])
-        recs += [_record(a, 0, scene.name, "tactical", n, 20.0, LANE_CHANGES[a]) for a in agents]
+    for scene in sample("train", 6, 11, 0.5) + sample("held-out", 12, 12, 0.25):
+        recs += _tactical_records(scene)
     return recs
 
 
-# ------------------------------------------------------------------ tactical stand-in (interface)
-
-
-@dataclass(frozen=True)
-class _SuccessRow:
-    agent: str
-    pattern: str
-    split: str
-    control: bool
-    n: int
-    successes: int
-    rate: float
-    lo: float
-    hi: float
-
-
-def _stub_tactical(fail: bool = False) -> types.ModuleType:
-    """A stand-in for ``rlselect.eval_tactical`` with its agreed interface: options solves every
-    scene, the others none; ``fail``: judging raises as for a missing reference run."""
-    mod = types.ModuleType("rlselect.eval_tactical")
-
-    def judge_tactical(records: Sequence[EpisodeRecord]) -> list[tuple[str, str, bool, bool]]:
-        if fail:
-            raise ValueError("tactical scene 'tac__x': no stay run")
-        out = []
-        for r in records:
-            if r.agent != "stay":
-                kind = scene_kind(r)
-                out.append(
-                    (
-                        r.agent,
-                        "held-out" if is_held_out(Scenario(name=r.scenario, seed=0)) else "train",
-                        kind == "tactical control",
-                        r.agent == "options",
-                    )
-                )
-        return out
-
-    def success_rows(results: Sequence[tuple[str, str, bool, bool]]) -> list[_SuccessRow]:
-        groups: dict[tuple[str, str, bool], list[bool]] = defaultdict(list)
-        for agent, split, control, ok in results:
-            groups[(agent, split, control)].append(ok)
-        return [
-            _SuccessRow(
-                a,
-                "all",
-                s,
-                c,
-                len(v),
-                sum(v),
-                sum(v) / len(v),
-                0.8 * sum(v) / len(v),
-                min(1.0, 0.1 + sum(v) / len(v)),
-            )
-            for (a, s, c), v in sorted(groups.items())
-        ]
-
-    def tactical_markdown(rows: Sequence[_SuccessRow]) -> str:
-        return "| agent | split | control | rate |\n|---|---|---|---:|\n" + "\n".join(
-            f"| {r.agent} | {r.split} | {r.control} | {r.rate:.0%} |" for r in rows
-        )
-
-    mod.__dict__.update(
-        SuccessRow=_SuccessRow,
-        judge_tactical=judge_tactical,
-        success_rows=success_rows,
-        tactical_markdown=tactical_markdown,
-    )  # fmt: skip
-    return mod
-
-
-@pytest.fixture
-def tactical(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(sys.modules, "rlselect.eval_tactical", _stub_tactical())
+def _tactical_records(scene: TacticalScene) -> list[EpisodeRecord]:
+    """Greedy, high-level and options on ``scene`` (and the stay run on a control): on a pattern
+    scene options passes every vehicle it must at 1 m/s above the scene's least speed, the
+    others stay behind 1 m/s below it; on a control everyone drives the stay run's speed."""
+    n = len(scene.scenario.vehicles or ())
+    out = []
+    for agent in ["greedy", "highlevel", "options"] + (["stay"] if scene.is_control else []):
+        speed, final_ds = 20.0, ""
+        if not scene.is_control:
+            sign = 1.0 if agent == "options" else -1.0
+            speed = (scene.criterion.min_speed or 0.0) + sign
+            final_ds = json.dumps({vid: 5.0 * sign for vid in scene.criterion.ahead_of})
+        record = _record(agent, 0, scene.name, "tactical", n, speed, LANE_CHANGES[agent])
+        out.append(replace(record, final_ds=final_ds))
+    return out
 
 
 # ------------------------------------------------------------------------------------ tests
@@ -165,7 +98,7 @@ def test_lane_changes_per_agent_and_scene_kind_and_the_ratio_to_greedy() -> None
     assert summary.lane_change_ratio("options", "sumo") is None
 
 
-def test_verdicts_every_agent_against_greedy_and_options_against_high_level(tactical: None) -> None:
+def test_verdicts_every_agent_against_greedy_and_options_against_high_level() -> None:
     summary = aggregate(suite_records())
     pairs = list(dict.fromkeys((r.agent, r.baseline) for r in summary.verdicts))
     assert pairs == [
@@ -212,7 +145,7 @@ def test_a_scenario_counts_once_with_the_mean_over_models_and_tactical_episodes_
     assert aggregate([r for r in recs if r.agent == "options"]).verdicts == ()
 
 
-def test_the_report_renders_every_section_and_the_forest_plot(tmp_path: Path, tactical: None) -> None:
+def test_the_report_renders_every_section_and_the_forest_plot(tmp_path: Path) -> None:
     recs = suite_records()
     summary, files = write_results(recs, tmp_path)
     noise = ("Sensor noise", "| agent | loss |\n|---|---:|\n| options | 1 % |")
@@ -249,7 +182,7 @@ def test_the_report_renders_every_section_and_the_forest_plot(tmp_path: Path, ta
     assert files.tactical_csv is not None and files.lane_changes_csv is not None
 
 
-def test_targets_say_whether_they_are_met_and_by_how_much(tactical: None) -> None:
+def test_targets_say_whether_they_are_met_and_by_how_much() -> None:
     good = {c: (h, d) for c, h, d in target_checks(aggregate(suite_records()))}
     assert len(good) == 5 and all(h for h, _ in good.values()), good
     bad_recs = [
@@ -263,13 +196,15 @@ def test_targets_say_whether_they_are_met_and_by_how_much(tactical: None) -> Non
     assert lanes[0] is False and "ratio 2.00, 0.50 above the target" in lanes[1]
 
 
-def test_tactical_records_that_cannot_be_judged_leave_a_note(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(sys.modules, "rlselect.eval_tactical", _stub_tactical(fail=True))
-    summary = aggregate(suite_records())
-    assert summary.tactical == () and "no stay run" in summary.tactical_error
+def test_tactical_records_that_cannot_be_judged_leave_a_note() -> None:
+    recs = [r for r in suite_records() if r.agent != "stay"]  # the controls' reference runs are missing
+    summary = aggregate(recs)
+    assert summary.tactical == () and "MissingReferenceError" in summary.tactical_error
+    assert "'stay' reference run" in summary.tactical_error
     text = render_report(summary, ReportContext(), Path("."))
-    assert "could not be judged: ValueError: tactical scene 'tac__x': no stay run" in text
+    assert "The tactical scenes could not be judged: MissingReferenceError: tactical scene 'tac__" in text
     assert Summary.from_json(summary.to_json()).tactical_error == summary.tactical_error
+    assert not any("tactical" in c for c, _, _ in target_checks(summary))
 
 
 @pytest.mark.parametrize("bad", [[("", "text")], [("title",)], [("title", 3)], ["ab"]])
@@ -279,7 +214,7 @@ def test_extra_sections_must_be_titled_pairs_of_strings(bad: Any) -> None:
 
 
 def test_report_command_writes_the_same_sections_from_stored_units(
-    tmp_path: Path, tactical: None, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from rlselect.cli import main
 
