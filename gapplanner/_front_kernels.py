@@ -210,3 +210,33 @@ def finish_braking(
     for i in range(n - 1):
         out[7, i] = (out[3, i + 1] - out[3, i]) / dt
         out[8, i] = (out[6, i + 1] - out[6, i]) / dt
+
+
+@numba.njit(cache=True)
+def body_conflicts(
+    ego_s: FloatArray,
+    ego_d: FloatArray,
+    reach_s: FloatArray,
+    reach_d: FloatArray,
+    obj_s: FloatArray,
+    obj_d: FloatArray,
+) -> np.ndarray:
+    """Which path (C, K) comes within the box of which object (m, K): (C, m) bool.
+
+    ``reach_s`` and ``reach_d`` (m,) are how close each object's centre may come to the ego's
+    along ``s`` and ``d`` [m] (half the two bodies plus the clearance): path c conflicts with
+    object j when at some knot k both ``|s_jk - s_ck| < reach_s_j`` and ``|d_jk - d_ck| <
+    reach_d_j`` (:func:`gapplanner.safety.body_conflicts`)."""
+    n_paths, n_knots = ego_s.shape
+    m = obj_s.shape[0]
+    out = np.zeros((n_paths, m), dtype=np.bool_)
+    for c in range(n_paths):
+        for j in range(m):
+            for k in range(n_knots):
+                if (
+                    abs(obj_s[j, k] - ego_s[c, k]) < reach_s[j]
+                    and abs(obj_d[j, k] - ego_d[c, k]) < reach_d[j]
+                ):
+                    out[c, j] = True
+                    break
+    return out

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from gapplanner._checks import real_array
+from gapplanner._front_kernels import body_conflicts as compiled_body_conflicts
 from gapplanner.errors import PlannerInputError
 from gapplanner.road import BoolArray, FloatArray
 
@@ -153,15 +154,21 @@ def body_conflicts(
         obj_d: predicted object lateral offsets, shape (m, K) [m].
         obj_length, obj_width: object bodies, shape (m,) [m].
         clearance_lon, clearance_lat: margins added to the bodies [m].
+
+    One compiled pass (:func:`gapplanner._front_kernels.body_conflicts`) that stops at a path's
+    first conflicting knot of each object.
     """
     if obj_s.shape[0] == 0:
         return np.zeros((ego_s.shape[0], 0), dtype=np.bool_)
-    lon = (
-        np.abs(obj_s[None, :, :] - ego_s[:, None, :])
-        < (0.5 * (obj_length + ego_length) + clearance_lon)[None, :, None]
+    reach_s = 0.5 * (np.asarray(obj_length, dtype=np.float64) + ego_length) + clearance_lon
+    reach_d = 0.5 * (np.asarray(obj_width, dtype=np.float64) + ego_width) + clearance_lat
+    as_float = np.float64
+    conflicts: BoolArray = compiled_body_conflicts(
+        np.asarray(ego_s, dtype=as_float),
+        np.asarray(ego_d, dtype=as_float),
+        reach_s,
+        reach_d,
+        np.asarray(obj_s, dtype=as_float),
+        np.asarray(obj_d, dtype=as_float),
     )
-    lat = (
-        np.abs(obj_d[None, :, :] - ego_d[:, None, :])
-        < (0.5 * (obj_width + ego_width) + clearance_lat)[None, :, None]
-    )
-    return np.logical_or.reduce(lon & lat, axis=2)
+    return conflicts

@@ -6,8 +6,11 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gapplanner import EgoState, PlannerConfig, braking_trajectory, ttc_thw
+from gapplanner.safety import body_conflicts
 
 
 def test_ttc_and_thw_when_the_host_follows_a_slower_vehicle() -> None:
@@ -84,3 +87,56 @@ def test_masked_min_ttc_thw_equals_the_masked_minimum_of_ttc_thw() -> None:
         )
         np.testing.assert_array_equal(got_ttc, want_ttc)
         np.testing.assert_array_equal(got_thw, want_thw)
+
+
+def _numpy_body_conflicts(
+    ego_s: np.ndarray,
+    ego_d: np.ndarray,
+    ego_length: float,
+    ego_width: float,
+    obj_s: np.ndarray,
+    obj_d: np.ndarray,
+    obj_length: np.ndarray,
+    obj_width: np.ndarray,
+    clearance_lon: float,
+    clearance_lat: float,
+) -> np.ndarray:
+    """``body_conflicts`` as written with numpy broadcasting (up to 0c0c0ce)."""
+    lon = (
+        np.abs(obj_s[None, :, :] - ego_s[:, None, :])
+        < (0.5 * (obj_length + ego_length) + clearance_lon)[None, :, None]
+    )
+    lat = (
+        np.abs(obj_d[None, :, :] - ego_d[:, None, :])
+        < (0.5 * (obj_width + ego_width) + clearance_lat)[None, :, None]
+    )
+    return np.asarray(np.logical_or.reduce(lon & lat, axis=2))
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    n_paths=st.integers(1, 4),
+    m=st.integers(1, 6),
+    n_knots=st.integers(1, 8),
+    seed=st.integers(0, 2**32 - 1),
+    on_the_edge=st.booleans(),
+)
+def test_compiled_body_conflicts_equal_the_broadcast_formulation(
+    n_paths: int, m: int, n_knots: int, seed: int, on_the_edge: bool
+) -> None:
+    """The same (C, m) verdicts, boxes touching exactly (``on_the_edge``: offsets equal to the
+    reach, which is no conflict) included."""
+    rng = np.random.default_rng(seed)
+    ego_s = rng.uniform(-10.0, 10.0, (n_paths, n_knots))
+    ego_d = rng.uniform(0.0, 9.6, (n_paths, n_knots))
+    obj_length, obj_width = rng.uniform(3.0, 12.0, m), rng.uniform(1.0, 2.6, m)
+    obj_s = rng.uniform(-15.0, 15.0, (m, n_knots))
+    obj_d = rng.uniform(0.0, 9.6, (m, n_knots))
+    if on_the_edge:
+        reach_s = 0.5 * (obj_length + 5.0) + 1.0
+        obj_s = ego_s[0][None, :] + reach_s[:, None] * rng.choice([-1.0, 1.0], (m, n_knots))
+        obj_d = ego_d[0][None, :] + rng.uniform(-0.5, 0.5, (m, n_knots))
+    args = (ego_s, ego_d, 5.0, 1.8, obj_s, obj_d, obj_length, obj_width, 1.0, 0.2)
+    got = body_conflicts(*args)
+    assert got.dtype == np.bool_ and got.shape == (n_paths, m)
+    np.testing.assert_array_equal(got, _numpy_body_conflicts(*args))
