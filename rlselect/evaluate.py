@@ -447,6 +447,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help=f"draw seed of the tactical training part, S + 1: held-out (default {d.tactical_seed})",
     )
+    parser.add_argument(
+        "--tactical-control-fraction",
+        type=float,
+        default=d.tactical_control_fraction,
+        metavar="P",
+        help=f"P(a drawn tactical scene is a no-escape control) (default {d.tactical_control_fraction})",
+    )
     parser.add_argument("--episode-seconds", type=float, default=d.episode_seconds)
     add_execution_arguments(parser)
     parser.add_argument("--env", action="append", default=[], type=_parse_env, metavar="KEY=VALUE",
@@ -518,6 +525,7 @@ def run(args: argparse.Namespace) -> int:
         tactical_train=args.tactical_train,
         tactical_held_out=args.tactical_held_out,
         tactical_seed=args.tactical_seed,
+        tactical_control_fraction=args.tactical_control_fraction,
         checkpoints=tuple(sorted((a, tuple(p)) for a, p in ckpts.items())),
         episode_seconds=args.episode_seconds,
         env_overrides=tuple(sorted(env.items())),

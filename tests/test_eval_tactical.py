@@ -159,6 +159,21 @@ def test_records_stored_before_final_ds_still_load() -> None:
     assert EpisodeRecord.from_json(data).final_ds == ""
 
 
+def test_final_ds_survives_the_episodes_csv(tmp_path: Path) -> None:
+    from rlselect.eval_records import read_episodes_csv
+    from rlselect.eval_summary import write_results
+
+    records = [_record("options", PATTERN, avg_speed=27.0, final_ds=PASSED), *_controls(avg_speed=19.9)]
+    _, files = write_results(records, tmp_path)
+    back = read_episodes_csv(files.episodes_csv)  # in the CSV's own order
+
+    def by_unit(recs: list[EpisodeRecord]) -> dict[tuple[str, str], dict[str, float]]:
+        return {(r.agent, r.scenario): r.final_ds_map() for r in recs}
+
+    assert by_unit(back) == by_unit(records) and len(back) == len(records)
+    assert sorted(judge_tactical(back), key=str) == sorted(judge_tactical(records), key=str)
+
+
 # ----------------------------------------------------------------------------- judging
 
 
