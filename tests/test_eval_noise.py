@@ -275,9 +275,8 @@ def test_evaluate_cli_runs_with_noise_and_no_tracker(tmp_path: Path) -> None:
     out = tmp_path / "noise"
     argv = ["evaluate", "--out", str(out), "--agents", "greedy", "--n-values", "20",
             "--scenarios-per-n", "1", "--critical", "--episode-seconds", "10",
-            "--workers", "0", "--no-progress", "--no-plots"]  # fmt: skip
-    if "tactical_train" in {f.name for f in dataclasses.fields(EvalPlan)}:  # no tactical scenes
-        argv += ["--tactical-train", "0", "--tactical-held-out", "0"]
+            "--workers", "0", "--no-progress", "--no-plots",
+            "--tactical-train", "0", "--tactical-held-out", "0"]  # fmt: skip
     assert main([*argv, "--noise", "middle", "--no-tracker"]) == 0
     units = sorted((out / "units").rglob("*.json"))
     assert len(units) == 1
