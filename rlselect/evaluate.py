@@ -415,7 +415,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="AGENT=PATH",
         help="a trained model of a learned agent (repeat once per model seed)",
     )
-    parser.add_argument("--n-values", type=int, nargs="+", default=list(d.n_values))
+    parser.add_argument(
+        "--n-values", type=int, nargs="*", default=list(d.n_values), help="densities (none: no random suite)"
+    )
     parser.add_argument("--scenarios-per-n", type=int, default=d.scenarios_per_n)
     parser.add_argument(
         "--suite-seed",
