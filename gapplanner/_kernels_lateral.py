@@ -75,6 +75,27 @@ def closed_form(
 
 
 @_jit
+def outside_reach(
+    reach_offset: FloatArray,
+    reach_dirs: FloatArray,
+    reach_support: FloatArray,
+    x0: FloatArray,
+    d_target: float,
+    margin: float,
+) -> bool:
+    """The end point (speed 0, offset ``d_target``) lies outside the zonogon of reachable end
+    (speed, offset) from ``x0`` (3,) by more than ``margin`` in one of its directions
+    (:func:`gapplanner.qp.lateral_infeasible`; ``reach_offset`` (2, 3), ``reach_dirs`` (R, 2),
+    ``reach_support`` (R,))."""
+    p0 = 0.0 - (reach_offset[0, 0] * x0[0] + reach_offset[0, 1] * x0[1] + reach_offset[0, 2] * x0[2])
+    p1 = d_target - (reach_offset[1, 0] * x0[0] + reach_offset[1, 1] * x0[1] + reach_offset[1, 2] * x0[2])
+    for r in range(reach_dirs.shape[0]):
+        if abs(reach_dirs[r, 0] * p0 + reach_dirs[r, 1] * p1) > reach_support[r] + margin:
+            return True
+    return False
+
+
+@_jit
 def _pairwise_block(a: FloatArray, lo: int, hi: int) -> float:
     """numpy's pairwise sum of ``a[lo:hi]``, ``hi - lo <= 128``."""
     n = hi - lo

@@ -39,6 +39,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
+from gapplanner._kernels_lateral import outside_reach
 from gapplanner.config import PlannerConfig
 from gapplanner.records import FloatArray
 
@@ -386,8 +387,7 @@ def lateral_infeasible(red: ReducedLateral, x0: FloatArray, d_target: float, mar
     ``d_target`` at rest within the acceleration limit (False when unsure: within ``margin``)."""
     if red.reach_support.size == 0:
         return False
-    p = np.array([0.0, d_target]) - red.reach_offset @ x0
-    return bool((np.abs(red.reach_dirs @ p) > red.reach_support + margin).any())
+    return bool(outside_reach(red.reach_offset, red.reach_dirs, red.reach_support, x0, d_target, margin))
 
 
 def _equality_mask(n: int, k_end: int, n_rows: int) -> NDArray[np.bool_]:

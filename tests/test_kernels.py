@@ -707,3 +707,21 @@ def test_plan_of_an_empty_and_a_one_vehicle_scene_uses_the_kernels(n_vehicles: i
     for plan in result.gaps:
         if plan.trajectory is not None:
             assert plan.trajectory.jerk.shape == (CONFIG.n_steps,) and np.isfinite(plan.trajectory.s).all()
+
+
+@SETTINGS
+@given(
+    state=st.tuples(st.floats(-2.0, 12.0), st.floats(-2.0, 2.0), st.floats(-3.0, 3.0)),
+    target=st.floats(-2.0, 12.0),
+    key=st.sampled_from(sorted(k for k in PLANNER._lateral.qp.reduced if k is not None)),
+)
+def test_outside_reach_matches_the_numpy_certificate(
+    state: tuple[float, float, float], target: float, key: int
+) -> None:
+    red = PLANNER._lateral.qp.reduced[key]
+    x0 = np.array(state)
+    p = np.array([0.0, target]) - red.reach_offset @ x0
+    excess = np.abs(red.reach_dirs @ p) - red.reach_support - 1e-7
+    got = kl.outside_reach(red.reach_offset, red.reach_dirs, red.reach_support, x0, target, 1e-7)
+    if np.abs(excess).min() > 1e-9:  # away from the edge, where BLAS's rounding could tip it
+        assert got == bool((excess > 0.0).any())
