@@ -22,19 +22,35 @@ SMALLEST_SUBNORMAL = 5e-324
 
 
 @numba.njit(cache=True)
-def _any_overlap(s: FloatArray, d: FloatArray, length: FloatArray, width: FloatArray) -> bool:
+def _any_overlap(
+    order: np.ndarray,
+    s: FloatArray,
+    d: FloatArray,
+    length: FloatArray,
+    width: FloatArray,
+    ego: tuple[float, float, float, float],
+) -> bool:
     """Whether two bodies overlap (``|s_i - s_j| < (L_i + L_j) / 2`` and ``|d_i - d_j| <
-    (W_i + W_j) / 2``), (m,) each: the pairs closer along ``s`` than the longest body, on the
-    stably sorted positions (the candidates of ``validation._first_overlap``)."""
-    m = s.shape[0]
-    if m < 2:
-        return False
-    order = np.argsort(s, kind="mergesort")
-    longest = length.max()
-    for a in range(m):
+    (W_i + W_j) / 2``): the objects (n,) each, ``order`` (n,) their stable sort by ``s``, and
+    the ego body ``(s, d, L, W)``.
+
+    Every pair ``validation._first_overlap`` checks is checked: pairs of objects closer along
+    ``s`` than the longest body (the ego's included), on the sorted positions, and the ego with
+    every object (a superset of its window).
+    """
+    n = s.shape[0]
+    ego_s, ego_d, ego_length, ego_width = ego
+    longest = ego_length
+    for i in range(n):
+        longest = max(longest, length[i])
+        if abs(s[i] - ego_s) < 0.5 * (length[i] + ego_length) and abs(d[i] - ego_d) < 0.5 * (
+            width[i] + ego_width
+        ):
+            return True
+    for a in range(n):
         i = order[a]
         reach = s[i] + longest
-        for b in range(a + 1, m):
+        for b in range(a + 1, n):
             j = order[b]
             if not s[j] < reach:
                 break
@@ -48,6 +64,7 @@ def _any_overlap(s: FloatArray, d: FloatArray, length: FloatArray, width: FloatA
 @numba.njit(cache=True)
 def check_objects(
     cols: FloatArray,
+    order: np.ndarray,
     ego_s: float,
     ego_d: float,
     ego_length: float,
@@ -61,6 +78,7 @@ def check_objects(
 
     Args:
         cols: (6, n) rows s [m], speed [m/s], length [m], width [m], d [m], lat_speed [m/s].
+        order: (n,) the stable sort of the objects by ``s`` (``argsort(kind="stable")``).
         ego_s, ego_d, ego_length, ego_width: the (checked) ego body [m].
         n_lanes, lane_width: the road's lanes (:class:`~gapplanner.road.StraightRoad`) [-, m].
         margin: the lane occupancy margin [m].
@@ -104,13 +122,8 @@ def check_objects(
             left, right = j * lane_width, (j + 1) * lane_width
             in_lane[i, j] = min(hi, right) - max(lo, left) > margin
         in_lane[i, lane[i]] = True
-    s_all = np.empty(n + 1)
-    d_all = np.empty(n + 1)
-    length_all = np.empty(n + 1)
-    width_all = np.empty(n + 1)
-    s_all[:n], d_all[:n], length_all[:n], width_all[:n] = cols[0], cols[4], cols[2], cols[3]
-    s_all[n], d_all[n], length_all[n], width_all[n] = ego_s, ego_d, ego_length, ego_width
-    if _any_overlap(s_all, d_all, length_all, width_all):
+    ego = (ego_s, ego_d, ego_length, ego_width)
+    if _any_overlap(order, cols[0], cols[4], cols[2], cols[3], ego):
         return False, lane, in_lane
     return True, lane, in_lane
 

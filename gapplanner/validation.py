@@ -352,7 +352,8 @@ def _checked_plain_scene(
     cols = np.array(values, dtype=np.float64).reshape(6, n)
     body = (float(ego.s), float(ego.d), float(ego.length), float(ego.width))
     lanes = (road.n_lanes, float(road.lane_width))
-    ok, lane, in_lane = check_objects(cols, *body, *lanes, occupancy_margin, _LIMITS)
+    order = cols[0].argsort(kind="stable")  # read only once every s passed its range check
+    ok, lane, in_lane = check_objects(cols, order, *body, *lanes, occupancy_margin, _LIMITS)
     if not ok:
         return None
     return Scene(
