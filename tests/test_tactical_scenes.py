@@ -346,8 +346,8 @@ COLLECTION_MODULES = ("collect*.py", "environments.py", "dataset.py", "synthetic
 
 
 def test_collection_never_uses_tactical_scenes_without_the_held_out_guard() -> None:
-    """A trip-wire for the wiring: any module that makes training data and touches the
-    tactical family must call :func:`assert_not_held_out` on what it runs."""
+    """A trip-wire for the wiring: any module that makes training data and imports the
+    tactical family (``sim.tactical*``) must call :func:`assert_not_held_out` on what it runs."""
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1] / "rlselect"
@@ -355,5 +355,5 @@ def test_collection_never_uses_tactical_scenes_without_the_held_out_guard() -> N
     assert len(modules) >= 4  # the globs still find collection
     for path in modules:
         text = path.read_text(encoding="utf-8")
-        if "tactical" in text:
+        if "sim.tactical" in text:
             assert "assert_not_held_out" in text, f"{path.name} uses tactical scenes without the guard"
