@@ -31,7 +31,8 @@ _OBJECT_GETTER = operator.attrgetter(*_OBJECT_FIELDS, "d", "lane", "id", "lat_sp
 """One object's (s, speed, length, width, d, lane, id, lat_speed)."""
 _NUMERIC_OBJECT_FIELDS = (*_OBJECT_FIELDS, "lat_speed")
 _PLAIN_NUMBERS = frozenset({float, int})
-_PLAIN_OPTIONAL = frozenset({float, int, type(None)})
+_NONE_TYPE = type(None)
+_PLAIN_OPTIONAL = frozenset({float, int, _NONE_TYPE})
 
 MAX_ABS_S = 1.0e9
 """Largest accepted ``|s|`` of the ego and the objects [m]. float64 still resolves ~1e-7 m there
@@ -344,7 +345,7 @@ def _checked_plain_scene(
     if not (
         countOf(map(type, values), float) == 6 * n
         and countOf(map(type, ids), str) == n
-        and countOf([o.lane for o in objs], None) == n
+        and countOf(map(type, [o.lane for o in objs]), _NONE_TYPE) == n
         and len(id_set := set(ids)) == n
         and "" not in id_set
     ):

@@ -128,6 +128,18 @@ def test_fast_path_finds_the_overlaps_of_the_precise_path() -> None:
         validate_inputs(ego, pair, road)
 
 
+def test_fast_path_judges_no_field_by_its_value() -> None:
+    """Only the types decide whether the fast path runs: an array in ``lane`` (whose ``== None``
+    is an array) still gets the precise path's error naming the field."""
+    road = StraightRoad()
+    ego = EgoState(s=0.0, d=road.lane_center(1), speed=20.0)
+    odd = ObjectState("a", s=40.0, speed=20.0, d=4.8, lane=np.array([1, 2]))  # type: ignore[arg-type]
+    assert _checked_plain_scene(ego, 1, (odd,), road, 0.1) is None
+    with pytest.raises(PlannerInputError) as err:
+        validate_inputs(ego, (odd,), road)
+    assert err.value.field == "objects[0].lane"
+
+
 def test_fast_path_gives_up_on_exotic_input() -> None:
     """Ints, numpy scalars, lanes and curved roads are the precise path's, which keeps its types."""
     road = StraightRoad()
