@@ -348,12 +348,21 @@ COLLECTION_MODULES = ("collect*.py", "environments.py", "dataset.py", "synthetic
 def test_collection_never_uses_tactical_scenes_without_the_held_out_guard() -> None:
     """A trip-wire for the wiring: any module that makes training data and imports the
     tactical family (``sim.tactical*``) must call :func:`assert_not_held_out` on what it runs."""
+    import ast
     from pathlib import Path
+
+    def imports_tactical(source: str) -> bool:
+        for node in ast.walk(ast.parse(source)):
+            names = [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            names += [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if any(n.startswith("sim.tactical") for n in names):
+                return True
+        return False
 
     root = Path(__file__).resolve().parents[1] / "rlselect"
     modules = sorted({p for pattern in COLLECTION_MODULES for p in root.glob(pattern)})
     assert len(modules) >= 4  # the globs still find collection
     for path in modules:
         text = path.read_text(encoding="utf-8")
-        if "sim.tactical" in text:
+        if imports_tactical(text):
             assert "assert_not_held_out" in text, f"{path.name} uses tactical scenes without the guard"
