@@ -434,3 +434,63 @@ def test_lane_closures_trimmed_against_nearby_bodies_equal_those_against_all() -
         assert len(near) <= len(bodies)
         assert road.lane_boundary_obstacles(lo, hi, around=near) == full, case
     assert closed_seen > 50  # the windows met closed lanes often
+
+
+def test_the_dense_path_sampling_is_scipy_s_hermite_spline_and_np_interp() -> None:
+    from scipy.interpolate import CubicHermiteSpline
+
+    from gapplanner.integrations.commonroad_vehicle import _sample
+
+    rng = np.random.default_rng(11)
+    t = np.cumsum(rng.uniform(0.1, 0.4, 16)) - 0.1
+    s, s_dot = np.cumsum(rng.uniform(0.0, 8.0, 16)), rng.uniform(0.0, 40.0, 16)
+    d, d_dot = rng.uniform(-2.0, 9.0, 16), rng.uniform(-1.5, 1.5, 16)
+    query = np.concatenate([[t[0]], np.sort(rng.uniform(t[0], t[-1], 200)), t[1:-1], [t[-1]]])
+    query.sort()
+    out = _sample(t, s, s_dot, d, d_dot, query)
+    np.testing.assert_allclose(out[0], CubicHermiteSpline(t, s, s_dot)(query), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out[1], CubicHermiteSpline(t, d, d_dot)(query), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out[2], np.interp(query, t, s_dot), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out[3], np.interp(query, t, d_dot), rtol=0, atol=1e-12)
+
+
+def test_the_tabulated_cartesian_map_matches_the_reference_path_and_inverts_the_projection() -> None:
+    """``RouteProjection.to_cartesian`` (the dense path's map) against ``ReferencePath`` on a
+    curved route (radius 300 m) and on exiD, beyond both ends too; and a planned path made
+    through it lies within 0.1 mm of the one made through ``ReferencePath``."""
+    from gapplanner.integrations.commonroad_projection import RouteProjection
+
+    scenario, problems = _arc_scenario(300.0, 20.0, (18.0, 22.0))
+    rng = np.random.default_rng(5)
+    for route in (build_route_road(scenario, problems), build_route_road(*_open(EXID))):
+        reference = route.reference
+        table = RouteProjection.of(reference)
+        s = rng.uniform(-10.0, reference.length + 10.0, 400)
+        d = rng.uniform(-3.0, 12.0, 400)
+        xy, heading, kappa = table.to_cartesian(s, d)
+        np.testing.assert_allclose(xy, reference.to_cartesian(s, d), rtol=0, atol=1e-4)
+        np.testing.assert_allclose(heading, reference.heading(s), rtol=0, atol=1e-5)
+        inside = (s >= 0.0) & (s <= reference.length)
+        np.testing.assert_allclose(kappa[inside], reference.curvature(s[inside]), rtol=0, atol=1e-5)
+        s_back, d_back, _ = table.project(xy)
+        np.testing.assert_allclose(s_back, s, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(d_back, d, rtol=0, atol=1e-4)
+        t = np.arange(16, dtype=np.float64) * 0.2
+        plan = Trajectory(
+            t=t,
+            s=40.0 + 25.0 * t + 0.5 * t**2,
+            d=2.0 + 0.25 * t**2,
+            speed=25.0 + t,
+            accel=np.ones(16),
+            jerk=np.zeros(15),
+            lat_speed=0.5 * t,
+            lat_accel=np.full(16, 0.5),
+            lat_jerk=np.zeros(15),
+        )
+        params, _ = vehicle_parameters(2)
+        fast = PlannedPath.from_trajectory(plan, reference, 1.0, params.rear, table)
+        exact = PlannedPath.from_trajectory(plan, reference, 1.0, params.rear)
+        np.testing.assert_allclose(fast.rear_xy, exact.rear_xy, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(fast.speed, exact.speed, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(fast.arc, exact.arc, rtol=0, atol=1e-4)
+        np.testing.assert_array_equal(fast.t, exact.t)

@@ -132,7 +132,8 @@ class DrivenRun:
     states: tuple[DrivenState, ...]
     """States from the planning problem's initial time step on."""
     cycle_s: tuple[float, ...]
-    """Wall time of every planning cycle (perception, ``plan``, gap choice) [s]."""
+    """Wall time of every planning cycle [s]: perception, ``plan``, gap choice and the chosen
+    trajectory as the Cartesian path the ego tracks (``PlannedPath``)."""
     status: str
     """"goal" (a state is in the goal region), "collision" (a perceived vehicle overlaps the
     ego: the run stops) or "max_seconds"."""
@@ -374,8 +375,8 @@ def drive(
                 lat_accel = float(np.interp(k * dt - plan_start, trajectory.t, trajectory.lat_accel))
             now = (centre, float(x[4]), float(x[3]), accel, lat_accel)
             ego, objects = observe(table, route, k, now, params, config.sensor_range)
-            call_start = time.perf_counter()
             threatened = rear_threat(ego, objects, route.road.lane_of(ego.d))
+            call_start = time.perf_counter()
             result = _plan(escape if threatened else planner, ego, objects, previous)
             plans_s.append(time.perf_counter() - call_start)
             if result is None:  # a recorded vehicle drove into the ego
@@ -384,12 +385,14 @@ def drive(
                 break
             choice = chooser(result)
             trajectory = result.fallback if choice is None else result.trajectory_to(choice)
+            plan_start = k * dt
+            path = PlannedPath.from_trajectory(
+                trajectory, route.reference, plan_start, params.rear, route.projection
+            )
             cycles.append(time.perf_counter() - start)
             previous = choice
             if config.keep_plans:
                 plans.append((k, result, choice))
-            plan_start = k * dt
-            path = PlannedPath.from_trajectory(trajectory, route.reference, plan_start, params.rear)
         assert path is not None
         speed = None
         if trajectory is not None and not trajectory.is_fallback:

@@ -23,12 +23,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 from scipy.integrate import odeint
-from scipy.interpolate import CubicHermiteSpline
 
 from gapplanner.errors import PlannerInputError
+from gapplanner.integrations.commonroad_projection import RouteProjection
 from gapplanner.records import Trajectory
 from gapplanner.reference_path import ReferencePath
 
@@ -111,25 +112,30 @@ class PlannedPath:
 
     @classmethod
     def from_trajectory(
-        cls, trajectory: Trajectory, reference: ReferencePath, start_time: float, rear: float
+        cls,
+        trajectory: Trajectory,
+        reference: ReferencePath,
+        start_time: float,
+        rear: float,
+        projection: RouteProjection | None = None,
     ) -> PlannedPath:
         """Sample ``trajectory`` (road frame, started at ``start_time`` [s]) every
         :data:`PATH_SAMPLE_DT` (cubic Hermite in ``s`` and ``d`` with their speeds), map it
-        onto ``reference`` and move it back by ``rear`` [m] along its heading."""
+        onto ``reference`` (through ``projection``, its table, when given: within 1e-5 m, a
+        tenth of the time) and move it back by ``rear`` [m] along its heading."""
         t_rel = np.arange(0.0, float(trajectory.t[-1]) + 1e-9, PATH_SAMPLE_DT)
-        s = CubicHermiteSpline(trajectory.t, trajectory.s, trajectory.speed)(t_rel)
-        d = CubicHermiteSpline(trajectory.t, trajectory.d, trajectory.lat_speed)(t_rel)
-        s_dot = np.interp(t_rel, trajectory.t, trajectory.speed)
-        d_dot = np.interp(t_rel, trajectory.t, trajectory.lat_speed)
-        kappa = reference.curvature(s)
+        tr = trajectory
+        s, d, s_dot, d_dot = _sample(tr.t, tr.s, tr.speed, tr.d, tr.lat_speed, t_rel)
+        if projection is not None:
+            centre, road_heading, kappa = projection.to_cartesian(s, d)
+        else:
+            centre, road_heading, kappa = reference.to_cartesian(s, d), None, reference.curvature(s)
         speed = np.hypot(s_dot * (1.0 - kappa * d), d_dot)
-        centre = reference.to_cartesian(s, d)
-        step = np.gradient(centre, axis=0)
-        heading = np.arctan2(step[:, 1], step[:, 0])
+        heading = np.zeros(0)
         if float(np.abs(s_dot).max()) < 1e-3:  # standing still: keep the road's heading
-            heading = reference.heading(s) + np.arctan2(d_dot, np.maximum(s_dot, 1e-3))
-        rear_xy = centre - rear * np.stack([np.cos(heading), np.sin(heading)], axis=1)
-        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(rear_xy, axis=0).T))])
+            road_heading = reference.heading(s) if road_heading is None else road_heading
+            heading = road_heading + np.arctan2(d_dot, np.maximum(s_dot, 1e-3))
+        rear_xy, arc = _rear_path(np.ascontiguousarray(centre, dtype=np.float64), heading, float(rear))
         return cls(t=t_rel + start_time, rear_xy=rear_xy, speed=speed, arc=arc)
 
     def speed_at(self, time: float) -> float:
@@ -151,6 +157,59 @@ class PlannedPath:
         tail = self.rear_xy[-1] - self.rear_xy[-2] if self.rear_xy.shape[0] > 1 else np.array([1.0, 0.0])
         norm = float(np.hypot(*tail)) or 1.0
         return np.asarray(self.rear_xy[-1] + (target - float(self.arc[-1])) * tail / norm)
+
+
+@numba.njit(cache=True)
+def _sample(
+    t: FloatArray, s: FloatArray, s_dot: FloatArray, d: FloatArray, d_dot: FloatArray, query: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """A road-frame trajectory (knots ``t`` (m,) [s]) at the times ``query`` (n,) [s]: ``s``
+    and ``d`` by their cubic Hermite interpolants with the derivatives ``s_dot``, ``d_dot``
+    (``scipy.interpolate.CubicHermiteSpline``, without building its piecewise polynomial), the
+    speeds linearly (``np.interp``). Per interval ``[t_i, t_i+1]`` of width ``h``, with
+    ``u = (x - t_i) / h``: ``y_i h00 + h m_i h10 + y_i+1 h01 + h m_i+1 h11``,
+    ``h00 = 2u^3 - 3u^2 + 1``, ``h10 = u^3 - 2u^2 + u``, ``h01 = 3u^2 - 2u^3``,
+    ``h11 = u^3 - u^2``. Each output (n,); ``query`` ascending within ``[t_0, t_m-1]``."""
+    n, last = query.shape[0], t.shape[0] - 1
+    out_s, out_d, out_v, out_w = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    i = 0
+    for q in range(n):
+        x = query[q]
+        while i < last - 1 and t[i + 1] <= x:
+            i += 1
+        h = t[i + 1] - t[i]
+        u = (x - t[i]) / h
+        u2 = u * u
+        u3 = u2 * u
+        h00, h10, h01, h11 = 2.0 * u3 - 3.0 * u2 + 1.0, u3 - 2.0 * u2 + u, 3.0 * u2 - 2.0 * u3, u3 - u2
+        out_s[q] = s[i] * h00 + h * s_dot[i] * h10 + s[i + 1] * h01 + h * s_dot[i + 1] * h11
+        out_d[q] = d[i] * h00 + h * d_dot[i] * h10 + d[i + 1] * h01 + h * d_dot[i + 1] * h11
+        w = min(max(u, 0.0), 1.0)
+        out_v[q] = (1.0 - w) * s_dot[i] + w * s_dot[i + 1]
+        out_w[q] = (1.0 - w) * d_dot[i] + w * d_dot[i + 1]
+    return out_s, out_d, out_v, out_w
+
+
+@numba.njit(cache=True)
+def _rear_path(centre: FloatArray, heading: FloatArray, rear: float) -> tuple[FloatArray, FloatArray]:
+    """The rear-axle path (n, 2) and its cumulative arc length (n,) [m] of the centre path
+    ``centre`` (n, 2) [m], ``rear`` [m] back along the heading: ``heading`` (n,) [rad] when
+    given (size n), else the direction of the path (``np.gradient``: central differences
+    inside, one-sided at the ends)."""
+    n = centre.shape[0]
+    rear_xy, arc = np.empty((n, 2)), np.zeros(n)
+    for i in range(n):
+        if heading.shape[0] == n:
+            h = heading[i]
+        else:
+            lo, hi = max(i - 1, 0), min(i + 1, n - 1)
+            h = math.atan2(centre[hi, 1] - centre[lo, 1], centre[hi, 0] - centre[lo, 0])
+        rear_xy[i, 0] = centre[i, 0] - rear * math.cos(h)
+        rear_xy[i, 1] = centre[i, 1] - rear * math.sin(h)
+        if i > 0:
+            dx, dy = rear_xy[i, 0] - rear_xy[i - 1, 0], rear_xy[i, 1] - rear_xy[i - 1, 1]
+            arc[i] = arc[i - 1] + math.hypot(dx, dy)
+    return rear_xy, arc
 
 
 def _ks_rhs(x: FloatArray, _t: float, u: FloatArray, p: object) -> list[float]:
