@@ -86,6 +86,11 @@ class TrackerConfig:
     """K: a confirmed track is deleted after K consecutive update calls without a detection."""
     max_coast_time: float = 1.5
     """A confirmed track is also deleted when its last detection is older than this [s]."""
+    lat_speed_significance: float = 2.0
+    """A track's lateral speed reaches the planner only where ``|v_d|`` exceeds this many
+    standard deviations of its estimate (``sqrt(P[3, 3])``), else 0: the estimate's noise on a
+    lane-keeping car, projected over the prediction horizon, would be a phantom cut-in. 0
+    passes every estimate on [-]."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -107,6 +112,10 @@ class TrackerConfig:
         ):
             if getattr(self, name) <= 0.0:
                 raise PlannerConfigError(name, f"must be > 0, got {getattr(self, name)!r}")
+        if self.lat_speed_significance < 0.0:
+            raise PlannerConfigError(
+                "lat_speed_significance", f"must be >= 0, got {self.lat_speed_significance!r}"
+            )
         if not 0.0 < self.gate_probability < 1.0:
             raise PlannerConfigError("gate_probability", f"must lie in (0, 1), got {self.gate_probability!r}")
         for name in ("confirmation_hits", "deletion_misses"):
@@ -239,7 +248,8 @@ class KalmanTracker:
 
     def objects(self) -> tuple[ObjectState, ...]:
         """The confirmed tracks as planner objects, as the last :meth:`update` returned them."""
-        return tuple(self._object(tr) for tr in self._tracks if tr.confirmed)
+        k = self.config.lat_speed_significance
+        return tuple(self._object(tr, k) for tr in self._tracks if tr.confirmed)
 
     def update(self, detections: Sequence[Detection], t: float) -> tuple[ObjectState, ...]:
         """Predict every track to ``t`` [s], associate and fuse ``detections``, manage tracks.
@@ -454,8 +464,13 @@ class KalmanTracker:
         )
 
     @staticmethod
-    def _object(tr: _TrackState) -> ObjectState:
+    def _object(tr: _TrackState, significance: float) -> ObjectState:
+        """The planner object of a confirmed track; its lateral speed gated by ``significance``
+        (:attr:`TrackerConfig.lat_speed_significance`)."""
         x = tr.kf.x
+        lat_speed = float(x[3])
+        if abs(lat_speed) <= significance * math.sqrt(max(float(tr.kf.P[3, 3]), 0.0)):
+            lat_speed = 0.0
         return ObjectState(
             id=tr.id,
             s=float(x[0]),
@@ -463,5 +478,5 @@ class KalmanTracker:
             length=tr.length,
             width=tr.width,
             d=float(x[2]),
-            lat_speed=float(x[3]),
+            lat_speed=lat_speed,
         )

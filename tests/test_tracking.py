@@ -326,3 +326,46 @@ def test_covariance_stays_symmetric_positive_semidefinite(
             assert np.linalg.eigvalsh(P).min() >= -1e-9 * max(1.0, float(np.abs(P).max()))
         assert all(o.speed >= 0.0 for o in out)
         assert len(out) == sum(tr.confirmed for tr in tracker.tracks)
+
+
+def _lateral_run(lat_speed: float, significance: float, seed: int = 0) -> list[float]:
+    """Lateral speeds the planner gets of one car driving at ``lat_speed`` [m/s] under noise."""
+    rng = np.random.default_rng(seed)
+    config = TrackerConfig(
+        position_std=1.0, lateral_std=0.2, speed_std=0.6, lat_speed_significance=significance
+    )
+    tracker = KalmanTracker(config)
+    out: list[float] = []
+    for k in range(100):
+        t = 0.1 * k
+        det = Detection(
+            s=20.0 + 25.0 * t + rng.normal(0.0, 1.0),
+            d=5.25 + lat_speed * t + rng.normal(0.0, 0.2),
+            speed=25.0 + rng.normal(0.0, 0.6),
+            sensor_id="car",
+        )
+        objs = tracker.update([det], t=t)
+        if objs and k >= 30:
+            out.append(objs[0].lat_speed)
+    return out
+
+
+def test_a_lane_keepers_lateral_speed_noise_is_not_passed_on() -> None:
+    """The estimate's noise is gated to 0 (no phantom cut-in); without the gate it is not 0."""
+    gated = _lateral_run(0.0, significance=2.0)
+    raw = _lateral_run(0.0, significance=0.0)
+    assert len(gated) == len(raw) == 70
+    assert sum(v == 0.0 for v in gated) >= 0.9 * len(gated)
+    assert all(v != 0.0 for v in raw)
+
+
+def test_a_lane_change_still_reaches_the_planner() -> None:
+    """A real lateral motion (1 m/s, a 3.5-s lane change) is far beyond the gate."""
+    speeds = _lateral_run(1.0, significance=2.0)
+    assert all(v > 0.5 for v in speeds[10:])
+    assert abs(float(np.mean(speeds[10:])) - 1.0) < 0.2
+
+
+def test_lat_speed_significance_is_validated() -> None:
+    with pytest.raises(PlannerConfigError, match="lat_speed_significance"):
+        TrackerConfig(lat_speed_significance=-1.0)
