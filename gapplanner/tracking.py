@@ -86,7 +86,7 @@ class TrackerConfig:
     """K: a confirmed track is deleted after K consecutive update calls without a detection."""
     max_coast_time: float = 1.5
     """A confirmed track is also deleted when its last detection is older than this [s]."""
-    lat_speed_significance: float = 2.0
+    lat_speed_significance: float = 4.0
     """A track's lateral speed reaches the planner only where ``|v_d|`` exceeds this many
     standard deviations of its estimate (``sqrt(P[3, 3])``), else 0: the estimate's noise on a
     lane-keeping car, projected over the prediction horizon, would be a phantom cut-in. 0

@@ -352,7 +352,7 @@ def _lateral_run(lat_speed: float, significance: float, seed: int = 0) -> list[f
 
 def test_a_lane_keepers_lateral_speed_noise_is_not_passed_on() -> None:
     """The estimate's noise is gated to 0 (no phantom cut-in); without the gate it is not 0."""
-    gated = _lateral_run(0.0, significance=2.0)
+    gated = _lateral_run(0.0, significance=TrackerConfig().lat_speed_significance)
     raw = _lateral_run(0.0, significance=0.0)
     assert len(gated) == len(raw) == 70
     assert sum(v == 0.0 for v in gated) >= 0.9 * len(gated)
@@ -361,7 +361,7 @@ def test_a_lane_keepers_lateral_speed_noise_is_not_passed_on() -> None:
 
 def test_a_lane_change_still_reaches_the_planner() -> None:
     """A real lateral motion (1 m/s, a 3.5-s lane change) is far beyond the gate."""
-    speeds = _lateral_run(1.0, significance=2.0)
+    speeds = _lateral_run(1.0, significance=TrackerConfig().lat_speed_significance)
     assert all(v > 0.5 for v in speeds[10:])
     assert abs(float(np.mean(speeds[10:])) - 1.0) < 0.2
 
