@@ -23,13 +23,20 @@ from gapplanner.integrations.highway_env_episode import (
     run_episode,
     settled_lane,
 )
-from gapplanner.integrations.highway_env_frame import HighwayFrame, ego_state, motion_of, perceive
+from gapplanner.integrations.highway_env_frame import (
+    HighwayFrame,
+    chord_speed,
+    ego_state,
+    motion_of,
+    perceive,
+)
 
 highway_env = pytest.importorskip("highway_env")
 from highway_env.road.road import RoadNetwork  # noqa: E402
 from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 
 from gapplanner.integrations.highway_env import (  # noqa: E402
+    HighwayDriverConfig,
     PlannerDriver,
     greedy_gap,
     install_idm_ego,
@@ -309,3 +316,99 @@ def test_a_stopped_ego_backs_off_a_leader_reversing_into_it() -> None:
     other.speed = 0.0
     driver.act(env)
     assert driver.stats.reverse_steps == 1  # a leader at rest: the plan drives again
+
+
+# -- hard-braking leaders (dense seed 77) -------------------------------------------------------
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.floats(0.0, 40.0),
+    st.floats(-8.0, -0.01),
+    st.floats(0.5, 10.0),
+    st.floats(0.0, 1.0),
+)
+def test_the_chord_speed_never_puts_a_braking_vehicle_ahead_of_its_path(
+    speed: float, accel: float, horizon: float, fraction: float
+) -> None:
+    """At the chord speed a constant-speed prediction is behind the braking vehicle (``v t +
+    a t^2 / 2`` until it stops) at every time of the horizon and meets it at the end."""
+    v_eff = chord_speed(speed, accel, horizon)
+
+    def path(t: float) -> float:
+        stop = speed / -accel
+        return speed * min(t, stop) + 0.5 * accel * min(t, stop) ** 2
+
+    t = fraction * horizon
+    assert 0.0 <= v_eff <= speed
+    assert v_eff * t <= path(t) + 1e-9
+    assert v_eff * horizon == pytest.approx(path(horizon), abs=1e-9)
+
+
+def test_chord_speed_of_dense_seed_77s_leader() -> None:
+    """23.12 m/s at -6 m/s^2 stops after 3.85 s and 44.5 m: 7.42 m/s over the 6 s horizon."""
+    assert chord_speed(23.12, -6.0, 6.0) == pytest.approx(23.12**2 / 12.0 / 6.0)
+    assert chord_speed(20.0, -1.0, 6.0) == pytest.approx(20.0 - 3.0)  # still moving at 6 s
+    assert chord_speed(20.0, 0.5, 6.0) == 20.0
+
+
+def test_perceive_predicts_hard_braking_vehicles_ahead_by_their_chord_speed() -> None:
+    frame = HighwayFrame(n_lanes=3)
+    ego = fake_vehicle(100.0, 4.0)
+    braking_ahead = fake_vehicle(140.0, 4.0, speed=23.0)
+    braking_ahead.action["acceleration"] = -6.0
+    mild_ahead = fake_vehicle(160.0, 0.0, speed=23.0)
+    mild_ahead.action["acceleration"] = -0.5
+    braking_behind = fake_vehicle(60.0, 4.0, speed=30.0)
+    braking_behind.action["acceleration"] = -6.0
+    cars = [ego, braking_ahead, mild_ahead, braking_behind]
+    _, plain = perceive(cars, ego, frame, 150.0)
+    assert [o.speed for o in plain] == pytest.approx([23.0, 30.0, 23.0])  # sorted by distance
+    _, seen = perceive(cars, ego, frame, 150.0, braking_threshold=1.0, horizon=6.0)
+    speeds = {o.id: o.speed for o in seen}
+    assert speeds["v1"] == pytest.approx(chord_speed(23.0, -6.0, 6.0))
+    assert speeds["v2"] == pytest.approx(23.0)  # braking below the threshold
+    assert speeds["v3"] == pytest.approx(30.0)  # behind the ego: its present speed
+    with pytest.raises(PlannerConfigError):
+        HighwayDriverConfig(braking_threshold=0.0)
+
+
+def _leader_braking_to_a_stop(config: HighwayDriverConfig) -> tuple[bool, float]:
+    """Dense seed 77's situation on one lane: the ego at 25 m/s, 47 m (bumpers) behind a car at
+    23.1 m/s that brakes at 6 m/s^2 (HighwayEnv's ``IDMVehicle.ACC_MAX``) to a standstill.
+    Returns (crashed, smallest bumper gap [m])."""
+    env = make_env(vehicles_count=1, duration=8.0, lanes_count=1)
+    env.reset(seed=0)
+    u = env.unwrapped
+    ego = u.vehicle
+    ego.speed = 25.0
+    leader = next(v for v in u.road.vehicles if v is not ego)
+    leader.position = ego.position + np.array([52.0, 0.0])
+    leader.heading, leader.lane_index, leader.speed = ego.heading, ego.lane_index, 23.1
+    dt = 1.0 / u.config["simulation_frequency"]
+
+    def brake(action: object = None) -> None:
+        leader.action = {"steering": 0.0, "acceleration": -min(6.0, max(float(leader.speed), 0.0) / dt)}
+
+    leader.act = brake
+    driver = PlannerDriver(config)
+    driver.reset(env)
+    smallest = math.inf
+    while True:
+        _, _, terminated, truncated, info = env.step(driver.act(env))
+        smallest = min(smallest, float(leader.position[0] - ego.position[0]) - 5.0)
+        if info["crashed"] or terminated or truncated:
+            break
+    env.close()
+    return bool(info["crashed"]), smallest
+
+
+def test_the_ego_stops_behind_a_leader_braking_hard_to_a_standstill() -> None:
+    """The cause of dense seed 77's rear-end collision, constructed: predicted at its present
+    speed, the braking leader looks 95 m further on after 6 s than where it stops, the ego
+    brakes a second too late and hits it after 4.3 s; predicted at its chord speed, the ego
+    stops behind it."""
+    crashed, smallest = _leader_braking_to_a_stop(HighwayDriverConfig())
+    assert not crashed and smallest > 2.0
+    crashed, _ = _leader_braking_to_a_stop(HighwayDriverConfig(braking_threshold=math.inf))
+    assert crashed

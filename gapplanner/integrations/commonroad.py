@@ -170,7 +170,11 @@ class DrivenRun:
 
 
 def _mean_speed(trajectory: Trajectory | None) -> float:
-    return -math.inf if trajectory is None else float(np.mean(trajectory.speed))
+    """Mean of the trajectory's speed samples [m/s]; -inf without one."""
+    if trajectory is None:
+        return -math.inf
+    speed = trajectory.speed
+    return float(speed.sum()) / speed.size
 
 
 @dataclass
@@ -189,9 +193,9 @@ class GreedySelector:
             self.previous = None
             return None
         in_goal = [g for g in reachable if g.gap.lane in self.goal_lanes]
-        pool = in_goal or reachable
-        best = max(_mean_speed(g.trajectory) for g in pool)
-        ties = [g for g in pool if _mean_speed(g.trajectory) >= best - self.tie_tolerance]
+        scored = [(_mean_speed(g.trajectory), g) for g in in_goal or reachable]
+        best = max(score for score, _ in scored)
+        ties = [g for score, g in scored if score >= best - self.tie_tolerance]
         ties.sort(key=lambda g: (g.gap.id != self.previous, g.gap.lane != result.ego_lane))
         self.previous = ties[0].gap.id
         return self.previous
