@@ -266,13 +266,28 @@ def prepare(
         aux[AUX_TTC, j] = np.inf
         aux[AUX_THW, j] = np.inf
         shortcut[j] = aux[AUX_VIOL, j] <= par[P_SHORTCUT]
-    to_solve = np.nonzero(~shortcut)[0]
-    n_short = live - to_solve.shape[0]
-    ints[3 * C + 1] = n_short
+    # Order: the shortcut rows ascending, then the others by lower bound (a stable insertion
+    # sort: a cycle has a few dozen candidates).
     order = np.empty(live, dtype=np.int64)
-    order[:n_short] = np.nonzero(shortcut)[0]
-    order[n_short:] = to_solve[np.argsort(aux[AUX_BOUND][to_solve], kind="mergesort")]
-    provisional = np.full(n_gaps, np.inf)
+    n_short = 0
+    for j in range(live):
+        if shortcut[j]:
+            order[n_short] = j
+            n_short += 1
+    q = n_short
+    for j in range(live):
+        if not shortcut[j]:
+            b = aux[AUX_BOUND, j]
+            pos = q
+            while pos > n_short and aux[AUX_BOUND, order[pos - 1]] > b:
+                order[pos] = order[pos - 1]
+                pos -= 1
+            order[pos] = j
+            q += 1
+    ints[3 * C + 1] = n_short
+    provisional = np.empty(n_gaps)
+    for g in range(n_gaps):
+        provisional[g] = np.inf
     for j in range(live):
         if shortcut[j]:
             g = gap_index[rows[j]]

@@ -100,17 +100,12 @@ def candidate_bounds(
     C = c_gap.shape[0]
     rows = np.empty((4, C, n))
     s_target = np.empty(C)
-    masks = np.zeros((3, C, n), dtype=np.bool_)
-    role_rows = np.empty((3, C), dtype=np.int64)
     applies = np.zeros(3, dtype=np.bool_)
     for c in range(C):
         p_i = c_prof[c]
         keep = p_i == 0
         lead = g_lead[c_gap[c]]
         fol = g_fol[c_gap[c]]
-        role_rows[0, c] = cur_leader
-        role_rows[1, c] = lead
-        role_rows[2, c] = fol
         s_target[c] = target[c_gap[c]]
         for k in range(n):
             m_tgt = keep or occupies[p_i, c_lane[c], k + 1]
@@ -124,21 +119,34 @@ def candidate_bounds(
             rows[2, c, k] = tu if tu <= tu2 else tu2
             rows[1, c, k] = bounds[1, fol, k] if m_fol else -np.inf
             rows[3, c, k] = bounds[3, fol, k] if m_fol else -np.inf
-            masks[0, c, k] = m_cur and cur_leader != m
-            masks[1, c, k] = m_tgt and lead != m
-            masks[2, c, k] = m_fol and fol != m
-            for r in range(3):
-                applies[r] = applies[r] or masks[r, c, k]
+            applies[0] = applies[0] or (m_cur and cur_leader != m)
+            applies[1] = applies[1] or (m_tgt and lead != m)
+            applies[2] = applies[2] or (m_fol and fol != m)
+    # The roles that apply somewhere, in the order (current-lane leader, target leader, target
+    # follower), and where each applies (the masks again, now into their stacked rows).
     n_roles = 0
     for r in range(3):
         n_roles += 1 if applies[r] else 0
     roles = np.empty((n_roles, C), dtype=np.int64)
-    mask = np.empty((n_roles, C, n), dtype=np.bool_)
-    q = 0
-    for r in range(3):
-        if applies[r]:
-            roles[q] = role_rows[r]
-            mask[q] = masks[r]
+    mask = np.zeros((n_roles, C, n), dtype=np.bool_)
+    for c in range(C):
+        p_i = c_prof[c]
+        keep = p_i == 0
+        who = (cur_leader, g_lead[c_gap[c]], g_fol[c_gap[c]])
+        q = 0
+        for r in range(3):
+            if not applies[r]:
+                continue
+            roles[q, c] = who[r]
+            for k in range(n):
+                m_tgt = keep or occupies[p_i, c_lane[c], k + 1]
+                if r == 0:
+                    on = (not keep) and occupies[p_i, ego_lane, k + 1]
+                elif r == 1:
+                    on = m_tgt
+                else:
+                    on = (not keep) and m_tgt
+                mask[q, c, k] = on and who[r] != m
             q += 1
     return pred, vl, rows, s_target, roles, mask, not applies[2]
 

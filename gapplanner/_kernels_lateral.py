@@ -95,7 +95,11 @@ def outside_reach(
     return False
 
 
-@_jit
+_PAIRWISE_SIGNATURE = "float64(float64[::1], int64, int64)"
+"""One signature of the pairwise sums (typed eagerly: one compilation, recursion typed at once)."""
+
+
+@numba.njit(_PAIRWISE_SIGNATURE, cache=True, nogil=True)
 def _pairwise_block(a: FloatArray, lo: int, hi: int) -> float:
     """numpy's pairwise sum of ``a[lo:hi]``, ``hi - lo <= 128``."""
     n = hi - lo
@@ -125,47 +129,21 @@ def _pairwise_block(a: FloatArray, lo: int, hi: int) -> float:
     return res
 
 
+@numba.njit(_PAIRWISE_SIGNATURE, cache=True, nogil=True)
+def _pairwise(a: FloatArray, lo: int, hi: int) -> float:
+    """numpy's pairwise sum of ``a[lo:hi]``: blocks of at most 128, else the two halves (split at
+    half the length rounded down to a multiple of 8)."""
+    if hi - lo <= 128:
+        return _pairwise_block(a, lo, hi)
+    half = (hi - lo) // 2
+    half -= half % 8
+    return _pairwise(a, lo, lo + half) + _pairwise(a, lo + half, hi)
+
+
 @_jit
 def pairwise_sum(a: FloatArray) -> float:
-    """``np.add.reduce(a)`` of a contiguous (n,) array in numpy's order (pairwise summation:
-    blocks of at most 128 summed with eight partial sums, halves of longer ranges added)."""
-    n = a.shape[0]
-    if n <= 128:
-        return _pairwise_block(a, 0, n)
-    # Longer: numpy splits at n / 2 rounded down to a multiple of 8, recursively (an explicit
-    # stack of ranges; each block's sum is added in the order of the recursion).
-    stack_lo = np.empty(64, dtype=np.int64)
-    stack_hi = np.empty(64, dtype=np.int64)
-    partial = np.empty(64)
-    state = np.zeros(64, dtype=np.int64)
-    stack_lo[0], stack_hi[0], top = 0, n, 0
-    result = 0.0
-    while top >= 0:
-        lo, hi = stack_lo[top], stack_hi[top]
-        if hi - lo <= 128:
-            value = _pairwise_block(a, lo, hi)
-            top -= 1
-            while top >= 0:
-                if state[top] == 0:  # left half done: keep it, do the right half
-                    partial[top] = value
-                    state[top] = 1
-                    half = (stack_hi[top] - stack_lo[top]) // 2
-                    half -= half % 8
-                    stack_lo[top + 1], stack_hi[top + 1] = stack_lo[top] + half, stack_hi[top]
-                    top += 1
-                    break
-                value = partial[top] + value  # both halves done
-                state[top] = 0
-                top -= 1
-            if top < 0:
-                result = value
-        else:
-            half = (hi - lo) // 2
-            half -= half % 8
-            state[top] = 0
-            stack_lo[top + 1], stack_hi[top + 1] = lo, lo + half
-            top += 1
-    return result
+    """``np.add.reduce(a)`` of a contiguous (n,) array in numpy's order (pairwise summation)."""
+    return _pairwise(a, 0, a.shape[0])
 
 
 @_jit
@@ -252,7 +230,7 @@ def profile_rows(
             e = states[p, k + 1] - tgt[p]
             sq[k] = e * e
         cost[0, p] = par[L_W_JERK] * uu
-        cost[1, p] = par[L_W_LANE] * pairwise_sum(sq)
+        cost[1, p] = par[L_W_LANE] * _pairwise(sq, 0, n)
         cost[2, p] = cost[0, p] + cost[1, p]
         if good:
             for j in range(n_lanes):
