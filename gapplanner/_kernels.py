@@ -162,8 +162,9 @@ def prepare(
             :func:`nonzero_stop`); par: :func:`lon_parameters`.
 
     Returns:
-        ``ints`` (3C + 2,): [verdict (C,) | pre-checked infeasible (C,) (0/1) | rows (L,), unused
-        to 3C | L | S]; ``sva`` (L, 4N); ``aux`` (AUX_ROWS, L) (ttc, thw and cost ``inf``);
+        ``ints`` (3C + 3,): [verdict (C,) | pre-checked infeasible (C,) (0/1) | rows (L,), unused
+        to 3C | L | S | how many of the pre-checked have a valid lateral profile]; ``sva``
+        (L, 4N); ``aux`` (AUX_ROWS, L) (ttc, thw and cost ``inf``);
         ``order`` (L,): the ``S`` rows the unconstrained minimiser decides (its violation at most
         the shortcut tolerance), ascending, then the others by lower bound (stable);
         ``provisional`` (G,): each gap's smallest lower bound of a shortcut row (``inf`` where
@@ -192,7 +193,8 @@ def prepare(
         c_smax[k] = s0 + v0 * t + a_hi * half
         c_vmin[k] = max(v0 + a_lo * t, 0.0)
         c_vmax[k] = min(v0 + a_hi * t, vmax)
-    ints = np.empty(3 * C + 2, dtype=np.int64)
+    ints = np.empty(3 * C + 3, dtype=np.int64)
+    n_prechecked = 0
     live = 0
     for c in range(C):
         code = OK if prof_ok[profile_index[c]] else LATERAL
@@ -221,10 +223,13 @@ def prepare(
                     break
         ints[c] = code
         ints[C + c] = 1 if impossible else 0
+        if impossible and code != LATERAL:  # (LATERAL is final: no later step sets or clears it)
+            n_prechecked += 1
         if code == OK:
             ints[2 * C + live] = c
             live += 1
     ints[3 * C] = live
+    ints[3 * C + 2] = n_prechecked
     rows = ints[2 * C : 2 * C + live]
     # Unconstrained minimisers u* = x_unc @ p (rank 1 in s_target) and their numbers.
     p = (s0, v0, a0, par[P_V_DES], 0.0)

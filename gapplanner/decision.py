@@ -11,7 +11,7 @@ passing candidate is its best trajectory.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -23,7 +23,6 @@ from gapplanner.checks import (
     COLLISION,
     CURVATURE,
     INFEASIBLE,
-    LATERAL,
     OK,
     PRECHECK_MARGIN,
     REASONS,
@@ -42,14 +41,11 @@ INFEASIBLE_STATUS = frozenset({"infeasible", "primal infeasible"})
 """Solver statuses that mean the candidate's QP has no solution."""
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class _Prepared:
+class _Prepared(NamedTuple):
     """What :func:`kernels.prepare` found for a cycle's ``C`` candidates (``L`` live)."""
 
     verdict: IntArray
     """(C,) verdict codes (written by the later steps)."""
-    impossible: IntArray
-    """(C,) 1 where a pre-check proved the candidate infeasible."""
     rows: IntArray
     """(L,) the live candidates."""
     sva: FloatArray
@@ -61,6 +57,8 @@ class _Prepared:
     provisional: FloatArray
     """(G,) smallest lower bound of a shortcut row per gap."""
     n_shortcut: int
+    n_prechecked: int
+    """Candidates with a valid lateral profile that a pre-check proved infeasible."""
 
 
 class CandidateDecider:
@@ -154,7 +152,14 @@ class CandidateDecider:
         )
         live = int(ints[3 * C])
         return _Prepared(
-            ints[:C], ints[C : 2 * C], ints[2 * C : 2 * C + live], sva, aux, order, provisional, int(ints[-1])
+            ints[:C],
+            ints[2 * C : 2 * C + live],
+            sva,
+            aux,
+            order,
+            provisional,
+            int(ints[3 * C + 1]),
+            int(ints[3 * C + 2]),
         )
 
     def _solve(self, cyc: Cycle, c: int) -> QPSolution:
@@ -359,11 +364,10 @@ class CandidateDecider:
         plans = gap_plans(cyc, self._t, rows, best, verdict, sva, prep.aux)
         if not with_stats:
             return plans, n_solves + n_lon_solves, {}
-        impossible = prep.impossible.astype(np.bool_)
         stats = {
             "n_gaps": float(n_gaps),
             "n_candidates": float(C),
-            "n_prechecked_infeasible": float(np.count_nonzero(impossible & (verdict != LATERAL))),
+            "n_prechecked_infeasible": float(prep.n_prechecked),
             "n_shortcut": float(n_short),
             "n_lon_solves": float(n_lon_solves),
             "n_lat_solves": float(n_solves),

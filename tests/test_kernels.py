@@ -100,8 +100,9 @@ def prepared(cyc: Cycle) -> tuple[NDArray[np.int64], FloatArray, FloatArray, NDA
 # ---------------------------------------------------------------------------- stage 4: decide
 
 
-def numpy_prechecks(cyc: Cycle) -> NDArray[np.int64]:
-    """The verdicts after the pre-checks, as :meth:`CandidateDecider.decide` computed them with numpy."""
+def numpy_prechecks(cyc: Cycle) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """The verdicts after the pre-checks and the pre-checked infeasible candidates, as
+    :meth:`CandidateDecider.decide` computed them with numpy."""
     cfg, pr = CONFIG, cyc.problems
     x0 = pr.x0
     t1 = PLANNER._decider._t1
@@ -122,7 +123,8 @@ def numpy_prechecks(cyc: Cycle) -> NDArray[np.int64]:
     if open_rows.size:
         certified = PLANNER._checks.certified_infeasible(x0, pr, open_rows)
         verdict[open_rows[certified]] = kd.INFEASIBLE
-    return verdict
+        impossible[open_rows[certified]] = True
+    return verdict, impossible
 
 
 @SETTINGS
@@ -133,7 +135,10 @@ def test_prepare_matches_the_numpy_formulation(seed: int, n_vehicles: int) -> No
     C = pr.s_target.shape[0]
     ints, sva, aux, order, provisional = prepared(cyc)
     verdict = ints[:C]
-    np.testing.assert_array_equal(verdict, numpy_prechecks(cyc))
+    want_verdict, impossible = numpy_prechecks(cyc)
+    np.testing.assert_array_equal(verdict, want_verdict)
+    np.testing.assert_array_equal(ints[C : 2 * C].astype(np.bool_), impossible)
+    assert int(ints[3 * C + 2]) == np.count_nonzero(impossible & (verdict != kd.LATERAL))
     rows = (verdict == kd.OK).nonzero()[0]
     L = rows.shape[0]
     assert int(ints[3 * C]) == L
@@ -367,7 +372,9 @@ def test_decide_kernels_with_no_candidate() -> None:
         dec._F,
         dec._par,
     )
-    assert ints.tolist() == [0, 0] and sva.shape == (0, 4 * CONFIG.n_steps) and aux.shape == (kd.AUX_ROWS, 0)
+    assert (
+        ints.tolist() == [0, 0, 0] and sva.shape == (0, 4 * CONFIG.n_steps) and aux.shape == (kd.AUX_ROWS, 0)
+    )
     assert order.shape == (0,) and provisional.tolist() == [np.inf, np.inf]
     assert kd.gap_summary(none, none, 3).tolist() == [[0, 0, 0], [0, 0, 0]]
 
