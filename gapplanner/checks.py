@@ -107,7 +107,10 @@ def collision_obstacles(scene: Scene, t: FloatArray, config: PlannerConfig, road
 
 
 class CandidateChecks:
-    """The solver-independent checks of longitudinal candidates (``C`` candidates, knots 1..N).
+    """The solver-independent checks of longitudinal candidates (``C`` candidates, knots 1..N), in
+    numpy: the reference formulation of the planning cycle's compiled kernels
+    (:mod:`gapplanner._kernels`, compared with these methods by ``tests/test_kernels.py``);
+    :meth:`collides` also serves :meth:`gapplanner.planner.Planner.conflicts`.
 
     Args:
         config: the planner parameters.

@@ -19,7 +19,8 @@ per stage:
    best trajectory (the records: :mod:`gapplanner.assembly`).
 
 All constant data (CasADi-exported matrices, bound vectors, the solver set-up) is made in
-``Planner.__init__``; a cycle only does numpy arithmetic and the solver calls it needs.
+``Planner.__init__``; a cycle runs the compiled kernels of the stages (``gapplanner._kernels*``,
+numba, cached on disk) and the solver calls it needs.
 """
 
 from __future__ import annotations
@@ -212,9 +213,9 @@ class Planner:
         one (:func:`~gapplanner.gaps.own_and_chosen_gap`); lateral profiles are planned for that
         gap's lane only (the own gap: keep lane alone,
         :meth:`~gapplanner.candidates.CandidateBuilder.build_keep`) and candidates built for that
-        gap only; no fallback, no statistics. Every per-candidate number is computed row by row
-        (:func:`~gapplanner._numerics.rowwise`, element-wise operations, per-row reductions), and
-        the branch and bound runs per gap, so the result equals
+        gap only; no fallback, no statistics. Every per-candidate and per-profile number is
+        computed from its own row alone (the stages' compiled kernels), and the branch and bound
+        runs per gap, so the result equals
         ``plan(ego, objects, gap_id).plan_for(gap_id)``.
         """
         cfg = self.config
