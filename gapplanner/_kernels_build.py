@@ -29,24 +29,28 @@ def candidate_bounds(
     length: FloatArray,
     used: IntArray,
     t1: FloatArray,
-    g_lead: IntArray,
-    g_fol: IntArray,
+    gap_rows: IntArray,
     cur_leader: int,
-    c_gap: IntArray,
-    c_prof: IntArray,
-    c_lane: IntArray,
+    prof_ok: BoolArray,
+    prof_lane: IntArray,
     ego_lane: int,
     occupies: BoolArray,
     par: FloatArray,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, IntArray, BoolArray, bool]:
-    """The candidates' rows from constant-velocity predictions of the relevant vehicles.
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, IntArray, BoolArray, bool, IntArray, BoolArray]:
+    """The candidates of a cycle and their rows from constant-velocity predictions of the
+    relevant vehicles.
+
+    Candidates, in order: per gap, keep lane (profile 0) for the own gap, nothing for another
+    gap of the ego lane (blocked), every valid lane-change profile to its lane for a gap on a
+    neighbour lane.
 
     Args:
         s, speed, length: (n,) the scene's objects [m, m/s, m].
         used: (m,) scene rows of the relevant vehicles; t1: (N,) knot times [s].
-        g_lead, g_fol: (G,) each gap's leader / relevant follower row (m: none).
-        cur_leader: the current-lane leader's row (m: none).
-        c_gap, c_prof, c_lane: (C,) each candidate's gap, lateral profile and target lane.
+        gap_rows: (G, 4) per gap: lane, 1 for the own gap (else 0), the leader's and the relevant
+            follower's row (-1: none).
+        cur_leader: the current-lane leader's row (-1: none).
+        prof_ok, prof_lane: (P,) each lateral profile's validity and target lane.
         ego_lane: the ego's lane; occupies: (P, n_lanes, N+1) lane occupancy of each profile.
         par: time headway [s], min distance [m], min ttc [s], ttc row margin [m], free-driving
             end position [m], ego length [m] (``B_*``).
@@ -57,8 +61,46 @@ def candidate_bounds(
         ttc_lower]; ``s_target`` (C,): each candidate's gap target point [m]; ``roles`` (R, C)
         and ``mask`` (R, C, N): the roles (current-lane leader, target leader, target follower)
         that apply to some candidate at some knot, the row of each and where it applies;
-        ``open_below``: no follower applies (every ``follow_lower``, ``ttc_lower`` is ``-inf``).
+        ``open_below``: no follower applies (every ``follow_lower``, ``ttc_lower`` is ``-inf``);
+        ``cands`` (2, C): each candidate's gap and lateral profile; ``blocked`` (G,).
     """
+    m = used.shape[0]
+    n_g = gap_rows.shape[0]
+    n_p = prof_ok.shape[0]
+    g_lead = np.empty(n_g, dtype=np.int64)
+    g_fol = np.empty(n_g, dtype=np.int64)
+    blocked = np.zeros(n_g, dtype=np.bool_)
+    n_c = 0
+    for g in range(n_g):
+        g_lead[g] = m if gap_rows[g, 2] < 0 else gap_rows[g, 2]
+        g_fol[g] = m if gap_rows[g, 3] < 0 else gap_rows[g, 3]
+        if gap_rows[g, 0] == ego_lane:
+            if gap_rows[g, 1]:
+                n_c += 1
+            else:
+                blocked[g] = True
+        else:
+            for p_i in range(1, n_p):
+                if prof_ok[p_i] and prof_lane[p_i] == gap_rows[g, 0]:
+                    n_c += 1
+    cands = np.empty((2, n_c), dtype=np.int64)
+    q = 0
+    for g in range(n_g):
+        if gap_rows[g, 0] == ego_lane:
+            if gap_rows[g, 1]:
+                cands[0, q] = g
+                cands[1, q] = 0
+                q += 1
+        else:
+            for p_i in range(1, n_p):
+                if prof_ok[p_i] and prof_lane[p_i] == gap_rows[g, 0]:
+                    cands[0, q] = g
+                    cands[1, q] = p_i
+                    q += 1
+    c_gap = cands[0]
+    c_prof = cands[1]
+    if cur_leader < 0:
+        cur_leader = m
     m = used.shape[0]
     n = t1.shape[0]
     h, d0, T = par[B_HEADWAY], par[B_MIN_DISTANCE], par[B_MIN_TTC]
@@ -89,7 +131,6 @@ def candidate_bounds(
                 bounds[2, i, k] = np.inf
                 bounds[3, i, k] = -np.inf
     # Gap target point at T: the free-driving end clipped into [follower bound, leader bound - h v].
-    n_g = g_lead.shape[0]
     target = np.empty(n_g)
     for g in range(n_g):
         lo_T = bounds[1, g_fol[g], n - 1]
@@ -108,7 +149,7 @@ def candidate_bounds(
         fol = g_fol[c_gap[c]]
         s_target[c] = target[c_gap[c]]
         for k in range(n):
-            m_tgt = keep or occupies[p_i, c_lane[c], k + 1]
+            m_tgt = keep or occupies[p_i, gap_rows[c_gap[c], 0], k + 1]
             m_fol = (not keep) and m_tgt
             m_cur = (not keep) and occupies[p_i, ego_lane, k + 1]
             up = bounds[0, cur_leader, k] if m_cur else np.inf
@@ -139,7 +180,7 @@ def candidate_bounds(
                 continue
             roles[q, c] = who[r]
             for k in range(n):
-                m_tgt = keep or occupies[p_i, c_lane[c], k + 1]
+                m_tgt = keep or occupies[p_i, gap_rows[c_gap[c], 0], k + 1]
                 if r == 0:
                     on = (not keep) and occupies[p_i, ego_lane, k + 1]
                 elif r == 1:
@@ -148,7 +189,7 @@ def candidate_bounds(
                     on = (not keep) and m_tgt
                 mask[q, c, k] = on and who[r] != m
             q += 1
-    return pred, vl, rows, s_target, roles, mask, not applies[2]
+    return pred, vl, rows, s_target, roles, mask, not applies[2], cands, blocked
 
 
 @_jit

@@ -129,14 +129,6 @@ class CandidateBuilder:
         ego_lane = scene.ego_lane
         lanes = sorted({g.lane for g in gaps if g.lane != ego_lane})
         profiles = self._lateral.profiles(ego, ego_lane, lanes)
-        occ_all = profiles.occupies
-        # A lane change without a valid lateral profile gets no candidate (its gap reports
-        # "lateral" when no other manoeuvre is left; any other verdict ranks above it anyway).
-        lane_profiles: dict[int, list[int]] = {}
-        for i, (ok, lane) in enumerate(zip(profiles.ok.tolist(), profiles.target_lane, strict=True)):
-            if ok and i:
-                lane_profiles.setdefault(lane, []).append(i)
-
         # Only the vehicles bounding a gap (and the current-lane leader) are ever relevant: they
         # get compact rows 0..m-1 (first come, first served); row m is the "no vehicle" sentinel.
         slot: dict[str, int] = {}
@@ -149,39 +141,22 @@ class CandidateBuilder:
                 k = slot[obj.id] = len(slot)
             return k
 
-        # Current-lane leader: the leader of the ego's own gap.
+        # Current-lane leader: the leader of the ego's own gap. Per gap: its lane, whether it is
+        # the own gap (gap identities are unique within a cycle, so it is ``own`` itself), its
+        # leader and its relevant follower (keep lane, the own gap: none, see above).
         cur_leader = row(None if own is None else own.leader)
-        g_lead: list[int] = []
-        g_fol: list[int] = []
-        blocked: list[bool] = []
-        cand_gap: list[int] = []
-        cand_prof: list[int] = []
-        cand_lane: list[int] = []
-        for gi, g in enumerate(gaps):
-            g_lead.append(row(g.leader))
-            # Keep lane (the own gap): the follower is not a relevant vehicle (see build's doc).
-            # (Gap identities are unique within a cycle, so the own gap is ``own`` itself.)
-            g_fol.append(row(None if g is own else g.follower))
-            blocked.append(g.lane == ego_lane and g is not own)
-            if g.lane == ego_lane:
-                if g is own:
-                    cand_gap.append(gi)
-                    cand_prof.append(0)
-                    cand_lane.append(g.lane)
-            else:
-                for pi in lane_profiles.get(g.lane, ()):
-                    cand_gap.append(gi)
-                    cand_prof.append(pi)
-                    cand_lane.append(g.lane)
-        c_gap = np.array(cand_gap, dtype=np.int64)
-        c_prof = np.array(cand_prof, dtype=np.int64)
-        sentinel = len(slot)
+        gap_rows = np.array(
+            [(g.lane, g is own, row(g.leader), row(None if g is own else g.follower)) for g in gaps],
+            dtype=np.int64,
+        ).reshape(len(gaps), 4)
         position = {oid: i for i, oid in enumerate(scene.ids)}
         used = np.array([position[oid] for oid in slot], dtype=np.int64)
 
-        # Constant-velocity predictions on knots 1..N and the bounds they imply, per relevant
-        # vehicle: leader s + h v, follower s, and the ttc rows on s_k + T v_k (ttc >= T is
-        # linear; tightened by a micrometre against rounding); the gap target point at T, the
+        # The candidates (a lane change without a valid lateral profile gets none: its gap
+        # reports "lateral" when no other manoeuvre is left; any other verdict ranks above it),
+        # the constant-velocity predictions on knots 1..N and the bounds they imply, per
+        # relevant vehicle: leader s + h v, follower s, and the ttc rows on s_k + T v_k (ttc >= T
+        # is linear; tightened by a micrometre against rounding); the gap target point at T, the
         # free-driving end position clipped into the gap's safe interval [follower bound,
         # leader bound - h * v_leader] (the own gap has no relevant follower: its rear end is
         # open); per candidate the rows of its relevant vehicles where they apply and the
@@ -189,22 +164,23 @@ class CandidateBuilder:
         p_base = np.array([ego.s, ego.speed, ego.accel, cfg.desired_speed, 0.0])
         free_T = float(lon.free_end @ p_base)
         par = np.array([cfg.time_headway, cfg.min_distance, cfg.min_ttc, ROW_MARGIN, free_T, ego.length])
-        pred, speed_length, bounds, s_target, role_idx, role_mask, open_below = kernels.candidate_bounds(
-            scene.s,
-            scene.speed,
-            scene.length,
-            used,
-            self._t1,
-            np.array([sentinel if r < 0 else r for r in g_lead], dtype=np.int64),
-            np.array([sentinel if r < 0 else r for r in g_fol], dtype=np.int64),
-            sentinel if cur_leader < 0 else cur_leader,
-            c_gap,
-            c_prof,
-            np.array(cand_lane, dtype=np.int64),
-            ego_lane,
-            occ_all,
-            par,
+        pred, speed_length, bounds, s_target, role_idx, role_mask, open_below, cands, blocked = (
+            kernels.candidate_bounds(
+                scene.s,
+                scene.speed,
+                scene.length,
+                used,
+                self._t1,
+                gap_rows,
+                cur_leader,
+                profiles.ok,
+                np.array(profiles.target_lane, dtype=np.int64),
+                ego_lane,
+                profiles.occupies,
+                par,
+            )
         )
+        c_gap, c_prof = cands[0], cands[1]
         problems = LongitudinalProblems(
             x0=np.array([ego.s, ego.speed, ego.accel], dtype=np.float64),
             v_des=cfg.desired_speed,
@@ -223,7 +199,7 @@ class CandidateBuilder:
             prof_ok=profiles.ok,
             lat_cost=profiles.cost,
             problems=problems,
-            blocked=np.array(blocked, dtype=np.bool_),
+            blocked=blocked,
             roles=Roles(
                 pred=pred, speed=speed_length[0], length=speed_length[1], index=role_idx, mask=role_mask
             ),

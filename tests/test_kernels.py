@@ -8,6 +8,8 @@ compared to 1e-12 relative (the kernels sum left to right), numpy's pairwise sum
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -567,45 +569,31 @@ def test_candidate_bounds_with_no_vehicle_and_no_candidate() -> None:
     t1 = PLANNER._builder._t1
     none = np.zeros(0, dtype=np.int64)
     par = np.array([1.5, 2.0, 3.0, ROW_MARGIN, 123.0, 5.0])
-    occ = np.zeros((1, 3, n + 1), dtype=np.bool_)
-    pred, sl, rows, s_target, roles, mask, open_below = kb.candidate_bounds(
-        np.zeros(0),
-        np.zeros(0),
-        np.zeros(0),
-        none,
-        t1,
-        np.zeros(1, dtype=np.int64),
-        np.zeros(1, dtype=np.int64),
-        0,
-        none,
-        none,
-        none,
-        1,
-        occ,
-        par,
-    )
+    occ = np.zeros((3, 3, n + 1), dtype=np.bool_)
+    ok = np.array([True, False, True])
+    prof_lane = np.array([1, 0, 0])
+
+    def bounds(gap_rows: list[tuple[int, int, int, int]]) -> tuple[Any, ...]:
+        rows = np.array(gap_rows, dtype=np.int64).reshape(len(gap_rows), 4)
+        out: tuple[Any, ...] = kb.candidate_bounds(
+            np.zeros(0), np.zeros(0), np.zeros(0), none, t1, rows, -1, ok, prof_lane, 1, occ, par
+        )
+        return out
+
+    pred, sl, rows, s_target, roles, mask, open_below, cands, blocked = bounds([])
     assert pred.shape == (1, n) and sl.shape == (2, 1) and rows.shape == (4, 0, n) and s_target.shape == (0,)
     assert roles.shape == (0, 0) and mask.shape == (0, 0, n) and open_below
-    # One candidate (keep lane) of a gap without leader: no bound, the free-driving target point.
-    one = np.zeros(1, dtype=np.int64)
-    pred, sl, rows, s_target, roles, mask, open_below = kb.candidate_bounds(
-        np.zeros(0),
-        np.zeros(0),
-        np.zeros(0),
-        none,
-        t1,
-        one,
-        one,
-        0,
-        one,
-        one,
-        one + 1,
-        1,
-        occ,
-        par,
+    assert cands.shape == (2, 0) and blocked.shape == (0,)
+    # The own gap without a leader (keep lane: no bound, the free-driving target point), another
+    # gap of the ego lane (blocked), a gap on lane 0 (the valid lane change to it, profile 2).
+    pred, sl, rows, s_target, roles, mask, open_below, cands, blocked = bounds(
+        [(1, 1, -1, -1), (1, 0, -1, -1), (0, 0, -1, -1)]
     )
-    assert np.isposinf(rows[0::2]).all() and np.isneginf(rows[1::2]).all() and s_target.tolist() == [123.0]
-    assert roles.shape == (0, 1) and open_below
+    assert cands.tolist() == [[0, 2], [0, 2]] and blocked.tolist() == [False, True, False]
+    assert (
+        np.isposinf(rows[0::2]).all() and np.isneginf(rows[1::2]).all() and s_target.tolist() == [123.0] * 2
+    )
+    assert roles.shape == (0, 2) and open_below
 
 
 def test_obstacles_of_one_vehicle_and_of_none() -> None:
