@@ -25,8 +25,8 @@ OK, LATERAL, INFEASIBLE, SOLVER, CONSTRAINT, THW, TTC, COLLISION, CURVATURE = ra
 # Entries of the parameter vector ``par`` (:func:`lon_parameters`).
 P_MAX_ACCEL, P_MAX_DECEL, P_MAX_SPEED, P_HEADWAY, P_MIN_TTC, P_MIN_THW = range(6)
 P_V_DES, P_W_JERK, P_W_SPEED, P_W_FIT, P_TOL, P_MARGIN, P_SHORTCUT = range(6, 13)
-P_CLEAR_LON, P_CLEAR_LAT = 13, 14
-N_PAR = 15
+P_CLEAR_LON, P_CLEAR_LAT, P_DT = 13, 14, 15
+N_PAR = 16
 
 # Rows of ``aux``.
 AUX_JERK, AUX_SPEED, AUX_FIT, AUX_VIOL, AUX_BOUND, AUX_COST, AUX_TTC, AUX_THW = range(8)
@@ -36,18 +36,22 @@ _jit = numba.njit(cache=True, nogil=True)
 
 
 @_jit
-def _states_row(
-    x0: FloatArray, u: FloatArray, M: FloatArray, M_stop: IntArray, F: FloatArray, out: FloatArray
-) -> None:
-    """``out`` (3N,) = ``F @ x0 + M @ u``: [s | v | a] at knots 1..N of jerks ``u`` (N,); row
-    ``r`` of ``M`` is zero from column ``M_stop[r]`` on (the integrator is causal), so the sum
-    stops there (the zeros would not change it)."""
-    for r in range(M.shape[0]):
-        f = F[r, 0] * x0[0] + F[r, 1] * x0[1] + F[r, 2] * x0[2]
-        m = 0.0
-        for i in range(M_stop[r]):
-            m += M[r, i] * u[i]
-        out[r] = f + m
+def _rollout_row(x0: FloatArray, u: FloatArray, dt: float, out: FloatArray) -> None:
+    """``out`` (3N,) = [s | v | a] at knots 1..N of jerks ``u`` (N,) from ``x0`` = (s, v, a): the
+    exact discretisation of the triple integrator (:func:`gapplanner.qp._rollout`, whose
+    Jacobians are the QP's maps), knot by knot."""
+    n = u.shape[0]
+    c2 = dt**2 / 2.0
+    c3 = dt**3 / 6.0
+    p, v, a = x0[0], x0[1], x0[2]
+    for k in range(n):
+        uk = u[k]
+        p = p + dt * v + c2 * a + c3 * uk
+        v = v + dt * a + c2 * uk
+        a = a + dt * uk
+        out[k] = p
+        out[n + k] = v
+        out[2 * n + k] = a
 
 
 @_jit
@@ -112,14 +116,11 @@ def _refresh_row(
     ttc_upper: FloatArray,
     ttc_lower: FloatArray,
     open_below: bool,
-    M: FloatArray,
-    M_stop: IntArray,
-    F: FloatArray,
     par: FloatArray,
 ) -> None:
     """States, violation and cost terms of row ``j`` (candidate ``c``) from its jerks."""
     n = lead_upper.shape[1]
-    _states_row(x0, sva[j, :n], M, M_stop, F, sva[j, n:])
+    _rollout_row(x0, sva[j, :n], par[P_DT], sva[j, n:])
     aux[AUX_VIOL, j] = _violation_row(
         sva, j, c, lead_upper, follow_lower, ttc_upper, ttc_lower, open_below, par
     )
@@ -142,9 +143,6 @@ def prepare(
     open_below: bool,
     t1: FloatArray,
     x_unc: FloatArray,
-    M: FloatArray,
-    M_stop: IntArray,
-    F: FloatArray,
     par: FloatArray,
 ) -> tuple[IntArray, FloatArray, FloatArray, IntArray, FloatArray]:
     """The pre-checks and the unconstrained minimisers of every candidate (the first half of
@@ -158,8 +156,7 @@ def prepare(
         prof_ok, lat_cost: (P,) validity (bool) and lateral cost of each lateral profile.
         open_below: every lower bound is ``-inf`` (only the leader side is pre-checked).
         t1: knot times 1..N [s]; x_unc: (N, 5) unconstrained minimiser per parameter;
-        M: (3N, N), F: (3N, 3) the [s | v | a] maps of knots 1..N (``M_stop``: see
-            :func:`nonzero_stop`); par: :func:`lon_parameters`.
+        par: :func:`lon_parameters`.
 
     Returns:
         ``ints`` (3C + 3,): [verdict (C,) | pre-checked infeasible (C,) (0/1) | rows (L,), unused
@@ -259,9 +256,6 @@ def prepare(
             ttc_upper,
             ttc_lower,
             open_below,
-            M,
-            M_stop,
-            F,
             par,
         )
         aux[AUX_BOUND, j] = lat_cost[profile_index[c]] + (
@@ -365,9 +359,6 @@ def evaluate(
     ttc_upper: FloatArray,
     ttc_lower: FloatArray,
     open_below: bool,
-    M: FloatArray,
-    M_stop: IntArray,
-    F: FloatArray,
     par: FloatArray,
     role_pred: FloatArray,
     role_speed: FloatArray,
@@ -406,9 +397,6 @@ def evaluate(
             ttc_upper,
             ttc_lower,
             open_below,
-            M,
-            M_stop,
-            F,
             par,
         )
     n_roles = role_index.shape[0]
@@ -503,13 +491,6 @@ def trajectory_rows(x0: FloatArray, sva: FloatArray, j: int) -> FloatArray:
     return out
 
 
-def nonzero_stop(M: FloatArray) -> IntArray:
-    """(rows,) one past the last nonzero column of each row of ``M`` (0 for a zero row)."""
-    nz = M != 0.0
-    last = M.shape[1] - np.argmax(nz[:, ::-1], axis=1)
-    return np.where(nz.any(axis=1), last, 0).astype(np.int64)
-
-
 def lon_parameters(
     max_accel: float,
     max_decel: float,
@@ -523,10 +504,11 @@ def lon_parameters(
     margin: float,
     shortcut: float,
     clearance: tuple[float, float],
+    dt: float,
 ) -> FloatArray:
     """The parameter vector ``par`` (N_PAR,) of the kernels: limits [m/s^2, m/s], headway and
     ttc/thw limits [s], desired speed [m/s], (jerk, speed, gap fit) weights, feasibility
-    tolerance, pre-check margin [m], shortcut tolerance, (lon, lat) clearances [m]."""
+    tolerance, pre-check margin [m], shortcut tolerance, (lon, lat) clearances [m], time step [s]."""
     par = np.empty(N_PAR)
     par[P_MAX_ACCEL], par[P_MAX_DECEL], par[P_MAX_SPEED] = max_accel, max_decel, max_speed
     par[P_HEADWAY], par[P_MIN_TTC], par[P_MIN_THW] = time_headway, min_ttc, min_thw
@@ -534,4 +516,5 @@ def lon_parameters(
     par[P_W_JERK], par[P_W_SPEED], par[P_W_FIT] = weights
     par[P_TOL], par[P_MARGIN], par[P_SHORTCUT] = tolerance, margin, shortcut
     par[P_CLEAR_LON], par[P_CLEAR_LAT] = clearance
+    par[P_DT] = dt
     return par

@@ -16,7 +16,7 @@ from gapplanner._numerics import BoolArray, IntArray
 from gapplanner.records import FloatArray
 
 # Entries of the parameter vector of profile_rows.
-L_MAX_LAT_ACCEL, L_TOL, L_W_JERK, L_W_LANE, L_WIDTH, L_MARGIN = range(6)
+L_MAX_LAT_ACCEL, L_TOL, L_W_JERK, L_W_LANE, L_WIDTH, L_MARGIN, L_DT = range(7)
 
 _jit = numba.njit(cache=True, nogil=True)
 
@@ -160,9 +160,6 @@ def profile_rows(
     after_end: BoolArray,
     check_end: bool,
     x0: FloatArray,
-    F: FloatArray,
-    M: FloatArray,
-    M_stop: IntArray,
     par: FloatArray,
     lane_left: FloatArray,
     lane_right: FloatArray,
@@ -175,10 +172,8 @@ def profile_rows(
             the solved rows.
         src, take, template, rest_ok, count, tgt, after_end: the layout's arrays.
         check_end: check the offset after the end knot (``after_end``) against ``tgt``.
-        F, M: (3K, 3), (3K, N) the [d | d' | d''] maps of knots 0..N; row ``r`` of ``M`` is
-            zero from column ``M_stop[r]`` on (the integrator is causal; the sums stop there).
         par: max lateral acceleration, feasibility tolerance, lateral jerk and lane-centre
-            weights, ego width [m], occupancy margin [m] (``L_*``).
+            weights, ego width [m], occupancy margin [m], time step [s] (``L_*``).
         lane_left, lane_right: (n_lanes,) lane borders [m].
 
     Returns:
@@ -198,20 +193,29 @@ def profile_rows(
     cost = np.empty((3, n_p))
     occ = np.zeros((n_p, n_lanes, K), dtype=np.bool_)
     sq = np.empty(n)
-    f = np.empty(3 * K)
-    for r in range(3 * K):
-        f[r] = F[r, 0] * x0[0] + F[r, 1] * x0[1] + F[r, 2] * x0[2]
+    dt = par[L_DT]
+    c2 = dt**2 / 2.0
+    c3 = dt**3 / 6.0
     for p in range(n_p):
         s = src[p]
         for i in range(n):
             U[p, i] = U_direct[s, i] if take[p, i] else template[p, i]
         solves[p] = solves_direct[s] if count[p] else 0
         good = valid_direct[s] and rest_ok[p]
-        for r in range(3 * K):
-            m = 0.0
-            for i in range(M_stop[r]):
-                m += M[r, i] * U[p, i]
-            states[p, r] = f[r] + m
+        # The exact discretisation of the lateral triple integrator, knot by knot
+        # (gapplanner.qp._rollout, whose Jacobians are the lateral QP's maps).
+        d, dv, da = x0[0], x0[1], x0[2]
+        states[p, 0] = d
+        states[p, K] = dv
+        states[p, 2 * K] = da
+        for k in range(n):
+            u = U[p, k]
+            d = d + dt * dv + c2 * da + c3 * u
+            dv = dv + dt * da + c2 * u
+            da = da + dt * u
+            states[p, k + 1] = d
+            states[p, K + k + 1] = dv
+            states[p, 2 * K + k + 1] = da
         worst = 0.0
         for k in range(1, K):
             worst = max(worst, abs(states[p, 2 * K + k]))

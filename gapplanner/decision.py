@@ -101,12 +101,6 @@ class CandidateDecider:
         self._lon_upper = np.concatenate(
             [np.full(n, cfg.max_accel), np.full(n, cfg.max_speed), np.full(3 * n, np.inf)]
         )
-        m = lon.maps
-        self._M = np.ascontiguousarray(np.concatenate([m.Mp[1:], m.Mv[1:], m.Ma[1:]]))
-        """(3N, N) jerks to [s | v | a] at knots 1..N."""
-        self._M_stop = kernels.nonzero_stop(self._M)
-        self._F = np.ascontiguousarray(np.concatenate([m.Fp[1:], m.Fv[1:], m.Fa[1:]]))
-        """(3N, 3) initial state to [s | v | a] at knots 1..N."""
         self._x_unc = np.ascontiguousarray(lon.x_unc)
         self._G = np.ascontiguousarray(lon.G)
         self._B = np.ascontiguousarray(lon.B)
@@ -124,6 +118,7 @@ class CandidateDecider:
             PRECHECK_MARGIN,
             SHORTCUT_TOLERANCE,
             (cfg.clearance_lon, cfg.clearance_lat),
+            cfg.dt,
         )
 
     def _prepare(self, cyc: Cycle) -> _Prepared:
@@ -145,9 +140,6 @@ class CandidateDecider:
             cyc.open_below,
             self._t1,
             self._x_unc,
-            self._M,
-            self._M_stop,
-            self._F,
             self._par,
         )
         live = int(ints[3 * C])
@@ -213,9 +205,6 @@ class CandidateDecider:
             pr.ttc_upper,
             pr.ttc_lower,
             cyc.open_below,
-            self._M,
-            self._M_stop,
-            self._F,
             self._par,
             roles.pred,
             roles.speed,

@@ -18,7 +18,6 @@ from typing import NamedTuple
 import numpy as np
 
 from gapplanner import _kernels_lateral as lat_kernels
-from gapplanner._kernels import nonzero_stop
 from gapplanner._numerics import (
     SHORTCUT_TOLERANCE,
     BoolArray,
@@ -211,9 +210,6 @@ class LateralPlanner:
         lm = self.qp.maps
         self._lat_Fa = np.ascontiguousarray(lm.Fa)  # (N+1, 3)
         self._lat_Ma = np.ascontiguousarray(lm.Ma)  # (N+1, N)
-        self._lat_M = np.ascontiguousarray(np.concatenate([lm.Mp, lm.Mv, lm.Ma]))  # (3(N+1), N)
-        self._lat_M_stop = nonzero_stop(self._lat_M)
-        self._lat_F = np.ascontiguousarray(np.concatenate([lm.Fp, lm.Fv, lm.Fa]))  # (3(N+1), 3)
         self._lat_limit = cfg.max_lat_accel + SHORTCUT_TOLERANCE
         """Acceleration bound of a closed-form minimiser [m/s^2]."""
         w = cfg.weights
@@ -225,6 +221,7 @@ class LateralPlanner:
                 w.lane_center,
                 0.0,
                 cfg.lane_occupancy_margin,
+                cfg.dt,
             ]
         )
         """Parameters of :func:`gapplanner._kernels_lateral.profile_rows` (the width is set per call)."""
@@ -449,9 +446,6 @@ class LateralPlanner:
             lay.after_end,
             bool(lanes) or self.config.feasibility_tolerance < 0.0,  # keep lane alone: no end knot
             x0,
-            self._lat_F,
-            self._lat_M,
-            self._lat_M_stop,
             par,
             self._lane_left,
             self._lane_right,

@@ -92,9 +92,6 @@ def prepared(cyc: Cycle) -> tuple[NDArray[np.int64], FloatArray, FloatArray, NDA
         cyc.open_below,
         dec._t1,
         dec._x_unc,
-        dec._M,
-        dec._M_stop,
-        dec._F,
         dec._par,
     )
 
@@ -203,9 +200,6 @@ def test_evaluate_matches_the_numpy_checks(seed: int, n_vehicles: int) -> None:
         pr.ttc_upper,
         pr.ttc_lower,
         cyc.open_below,
-        dec._M,
-        dec._M_stop,
-        dec._F,
         dec._par,
         roles.pred,
         roles.speed,
@@ -283,9 +277,6 @@ def test_refreshed_rows_equal_fresh_ones(seed: int, n_vehicles: int, jerk: float
         pr.ttc_upper,
         pr.ttc_lower,
         cyc.open_below,
-        dec._M,
-        dec._M_stop,
-        dec._F,
         dec._par,
         roles.pred,
         roles.speed,
@@ -369,9 +360,6 @@ def test_decide_kernels_with_no_candidate() -> None:
         False,
         dec._t1,
         dec._x_unc,
-        dec._M,
-        dec._M_stop,
-        dec._F,
         dec._par,
     )
     assert (
@@ -397,16 +385,6 @@ def test_gap_summary_and_trajectory_rows() -> None:
     np.testing.assert_array_equal(knots[1], [-2.0, *sva[1, 2 * n : 3 * n]])
     np.testing.assert_array_equal(knots[2], [-3.0, *sva[1, 3 * n :]])
     np.testing.assert_array_equal(knots[3, :n], sva[1, :n])
-
-
-def test_nonzero_stop() -> None:
-    M = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, -2.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 1.0]])
-    assert kd.nonzero_stop(M).tolist() == [0, 1, 2, 2, 3]
-    m = PLANNER._lon.maps  # the integrator is causal: knot k depends on the jerks before it
-    n = CONFIG.n_steps
-    assert (
-        kd.nonzero_stop(np.concatenate([m.Mp[1:], m.Mv[1:], m.Ma[1:]])).tolist() == list(range(1, n + 1)) * 3
-    )
 
 
 # ---------------------------------------------------------------------------- stage 3: build
