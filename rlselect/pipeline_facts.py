@@ -95,6 +95,10 @@ def tactical_text(e: EvalStage) -> str:
     )
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def noise_facts(cfg: ExperimentConfig, out: Path, episodes: int, noisy_size: int | None) -> dict[str, str]:
     """The noise stage's run facts: conditions, reduced suite, agents, the noisy-data models."""
     noise = cfg.noise
@@ -105,10 +109,10 @@ def noise_facts(cfg: ExperimentConfig, out: Path, episodes: int, noisy_size: int
     )
     facts = {
         "noise conditions": f"{levels}; noise-free baseline 'none'",
-        "noise suite": f"n in {list(cfg.evaluate.n_values)}, {noise.scenarios_per_n} scenarios each, the "
-        f"critical scenarios, {noise.tactical_held_out} held-out tactical scenes; agents "
+        "noise suite": f"n in {list(cfg.evaluate.n_values)}, {_count(noise.scenarios_per_n, 'scenario')} "
+        f"each, the critical scenarios, {noise.tactical_held_out} held-out tactical scenes; agents "
         + ", ".join(AGENT_LABELS.get(a, a) for a in noise_agents(cfg))
-        + f", the first {noise.models} model(s) of each learned agent; {episodes} episodes",
+        + f", the first {_count(noise.models, 'model')} of each learned agent; {episodes} episodes",
     }
     if trains_noisy_model(cfg) and noisy_size is not None:
         facts["noisy options dataset"] = (
