@@ -10,11 +10,12 @@ Settings: ``default`` (HighwayEnv's defaults: 50 vehicles, ``vehicles_density`` 
 and ``dense`` (the same 50 vehicles spawned at ``vehicles_density`` 2, half the spacing). Both
 drivers run in the same config (``ContinuousAction``, 15 Hz policy = simulation frequency) and
 seeds ``seed .. seed + episodes - 1``; ``--drivers`` runs only some (the summary reports what the
-``--jsonl`` file holds for the others). ``--jsonl`` appends one line per episode and skips the
-episodes already in it (a run can be continued). Prints one JSON object: per setting and driver
-the collisions (and their kinds: ``struck_from_behind`` = hit from behind in its own lane),
-mean speed, lane changes; top-level ``planner_collisions``, ``idm_collisions``,
-``planner_mean_speed``, ``idm_mean_speed`` per setting. See docs/highway_env.md.
+``--jsonl`` file holds for the others; ``--no-run`` only summarises that file). ``--jsonl``
+appends one line per episode and skips the episodes already in it (a run can be continued).
+Prints one JSON object: per setting and driver the collisions (and their kinds:
+``struck_from_behind`` = hit from behind in its own lane), mean speed, lane changes; top-level
+``planner_collisions``, ``idm_collisions``, ``planner_mean_speed``, ``idm_mean_speed`` per setting.
+See docs/highway_env.md.
 """
 
 from __future__ import annotations
@@ -127,6 +128,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--drivers", default=",".join(DRIVERS), help=f"comma-separated, of {list(DRIVERS)}")
     parser.add_argument("--quick", action="store_true", help="2 episodes of 10 s per setting and driver")
     parser.add_argument("--jsonl", type=Path, help="append per-episode records here; skip those present")
+    parser.add_argument(
+        "--no-run", action="store_true", help="run nothing: summarise the --jsonl records of the seeds"
+    )
     parser.add_argument("--out", type=Path, help="also write the summary JSON here")
     args = parser.parse_args(argv)
     settings = [s for s in args.settings.split(",") if s]
@@ -140,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             SETTINGS[name] = dataclasses.replace(SETTINGS[name], duration=10.0)
     runs = [r for r in _load(args.jsonl) if r.setting in settings and not args.quick]
     done = {(r.driver, r.setting, r.seed) for r in runs}
-    for seed in range(args.seed, args.seed + episodes):
+    for seed in range(args.seed, args.seed + episodes) if not args.no_run else ():
         for name in settings:
             for driver in drivers:
                 if (driver, name, seed) in done:
