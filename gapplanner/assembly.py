@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from gapplanner import _kernels as kernels
+from gapplanner import _kernels_decide as decide_kernels
 from gapplanner._numerics import IntArray
 from gapplanner.candidates import Cycle
 from gapplanner.checks import REASONS
@@ -40,7 +41,7 @@ def gap_plans(
     pr = cyc.problems
     x0 = pr.x0
     n_gaps = len(cyc.gaps)
-    summary = kernels.gap_summary(verdict, pr.gap_index, n_gaps)
+    summary = decide_kernels.gap_summary(verdict, pr.gap_index, n_gaps)
     plans: list[GapPlan] = []
     lat = cyc.profiles
     inf = np.inf
@@ -57,7 +58,7 @@ def gap_plans(
             plans.append(GapPlan(gap, False, None, None, inf, inf, None, reason, None))
             continue
         i = int(pr.profile_index[rows[r]])
-        knots = kernels.trajectory_rows(x0, sva, r)  # (s, speed, accel, jerk) on knots 0..N
+        knots = decide_kernels.trajectory_rows(x0, sva, r)  # (s, speed, accel, jerk) on knots 0..N
         traj = Trajectory(
             t=t,
             s=knots[0],

@@ -16,6 +16,7 @@ from typing import NamedTuple
 import numpy as np
 
 from gapplanner import _kernels as kernels
+from gapplanner import _kernels_decide as decide_kernels
 from gapplanner._numerics import SHORTCUT_TOLERANCE, BoolArray, IntArray, filled, filled_int, safe_solve
 from gapplanner.assembly import gap_plans
 from gapplanner.candidates import Cycle
@@ -155,10 +156,10 @@ class CandidateDecider:
         )
 
     def _solve(self, cyc: Cycle, c: int) -> QPSolution:
-        """The QP of candidate ``c`` (:func:`kernels.qp_vectors`, then the solver)."""
+        """The QP of candidate ``c`` (:func:`decide_kernels.qp_vectors`, then the solver)."""
         pr = cyc.problems
         n = self._n
-        vec = kernels.qp_vectors(
+        vec = decide_kernels.qp_vectors(
             c,
             pr.x0,
             pr.s_target,
@@ -184,12 +185,12 @@ class CandidateDecider:
         best_cost: FloatArray,
     ) -> None:
         """Refresh rows ``refresh`` after their solve and decide rows ``local``
-        (:func:`kernels.evaluate`); on a curved road also the curvature limits, before the
+        (:func:`decide_kernels.evaluate`); on a curved road also the curvature limits, before the
         gap's best is updated."""
         pr = cyc.problems
         roles, obs = cyc.roles, cyc.obstacles
         ego = cyc.scene.ego
-        kernels.evaluate(
+        decide_kernels.evaluate(
             refresh,
             local,
             pr.x0,

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from gapplanner import EgoState, ObjectState, Planner, PlannerConfig, StraightRoad
 from gapplanner import _kernels as kd
 from gapplanner import _kernels_build as kb
+from gapplanner import _kernels_decide as kdd
 from gapplanner import _kernels_lateral as kl
 from gapplanner._numerics import SHORTCUT_TOLERANCE
 from gapplanner.candidates import ROW_MARGIN, Cycle, own_gap
@@ -184,7 +185,7 @@ def test_evaluate_matches_the_numpy_checks(seed: int, n_vehicles: int) -> None:
     best, best_cost = np.full(n_gaps, -1), np.full(n_gaps, np.inf)
     local = np.arange(L)[::-1].copy()  # any order: the first of equal costs wins
     roles, obs = cyc.roles, cyc.obstacles
-    kd.evaluate(
+    kdd.evaluate(
         local[:0],
         local,
         pr.x0,
@@ -261,7 +262,7 @@ def test_refreshed_rows_equal_fresh_ones(seed: int, n_vehicles: int, jerk: float
     sva[:, :n] += jerk * np.sin(np.arange(n))[None]
     refresh = np.arange(L)
     roles, obs = cyc.roles, cyc.obstacles
-    kd.evaluate(
+    kdd.evaluate(
         refresh,
         refresh[:0],
         pr.x0,
@@ -313,7 +314,7 @@ def test_qp_vectors_match_the_numpy_formulation(seed: int, n_vehicles: int) -> N
     p = np.array([*x0, pr.v_des, 0.0])
     off = lon.B @ x0
     for c in range(pr.s_target.shape[0]):
-        vec = kd.qp_vectors(
+        vec = kdd.qp_vectors(
             c,
             x0,
             pr.s_target,
@@ -366,13 +367,13 @@ def test_decide_kernels_with_no_candidate() -> None:
         ints.tolist() == [0, 0, 0] and sva.shape == (0, 4 * CONFIG.n_steps) and aux.shape == (kd.AUX_ROWS, 0)
     )
     assert order.shape == (0,) and provisional.tolist() == [np.inf, np.inf]
-    assert kd.gap_summary(none, none, 3).tolist() == [[0, 0, 0], [0, 0, 0]]
+    assert kdd.gap_summary(none, none, 3).tolist() == [[0, 0, 0], [0, 0, 0]]
 
 
 def test_gap_summary_and_trajectory_rows() -> None:
     verdict = np.array([kd.OK, kd.TTC, kd.LATERAL, kd.COLLISION, kd.INFEASIBLE])
     gap_index = np.array([0, 0, 2, 2, 3])
-    out = kd.gap_summary(verdict, gap_index, 5)
+    out = kdd.gap_summary(verdict, gap_index, 5)
     want = np.zeros(5, dtype=np.int64)
     np.maximum.at(want, gap_index, verdict)
     np.testing.assert_array_equal(out[0], want)
@@ -380,7 +381,7 @@ def test_gap_summary_and_trajectory_rows() -> None:
     n = 4
     sva = np.arange(2 * 4 * n, dtype=np.float64).reshape(2, 4 * n)
     x0 = np.array([-1.0, -2.0, -3.0])
-    knots = kd.trajectory_rows(x0, sva, 1)
+    knots = kdd.trajectory_rows(x0, sva, 1)
     np.testing.assert_array_equal(knots[0], [-1.0, *sva[1, n : 2 * n]])
     np.testing.assert_array_equal(knots[1], [-2.0, *sva[1, 2 * n : 3 * n]])
     np.testing.assert_array_equal(knots[2], [-3.0, *sva[1, 3 * n :]])
