@@ -75,9 +75,10 @@ def test_the_shipped_configs_hold_their_tactical_and_noise_settings() -> None:
     )
     assert noise is not None
     assert (noise.levels, noise.tracker_off, noise.scenarios_per_n, noise.tactical_held_out) == (
-        ("low", "middle", "high"), True, 5, 20,
+        ("low", "middle", "high"), True, 3, 0,
     )  # fmt: skip
-    assert (noise.models, noise.train_level, noise.transitions, noise.agents) == (2, "middle", None, None)
+    assert (noise.models, noise.train_level, noise.transitions) == (2, "middle", None)
+    assert noise.agents == ("greedy", "highlevel", "options")
     demo = _shipped("demo.json")
     assert (demo.evaluate.tactical_train, demo.evaluate.tactical_held_out) == (3, 3)
     assert demo.noise is not None and demo.noise.levels == ("middle",) and demo.noise.tracker_off
@@ -200,14 +201,14 @@ def test_the_noise_runs_cover_every_condition_with_the_first_models() -> None:
     assert [r.name for r in runs] == conditions + [f"{c}-noisy-data" for c in conditions]
     for run in runs:
         plan = run.plan
-        assert (plan.scenarios_per_n, plan.tactical_train, plan.tactical_held_out) == (5, 0, 20)
+        assert (plan.scenarios_per_n, plan.tactical_train, plan.tactical_held_out) == (3, 0, 0)
         assert (plan.n_values, plan.critical) == (cfg.evaluate.n_values, cfg.evaluate.critical)
         expected = {} if run.condition == "none" else condition_overrides(_condition(run.condition))
         assert dict(plan.env_overrides) == {**cfg.evaluate.env, **expected}
         if run.noisy_data:
             assert plan.agents == ("options",) and dict(plan.checkpoints) == {"options": ("n0", "n1")}
         else:
-            assert plan.agents == ("greedy", "sumo", "highlevel", "options")
+            assert plan.agents == ("greedy", "highlevel", "options")
             assert dict(plan.checkpoints) == {"options": ("o0", "o1"), "highlevel": ("h0", "h1")}
     middle = next(r for r in runs if r.name == "middle")
     assert dict(middle.plan.env_overrides) == MIDDLE
