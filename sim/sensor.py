@@ -141,7 +141,16 @@ class Sensor:
         assert self._tracker is not None
         tracks = self._tracker.update(self._detections(seen), t)
         r = self.config.range
-        return separate(ego, [o for o in tracks if abs(o.s - ego.s) <= r], self._road)
+        on_road = [self._on_road(o) for o in tracks if abs(o.s - ego.s) <= r]
+        return separate(ego, on_road, self._road)
+
+    def _on_road(self, obj: ObjectState) -> ObjectState:
+        """``obj`` with its estimated ``d`` clipped to the road (the body within its edges)."""
+        width = self._road.n_lanes * self._road.lane_width
+        half = 0.5 * min(obj.width, width)
+        if obj.d is None or half <= obj.d <= width - half:
+            return obj
+        return dataclasses.replace(obj, d=min(max(obj.d, half), width - half))
 
     def _detections(self, seen: Sequence[ObjectState]) -> list[Detection]:
         c = self.config
@@ -150,15 +159,19 @@ class Sensor:
             return []
         noise = self._rng.standard_normal((n, 3)) * np.array([c.position_std, c.lateral_std, c.speed_std])
         keep = self._rng.random(n) >= c.dropout_prob
+        road_width = self._road.n_lanes * self._road.lane_width
         out = []
         for k, o in enumerate(seen):
             if not keep[k]:
                 continue
             d = lateral_offset(o, self._road)
+            # The sensor knows the map: a measured body lies on the road (a car's centre off
+            # the paved width is noise, and the planner rejects it as off the road).
+            half = 0.5 * min(o.width, road_width)
             out.append(
                 Detection(
                     s=o.s + float(noise[k, 0]),
-                    d=d + float(noise[k, 1]),
+                    d=min(max(d + float(noise[k, 1]), half), road_width - half),
                     speed=max(o.speed + float(noise[k, 2]), 0.0),
                     sensor_id=o.id,
                     length=o.length,

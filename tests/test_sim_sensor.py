@@ -3,6 +3,8 @@ snapshots with the raw sensor."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -179,3 +181,25 @@ def test_snapshots_restore_the_raw_sensor() -> None:
         assert outcomes[0] == outcomes[1]
     finally:
         env.close()
+
+
+def test_measured_bodies_stay_on_the_road_under_any_noise() -> None:
+    """Lateral noise far beyond a lane never puts a detection or a track off the road (the
+    planner would reject it): every perceived centre keeps the body within the road's edges."""
+    road = StraightRoad()
+    width = road.n_lanes * road.lane_width
+    ego = EgoState(s=0.0, d=road.lane_center(1), speed=25.0)
+    truth = [
+        ObjectState(id=f"v{i}", s=15.0 * (i - 3), speed=25.0, d=road.lane_center(i % road.n_lanes))
+        for i in range(8)
+        if i != 3
+    ]
+    for tracker in (True, False):
+        sensor = Sensor(SensorConfig(position_std=0.5, lateral_std=3.0, tracker=tracker), 0.2, road)
+        sensor.reset(4, ego, truth, 0.0)
+        for k in range(1, 30):
+            t = 0.2 * k
+            moved = [dataclasses.replace(o, s=o.s + 25.0 * t) for o in truth]
+            ego_t = dataclasses.replace(ego, s=25.0 * t)
+            for obj in sensor.perceive(ego_t, moved, t):
+                assert obj.d is not None and 0.5 * obj.width <= obj.d <= width - 0.5 * obj.width
