@@ -149,6 +149,10 @@ def run_episode(spec: ReferenceEpisode) -> dict[str, NDArray[Any]]:
     return out
 
 
+METRICS_ADDED_SINCE_REFERENCE = frozenset({"gap_switches"})
+"""Episode metrics the recorded reference predates (new keys, no change to the others)."""
+
+
 def _load(spec: ReferenceEpisode) -> dict[str, NDArray[Any]]:
     with np.load(REFERENCE_DIR / f"{spec.name}.npz") as data:
         return {key: data[key] for key in data.files}
@@ -173,7 +177,7 @@ def test_seeded_episode_replays_the_reference_trace(no_open_simulation: None, sp
         assert have.shape == want.shape, key
         if key == "metrics":
             have_m, want_m = json.loads(str(have)), json.loads(str(want))
-            assert have_m.keys() == want_m.keys()
+            assert have_m.keys() == want_m.keys() | METRICS_ADDED_SINCE_REFERENCE
             for name, value in want_m.items():
                 if isinstance(value, float):
                     assert have_m[name] == pytest.approx(value, rel=TOLERANCE, abs=TOLERANCE), name
