@@ -145,7 +145,7 @@ class _FixedQ:
 
 
 def _options_checkpoint(tmp_path: Path, mode: str) -> Path | None:
-    """A real (untrained) checkpoint from helper-4's trainer, if its agent module is present."""
+    """A real (untrained) checkpoint from the trainer, if its agent module is present."""
     pytest.importorskip("rlselect.trained_agent")
     from rlselect.synthetic import random_transitions
     from rlselect.trainer import TrainConfig, Trainer, with_mode
