@@ -347,7 +347,7 @@ def _run_stages(
     from rlselect.eval_summary import write_results
     from rlselect.evaluate import run_evaluation
     from rlselect.plots import write_plots
-    from rlselect.report import ReportContext, write_report
+    from rlselect.report import ReportContext, report_figures, write_report
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(cfg.to_json(), indent=1), encoding="utf-8")
@@ -395,13 +395,7 @@ def _run_stages(
     context = ReportContext(
         title=f"AQL-MAP: {cfg.name}",
         facts=tuple(facts.items()),
-        figures=(
-            (
-                "Average speed against the number of surrounding vehicles (band: std over models/runs)",
-                plots.speed,
-            ),
-            ("a) average speed and b) duration in the critical scenarios (error bars: std)", plots.critical),
-        ),
+        figures=report_figures(plots),
         notes=(
             "A critical scenario counts as *solved* when the ego reaches the scenario's goal distance "
             "without collision at an average speed at least 1 m/s above the speed of the slow traffic "
