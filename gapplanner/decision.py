@@ -28,7 +28,6 @@ from gapplanner.checks import (
     PRECHECK_MARGIN,
     REASONS,
     SOLVER,
-    CandidateChecks,
 )
 from gapplanner.config import PlannerConfig
 from gapplanner.lateral import LateralProfiles
@@ -73,7 +72,6 @@ class CandidateDecider:
         config: the planner parameters.
         lon: the longitudinal QP.
         solver: its solver (set up once with the constant ``(H, A)``).
-        checks: the candidate checks.
         road: the road; on a curved one (``road.is_straight`` false) every candidate that passes
             the other checks must also keep the lateral-acceleration and steering limits in the
             plane (:func:`gapplanner.curvature.curvature_feasible`), else its reason is
@@ -85,15 +83,12 @@ class CandidateDecider:
         config: PlannerConfig,
         lon: LongitudinalQP,
         solver: QPSolver,
-        checks: CandidateChecks,
         road: Road | None = None,
     ) -> None:
         cfg = self.config = config
         self._road = road
         self._curved = road is not None and not getattr(road, "is_straight", True)
-        self._lon = lon
         self._solver = solver
-        self._checks = checks
         n = self._n = cfg.n_steps
         self._t = planning_grid(cfg.horizon, cfg.dt)
         """Knot times (N+1,) [s]."""

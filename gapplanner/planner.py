@@ -89,7 +89,7 @@ class Planner:
         self._lateral = LateralPlanner(cfg, self.road, factory)
         self._checks = CandidateChecks(cfg, self._lon.maps)
         self._builder = CandidateBuilder(cfg, self.road, self._lon, self._lateral)
-        self._decider = CandidateDecider(cfg, self._lon, lon_solver, self._checks, self.road)
+        self._decider = CandidateDecider(cfg, self._lon, lon_solver, self.road)
 
     # ------------------------------------------------------------------ public API
 
