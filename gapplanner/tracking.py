@@ -153,16 +153,11 @@ class Track:
     sensor_id: str | None
     """Sensor id the track is bound to, ``None`` for a track from anonymous detections."""
 
-    def to_object_state(self) -> ObjectState:
-        """The track as a planner object (speed = v_s clipped at >= 0)."""
-        return ObjectState(
-            id=self.id,
-            s=float(self.mean[0]),
-            speed=max(float(self.mean[1]), 0.0),
-            length=self.length,
-            width=self.width,
-            d=float(self.mean[2]),
-            lat_speed=float(self.mean[3]),
+    def to_object_state(self, lat_speed_significance: float = 0.0) -> ObjectState:
+        """The track as a planner object (speed = v_s clipped at >= 0; the lateral speed gated
+        as :attr:`TrackerConfig.lat_speed_significance` says, by default not at all)."""
+        return _planner_object(
+            self.id, self.mean, float(self.covariance[3, 3]), self.length, self.width, lat_speed_significance
         )
 
 
@@ -465,18 +460,25 @@ class KalmanTracker:
 
     @staticmethod
     def _object(tr: _TrackState, significance: float) -> ObjectState:
-        """The planner object of a confirmed track; its lateral speed gated by ``significance``
-        (:attr:`TrackerConfig.lat_speed_significance`)."""
-        x = tr.kf.x
-        lat_speed = float(x[3])
-        if abs(lat_speed) <= significance * math.sqrt(max(float(tr.kf.P[3, 3]), 0.0)):
-            lat_speed = 0.0
-        return ObjectState(
-            id=tr.id,
-            s=float(x[0]),
-            speed=max(float(x[1]), 0.0),
-            length=tr.length,
-            width=tr.width,
-            d=float(x[2]),
-            lat_speed=lat_speed,
-        )
+        """The planner object of a confirmed track (:func:`_planner_object`)."""
+        return _planner_object(tr.id, tr.kf.x, float(tr.kf.P[3, 3]), tr.length, tr.width, significance)
+
+
+def _planner_object(
+    track_id: str, x: FloatArray, lat_speed_var: float, length: float, width: float, significance: float
+) -> ObjectState:
+    """The planner object of a track state ``x`` = [s, v_s, d, v_d] (4,): speed clipped at >= 0,
+    the lateral speed passed on only where ``|v_d|`` exceeds ``significance`` standard deviations
+    (``sqrt(lat_speed_var)``) of its estimate, else 0."""
+    lat_speed = float(x[3])
+    if abs(lat_speed) <= significance * math.sqrt(max(lat_speed_var, 0.0)):
+        lat_speed = 0.0
+    return ObjectState(
+        id=track_id,
+        s=float(x[0]),
+        speed=max(float(x[1]), 0.0),
+        length=length,
+        width=width,
+        d=float(x[2]),
+        lat_speed=lat_speed,
+    )

@@ -145,12 +145,11 @@ class Sensor:
         return separate(ego, on_road, self._road)
 
     def _on_road(self, obj: ObjectState) -> ObjectState:
-        """``obj`` with its estimated ``d`` clipped to the road (the body within its edges)."""
-        width = self._road.n_lanes * self._road.lane_width
-        half = 0.5 * min(obj.width, width)
-        if obj.d is None or half <= obj.d <= width - half:
+        """``obj`` with its estimated ``d`` clipped to the road (:func:`on_road_offset`)."""
+        if obj.d is None:
             return obj
-        return dataclasses.replace(obj, d=min(max(obj.d, half), width - half))
+        d = on_road_offset(obj.d, obj.width, self._road)
+        return obj if d == obj.d else dataclasses.replace(obj, d=d)
 
     def _detections(self, seen: Sequence[ObjectState]) -> list[Detection]:
         c = self.config
@@ -159,19 +158,15 @@ class Sensor:
             return []
         noise = self._rng.standard_normal((n, 3)) * np.array([c.position_std, c.lateral_std, c.speed_std])
         keep = self._rng.random(n) >= c.dropout_prob
-        road_width = self._road.n_lanes * self._road.lane_width
         out = []
         for k, o in enumerate(seen):
             if not keep[k]:
                 continue
-            d = lateral_offset(o, self._road)
-            # The sensor knows the map: a measured body lies on the road (a car's centre off
-            # the paved width is noise, and the planner rejects it as off the road).
-            half = 0.5 * min(o.width, road_width)
+            d = lateral_offset(o, self._road) + float(noise[k, 1])
             out.append(
                 Detection(
                     s=o.s + float(noise[k, 0]),
-                    d=min(max(d + float(noise[k, 1]), half), road_width - half),
+                    d=on_road_offset(d, o.width, self._road),
                     speed=max(o.speed + float(noise[k, 2]), 0.0),
                     sensor_id=o.id,
                     length=o.length,
@@ -179,6 +174,15 @@ class Sensor:
                 )
             )
         return out
+
+
+def on_road_offset(d: float, width: float, road: Road) -> float:
+    """``d`` [m] clipped so that a body ``width`` [m] wide lies within the road's edges: the
+    sensor knows the map, and a measured or tracked centre off the paved width is noise (the
+    planner rejects it as off the road)."""
+    road_width = road.n_lanes * road.lane_width
+    half = 0.5 * min(width, road_width)
+    return min(max(d, half), road_width - half)
 
 
 def separate(
