@@ -285,13 +285,15 @@ def comparisons_from_records(
     n_resamples: int = DEFAULT_RESAMPLES,
     seed: int = 0,
 ) -> list[PairedComparison]:
-    """One :class:`PairedComparison` per (agent, baseline) in ``pairs`` whose agents both have
-    records (e.g. every agent against ``greedy``, ``options`` against ``high_level``)."""
-    present = {r.agent for r in records}
+    """One :class:`PairedComparison` per (agent, baseline) in ``pairs`` whose agents share a
+    scenario (e.g. every agent against ``greedy``, ``options`` against ``high_level``)."""
+    scenarios: dict[str, set[str]] = defaultdict(set)
+    for r in records:
+        scenarios[r.agent].add(r.scenario)
     return [
         compare(a, b, pair_records(records, a, b), margin=margin, n_resamples=n_resamples, seed=seed)
         for a, b in pairs
-        if a in present and b in present
+        if scenarios[a] & scenarios[b]
     ]
 
 
@@ -421,14 +423,7 @@ def verdict_table(
     n_resamples: int = DEFAULT_RESAMPLES,
     seed: int = 0,
 ) -> list[VerdictRow]:
-    """:func:`verdict_rows` of every (agent, baseline) in ``pairs`` over ``records``; a pair whose
-    agents share no scenario gets no rows."""
-    scenarios: dict[str, set[str]] = defaultdict(set)
-    for r in records:
-        scenarios[r.agent].add(r.scenario)
-    rows: list[VerdictRow] = []
-    for agent, baseline in pairs:
-        if scenarios[agent] & scenarios[baseline]:
-            pairing = pair_records(records, agent, baseline)
-            rows += verdict_rows(compare(agent, baseline, pairing, margin, n_resamples, seed=seed))
-    return rows
+    """:func:`verdict_rows` of every comparison of :func:`comparisons_from_records` (a pair whose
+    agents share no scenario gets no rows)."""
+    comparisons = comparisons_from_records(records, pairs, margin, n_resamples, seed)
+    return [row for comparison in comparisons for row in verdict_rows(comparison)]
