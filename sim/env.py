@@ -58,7 +58,6 @@ from dataclasses import dataclass
 from typing import Any, SupportsFloat, TypeVar
 
 import gymnasium as gym
-import libsumo
 import numpy as np
 from gymnasium import spaces
 
@@ -86,7 +85,6 @@ from sim.option_rules import best_in_lane, current_gap, gap_reached
 from sim.option_rules import interval_reward as interval_reward
 from sim.scenarios import Scenario
 from sim.sensor import Sensor, separate
-from sim.traffic import EGO_ID
 from sim.world import HighwayWorld
 
 _T = TypeVar("_T")
@@ -477,9 +475,10 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
         gap = chosen.gap.id
         assert chosen.trajectory is not None
         opt = _Option(gap=gap, trajectory=chosen.trajectory)
-        penalty = c.change_penalty if self._previous_gap is not None and gap != self._previous_gap else 0.0
-        if self._previous_gap is not None and chosen.gap.features.association != 0:
-            self.metrics.gap_switches += 1  # not the continuation of the previous choice
+        # A gap switch (the chosen proposal's association flag 1) is what the change penalty pays.
+        switched = self._previous_gap is not None and gap != self._previous_gap
+        penalty = c.change_penalty if switched else 0.0
+        self.metrics.gap_switches += switched
         self._previous_gap = gap
         total, k, end = 0.0, 0, ""
         fresh = True
@@ -595,20 +594,5 @@ class HighwayEnv(gym.Env[dict[str, Any], np.int64]):
             info["trace"] = {key: np.array(v) for key, v in self._trace.items()}
         if self._done:
             info["metrics"] = self.metrics.summary().as_dict()
-            info["final_s"] = self._final_positions()
+            info["final_s"] = self.world.final_positions()
         return info
-
-    def _final_positions(self) -> dict[str, float]:
-        """Centre s [m] at the episode's end of the ego (key :data:`sim.traffic.EGO_ID`) and of
-        every vehicle in SUMO or placed at the start (the terminal ``info["final_s"]``, e.g. to
-        judge a tactical scene). A placed vehicle no longer in SUMO has left the road at its end
-        (SUMO teleports and removes nothing, ``sim.world``), so it is reported at ``road_length``."""
-        rt = self.world.runtime
-        out = {o.id: self.config.road_length for o in self.world.initial_vehicles}
-        if rt.running:
-            for vid in rt.call(libsumo.vehicle.getIDList):
-                if vid != EGO_ID:
-                    front = float(rt.call(libsumo.vehicle.getLanePosition, vid))
-                    out[vid] = front - 0.5 * float(rt.call(libsumo.vehicle.getLength, vid))
-        out[EGO_ID] = float(self.world.ego.s)
-        return out

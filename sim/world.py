@@ -276,6 +276,21 @@ class HighwayWorld:
 
     # -- state -------------------------------------------------------------------------------
 
+    def final_positions(self) -> dict[str, float]:
+        """Centre s [m] of the ego (key :data:`sim.traffic.EGO_ID`) and of every vehicle in SUMO
+        or placed at the start, e.g. to judge a tactical scene at an episode's end. A placed
+        vehicle no longer in SUMO has left the road at its end (SUMO teleports and removes
+        nothing), so it is reported at ``road_length``."""
+        rt = self.runtime
+        out = {o.id: self.config.road_length for o in self.initial_vehicles}
+        if rt.running:
+            for vid in rt.call(libsumo.vehicle.getIDList):
+                if vid != EGO_ID:
+                    front = float(rt.call(libsumo.vehicle.getLanePosition, vid))
+                    out[vid] = front - 0.5 * float(rt.call(libsumo.vehicle.getLength, vid))
+        out[EGO_ID] = float(self.ego.s)
+        return out
+
     @property
     def ego(self) -> EgoState:
         """The ego in the road frame (planner mode: measured position, commanded derivatives)."""
