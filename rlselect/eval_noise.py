@@ -23,13 +23,14 @@ import numpy as np
 
 from rlselect.eval_records import EpisodeRecord
 from rlselect.paired_stats import PairedScenario, compare
+from sim.config import HighwayConfig
 
 CLEAN = "none"
 """Condition name of the noise-free episodes in :func:`noise_rows`."""
 RAW_SUFFIX = "-raw"
 """Suffix of a condition's name with the tracker off."""
-DEFAULT_STEP_LENGTH = 0.2
-"""SUMO step [s] (``sim.config.HighwayConfig.step_length``): converts fallback steps to time."""
+DEFAULT_STEP_LENGTH: float = HighwayConfig().step_length
+"""SUMO step [s] of the default ``sim.config.HighwayConfig``: converts fallback steps to time."""
 
 
 class NoiseError(ValueError):

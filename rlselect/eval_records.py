@@ -41,7 +41,8 @@ class EpisodeRecord:
     min_thw: float
     """Smallest time headway seen [s] (inf if never defined)."""
     fallbacks: int
-    """Decisions at which the planner had no reachable gap and drove its fallback."""
+    """SUMO steps driven on the planner's fallback (no reachable gap, or the followed
+    trajectory no longer clear): ``sim.metrics.EpisodeMetrics.planner_fallbacks``."""
     total_reward: float
     """Sum of the per-decision rewards (undiscounted across decisions)."""
     decisions: int
