@@ -16,6 +16,7 @@ from rlselect.collect_config import (
     reset_options,
     tactical_task,
 )
+from rlselect.dataset import read_manifest
 from rlselect.environments import ScenarioResetEnv, tactical_scenario
 from sim import tactical_split
 from sim.tactical import parse_name
@@ -93,3 +94,11 @@ def test_a_real_collection_of_tactical_scenes(tmp_path: Path) -> None:
     config = CollectConfig(out=str(tmp_path / "ds"), transitions=12, workers=0, seed=2, tactical_fraction=1.0)
     summary = collect(config, progress=False)
     assert summary.transitions >= 12
+    manifest = read_manifest(Path(config.out))
+    assert manifest.chunks
+    for record in manifest.chunks:
+        task = episode_task(config, record.episode)
+        assert task.scene == "tactical" and task.seed == record.seed
+        scenario = tactical_scenario(task.tactical)
+        # the observations saw the scene's few cars, not random traffic of 0..70 vehicles
+        assert 0 < record.vehicles_used <= len(scenario.vehicles)
